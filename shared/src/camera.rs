@@ -1,0 +1,137 @@
+//! The camera: primary rays for the fixed sample grid of MODEL.md §7.
+
+use glam::DVec3;
+
+use crate::scene::{CameraSpec, ImageSpec, Projection};
+
+/// A ray `x(t) = origin + t · dir`, `|dir| = 1`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Ray {
+    pub origin: DVec3,
+    pub dir: DVec3,
+}
+
+/// The camera frame, precomputed once per scene.
+#[derive(Clone, Debug)]
+pub struct Camera {
+    projection: Projection,
+    eye: DVec3,
+    /// Forward `f`, right `r`, up `u` (MODEL.md §7).
+    f: DVec3,
+    r: DVec3,
+    u: DVec3,
+    /// Half extents `w`, `h` of the image plane at unit distance (perspective) or in
+    /// world units (orthographic).
+    half_w: f64,
+    half_h: f64,
+    width: f64,
+    height: f64,
+    samples_per_axis: u32,
+}
+
+impl Camera {
+    /// Build the frame. The spec is assumed validated ([`crate::scene`]).
+    pub fn new(spec: &CameraSpec, image: &ImageSpec) -> Camera {
+        let eye = DVec3::from(spec.eye);
+        let f = (DVec3::from(spec.look_at) - eye).normalize();
+        let r = f.cross(DVec3::from(spec.up)).normalize();
+        let u = r.cross(f);
+        let half_h = match spec.projection {
+            Projection::Perspective => libm::tan(spec.fov_y_deg.to_radians() / 2.0),
+            Projection::Orthographic => spec.view_height.unwrap_or(1.0) / 2.0,
+        };
+        let half_w = half_h * image.width as f64 / image.height as f64;
+        Camera {
+            projection: spec.projection,
+            eye,
+            f,
+            r,
+            u,
+            half_w,
+            half_h,
+            width: image.width as f64,
+            height: image.height as f64,
+            samples_per_axis: image.samples_per_axis,
+        }
+    }
+
+    /// Samples per axis `s`: a pixel is the mean of `s²` samples.
+    pub fn samples_per_axis(&self) -> u32 {
+        self.samples_per_axis
+    }
+
+    /// The primary ray of sample `(a, b)` of pixel `(i, j)` (MODEL.md §7).
+    pub fn sample_ray(&self, i: u32, j: u32, a: u32, b: u32) -> Ray {
+        let s = self.samples_per_axis as f64;
+        let x = i as f64 + (a as f64 + 0.5) / s;
+        let y = j as f64 + (b as f64 + 0.5) / s;
+        self.ray_at(x, y)
+    }
+
+    /// The primary ray through image coordinates `(x, y)` (pixels, from the top left).
+    pub fn ray_at(&self, x: f64, y: f64) -> Ray {
+        let px = (2.0 * x / self.width - 1.0) * self.half_w;
+        let py = (1.0 - 2.0 * y / self.height) * self.half_h;
+        match self.projection {
+            Projection::Perspective => Ray {
+                origin: self.eye,
+                dir: (self.f + px * self.r + py * self.u).normalize(),
+            },
+            Projection::Orthographic => Ray {
+                origin: self.eye + px * self.r + py * self.u,
+                dir: self.f,
+            },
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(projection: Projection) -> (CameraSpec, ImageSpec) {
+        (
+            CameraSpec {
+                projection,
+                eye: [0.0, 0.0, 10.0],
+                look_at: [0.0, 0.0, 0.0],
+                up: [0.0, 1.0, 0.0],
+                fov_y_deg: 90.0,
+                view_height: Some(4.0),
+            },
+            ImageSpec {
+                width: 4,
+                height: 2,
+                samples_per_axis: 1,
+                background: [0.0; 3],
+            },
+        )
+    }
+
+    #[test]
+    fn centre_of_image_looks_at_target() {
+        let (c, im) = spec(Projection::Perspective);
+        let cam = Camera::new(&c, &im);
+        let ray = cam.ray_at(2.0, 1.0);
+        assert!((ray.dir - DVec3::new(0.0, 0.0, -1.0)).length() < 1e-15);
+    }
+
+    #[test]
+    fn top_left_corner_is_up_and_left() {
+        let (c, im) = spec(Projection::Perspective);
+        let cam = Camera::new(&c, &im);
+        // fov 90°: h = 1, w = 2 at the corner (0, 0): direction ∝ (-2, 1, -1).
+        let ray = cam.ray_at(0.0, 0.0);
+        assert!((ray.dir - DVec3::new(-2.0, 1.0, -1.0).normalize()).length() < 1e-15);
+    }
+
+    #[test]
+    fn orthographic_offsets_the_origin() {
+        let (c, im) = spec(Projection::Orthographic);
+        let cam = Camera::new(&c, &im);
+        let ray = cam.ray_at(4.0, 2.0);
+        // Bottom right: p_x = w = 4, p_y = -h = -2.
+        assert_eq!(ray.dir, DVec3::new(0.0, 0.0, -1.0));
+        assert!((ray.origin - DVec3::new(4.0, -2.0, 10.0)).length() < 1e-15);
+    }
+}

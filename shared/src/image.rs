@@ -1,0 +1,237 @@
+//! Tiles and images: the pixel grid a render produces, its canonical bytes and hash,
+//! and output files (EXR, PNG) written whole or not at all.
+
+use std::io::Write;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+/// A rectangle of pixels: columns `x0 .. x0 + width`, rows `y0 .. y0 + height`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+pub struct Tile {
+    pub x0: u32,
+    pub y0: u32,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl Tile {
+    pub fn pixel_count(&self) -> usize {
+        self.width as usize * self.height as usize
+    }
+
+    /// Split a `width × height` image into tiles of `size × size` (smaller at the right
+    /// and bottom edges), row by row.
+    pub fn grid(width: u32, height: u32, size: u32) -> Vec<Tile> {
+        let size = size.max(1);
+        let mut tiles = Vec::new();
+        for y0 in (0..height).step_by(size as usize) {
+            for x0 in (0..width).step_by(size as usize) {
+                tiles.push(Tile {
+                    x0,
+                    y0,
+                    width: size.min(width - x0),
+                    height: size.min(height - y0),
+                });
+            }
+        }
+        tiles
+    }
+}
+
+/// One rendered pixel, as stored: linear RGB radiance, alpha (MODEL.md §7) and the
+/// quadrature's error bound (largest channel, radiance units).
+#[derive(Clone, Copy, Debug, PartialEq, Default, Serialize, Deserialize)]
+pub struct Pixel {
+    pub rgba: [f32; 4],
+    pub error: f32,
+}
+
+/// A rendered tile: pixels row by row.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TileImage {
+    pub tile: Tile,
+    pub pixels: Vec<Pixel>,
+}
+
+impl TileImage {
+    /// The canonical bytes: the tile rectangle, then for each pixel row by row its R, G,
+    /// B, A and error as little-endian f32. Hashes are over exactly these bytes.
+    pub fn canonical_bytes(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(16 + self.pixels.len() * 20);
+        for v in [self.tile.x0, self.tile.y0, self.tile.width, self.tile.height] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        for p in &self.pixels {
+            for c in p.rgba.iter().chain([&p.error]) {
+                out.extend_from_slice(&c.to_le_bytes());
+            }
+        }
+        out
+    }
+
+    /// BLAKE3 of [`TileImage::canonical_bytes`].
+    pub fn hash(&self) -> blake3::Hash {
+        blake3::hash(&self.canonical_bytes())
+    }
+}
+
+/// A whole image, assembled from tiles.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Image {
+    pub width: u32,
+    pub height: u32,
+    pub pixels: Vec<Pixel>,
+}
+
+/// Where an output file could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum OutputError {
+    #[error("cannot write {path}: {message}")]
+    Write { path: String, message: String },
+}
+
+impl Image {
+    pub fn new(width: u32, height: u32) -> Image {
+        Image {
+            width,
+            height,
+            pixels: vec![Pixel::default(); width as usize * height as usize],
+        }
+    }
+
+    /// Copy a tile's pixels into place.
+    pub fn insert(&mut self, t: &TileImage) {
+        for row in 0..t.tile.height {
+            let src = row as usize * t.tile.width as usize;
+            let dst = (t.tile.y0 + row) as usize * self.width as usize + t.tile.x0 as usize;
+            self.pixels[dst..dst + t.tile.width as usize].copy_from_slice(&t.pixels[src..src + t.tile.width as usize]);
+        }
+    }
+
+    /// BLAKE3 over the whole image's canonical bytes (as one tile covering it).
+    pub fn hash(&self) -> blake3::Hash {
+        TileImage {
+            tile: Tile {
+                x0: 0,
+                y0: 0,
+                width: self.width,
+                height: self.height,
+            },
+            pixels: self.pixels.clone(),
+        }
+        .hash()
+    }
+
+    /// Largest per-pixel error bound.
+    pub fn max_error(&self) -> f32 {
+        self.pixels.iter().map(|p| p.error).fold(0.0, f32::max)
+    }
+
+    /// Write RGBA f32 linear OpenEXR, atomically: a temporary file beside `path`, then a
+    /// rename, so an interrupted run never leaves a half-written image.
+    pub fn write_exr(&self, path: &Path) -> Result<(), OutputError> {
+        use exr::prelude::*;
+        let w = self.width as usize;
+        write_atomically(path, |tmp| {
+            write_rgba_file(tmp, w, self.height as usize, |x, y| {
+                let p = self.pixels[y * w + x].rgba;
+                (p[0], p[1], p[2], p[3])
+            })
+            .map_err(|e| e.to_string())
+        })
+    }
+
+    /// Write an 8-bit sRGB PNG preview (RGBA; radiance clamped to `[0, 1]`, then the sRGB
+    /// transfer function), atomically.
+    pub fn write_png(&self, path: &Path) -> Result<(), OutputError> {
+        let bytes: Vec<u8> = self
+            .pixels
+            .iter()
+            .flat_map(|p| {
+                let [r, g, b, a] = p.rgba;
+                [srgb8(r), srgb8(g), srgb8(b), (a.clamp(0.0, 1.0) * 255.0).round() as u8]
+            })
+            .collect();
+        write_atomically(path, |tmp| {
+            let file = std::fs::File::create(tmp).map_err(|e| e.to_string())?;
+            let mut enc = png::Encoder::new(std::io::BufWriter::new(file), self.width, self.height);
+            enc.set_color(png::ColorType::Rgba);
+            enc.set_depth(png::BitDepth::Eight);
+            enc.set_source_srgb(png::SrgbRenderingIntent::Perceptual);
+            let mut w = enc.write_header().map_err(|e| e.to_string())?;
+            w.write_image_data(&bytes).map_err(|e| e.to_string())?;
+            w.finish().map_err(|e| e.to_string())
+        })
+    }
+}
+
+/// The sRGB transfer function (IEC 61966-2-1) of a linear value, to 8 bits.
+pub fn srgb8(linear: f32) -> u8 {
+    let v = (linear as f64).clamp(0.0, 1.0);
+    let s = if v <= 0.003_130_8 { 12.92 * v } else { 1.055 * libm::pow(v, 1.0 / 2.4) - 0.055 };
+    (s * 255.0).round() as u8
+}
+
+/// Run `write` against a temporary path in `path`'s folder, fsync it, then rename it to
+/// `path`. On any error the temporary file is removed and `path` is left untouched.
+pub fn write_atomically(path: &Path, write: impl FnOnce(&Path) -> Result<(), String>) -> Result<(), OutputError> {
+    let err = |message: String| OutputError::Write {
+        path: path.display().to_string(),
+        message,
+    };
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let tmp = tempfile::Builder::new()
+        .prefix(".kugel-")
+        .suffix(".tmp")
+        .tempfile_in(dir)
+        .map_err(|e| err(format!("cannot create a temporary file in {}: {e}", dir.display())))?;
+    write(tmp.path()).map_err(&err)?;
+    std::fs::File::open(tmp.path())
+        .and_then(|f| f.sync_all())
+        .map_err(|e| err(e.to_string()))?;
+    tmp.persist(path).map_err(|e| err(e.error.to_string()))?;
+    Ok(())
+}
+
+/// Write bytes to `path` atomically (see [`write_atomically`]).
+pub fn write_bytes_atomically(path: &Path, bytes: &[u8]) -> Result<(), OutputError> {
+    write_atomically(path, |tmp| {
+        let mut f = std::fs::File::create(tmp).map_err(|e| e.to_string())?;
+        f.write_all(bytes).map_err(|e| e.to_string())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grid_covers_the_image_once() {
+        let tiles = Tile::grid(70, 33, 32);
+        assert_eq!(tiles.len(), 3 * 2);
+        let total: usize = tiles.iter().map(|t| t.pixel_count()).sum();
+        assert_eq!(total, 70 * 33);
+        assert_eq!(tiles[2], Tile { x0: 64, y0: 0, width: 6, height: 32 });
+    }
+
+    #[test]
+    fn srgb_endpoints() {
+        assert_eq!(srgb8(0.0), 0);
+        assert_eq!(srgb8(1.0), 255);
+        assert_eq!(srgb8(0.5), 188);
+    }
+
+    #[test]
+    fn failed_write_leaves_no_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("out.exr");
+        let r = write_atomically(&path, |_| Err("boom".into()));
+        assert!(r.is_err());
+        assert!(!path.exists());
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+    }
+}

@@ -1,0 +1,428 @@
+//! The scene file: a TOML description of image, camera, lights and particles, validated.
+//!
+//! Every field is documented where it is defined (type, default, units, limitations),
+//! and the README's table is generated from the same words. Unknown keys are errors, so a
+//! misspelt field never silently falls back to its default. Particles come inline
+//! (`[[particle]]`) or from particle files (`[[particles]]`, see [`crate::formats`]).
+//!
+//! Validation happens once, here: everything past this module may assume finite
+//! coordinates, `radius > 0`, colours `>= 0` and `opacity ∈ [0, 1]`.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Deserializer, Serialize};
+
+use crate::formats;
+use crate::settings::{Accuracy, FrontK, QuadratureMethod};
+
+/// One particle: a sphere of homogeneous emitting and absorbing gas (MODEL.md §1).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Particle {
+    /// Centre `M`, world units.
+    pub center: [f64; 3],
+    /// Radius `r > 0`, world units.
+    pub radius: f64,
+    /// Colour `C`, linear RGB, each channel `>= 0`.
+    pub color: [f64; 3],
+    /// Maximum opacity `Θ ∈ [0, 1]`: the opacity seen by a ray through the centre.
+    pub opacity: f64,
+}
+
+/// The `[image]` table.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImageSpec {
+    /// `width`: integer, required. Image width in pixels, `>= 1`.
+    pub width: u32,
+    /// `height`: integer, required. Image height in pixels, `>= 1`.
+    pub height: u32,
+    /// `samples_per_axis`: integer, default 1. A fixed `s × s` grid of samples per
+    /// pixel (MODEL.md §7); `1 ..= 64`.
+    #[serde(default = "one")]
+    pub samples_per_axis: u32,
+    /// `background`: `[r, g, b]`, default black. `I_B`, the radiance behind
+    /// everything, linear RGB, each channel `>= 0`.
+    #[serde(default)]
+    pub background: [f64; 3],
+}
+
+fn one() -> u32 {
+    1
+}
+
+/// `projection` in the `[camera]` table.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Projection {
+    /// A pinhole camera at `eye` with vertical field of view `fov_y_deg`.
+    #[default]
+    Perspective,
+    /// Parallel rays along the view direction; the image is `view_height` tall.
+    Orthographic,
+}
+
+/// The `[camera]` table (MODEL.md §7).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraSpec {
+    /// `projection`: `"perspective"` (default) or `"orthographic"`.
+    #[serde(default)]
+    pub projection: Projection,
+    /// `eye`: `[x, y, z]`, required. Camera position, world units.
+    pub eye: [f64; 3],
+    /// `look_at`: `[x, y, z]`, required. A point the camera looks at; `!= eye`.
+    pub look_at: [f64; 3],
+    /// `up`: `[x, y, z]`, default `[0, 1, 0]`. Must not be parallel to the view direction.
+    #[serde(default = "default_up")]
+    pub up: [f64; 3],
+    /// `fov_y_deg`: float, default 30. Perspective only: vertical field of view in
+    /// degrees, in `(0, 180)`.
+    #[serde(default = "default_fov")]
+    pub fov_y_deg: f64,
+    /// `view_height`: float. Orthographic only, and required there: world-space height
+    /// of the image, `> 0`.
+    #[serde(default)]
+    pub view_height: Option<f64>,
+}
+
+fn default_up() -> [f64; 3] {
+    [0.0, 1.0, 0.0]
+}
+
+fn default_fov() -> f64 {
+    30.0
+}
+
+/// A `[[light]]` table (MODEL.md §3). There is no distance fall-off.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+pub enum Light {
+    /// `kind = "directional"`: light from infinitely far away.
+    Directional {
+        /// `direction`: `[x, y, z]`, required, non-zero. The direction the light
+        /// *travels* (so `[0, -1, 0]` shines downwards); normalised on load.
+        direction: [f64; 3],
+        /// `intensity`: `[r, g, b]`, default `[1, 1, 1]`. `E`, linear RGB, `>= 0`.
+        #[serde(default = "white")]
+        intensity: [f64; 3],
+    },
+    /// `kind = "point"`: light from one point, equally in all directions.
+    Point {
+        /// `position`: `[x, y, z]`, required. World units; may lie inside a particle.
+        position: [f64; 3],
+        /// `intensity`: `[r, g, b]`, default `[1, 1, 1]`. `E`, linear RGB, `>= 0`.
+        #[serde(default = "white")]
+        intensity: [f64; 3],
+    },
+}
+
+impl Light {
+    /// The light's intensity `E` (linear RGB).
+    pub fn intensity(&self) -> [f64; 3] {
+        match self {
+            Light::Directional { intensity, .. } | Light::Point { intensity, .. } => *intensity,
+        }
+    }
+}
+
+fn white() -> [f64; 3] {
+    [1.0, 1.0, 1.0]
+}
+
+/// An inline `[[particle]]` table: every field is required.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ParticleSpec {
+    /// `center`: `[x, y, z]`, world units.
+    pub center: [f64; 3],
+    /// `radius`: float `> 0`, world units.
+    pub radius: f64,
+    /// `color`: `[r, g, b]`, linear RGB, each `>= 0`.
+    pub color: [f64; 3],
+    /// `opacity`: float in `[0, 1]`: `Θ_max`, the opacity along a ray through the centre.
+    pub opacity: f64,
+}
+
+/// The `[render]` table: defaults for the render settings; command-line options override.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct RenderSpec {
+    /// `accuracy`: `"preview"` (1e-2), `"default"` (1e-4) or `"reference"` (1e-6): the
+    /// normalised error target of MODEL.md §6. Default `"default"`.
+    #[serde(default)]
+    pub accuracy: Option<Accuracy>,
+    /// `front_k`: `"all"` (default, the exact model) or an integer `k >= 0`: the seed's
+    /// approximation of MODEL.md §4.
+    #[serde(default)]
+    pub front_k: Option<crate::settings::FrontKField>,
+    /// `quadrature`: `"auto"` (default: adaptive Gauss–Kronrod at the accuracy's
+    /// tolerance), `"adaptive"`, `"gauss"` (fixed Gauss–Legendre) or `"riemann"` (the
+    /// seed's eq. 13).
+    #[serde(default)]
+    pub quadrature: Option<QuadratureMethod>,
+    /// `quadrature_nodes`: integer `1 ..= 1024`, default 16. Nodes per interval for
+    /// `"gauss"` and per piece for `"riemann"`.
+    #[serde(default)]
+    pub quadrature_nodes: Option<u32>,
+    /// `tolerance`: float in `[1e-12, 1)`. For `"adaptive"`: the normalised error target,
+    /// overriding the accuracy preset's.
+    #[serde(default)]
+    pub tolerance: Option<f64>,
+}
+
+/// The file as written, before validation.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SceneFile {
+    image: ImageSpec,
+    camera: CameraSpec,
+    #[serde(default)]
+    light: Vec<Light>,
+    #[serde(default)]
+    particle: Vec<ParticleSpec>,
+    #[serde(default)]
+    particles: Vec<formats::ParticleSetSpec>,
+    #[serde(default)]
+    render: RenderSpec,
+}
+
+/// A validated scene: what the renderer needs, and nothing it must check again.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Scene {
+    pub image: ImageSpec,
+    pub camera: CameraSpec,
+    pub lights: Vec<Light>,
+    /// All particles in input order: inline `[[particle]]` tables first, then each
+    /// `[[particles]]` set in file order. The index here is the tie-breaker of MODEL.md §8.
+    pub particles: Vec<Particle>,
+    pub render: RenderSpec,
+}
+
+/// What is wrong with a scene, and where.
+#[derive(Debug, thiserror::Error)]
+pub enum SceneError {
+    #[error("cannot read scene file {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A TOML syntax error, a missing field, a wrong type or an unknown key.
+    #[error("{path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    /// A value that parses but is out of range.
+    #[error("{path}: {message}")]
+    Invalid { path: PathBuf, message: String },
+    #[error("{path}: {source}")]
+    Format {
+        path: PathBuf,
+        #[source]
+        source: formats::FormatError,
+    },
+}
+
+impl Scene {
+    /// Read, parse and validate a scene file. Particle files are resolved relative to it.
+    pub fn load(path: &Path) -> Result<Scene, SceneError> {
+        let text = std::fs::read_to_string(path).map_err(|source| SceneError::Io {
+            path: path.to_owned(),
+            source,
+        })?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        Scene::from_toml_str(&text, path, base)
+    }
+
+    /// Parse and validate scene text. `origin` names the text in errors; `base_dir` is
+    /// where relative particle-file paths start.
+    pub fn from_toml_str(text: &str, origin: &Path, base_dir: &Path) -> Result<Scene, SceneError> {
+        let file: SceneFile = toml::from_str(text).map_err(|e| SceneError::Parse {
+            path: origin.to_owned(),
+            message: e.to_string().trim_end().to_owned(),
+        })?;
+        let invalid = |message: String| SceneError::Invalid {
+            path: origin.to_owned(),
+            message,
+        };
+        validate_image(&file.image).map_err(invalid)?;
+        validate_camera(&file.camera).map_err(invalid)?;
+        let lights = file
+            .light
+            .iter()
+            .enumerate()
+            .map(|(j, l)| validate_light(l).map_err(|m| invalid(format!("light {j} (the {}. [[light]] table): {m}", j + 1))))
+            .collect::<Result<Vec<_>, _>>()?;
+        validate_render(&file.render).map_err(invalid)?;
+
+        let mut particles = Vec::with_capacity(file.particle.len());
+        for (i, p) in file.particle.iter().enumerate() {
+            let particle = Particle {
+                center: p.center,
+                radius: p.radius,
+                color: p.color,
+                opacity: p.opacity,
+            };
+            validate_particle(&particle)
+                .map_err(|m| invalid(format!("particle {i} (the {}. [[particle]] table): {m}", i + 1)))?;
+            particles.push(particle);
+        }
+        for set in &file.particles {
+            let loaded = formats::load_set(set, base_dir).map_err(|source| SceneError::Format {
+                path: origin.to_owned(),
+                source,
+            })?;
+            particles.extend(loaded);
+        }
+        Ok(Scene {
+            image: file.image,
+            camera: file.camera,
+            lights,
+            particles,
+            render: file.render,
+        })
+    }
+
+    /// BLAKE3 over the scene's canonical encoding: every field that can change a pixel,
+    /// in a fixed order, with particles streamed (no copy of the particle array is made).
+    /// Two scenes with equal hashes render to identical images.
+    pub fn content_hash(&self) -> blake3::Hash {
+        let mut h = blake3::Hasher::new();
+        h.update(b"kugel-scene-v1\0");
+        // `[render]` is not part of the scene's identity: settings are recorded on their own.
+        let header = postcard::to_stdvec(&(&self.image, &self.camera, &self.lights))
+            .expect("postcard encodes plain structs into a Vec without failing");
+        h.update(&(header.len() as u64).to_le_bytes());
+        h.update(&header);
+        h.update(&(self.particles.len() as u64).to_le_bytes());
+        for p in &self.particles {
+            for v in p.center.iter().chain([&p.radius]).chain(&p.color).chain([&p.opacity]) {
+                h.update(&v.to_le_bytes());
+            }
+        }
+        h.finalize()
+    }
+}
+
+fn finite3(v: &[f64; 3]) -> bool {
+    v.iter().all(|x| x.is_finite())
+}
+
+fn validate_image(im: &ImageSpec) -> Result<(), String> {
+    if im.width == 0 || im.height == 0 {
+        return Err(format!("[image] width and height must be >= 1, got {} x {}", im.width, im.height));
+    }
+    if !(1..=64).contains(&im.samples_per_axis) {
+        return Err(format!("[image] samples_per_axis must be in 1..=64, got {}", im.samples_per_axis));
+    }
+    if !finite3(&im.background) || im.background.iter().any(|&c| c < 0.0) {
+        return Err(format!("[image] background must be finite and >= 0 in every channel, got {:?}", im.background));
+    }
+    Ok(())
+}
+
+fn validate_camera(c: &CameraSpec) -> Result<(), String> {
+    for (name, v) in [("eye", &c.eye), ("look_at", &c.look_at), ("up", &c.up)] {
+        if !finite3(v) {
+            return Err(format!("[camera] {name} must be finite, got {v:?}"));
+        }
+    }
+    let f = [c.look_at[0] - c.eye[0], c.look_at[1] - c.eye[1], c.look_at[2] - c.eye[2]];
+    let fl = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
+    if fl == 0.0 {
+        return Err("[camera] look_at must differ from eye".into());
+    }
+    let u = c.up;
+    let cross = [f[1] * u[2] - f[2] * u[1], f[2] * u[0] - f[0] * u[2], f[0] * u[1] - f[1] * u[0]];
+    let ul = (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]).sqrt();
+    let cl = (cross[0] * cross[0] + cross[1] * cross[1] + cross[2] * cross[2]).sqrt();
+    if ul == 0.0 || !(cl > 1e-12 * fl * ul) {
+        return Err(format!("[camera] up {u:?} must be non-zero and not parallel to look_at - eye"));
+    }
+    match c.projection {
+        Projection::Perspective => {
+            if !(c.fov_y_deg > 0.0 && c.fov_y_deg < 180.0) {
+                return Err(format!("[camera] fov_y_deg must be in (0, 180), got {}", c.fov_y_deg));
+            }
+        }
+        Projection::Orthographic => match c.view_height {
+            Some(h) if h.is_finite() && h > 0.0 => {}
+            Some(h) => return Err(format!("[camera] view_height must be finite and > 0, got {h}")),
+            None => return Err("[camera] projection = \"orthographic\" needs view_height (world-space image height)".into()),
+        },
+    }
+    Ok(())
+}
+
+fn validate_color(name: &str, c: &[f64; 3]) -> Result<(), String> {
+    if !finite3(c) || c.iter().any(|&x| x < 0.0) {
+        return Err(format!("{name} must be finite and >= 0 in every channel, got {c:?}"));
+    }
+    Ok(())
+}
+
+fn validate_light(l: &Light) -> Result<Light, String> {
+    match l {
+        Light::Directional { direction, intensity } => {
+            validate_color("intensity", intensity)?;
+            let n = (direction[0] * direction[0] + direction[1] * direction[1] + direction[2] * direction[2]).sqrt();
+            if !finite3(direction) || !(n > 0.0) || !n.is_finite() {
+                return Err(format!("direction must be finite and non-zero, got {direction:?}"));
+            }
+            Ok(Light::Directional {
+                direction: [direction[0] / n, direction[1] / n, direction[2] / n],
+                intensity: *intensity,
+            })
+        }
+        Light::Point { position, intensity } => {
+            validate_color("intensity", intensity)?;
+            if !finite3(position) {
+                return Err(format!("position must be finite, got {position:?}"));
+            }
+            Ok(l.clone())
+        }
+    }
+}
+
+/// Check one particle's values; the message names the field. Used by every format.
+pub fn validate_particle(p: &Particle) -> Result<(), String> {
+    if !finite3(&p.center) {
+        return Err(format!("center must be finite, got {:?}", p.center));
+    }
+    if !(p.radius > 0.0 && p.radius.is_finite()) {
+        return Err(format!("radius must be finite and > 0, got {}", p.radius));
+    }
+    validate_color("color", &p.color)?;
+    if !(0.0..=1.0).contains(&p.opacity) {
+        return Err(format!("opacity must be in [0, 1], got {}", p.opacity));
+    }
+    Ok(())
+}
+
+fn validate_render(r: &RenderSpec) -> Result<(), String> {
+    if let Some(n) = r.quadrature_nodes {
+        if !(1..=1024).contains(&n) {
+            return Err(format!("[render] quadrature_nodes must be in 1..=1024, got {n}"));
+        }
+    }
+    if let Some(t) = r.tolerance {
+        if !(t >= 1e-12 && t < 1.0) {
+            return Err(format!("[render] tolerance must be in [1e-12, 1), got {t}"));
+        }
+    }
+    Ok(())
+}
+
+/// Deserialize `front_k = "all"` or `front_k = 3`.
+pub(crate) fn deserialize_front_k<'de, D: Deserializer<'de>>(d: D) -> Result<FrontK, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Raw {
+        Int(i64),
+        Str(String),
+    }
+    match Raw::deserialize(d)? {
+        Raw::Int(k) if k >= 0 => Ok(FrontK::First(k as u64)),
+        Raw::Int(k) => Err(serde::de::Error::custom(format!("front_k must be \"all\" or an integer >= 0, got {k}"))),
+        Raw::Str(s) if s == "all" => Ok(FrontK::All),
+        Raw::Str(s) => Err(serde::de::Error::custom(format!("front_k must be \"all\" or an integer >= 0, got \"{s}\""))),
+    }
+}
