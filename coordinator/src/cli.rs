@@ -1,0 +1,1 @@
+//! `kugel render`, `kugel probe`, `kugel info`: the one-machine commands.
