@@ -1,1 +1,306 @@
 //! `kugel render`, `kugel probe`, `kugel info`: the one-machine commands.
+//!
+//! Each command is a `run_*` function that returns a `Result`; `main.rs` only parses.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use kugel_shared::bvh::BvhPreset;
+use kugel_shared::image::{Image, Tile};
+use kugel_shared::render::{render_pixel, render_tile, PreparedScene, Rules, Scratch};
+use kugel_shared::settings::{Accuracy, FrontK, QuadratureMethod, RenderSettings};
+use kugel_shared::Scene;
+
+/// Options that override the scene's `[render]` table.
+#[derive(Clone, Debug, Default, clap::Args)]
+pub struct SettingsArgs {
+    /// Accuracy preset: preview (1e-2), default (1e-4) or reference (1e-6).
+    #[arg(long)]
+    pub accuracy: Option<Accuracy>,
+    /// The seed's front-k approximation: "all" (exact) or an integer k >= 0.
+    #[arg(long = "front-k")]
+    pub front_k: Option<FrontK>,
+    /// Quadrature: auto, adaptive, gauss or riemann.
+    #[arg(long)]
+    pub quadrature: Option<QuadratureMethod>,
+    /// Nodes per interval (gauss) or per piece (riemann), 1..=1024.
+    #[arg(long = "quadrature-nodes")]
+    pub quadrature_nodes: Option<u32>,
+    /// Normalised error target for quadrature = adaptive.
+    #[arg(long)]
+    pub tolerance: Option<f64>,
+    /// BVH build preset: fastest, fast, medium, slow (changes speed, never pixels).
+    #[arg(long, default_value = "fast")]
+    pub bvh: BvhPreset,
+}
+
+impl SettingsArgs {
+    /// The scene's `[render]` settings with these overrides applied.
+    pub fn settings(&self, scene: &Scene) -> Result<RenderSettings> {
+        let mut s = RenderSettings::from_spec(&scene.render);
+        if let Some(a) = self.accuracy {
+            s.accuracy = a;
+            if scene.render.tolerance.is_none() {
+                s.tolerance = a.tolerance();
+            }
+        }
+        if let Some(k) = self.front_k {
+            s.front_k = k;
+        }
+        if let Some(q) = self.quadrature {
+            s.quadrature = q;
+        }
+        if let Some(n) = self.quadrature_nodes {
+            if !(1..=1024).contains(&n) {
+                bail!("--quadrature-nodes must be in 1..=1024, got {n}");
+            }
+            s.quadrature_nodes = n;
+        }
+        if let Some(t) = self.tolerance {
+            if !(t >= 1e-12 && t < 1.0) {
+                bail!("--tolerance must be in [1e-12, 1), got {t}");
+            }
+            s.tolerance = t;
+        }
+        Ok(s)
+    }
+}
+
+/// Load and validate a scene; the error names the file and what to fix.
+pub fn load_scene(path: &Path) -> Result<Scene> {
+    Scene::load(path).map_err(|e| anyhow::anyhow!("{e}"))
+}
+
+/// `kugel render` arguments.
+#[derive(Clone, Debug, clap::Args)]
+pub struct RenderArgs {
+    /// The scene file (TOML).
+    pub scene: PathBuf,
+    /// Output image: RGBA f32 linear OpenEXR.
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// 8-bit sRGB PNG preview; default: the output path with extension .png.
+    #[arg(long)]
+    pub png: Option<PathBuf>,
+    /// Do not write the PNG preview.
+    #[arg(long)]
+    pub no_png: bool,
+    /// Rendering threads; default: all cores.
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Tile size in pixels (changes scheduling, never pixels).
+    #[arg(long, default_value_t = 32)]
+    pub tile_size: u32,
+    #[command(flatten)]
+    pub settings: SettingsArgs,
+}
+
+/// Render a scene on this machine and write the EXR and PNG.
+pub fn run_render(args: &RenderArgs) -> Result<()> {
+    let t0 = Instant::now();
+    let scene = load_scene(&args.scene)?;
+    let settings = args.settings.settings(&scene)?;
+    check_output_path(&args.output)?;
+    let pool = thread_pool(args.threads)?;
+    let prepared = pool.install(|| PreparedScene::new(scene, args.settings.bvh));
+    let t_load = t0.elapsed();
+    let image = pool.install(|| render_with_progress(&prepared, &settings, args.tile_size.max(1)));
+    let t_render = t0.elapsed() - t_load;
+    image.write_exr(&args.output)?;
+    if !args.no_png {
+        let png = args.png.clone().unwrap_or_else(|| args.output.with_extension("png"));
+        image.write_png(&png)?;
+    }
+    let e = prepared.effects(&settings);
+    let pixels = image.width as f64 * image.height as f64;
+    eprintln!(
+        "rendered {}x{} in {:.2} s (load {:.2} s, {:.0} pixels/s); model {}, {} light(s), global shadows {}, opaque limit {}, quadrature {}, accuracy {}, max error bound {:.3e} ({:.2e} of L_scale)",
+        image.width,
+        image.height,
+        t_render.as_secs_f64(),
+        t_load.as_secs_f64(),
+        pixels / t_render.as_secs_f64().max(1e-9),
+        e.model,
+        e.lights,
+        yes_no(e.global_shadows),
+        yes_no(e.opaque_limit),
+        e.quadrature,
+        settings.accuracy.name(),
+        image.max_error(),
+        image.max_error() as f64 / prepared.l_scale.max(f64::MIN_POSITIVE),
+    );
+    Ok(())
+}
+
+fn yes_no(b: bool) -> &'static str {
+    if b {
+        "yes"
+    } else {
+        "no"
+    }
+}
+
+/// Refuse an output path whose folder does not exist before any work is done.
+pub fn check_output_path(path: &Path) -> Result<()> {
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    if !dir.is_dir() {
+        bail!("output folder {} does not exist: create it or choose another -o path", dir.display());
+    }
+    Ok(())
+}
+
+/// A rayon pool with `threads` threads (default: all cores).
+pub fn thread_pool(threads: Option<usize>) -> Result<rayon::ThreadPool> {
+    let mut b = rayon::ThreadPoolBuilder::new();
+    if let Some(n) = threads {
+        if n == 0 {
+            bail!("--threads must be at least 1");
+        }
+        b = b.num_threads(n);
+    }
+    b.build().context("cannot start the rendering threads")
+}
+
+/// Render all tiles in parallel with a progress bar (on a terminal only).
+pub fn render_with_progress(prepared: &PreparedScene, settings: &RenderSettings, tile_size: u32) -> Image {
+    use rayon::prelude::*;
+    let tiles = Tile::grid(prepared.width, prepared.height, tile_size);
+    let bar = if std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+        let b = ProgressBar::new(tiles.len() as u64);
+        b.set_style(
+            ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} tiles, ETA {eta}")
+                .expect("the template is valid")
+                .progress_chars("=> "),
+        );
+        b
+    } else {
+        ProgressBar::hidden()
+    };
+    let done = AtomicUsize::new(0);
+    let results: Vec<_> = tiles
+        .par_iter()
+        .map(|&t| {
+            let r = render_tile(prepared, settings, t);
+            done.fetch_add(1, Ordering::Relaxed);
+            bar.inc(1);
+            r
+        })
+        .collect();
+    bar.finish_and_clear();
+    let mut image = Image::new(prepared.width, prepared.height);
+    for t in &results {
+        image.insert(t);
+    }
+    image
+}
+
+/// `kugel probe` arguments.
+#[derive(Clone, Debug, clap::Args)]
+pub struct ProbeArgs {
+    pub scene: PathBuf,
+    /// The pixel: column X from the left, row Y from the top.
+    #[arg(long, num_args = 2, value_names = ["X", "Y"], required = true)]
+    pub pixel: Vec<u32>,
+    #[command(flatten)]
+    pub settings: SettingsArgs,
+}
+
+/// Print one JSON line for one pixel: f64 radiance, alpha, error bound, effects.
+pub fn run_probe(args: &ProbeArgs) -> Result<String> {
+    let scene = load_scene(&args.scene)?;
+    let settings = args.settings.settings(&scene)?;
+    let (x, y) = (args.pixel[0], args.pixel[1]);
+    if x >= scene.image.width || y >= scene.image.height {
+        bail!(
+            "pixel ({x}, {y}) is outside the {}x{} image: X must be < width and Y < height",
+            scene.image.width,
+            scene.image.height
+        );
+    }
+    let prepared = PreparedScene::new(scene, args.settings.bvh);
+    let rules = Rules::new(&settings);
+    let mut scratch = Scratch::default();
+    let t0 = Instant::now();
+    let p = render_pixel(&prepared, &settings, &rules, x, y, &mut scratch);
+    let seconds = t0.elapsed().as_secs_f64();
+    let json = serde_json::json!({
+        "pixel": [x, y],
+        "rgb": p.rgb,
+        "alpha": 1.0 - p.transmittance,
+        "error_bound": p.error,
+        "normalized_error_bound": p.error / prepared.l_scale.max(f64::MIN_POSITIVE),
+        "l_scale": prepared.l_scale,
+        "quadrature_intervals": p.intervals,
+        "source_evaluations": p.evaluations,
+        "effects": prepared.effects(&settings),
+        "settings": settings,
+        "seconds": seconds,
+    });
+    Ok(json.to_string())
+}
+
+/// `kugel info` arguments.
+#[derive(Clone, Debug, clap::Args)]
+pub struct InfoArgs {
+    pub scene: PathBuf,
+    #[command(flatten)]
+    pub settings: SettingsArgs,
+}
+
+/// Describe what the scene holds and what a render will simulate.
+pub fn run_info(args: &InfoArgs) -> Result<String> {
+    let t0 = Instant::now();
+    let scene = load_scene(&args.scene)?;
+    let settings = args.settings.settings(&scene)?;
+    let (w, h, s) = (scene.image.width, scene.image.height, scene.image.samples_per_axis);
+    let n_lights = scene.lights.len();
+    let n_dir = scene
+        .lights
+        .iter()
+        .filter(|l| matches!(l, kugel_shared::scene::Light::Directional { .. }))
+        .count();
+    let total = scene.particles.len();
+    let prepared = PreparedScene::new(scene, args.settings.bvh);
+    let e = prepared.effects(&settings);
+    let mut out = String::new();
+    use std::fmt::Write;
+    let _ = writeln!(out, "scene      {}", args.scene.display());
+    let _ = writeln!(out, "image      {w} x {h}, {s}x{s} samples per pixel");
+    let _ = writeln!(
+        out,
+        "particles  {total} ({} invisible with opacity 0, dropped; {} opaque; {} rendered)",
+        prepared.dropped_transparent,
+        prepared.opaque_count,
+        prepared.spheres.len()
+    );
+    if let Some((lo, hi)) = prepared.bvh.bounds() {
+        let _ = writeln!(out, "bounds     [{:.6}, {:.6}, {:.6}] .. [{:.6}, {:.6}, {:.6}]", lo.x, lo.y, lo.z, hi.x, hi.y, hi.z);
+    }
+    let _ = writeln!(out, "lights     {n_lights} ({n_dir} directional, {} point)", n_lights - n_dir);
+    let _ = writeln!(out, "model      {} (front_k {:?})", e.model, settings.front_k);
+    let _ = writeln!(out, "shadows    {}", if e.global_shadows { "global, through every particle" } else { "none" });
+    let _ = writeln!(out, "opaque     {}", if e.opaque_limit { "the Θ = 1 limit of MODEL.md §5" } else { "none" });
+    let _ = writeln!(
+        out,
+        "quadrature {} (accuracy {}, tolerance {:e}, nodes {})",
+        e.quadrature,
+        settings.accuracy.name(),
+        settings.effective_tolerance(),
+        settings.quadrature_nodes
+    );
+    let _ = writeln!(out, "L_scale    {}", prepared.l_scale);
+    let _ = writeln!(
+        out,
+        "memory     {:.1} MiB (spheres and BVH, {} nodes); prepared in {:.2} s",
+        prepared.memory_bytes() as f64 / (1 << 20) as f64,
+        prepared.bvh.node_count(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(out)
+}

@@ -142,21 +142,19 @@ impl Image {
         })
     }
 
-    /// Write an 8-bit sRGB PNG preview (RGBA; radiance clamped to `[0, 1]`, then the sRGB
-    /// transfer function), atomically.
+    /// Write an 8-bit sRGB PNG preview, atomically: radiance clamped to `[0, 1]`, then
+    /// the sRGB transfer function. Opaque RGB: the radiance already contains the
+    /// background `I_B`, so compositing it again with alpha would count it twice.
     pub fn write_png(&self, path: &Path) -> Result<(), OutputError> {
         let bytes: Vec<u8> = self
             .pixels
             .iter()
-            .flat_map(|p| {
-                let [r, g, b, a] = p.rgba;
-                [srgb8(r), srgb8(g), srgb8(b), (a.clamp(0.0, 1.0) * 255.0).round() as u8]
-            })
+            .flat_map(|p| [srgb8(p.rgba[0]), srgb8(p.rgba[1]), srgb8(p.rgba[2])])
             .collect();
         write_atomically(path, |tmp| {
             let file = std::fs::File::create(tmp).map_err(|e| e.to_string())?;
             let mut enc = png::Encoder::new(std::io::BufWriter::new(file), self.width, self.height);
-            enc.set_color(png::ColorType::Rgba);
+            enc.set_color(png::ColorType::Rgb);
             enc.set_depth(png::BitDepth::Eight);
             enc.set_source_srgb(png::SrgbRenderingIntent::Perceptual);
             let mut w = enc.write_header().map_err(|e| e.to_string())?;
