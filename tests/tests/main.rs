@@ -1,1 +1,7 @@
-mod placeholder_until_tests_land {}
+//! Kugel's integration tests: one binary, a module per topic.
+
+mod common;
+mod determinism;
+mod hard_cases;
+mod invariants;
+mod model;

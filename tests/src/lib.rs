@@ -1,0 +1,1 @@
+//! Kugel integration tests live in `tests/main.rs`; this crate has no library code.
