@@ -1,0 +1,65 @@
+//! MODEL.md §8: the image bytes do not depend on threads, tile size, tile order or BVH.
+
+use kugel_shared::bvh::BvhPreset;
+use kugel_shared::image::{Image, Tile};
+use kugel_shared::render::{render_tile, PreparedScene};
+use kugel_shared::scene::Scene;
+use kugel_shared::settings::RenderSettings;
+
+use crate::common::*;
+
+/// 300 overlapping spheres from a fixed LCG, some opaque, two lights.
+pub fn cloud_scene(w: u32, h: u32) -> Scene {
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let mut next = move || {
+        state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (state >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let ps = (0..300)
+        .map(|_| {
+            let c = [next() * 4.0 - 2.0, next() * 4.0 - 2.0, next() * 4.0 - 2.0];
+            let o = if next() < 0.1 { 1.0 } else { 0.2 + 0.7 * next() };
+            particle(c, 0.15 + 0.3 * next(), [next(), next(), next()], o)
+        })
+        .collect();
+    scene(
+        w,
+        h,
+        perspective([1.0, 2.0, 9.0], 35.0),
+        [0.02, 0.03, 0.05],
+        vec![directional([-0.3, -1.0, -0.4], [1.0, 0.9, 0.8]), point([3.0, 3.0, 3.0], [0.5, 0.6, 1.0])],
+        ps,
+    )
+}
+
+fn render_with(p: &PreparedScene, s: &RenderSettings, threads: usize, tile: u32, reverse: bool) -> Image {
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+    let mut tiles = Tile::grid(p.width, p.height, tile);
+    if reverse {
+        tiles.reverse();
+    }
+    let mut image = Image::new(p.width, p.height);
+    pool.install(|| {
+        use rayon::prelude::*;
+        let done: Vec<_> = tiles.par_iter().map(|&t| render_tile(p, s, t)).collect();
+        for t in &done {
+            image.insert(t);
+        }
+    });
+    image
+}
+
+#[test]
+fn bytes_do_not_depend_on_threads_tiles_order_or_bvh() {
+    let s = RenderSettings::default();
+    let base = PreparedScene::new(cloud_scene(24, 16), BvhPreset::Fast);
+    let want = render_with(&base, &s, 1, 32, false);
+    assert!(want.pixels.iter().any(|p| p.rgba[3] > 0.0), "the scene is visible");
+    for (threads, tile, reverse) in [(2, 32, false), (2, 1, true), (3, 7, false), (1, 5, true)] {
+        assert_eq!(render_with(&base, &s, threads, tile, reverse).hash(), want.hash(), "threads {threads}, tile {tile}, reversed {reverse}");
+    }
+    for preset in BvhPreset::ALL {
+        let p = PreparedScene::new(cloud_scene(24, 16), preset);
+        assert_eq!(render_with(&p, &s, 2, 8, false).hash(), want.hash(), "BVH preset {preset:?}");
+    }
+}
