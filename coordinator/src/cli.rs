@@ -60,7 +60,7 @@ impl SettingsArgs {
             s.quadrature_nodes = n;
         }
         if let Some(t) = self.tolerance {
-            if !(t >= 1e-12 && t < 1.0) {
+            if !(1e-12..1.0).contains(&t) {
                 bail!("--tolerance must be in [1e-12, 1), got {t}");
             }
             s.tolerance = t;
@@ -150,7 +150,10 @@ pub fn check_output_path(path: &Path) -> Result<()> {
         _ => Path::new("."),
     };
     if !dir.is_dir() {
-        bail!("output folder {} does not exist: create it or choose another -o path", dir.display());
+        bail!(
+            "output folder {} does not exist: create it or choose another -o path",
+            dir.display()
+        );
     }
     Ok(())
 }
@@ -280,12 +283,36 @@ pub fn run_info(args: &InfoArgs) -> Result<String> {
         prepared.spheres.len()
     );
     if let Some((lo, hi)) = prepared.bvh.bounds() {
-        let _ = writeln!(out, "bounds     [{:.6}, {:.6}, {:.6}] .. [{:.6}, {:.6}, {:.6}]", lo.x, lo.y, lo.z, hi.x, hi.y, hi.z);
+        let _ = writeln!(
+            out,
+            "bounds     [{:.6}, {:.6}, {:.6}] .. [{:.6}, {:.6}, {:.6}]",
+            lo.x, lo.y, lo.z, hi.x, hi.y, hi.z
+        );
     }
-    let _ = writeln!(out, "lights     {n_lights} ({n_dir} directional, {} point)", n_lights - n_dir);
+    let _ = writeln!(
+        out,
+        "lights     {n_lights} ({n_dir} directional, {} point)",
+        n_lights - n_dir
+    );
     let _ = writeln!(out, "model      {} (front_k {:?})", e.model, settings.front_k);
-    let _ = writeln!(out, "shadows    {}", if e.global_shadows { "global, through every particle" } else { "none" });
-    let _ = writeln!(out, "opaque     {}", if e.opaque_limit { "the Θ = 1 limit of MODEL.md §5" } else { "none" });
+    let _ = writeln!(
+        out,
+        "shadows    {}",
+        if e.global_shadows {
+            "global, through every particle"
+        } else {
+            "none"
+        }
+    );
+    let _ = writeln!(
+        out,
+        "opaque     {}",
+        if e.opaque_limit {
+            "the Θ = 1 limit of MODEL.md §5"
+        } else {
+            "none"
+        }
+    );
     let _ = writeln!(
         out,
         "quadrature {} (accuracy {}, tolerance {:e}, nodes {})",

@@ -4,7 +4,11 @@ use clap::{Parser, Subcommand};
 use kugel_coordinator::cli;
 
 #[derive(Parser)]
-#[command(name = "kugel", version, about = "Ground-truth renderer for particle data (emission–absorption model)")]
+#[command(
+    name = "kugel",
+    version,
+    about = "Ground-truth renderer for particle data (emission–absorption model)"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

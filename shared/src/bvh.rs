@@ -12,7 +12,7 @@
 use glam::{DVec3, Vec3A};
 use obvhs::aabb::Aabb;
 use obvhs::bvh2::Bvh2;
-use obvhs::{BvhBuildParams, Boundable};
+use obvhs::{Boundable, BvhBuildParams};
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::Sphere;
@@ -254,7 +254,11 @@ impl Bvh {
 pub fn distance_to_segment(p: DVec3, a: DVec3, b: DVec3) -> f64 {
     let ab = b - a;
     let len2 = ab.length_squared();
-    let s = if len2 > 0.0 { ((p - a).dot(ab) / len2).clamp(0.0, 1.0) } else { 0.0 };
+    let s = if len2 > 0.0 {
+        ((p - a).dot(ab) / len2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     (p - (a + s * ab)).length()
 }
 
@@ -271,7 +275,7 @@ pub fn distance_to_triangle(p: DVec3, t: &Triangle) -> f64 {
             .min(distance_to_segment(p, b, c))
             .min(distance_to_segment(p, c, a))
     };
-    if !(n2 > 1e-24 * ab.length_squared() * ac.length_squared()) {
+    if n2.partial_cmp(&(1e-24 * ab.length_squared() * ac.length_squared())) != Some(std::cmp::Ordering::Greater) {
         return edges();
     }
     // Barycentric coordinates of the projection of p onto the plane.
@@ -319,7 +323,10 @@ mod tests {
                 for (i, sp) in s.iter().enumerate() {
                     if let Some((_, t1)) = crate::geometry::chord(o, d, sp.center, sp.radius) {
                         if t1 > 0.0 {
-                            assert!(cand.contains(&(i as u32)), "preset {preset:?} ray {k} missed sphere {i}");
+                            assert!(
+                                cand.contains(&(i as u32)),
+                                "preset {preset:?} ray {k} missed sphere {i}"
+                            );
                         }
                     }
                 }
@@ -331,7 +338,11 @@ mod tests {
     fn region_candidates_include_every_meeting_sphere() {
         let s = spheres(500);
         let bvh = Bvh::build(&s, BvhPreset::Fast);
-        let tri = Triangle(DVec3::new(0.0, 0.0, 0.0), DVec3::new(10.0, 3.0, 5.0), DVec3::new(2.0, 9.0, 1.0));
+        let tri = Triangle(
+            DVec3::new(0.0, 0.0, 0.0),
+            DVec3::new(10.0, 3.0, 5.0),
+            DVec3::new(2.0, 9.0, 1.0),
+        );
         let mut cand = Vec::new();
         assert!(bvh.region_candidates(&tri, &s, usize::MAX, &mut cand));
         for (i, sp) in s.iter().enumerate() {

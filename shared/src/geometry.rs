@@ -110,7 +110,11 @@ mod tests {
         let y = 1.0 - 1e-10;
         let (a, b) = chord(DVec3::new(-100.0, y, 0.0), DVec3::X, DVec3::ZERO, 1.0).unwrap();
         let half = ((1.0 - y) * (1.0 + y)).sqrt();
-        assert!(((b - a) / 2.0 - half).abs() < 1e-12 * 100.0, "{} vs {half}", (b - a) / 2.0);
+        assert!(
+            ((b - a) / 2.0 - half).abs() < 1e-12 * 100.0,
+            "{} vs {half}",
+            (b - a) / 2.0
+        );
     }
 
     #[test]

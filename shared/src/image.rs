@@ -167,7 +167,11 @@ impl Image {
 /// The sRGB transfer function (IEC 61966-2-1) of a linear value, to 8 bits.
 pub fn srgb8(linear: f32) -> u8 {
     let v = (linear as f64).clamp(0.0, 1.0);
-    let s = if v <= 0.003_130_8 { 12.92 * v } else { 1.055 * libm::pow(v, 1.0 / 2.4) - 0.055 };
+    let s = if v <= 0.003_130_8 {
+        12.92 * v
+    } else {
+        1.055 * libm::pow(v, 1.0 / 2.4) - 0.055
+    };
     (s * 255.0).round() as u8
 }
 
@@ -213,7 +217,15 @@ mod tests {
         assert_eq!(tiles.len(), 3 * 2);
         let total: usize = tiles.iter().map(|t| t.pixel_count()).sum();
         assert_eq!(total, 70 * 33);
-        assert_eq!(tiles[2], Tile { x0: 64, y0: 0, width: 6, height: 32 });
+        assert_eq!(
+            tiles[2],
+            Tile {
+                x0: 64,
+                y0: 0,
+                width: 6,
+                height: 32
+            }
+        );
     }
 
     #[test]

@@ -15,6 +15,15 @@
 //! - [`image`]: tiles, images, EXR and PNG output written atomically.
 //! - [`settings`]: accuracy presets and render settings.
 
+// Channel loops `for c in 0..3` index several arrays at once; iterators would hide the
+// symmetry of the formulas. Shading functions take the symbols of MODEL.md as arguments.
+// `!(x > 0.0)` is meant: it rejects NaN as well, which `x <= 0.0` would let through.
+#![allow(
+    clippy::needless_range_loop,
+    clippy::too_many_arguments,
+    clippy::neg_cmp_op_on_partial_ord
+)]
+
 pub mod bvh;
 pub mod camera;
 pub mod formats;

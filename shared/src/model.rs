@@ -33,8 +33,12 @@ pub fn sort_chords(chords: &mut [Chord]) {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum LightKind {
     /// Unit direction *towards* the light (`−ω`).
-    Directional { to_light: DVec3 },
-    Point { position: DVec3 },
+    Directional {
+        to_light: DVec3,
+    },
+    Point {
+        position: DVec3,
+    },
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -192,9 +196,14 @@ pub struct Sweep {
     exits: BinaryHeap<Reverse<(OrdF64, u32, usize)>>,
 }
 
-#[derive(Clone, Copy, PartialEq, PartialOrd)]
+#[derive(Clone, Copy, PartialEq)]
 struct OrdF64(f64);
 impl Eq for OrdF64 {}
+impl PartialOrd for OrdF64 {
+    fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(o))
+    }
+}
 impl Ord for OrdF64 {
     fn cmp(&self, o: &Self) -> std::cmp::Ordering {
         self.0.total_cmp(&o.0)
@@ -262,7 +271,12 @@ pub struct OpaqueHit {
 ///
 /// A chord that starts before the ray's origin is clipped to 0; one that starts inside
 /// an opaque particle is an opaque hit at 0 with `inside` set.
-pub fn clip_and_cut(chords: &mut Vec<Chord>, spheres: &[Sphere], d_max: f64, opaque: &mut Vec<Chord>) -> Option<OpaqueHit> {
+pub fn clip_and_cut(
+    chords: &mut Vec<Chord>,
+    spheres: &[Sphere],
+    d_max: f64,
+    opaque: &mut Vec<Chord>,
+) -> Option<OpaqueHit> {
     opaque.clear();
     let mut t_o = f64::INFINITY;
     let mut inside = false;
@@ -358,7 +372,15 @@ pub struct SourceScratch {
 impl SourceScene<'_> {
     /// Collect the chords of the secondary ray `x + s·l`, `s ∈ (0, d)`, from `cands`
     /// (or the tree), leaving out sphere `skip`.
-    fn secondary_chords(&self, x: DVec3, l: DVec3, d: f64, cands: &LightCandidates, skip: Option<u32>, out: &mut Vec<Chord>) {
+    fn secondary_chords(
+        &self,
+        x: DVec3,
+        l: DVec3,
+        d: f64,
+        cands: &LightCandidates,
+        skip: Option<u32>,
+        out: &mut Vec<Chord>,
+    ) {
         out.clear();
         let spheres = self.spheres;
         let mut test = |i: u32| {
@@ -368,7 +390,12 @@ impl SourceScene<'_> {
             let s = &spheres[i as usize];
             if let Some((t_in, t_out)) = chord(x, l, s.center, s.radius) {
                 if t_out > 0.0 && t_in < d {
-                    out.push(Chord { t_in, t_out, index: i, ext: true });
+                    out.push(Chord {
+                        t_in,
+                        t_out,
+                        index: i,
+                        ext: true,
+                    });
                 }
             }
         };
@@ -381,7 +408,14 @@ impl SourceScene<'_> {
     /// `L_j(x)`: the simple model along the secondary ray from `x` to light `j`, with the
     /// light as background (MODEL.md §3). An opaque particle on the way is the
     /// background instead, with its colour (§5).
-    pub fn light_radiance(&self, x: DVec3, j: usize, cands: &LightCandidates, skip: Option<u32>, s: &mut SourceScratch) -> [f64; 3] {
+    pub fn light_radiance(
+        &self,
+        x: DVec3,
+        j: usize,
+        cands: &LightCandidates,
+        skip: Option<u32>,
+        s: &mut SourceScratch,
+    ) -> [f64; 3] {
         let light = &self.lights[j];
         let Some((l, d)) = light.secondary(x) else {
             return light.intensity;
@@ -414,7 +448,14 @@ impl SourceScene<'_> {
     ///
     /// `(1/m) Σ_j [μ_j/(μ_j+μ_v) · L'_j(x_e) + μ_v/(μ_j+μ_v) · C]` for `μ_j > 0`, else `C`,
     /// with `μ_v = −d·n`, `μ_j = ℓ_j·n` and `L'_j` leaving the host out.
-    pub fn source_opaque(&self, x_e: DVec3, dir: DVec3, host: u32, cands: &[LightCandidates], s: &mut SourceScratch) -> [f64; 3] {
+    pub fn source_opaque(
+        &self,
+        x_e: DVec3,
+        dir: DVec3,
+        host: u32,
+        cands: &[LightCandidates],
+        s: &mut SourceScratch,
+    ) -> [f64; 3] {
         let sphere = &self.spheres[host as usize];
         let n = ((x_e - sphere.center) / sphere.radius).normalize();
         // The entry point of a ray that hits the sphere has −d·n ≥ 0; a grazing entry
@@ -454,7 +495,10 @@ impl SourceScene<'_> {
     pub fn candidates(&self, a: DVec3, b: DVec3, j: usize, limit: usize) -> LightCandidates {
         let mut ids = Vec::new();
         let ok = match self.lights[j].kind {
-            LightKind::Point { position } => self.bvh.region_candidates(&Triangle(a, b, position), self.spheres, limit, &mut ids),
+            LightKind::Point { position } => {
+                self.bvh
+                    .region_candidates(&Triangle(a, b, position), self.spheres, limit, &mut ids)
+            }
             LightKind::Directional { to_light } => {
                 let Some((lo, hi)) = self.bvh.bounds() else {
                     return LightCandidates { ids: Some(ids) };
@@ -464,8 +508,11 @@ impl SourceScene<'_> {
                 let reach = |p: DVec3| ((lo + hi) * 0.5 - p).dot(to_light) + diag;
                 let len = reach(a).max(reach(b)).max(0.0) * (1.0 + 1e-9) + diag * 1e-9;
                 let (a2, b2) = (a + len * to_light, b + len * to_light);
-                self.bvh.region_candidates(&Triangle(a, b, b2), self.spheres, limit, &mut ids)
-                    && self.bvh.region_candidates(&Triangle(a, b2, a2), self.spheres, limit, &mut ids)
+                self.bvh
+                    .region_candidates(&Triangle(a, b, b2), self.spheres, limit, &mut ids)
+                    && self
+                        .bvh
+                        .region_candidates(&Triangle(a, b2, a2), self.spheres, limit, &mut ids)
             }
         };
         ids.sort_unstable();
@@ -489,7 +536,12 @@ pub fn tangencies(o: DVec3, d: DVec3, light: &LightKind, m: DVec3, r: f64, t_lo:
             let q0 = o - m;
             let dp = d - d.dot(l) * l;
             let qp = q0 - q0.dot(l) * l;
-            solve_quadratic(dp.dot(dp), 2.0 * qp.dot(dp), (qp.length() - r) * (qp.length() + r), &mut roots);
+            solve_quadratic(
+                dp.dot(dp),
+                2.0 * qp.dot(dp),
+                (qp.length() - r) * (qp.length() + r),
+                &mut roots,
+            );
             for t in roots {
                 // The tangent point must lie ahead of x(t) along l.
                 if t > t_lo && t < t_hi && (m - (o + t * d)).dot(l) > 0.0 {
@@ -536,7 +588,7 @@ pub fn tangencies(o: DVec3, d: DVec3, light: &LightKind, m: DVec3, r: f64, t_lo:
 fn solve_quadratic(a: f64, b: f64, c: f64, roots: &mut [f64; 2]) {
     *roots = [f64::NAN; 2];
     let scale = a.abs().max(b.abs()).max(c.abs());
-    if !(scale > 0.0) || !scale.is_finite() {
+    if scale.is_nan() || scale <= 0.0 || !scale.is_finite() {
         return;
     }
     if a.abs() <= 1e-14 * scale {
@@ -569,10 +621,23 @@ mod tests {
 
     #[test]
     fn overlapping_chords_split_into_pieces() {
-        let spheres = [sphere([0.0; 3], 1.0, 1.0, [1.0, 0.0, 0.0]), sphere([0.0; 3], 1.0, 3.0, [0.0, 1.0, 0.0])];
+        let spheres = [
+            sphere([0.0; 3], 1.0, 1.0, [1.0, 0.0, 0.0]),
+            sphere([0.0; 3], 1.0, 3.0, [0.0, 1.0, 0.0]),
+        ];
         let chords = [
-            Chord { t_in: 0.0, t_out: 2.0, index: 0, ext: true },
-            Chord { t_in: 1.0, t_out: 3.0, index: 1, ext: true },
+            Chord {
+                t_in: 0.0,
+                t_out: 2.0,
+                index: 0,
+                ext: true,
+            },
+            Chord {
+                t_in: 1.0,
+                t_out: 3.0,
+                index: 1,
+                ext: true,
+            },
         ];
         let mut out = Vec::new();
         Sweep::default().pieces(&chords, &spheres, &mut out);
@@ -580,15 +645,31 @@ mod tests {
         assert_eq!((out[0].t0, out[0].t1, out[0].sigma), (0.0, 1.0, 1.0));
         assert_eq!((out[1].t0, out[1].t1, out[1].sigma), (1.0, 2.0, 4.0));
         assert_eq!(out[1].color, [0.25, 0.75, 0.0]);
-        assert_eq!((out[2].t0, out[2].t1, out[2].sigma, out[2].color), (2.0, 3.0, 3.0, [0.0, 1.0, 0.0]));
+        assert_eq!(
+            (out[2].t0, out[2].t1, out[2].sigma, out[2].color),
+            (2.0, 3.0, 3.0, [0.0, 1.0, 0.0])
+        );
     }
 
     #[test]
     fn huge_sigma_leaving_does_not_leave_garbage() {
-        let spheres = [sphere([0.0; 3], 1.0, 1e300, [1.0; 3]), sphere([0.0; 3], 1.0, 1e-3, [0.5; 3])];
+        let spheres = [
+            sphere([0.0; 3], 1.0, 1e300, [1.0; 3]),
+            sphere([0.0; 3], 1.0, 1e-3, [0.5; 3]),
+        ];
         let chords = [
-            Chord { t_in: 0.0, t_out: 1.0, index: 0, ext: true },
-            Chord { t_in: 0.0, t_out: 2.0, index: 1, ext: true },
+            Chord {
+                t_in: 0.0,
+                t_out: 1.0,
+                index: 0,
+                ext: true,
+            },
+            Chord {
+                t_in: 0.0,
+                t_out: 2.0,
+                index: 1,
+                ext: true,
+            },
         ];
         let mut out = Vec::new();
         Sweep::default().pieces(&chords, &spheres, &mut out);
@@ -602,7 +683,16 @@ mod tests {
         // the vertical secondary rays touch it at x = ±1.
         let mut out = Vec::new();
         let light = LightKind::Directional { to_light: DVec3::Y };
-        tangencies(DVec3::new(-5.0, 0.0, 0.0), DVec3::X, &light, DVec3::new(0.0, 3.0, 0.0), 1.0, 0.0, 10.0, &mut out);
+        tangencies(
+            DVec3::new(-5.0, 0.0, 0.0),
+            DVec3::X,
+            &light,
+            DVec3::new(0.0, 3.0, 0.0),
+            1.0,
+            0.0,
+            10.0,
+            &mut out,
+        );
         out.sort_by(f64::total_cmp);
         assert_eq!(out.len(), 2);
         assert!((out[0] - 4.0).abs() < 1e-12 && (out[1] - 6.0).abs() < 1e-12, "{out:?}");
@@ -613,11 +703,25 @@ mod tests {
         // Light at (0, 4, 0), unit sphere at (0, 2, 0): tangent lines from the light meet
         // y = 0 at |x| = 4 tan(asin(1/2)) = 4/√3.
         let mut out = Vec::new();
-        let light = LightKind::Point { position: DVec3::new(0.0, 4.0, 0.0) };
-        tangencies(DVec3::new(-5.0, 0.0, 0.0), DVec3::X, &light, DVec3::new(0.0, 2.0, 0.0), 1.0, 0.0, 10.0, &mut out);
+        let light = LightKind::Point {
+            position: DVec3::new(0.0, 4.0, 0.0),
+        };
+        tangencies(
+            DVec3::new(-5.0, 0.0, 0.0),
+            DVec3::X,
+            &light,
+            DVec3::new(0.0, 2.0, 0.0),
+            1.0,
+            0.0,
+            10.0,
+            &mut out,
+        );
         out.sort_by(f64::total_cmp);
         let x = 4.0 / 3f64.sqrt();
         assert_eq!(out.len(), 2, "{out:?}");
-        assert!((out[0] - (5.0 - x)).abs() < 1e-12 && (out[1] - (5.0 + x)).abs() < 1e-12, "{out:?}");
+        assert!(
+            (out[0] - (5.0 - x)).abs() < 1e-12 && (out[1] - (5.0 + x)).abs() < 1e-12,
+            "{out:?}"
+        );
     }
 }

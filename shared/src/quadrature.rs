@@ -6,6 +6,9 @@
 //! §5's bounds rest on. Nodes are computed with pure-Rust arithmetic only, so they are
 //! the same bits on every machine.
 
+// The tables are quoted as published, to more digits than f64 holds.
+#![allow(clippy::excessive_precision)]
+
 /// A rule on `[0, 1]`: `∫_0^1 f ≈ Σ weights[i] · f(nodes[i])`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Rule {
@@ -83,8 +86,18 @@ impl KronrodPair {
     pub fn gk7() -> KronrodPair {
         // The Kronrod extension of the 3-point Gauss rule on [-1, 1]: nodes ±x0, ±x1,
         // ±x2, 0, of which x1 = sqrt(3/5) and 0 are the Gauss points (Kronrod 1965).
-        let xk = [0.960_491_268_708_020_3, 0.774_596_669_241_483_4, 0.434_243_749_346_802_6, 0.0];
-        let wk = [0.104_656_226_026_467_3, 0.268_488_089_868_333_4, 0.401_397_414_775_962_2, 0.450_916_538_658_474_1];
+        let xk = [
+            0.960_491_268_708_020_3,
+            0.774_596_669_241_483_4,
+            0.434_243_749_346_802_6,
+            0.0,
+        ];
+        let wk = [
+            0.104_656_226_026_467_3,
+            0.268_488_089_868_333_4,
+            0.401_397_414_775_962_2,
+            0.450_916_538_658_474_1,
+        ];
         let wg = [0.0, 0.555_555_555_555_555_6, 0.0, 0.888_888_888_888_888_9];
         Self::from_half(&xk, &wk, &wg)
     }
@@ -200,8 +213,14 @@ mod tests {
         for (pair, kdeg, gdeg) in [(KronrodPair::gk7(), 11, 5), (KronrodPair::gk15(), 23, 13)] {
             let k = integrate(&pair.nodes, &pair.kronrod, |x| x.powi(kdeg));
             let g = integrate(&pair.nodes, &pair.gauss, |x| x.powi(gdeg));
-            assert!((k - 1.0 / (kdeg as f64 + 1.0)).abs() < 1e-14, "kronrod degree {kdeg}: {k}");
-            assert!((g - 1.0 / (gdeg as f64 + 1.0)).abs() < 1e-14, "gauss degree {gdeg}: {g}");
+            assert!(
+                (k - 1.0 / (kdeg as f64 + 1.0)).abs() < 1e-14,
+                "kronrod degree {kdeg}: {k}"
+            );
+            assert!(
+                (g - 1.0 / (gdeg as f64 + 1.0)).abs() < 1e-14,
+                "gauss degree {gdeg}: {g}"
+            );
         }
     }
 
@@ -212,10 +231,15 @@ mod tests {
         let plain = gauss_legendre(64);
         let p = integrate(&plain.nodes, &plain.weights, f);
         let r = gauss_legendre(8);
-        let s: f64 = r.nodes.iter().zip(&r.weights).map(|(&u, &w)| {
-            let (x, dx) = smooth_left(u);
-            w * dx * f(x)
-        }).sum();
+        let s: f64 = r
+            .nodes
+            .iter()
+            .zip(&r.weights)
+            .map(|(&u, &w)| {
+                let (x, dx) = smooth_left(u);
+                w * dx * f(x)
+            })
+            .sum();
         assert!((s - 2.0 / 3.0).abs() < (p - 2.0 / 3.0).abs());
         assert!((s - 2.0 / 3.0).abs() < 1e-12);
     }

@@ -194,7 +194,11 @@ impl Rules {
             tolerance,
             gauss: gauss_legendre(n),
             gauss_half: (n >= 2).then(|| gauss_legendre(n / 2)),
-            kronrod: if tolerance >= 1e-5 { KronrodPair::gk7() } else { KronrodPair::gk15() },
+            kronrod: if tolerance >= 1e-5 {
+                KronrodPair::gk7()
+            } else {
+                KronrodPair::gk15()
+            },
             riemann_n: n,
         }
     }
@@ -209,7 +213,12 @@ pub fn render_tile(scene: &PreparedScene, settings: &RenderSettings, tile: Tile)
         for i in tile.x0..tile.x0 + tile.width {
             let p = render_pixel(scene, settings, &rules, i, j, &mut scratch);
             pixels.push(Pixel {
-                rgba: [p.rgb[0] as f32, p.rgb[1] as f32, p.rgb[2] as f32, (1.0 - p.transmittance) as f32],
+                rgba: [
+                    p.rgb[0] as f32,
+                    p.rgb[1] as f32,
+                    p.rgb[2] as f32,
+                    (1.0 - p.transmittance) as f32,
+                ],
                 error: p.error as f32,
             });
         }
@@ -235,7 +244,14 @@ pub fn render_image(scene: &PreparedScene, settings: &RenderSettings, tile_size:
 
 /// A pixel: the mean of its `s²` samples (MODEL.md §7), in f64. The error bound of a
 /// mean is the mean of the bounds.
-pub fn render_pixel(scene: &PreparedScene, settings: &RenderSettings, rules: &Rules, i: u32, j: u32, scratch: &mut Scratch) -> Sample {
+pub fn render_pixel(
+    scene: &PreparedScene,
+    settings: &RenderSettings,
+    rules: &Rules,
+    i: u32,
+    j: u32,
+    scratch: &mut Scratch,
+) -> Sample {
     let s = scene.camera.samples_per_axis();
     let mut acc = Sample::default();
     for b in 0..s {
@@ -261,7 +277,13 @@ pub fn render_pixel(scene: &PreparedScene, settings: &RenderSettings, rules: &Ru
 }
 
 /// One primary ray: `I = I_B·T(0,∞) + ∫ σ(x)·source(x)·T(0,t) dt` (MODEL.md §3, §4).
-pub fn render_sample(scene: &PreparedScene, settings: &RenderSettings, rules: &Rules, ray: &Ray, sc: &mut Scratch) -> Sample {
+pub fn render_sample(
+    scene: &PreparedScene,
+    settings: &RenderSettings,
+    rules: &Rules,
+    ray: &Ray,
+    sc: &mut Scratch,
+) -> Sample {
     let spheres = &scene.spheres;
     // Collect every chord in front of the camera, exactly.
     sc.chords.clear();
@@ -269,7 +291,12 @@ pub fn render_sample(scene: &PreparedScene, settings: &RenderSettings, rules: &R
         let s = &spheres[i as usize];
         if let Some((t_in, t_out)) = chord(ray.origin, ray.dir, s.center, s.radius) {
             if t_out > 0.0 {
-                sc.chords.push(Chord { t_in, t_out, index: i, ext: true });
+                sc.chords.push(Chord {
+                    t_in,
+                    t_out,
+                    index: i,
+                    ext: true,
+                });
             }
         }
     });
@@ -280,7 +307,8 @@ pub fn render_sample(scene: &PreparedScene, settings: &RenderSettings, rules: &R
     if extended && k < sc.chords.len() {
         sc.ranks.clear();
         sc.ranks.extend(sc.chords.iter().map(|c| (c.t_in, c.index)));
-        sc.ranks.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        sc.ranks
+            .sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         sc.ranks.truncate(k);
         sc.ranks.sort_unstable_by_key(|r| r.1);
         for c in sc.chords.iter_mut() {
@@ -291,7 +319,6 @@ pub fn render_sample(scene: &PreparedScene, settings: &RenderSettings, rules: &R
             c.ext = false;
         }
     }
-    let opaque_ext: Vec<bool>;
     let hit = clip_and_cut(&mut sc.chords, spheres, f64::INFINITY, &mut sc.opaque);
     // A camera inside an opaque particle sees its colour (MODEL.md §5).
     if let Some(h) = hit {
@@ -319,13 +346,20 @@ pub fn render_sample(scene: &PreparedScene, settings: &RenderSettings, rules: &R
             ..Sample::default()
         };
     }
-    opaque_ext = sc.opaque.iter().map(|c| c.ext).collect();
+    let opaque_ext: Vec<bool> = sc.opaque.iter().map(|c| c.ext).collect();
     integrate_extended(scene, rules, ray, hit.map(|h| h.t), &opaque_ext, sc)
 }
 
 /// The extended model over the pieces in `sc.pieces`, with the opaque particles of
 /// `sc.opaque` (entered at `t_opaque`) at the end.
-fn integrate_extended(scene: &PreparedScene, rules: &Rules, ray: &Ray, t_opaque: Option<f64>, opaque_ext: &[bool], sc: &mut Scratch) -> Sample {
+fn integrate_extended(
+    scene: &PreparedScene,
+    rules: &Rules,
+    ray: &Ray,
+    t_opaque: Option<f64>,
+    opaque_ext: &[bool],
+    sc: &mut Scratch,
+) -> Sample {
     let src = scene.source_scene();
     let at = |t: f64| ray.origin + t * ray.dir;
     // The span over which the extended source is needed.
@@ -364,7 +398,16 @@ fn integrate_extended(scene: &PreparedScene, rules: &Rules, ray: &Ray, t_opaque:
             if let Some(ids) = &c.ids {
                 for &i in ids {
                     let s = &scene.spheres[i as usize];
-                    tangencies(ray.origin, ray.dir, &scene.lights[j].kind, s.center, s.radius, t_s, t_e, &mut sc.breaks);
+                    tangencies(
+                        ray.origin,
+                        ray.dir,
+                        &scene.lights[j].kind,
+                        s.center,
+                        s.radius,
+                        t_s,
+                        t_e,
+                        &mut sc.breaks,
+                    );
                 }
             }
             sc.cands.push(c);
@@ -394,7 +437,19 @@ fn integrate_extended(scene: &PreparedScene, rules: &Rules, ray: &Ray, t_opaque:
         }
         if p.sigma_ext > 0.0 && !cut {
             let frac = p.sigma_ext / p.sigma;
-            let (j, err) = integrate_piece(&src, rules, ray, p, theta, density, range, &sc.breaks, &sc.cands, &mut sc.source, &mut out);
+            let (j, err) = integrate_piece(
+                &src,
+                rules,
+                ray,
+                p,
+                theta,
+                density,
+                range,
+                &sc.breaks,
+                &sc.cands,
+                &mut sc.source,
+                &mut out,
+            );
             for c in 0..3 {
                 out.rgb[c] += trans * (frac * j[c] + p.emit_simple[c] / p.sigma * theta);
             }
@@ -515,7 +570,12 @@ fn integrate_piece(
         if wb <= wa {
             continue;
         }
-        let map = Substitution { wa, wb, left: sa, right: sb };
+        let map = Substitution {
+            wa,
+            wb,
+            left: sa,
+            right: sb,
+        };
         let (v, e) = match rules.method {
             QuadratureMethod::Gauss => {
                 stats.intervals += 1;
@@ -529,7 +589,16 @@ fn integrate_piece(
                 };
                 (full, e)
             }
-            _ => adaptive(&rules.kronrod, &map, 0.0, 1.0, density, 0, &mut eval, &mut stats.intervals),
+            _ => adaptive(
+                &rules.kronrod,
+                &map,
+                0.0,
+                1.0,
+                density,
+                0,
+                &mut eval,
+                &mut stats.intervals,
+            ),
         };
         for c in 0..3 {
             total[c] += v[c];
@@ -563,7 +632,14 @@ impl Substitution {
 }
 
 /// `∫_{ua}^{ub} S(w(u)) w'(u) du` by the rule `(nodes, weights)` on `[0, 1]`.
-fn apply_rule(nodes: &[f64], weights: &[f64], ua: f64, ub: f64, map: &Substitution, f: &mut impl FnMut(f64) -> [f64; 3]) -> [f64; 3] {
+fn apply_rule(
+    nodes: &[f64],
+    weights: &[f64],
+    ua: f64,
+    ub: f64,
+    map: &Substitution,
+    f: &mut impl FnMut(f64) -> [f64; 3],
+) -> [f64; 3] {
     let h = ub - ua;
     let mut acc = [0.0; 3];
     for (&x, &wt) in nodes.iter().zip(weights) {

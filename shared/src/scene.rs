@@ -249,7 +249,9 @@ impl Scene {
             .light
             .iter()
             .enumerate()
-            .map(|(j, l)| validate_light(l).map_err(|m| invalid(format!("light {j} (the {}. [[light]] table): {m}", j + 1))))
+            .map(|(j, l)| {
+                validate_light(l).map_err(|m| invalid(format!("light {j} (the {}. [[light]] table): {m}", j + 1)))
+            })
             .collect::<Result<Vec<_>, _>>()?;
         validate_render(&file.render).map_err(invalid)?;
 
@@ -308,13 +310,22 @@ fn finite3(v: &[f64; 3]) -> bool {
 
 fn validate_image(im: &ImageSpec) -> Result<(), String> {
     if im.width == 0 || im.height == 0 {
-        return Err(format!("[image] width and height must be >= 1, got {} x {}", im.width, im.height));
+        return Err(format!(
+            "[image] width and height must be >= 1, got {} x {}",
+            im.width, im.height
+        ));
     }
     if !(1..=64).contains(&im.samples_per_axis) {
-        return Err(format!("[image] samples_per_axis must be in 1..=64, got {}", im.samples_per_axis));
+        return Err(format!(
+            "[image] samples_per_axis must be in 1..=64, got {}",
+            im.samples_per_axis
+        ));
     }
     if !finite3(&im.background) || im.background.iter().any(|&c| c < 0.0) {
-        return Err(format!("[image] background must be finite and >= 0 in every channel, got {:?}", im.background));
+        return Err(format!(
+            "[image] background must be finite and >= 0 in every channel, got {:?}",
+            im.background
+        ));
     }
     Ok(())
 }
@@ -325,17 +336,27 @@ fn validate_camera(c: &CameraSpec) -> Result<(), String> {
             return Err(format!("[camera] {name} must be finite, got {v:?}"));
         }
     }
-    let f = [c.look_at[0] - c.eye[0], c.look_at[1] - c.eye[1], c.look_at[2] - c.eye[2]];
+    let f = [
+        c.look_at[0] - c.eye[0],
+        c.look_at[1] - c.eye[1],
+        c.look_at[2] - c.eye[2],
+    ];
     let fl = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
     if fl == 0.0 {
         return Err("[camera] look_at must differ from eye".into());
     }
     let u = c.up;
-    let cross = [f[1] * u[2] - f[2] * u[1], f[2] * u[0] - f[0] * u[2], f[0] * u[1] - f[1] * u[0]];
+    let cross = [
+        f[1] * u[2] - f[2] * u[1],
+        f[2] * u[0] - f[0] * u[2],
+        f[0] * u[1] - f[1] * u[0],
+    ];
     let ul = (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]).sqrt();
     let cl = (cross[0] * cross[0] + cross[1] * cross[1] + cross[2] * cross[2]).sqrt();
     if ul == 0.0 || !(cl > 1e-12 * fl * ul) {
-        return Err(format!("[camera] up {u:?} must be non-zero and not parallel to look_at - eye"));
+        return Err(format!(
+            "[camera] up {u:?} must be non-zero and not parallel to look_at - eye"
+        ));
     }
     match c.projection {
         Projection::Perspective => {
@@ -346,7 +367,11 @@ fn validate_camera(c: &CameraSpec) -> Result<(), String> {
         Projection::Orthographic => match c.view_height {
             Some(h) if h.is_finite() && h > 0.0 => {}
             Some(h) => return Err(format!("[camera] view_height must be finite and > 0, got {h}")),
-            None => return Err("[camera] projection = \"orthographic\" needs view_height (world-space image height)".into()),
+            None => {
+                return Err(
+                    "[camera] projection = \"orthographic\" needs view_height (world-space image height)".into(),
+                )
+            }
         },
     }
     Ok(())
@@ -404,7 +429,7 @@ fn validate_render(r: &RenderSpec) -> Result<(), String> {
         }
     }
     if let Some(t) = r.tolerance {
-        if !(t >= 1e-12 && t < 1.0) {
+        if !(1e-12..1.0).contains(&t) {
             return Err(format!("[render] tolerance must be in [1e-12, 1), got {t}"));
         }
     }
@@ -421,8 +446,12 @@ pub(crate) fn deserialize_front_k<'de, D: Deserializer<'de>>(d: D) -> Result<Fro
     }
     match Raw::deserialize(d)? {
         Raw::Int(k) if k >= 0 => Ok(FrontK::First(k as u64)),
-        Raw::Int(k) => Err(serde::de::Error::custom(format!("front_k must be \"all\" or an integer >= 0, got {k}"))),
+        Raw::Int(k) => Err(serde::de::Error::custom(format!(
+            "front_k must be \"all\" or an integer >= 0, got {k}"
+        ))),
         Raw::Str(s) if s == "all" => Ok(FrontK::All),
-        Raw::Str(s) => Err(serde::de::Error::custom(format!("front_k must be \"all\" or an integer >= 0, got \"{s}\""))),
+        Raw::Str(s) => Err(serde::de::Error::custom(format!(
+            "front_k must be \"all\" or an integer >= 0, got \"{s}\""
+        ))),
     }
 }

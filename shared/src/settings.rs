@@ -130,7 +130,9 @@ impl std::str::FromStr for QuadratureMethod {
             "adaptive" => Ok(QuadratureMethod::Adaptive),
             "gauss" => Ok(QuadratureMethod::Gauss),
             "riemann" => Ok(QuadratureMethod::Riemann),
-            _ => Err(format!("quadrature must be auto, adaptive, gauss or riemann, got {s:?}")),
+            _ => Err(format!(
+                "quadrature must be auto, adaptive, gauss or riemann, got {s:?}"
+            )),
         }
     }
 }

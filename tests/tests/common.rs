@@ -51,7 +51,14 @@ pub fn orthographic(z: f64, height: f64) -> CameraSpec {
     }
 }
 
-pub fn scene(w: u32, h: u32, camera: CameraSpec, background: [f64; 3], lights: Vec<Light>, particles: Vec<Particle>) -> Scene {
+pub fn scene(
+    w: u32,
+    h: u32,
+    camera: CameraSpec,
+    background: [f64; 3],
+    lights: Vec<Light>,
+    particles: Vec<Particle>,
+) -> Scene {
     Scene {
         image: ImageSpec {
             width: w,
@@ -120,7 +127,7 @@ pub fn brute_simple(ps: &[Particle], o: [f64; 3], d: [f64; 3], len: f64, bg: [f6
         }
     }
     cuts.sort_by(f64::total_cmp);
-    let mut tau = 0.0;
+    let mut tau: f64 = 0.0;
     let mut l = [0.0; 3];
     for w in cuts.windows(2) {
         let (t0, t1) = (w[0], w[1]);
@@ -140,13 +147,13 @@ pub fn brute_simple(ps: &[Particle], o: [f64; 3], d: [f64; 3], len: f64, bg: [f6
         if s > 0.0 {
             let th = 1.0 - (-s * (t1 - t0)).exp();
             for c in 0..3 {
-                l[c] += (-tau as f64).exp() * e[c] / s * th;
+                l[c] += (-tau).exp() * e[c] / s * th;
             }
             tau += s * (t1 - t0);
         }
     }
     for c in 0..3 {
-        l[c] += (-tau as f64).exp() * bg[c];
+        l[c] += (-tau).exp() * bg[c];
     }
     l
 }
@@ -156,7 +163,9 @@ pub fn brute_source(ps: &[Particle], lights: &[Light], x: [f64; 3]) -> [f64; 3] 
     let mut s = [0.0; 3];
     for l in lights {
         let v = match l {
-            Light::Directional { direction, intensity } => brute_simple(ps, x, [-direction[0], -direction[1], -direction[2]], 1e30, *intensity),
+            Light::Directional { direction, intensity } => {
+                brute_simple(ps, x, [-direction[0], -direction[1], -direction[2]], 1e30, *intensity)
+            }
             Light::Point { position, intensity } => {
                 let v = [position[0] - x[0], position[1] - x[1], position[2] - x[2]];
                 let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
@@ -190,7 +199,7 @@ pub fn brute_pixel(ps: &[Particle], lights: &[Light], o: [f64; 3], d: [f64; 3], 
         }
     }
     cuts.sort_by(f64::total_cmp);
-    let mut tau = 0.0;
+    let mut tau: f64 = 0.0;
     let mut out = [0.0; 3];
     for w in cuts.windows(2) {
         let (t0, t1) = (w[0], w[1]);
@@ -198,7 +207,11 @@ pub fn brute_pixel(ps: &[Particle], lights: &[Light], o: [f64; 3], d: [f64; 3], 
             continue;
         }
         let mid = 0.5 * (t0 + t1);
-        let s: f64 = chords.iter().filter(|(a, b, _)| *a < mid && mid < *b).map(|(_, _, p)| sigma(p)).sum();
+        let s: f64 = chords
+            .iter()
+            .filter(|(a, b, _)| *a < mid && mid < *b)
+            .map(|(_, _, p)| sigma(p))
+            .sum();
         if s == 0.0 {
             continue;
         }
@@ -214,12 +227,12 @@ pub fn brute_pixel(ps: &[Particle], lights: &[Light], o: [f64; 3], d: [f64; 3], 
             }
         }
         for c in 0..3 {
-            out[c] += (-tau as f64).exp() * acc[c];
+            out[c] += (-tau).exp() * acc[c];
         }
         tau += s * (t1 - t0);
     }
     for c in 0..3 {
-        out[c] += (-tau as f64).exp() * bg[c];
+        out[c] += (-tau).exp() * bg[c];
     }
     out
 }

@@ -12,7 +12,9 @@ use crate::common::*;
 pub fn cloud_scene(w: u32, h: u32) -> Scene {
     let mut state = 0x2545_f491_4f6c_dd1du64;
     let mut next = move || {
-        state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         (state >> 11) as f64 / (1u64 << 53) as f64
     };
     let ps = (0..300)
@@ -27,7 +29,10 @@ pub fn cloud_scene(w: u32, h: u32) -> Scene {
         h,
         perspective([1.0, 2.0, 9.0], 35.0),
         [0.02, 0.03, 0.05],
-        vec![directional([-0.3, -1.0, -0.4], [1.0, 0.9, 0.8]), point([3.0, 3.0, 3.0], [0.5, 0.6, 1.0])],
+        vec![
+            directional([-0.3, -1.0, -0.4], [1.0, 0.9, 0.8]),
+            point([3.0, 3.0, 3.0], [0.5, 0.6, 1.0]),
+        ],
         ps,
     )
 }
@@ -56,10 +61,18 @@ fn bytes_do_not_depend_on_threads_tiles_order_or_bvh() {
     let want = render_with(&base, &s, 1, 32, false);
     assert!(want.pixels.iter().any(|p| p.rgba[3] > 0.0), "the scene is visible");
     for (threads, tile, reverse) in [(2, 32, false), (2, 1, true), (3, 7, false), (1, 5, true)] {
-        assert_eq!(render_with(&base, &s, threads, tile, reverse).hash(), want.hash(), "threads {threads}, tile {tile}, reversed {reverse}");
+        assert_eq!(
+            render_with(&base, &s, threads, tile, reverse).hash(),
+            want.hash(),
+            "threads {threads}, tile {tile}, reversed {reverse}"
+        );
     }
     for preset in BvhPreset::ALL {
         let p = PreparedScene::new(cloud_scene(24, 16), preset);
-        assert_eq!(render_with(&p, &s, 2, 8, false).hash(), want.hash(), "BVH preset {preset:?}");
+        assert_eq!(
+            render_with(&p, &s, 2, 8, false).hash(),
+            want.hash(),
+            "BVH preset {preset:?}"
+        );
     }
 }

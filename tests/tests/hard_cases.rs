@@ -41,7 +41,14 @@ fn tangent_ray_sees_nothing() {
     // The 1×1 orthographic image's only ray runs along x = 0, y = 0: tangent to the
     // sphere of radius 1 at (1, 0, 0).
     let bg = [0.25, 0.5, 0.75];
-    let p = prepare(scene(1, 1, orthographic(5.0, 1.0), bg, vec![directional([0.0, -1.0, 0.0], [1.0; 3])], vec![particle([1.0, 0.0, 0.0], 1.0, [1.0, 0.0, 0.0], 0.9)]));
+    let p = prepare(scene(
+        1,
+        1,
+        orthographic(5.0, 1.0),
+        bg,
+        vec![directional([0.0, -1.0, 0.0], [1.0; 3])],
+        vec![particle([1.0, 0.0, 0.0], 1.0, [1.0, 0.0, 0.0], 0.9)],
+    ));
     let px = pixel(&p, &RenderSettings::default(), 0, 0);
     assert_eq!(px.rgb, bg);
     assert_eq!(px.transmittance, 1.0);
@@ -54,7 +61,14 @@ fn ten_thousand_particles_at_one_centre() {
     let ps = vec![particle([0.0; 3], 1.0, c, o1); n];
     let sigma = n as f64 * -(-o1).ln_1p() / 2.0;
     let (b, e) = ([0.1; 3], [1.0, 0.9, 0.8]);
-    let p = prepare(scene(1, 1, orthographic(10.0, 0.01), b, vec![directional([0.0, 0.0, -1.0], e)], ps));
+    let p = prepare(scene(
+        1,
+        1,
+        orthographic(10.0, 0.01),
+        b,
+        vec![directional([0.0, 0.0, -1.0], e)],
+        ps,
+    ));
     let got = pixel(&p, &reference(), 0, 0);
     let want = [0, 1, 2].map(|k| backlit_closed_form(sigma, 2.0, b[k], e[k], c[k]));
     assert!(max_abs_diff(got.rgb, want) < 1e-6, "{:?} vs {want:?}", got.rgb);
@@ -66,7 +80,14 @@ fn camera_inside_a_particle() {
     let sigma = -(-0.6f64).ln_1p() / 4.0;
     let mut cam = perspective([0.0, 0.0, 0.0], 120.0);
     cam.look_at = [0.3, -0.2, -1.0];
-    let p = prepare(scene(5, 4, cam.clone(), b, vec![], vec![particle([0.0; 3], 2.0, c, 0.6)]));
+    let p = prepare(scene(
+        5,
+        4,
+        cam.clone(),
+        b,
+        vec![],
+        vec![particle([0.0; 3], 2.0, c, 0.6)],
+    ));
     // Every direction crosses radius 2 from the centre.
     let t = (-sigma * 2.0).exp();
     for (i, j) in [(0, 0), (2, 2), (4, 3)] {
@@ -75,7 +96,14 @@ fn camera_inside_a_particle() {
         assert!(max_abs_diff(px.rgb, want) < 1e-14, "{:?} vs {want:?}", px.rgb);
     }
     // Inside an opaque particle the camera sees its colour, with lights or without.
-    let q = prepare(scene(2, 2, cam, b, vec![directional([0.0, -1.0, 0.0], [1.0; 3])], vec![particle([0.0; 3], 2.0, c, 1.0)]));
+    let q = prepare(scene(
+        2,
+        2,
+        cam,
+        b,
+        vec![directional([0.0, -1.0, 0.0], [1.0; 3])],
+        vec![particle([0.0; 3], 2.0, c, 1.0)],
+    ));
     assert_eq!(pixel(&q, &RenderSettings::default(), 1, 1).rgb, c);
 }
 
@@ -87,16 +115,30 @@ fn point_light_inside_a_particle_and_at_a_sample_point() {
         perspective([0.0, 0.0, 6.0], 30.0),
         [0.0; 3],
         vec![point([0.0, 0.0, 0.0], [1.0, 0.8, 0.6])],
-        vec![particle([0.0; 3], 1.0, [0.2, 0.4, 0.9], 0.7), particle([0.5, 0.3, 0.0], 0.6, [0.9, 0.4, 0.1], 0.4)],
+        vec![
+            particle([0.0; 3], 1.0, [0.2, 0.4, 0.9], 0.7),
+            particle([0.5, 0.3, 0.0], 0.6, [0.9, 0.4, 0.1], 0.4),
+        ],
     );
     let (ps, lights) = (sc.particles.clone(), sc.lights.clone());
     let p = prepare(sc);
     // The centre pixel's ray passes through the light itself.
     for (i, j) in [(2, 2), (3, 2), (1, 3)] {
         let ray = p.camera.sample_ray(i, j, 0, 0);
-        let brute = brute_pixel(&ps, &lights, ray.origin.to_array(), ray.dir.to_array(), [0.0; 3], 20_000);
+        let brute = brute_pixel(
+            &ps,
+            &lights,
+            ray.origin.to_array(),
+            ray.dir.to_array(),
+            [0.0; 3],
+            20_000,
+        );
         let got = pixel(&p, &reference(), i, j);
-        assert!(max_abs_diff(got.rgb, brute) < 1e-6, "pixel ({i}, {j}): {:?} vs {brute:?}", got.rgb);
+        assert!(
+            max_abs_diff(got.rgb, brute) < 1e-6,
+            "pixel ({i}, {j}): {:?} vs {brute:?}",
+            got.rgb
+        );
     }
     // At the light's own position the source is the light's intensity (MODEL.md §3).
     let src = SourceScene {
@@ -120,8 +162,18 @@ fn a_thousand_lights() {
             point(pos, [(k % 7) as f64 / 6.0, 0.5, 1.0 - (k % 5) as f64 / 4.0])
         })
         .collect();
-    let ps = vec![particle([0.0; 3], 1.0, [0.9, 0.3, 0.2], 0.6), particle([0.7, 0.5, 0.5], 0.5, [0.2, 0.9, 0.2], 0.8)];
-    let sc = scene(3, 3, perspective([0.0, 0.0, 6.0], 30.0), [0.0; 3], lights.clone(), ps.clone());
+    let ps = vec![
+        particle([0.0; 3], 1.0, [0.9, 0.3, 0.2], 0.6),
+        particle([0.7, 0.5, 0.5], 0.5, [0.2, 0.9, 0.2], 0.8),
+    ];
+    let sc = scene(
+        3,
+        3,
+        perspective([0.0, 0.0, 6.0], 30.0),
+        [0.0; 3],
+        lights.clone(),
+        ps.clone(),
+    );
     let p = prepare(sc);
     let ray = p.camera.sample_ray(1, 1, 0, 0);
     let brute = brute_pixel(&ps, &lights, ray.origin.to_array(), ray.dir.to_array(), [0.0; 3], 400);
@@ -132,14 +184,42 @@ fn a_thousand_lights() {
 #[test]
 fn one_by_one_and_non_square_images() {
     let c = [0.5, 0.6, 0.7];
-    let one = prepare(scene(1, 1, orthographic(5.0, 4.0), [0.0; 3], vec![], vec![particle([0.0; 3], 1.0, c, 0.5)]));
+    let one = prepare(scene(
+        1,
+        1,
+        orthographic(5.0, 4.0),
+        [0.0; 3],
+        vec![],
+        vec![particle([0.0; 3], 1.0, c, 0.5)],
+    ));
     let img = render_image(&one, &RenderSettings::default(), 32);
     assert_eq!((img.width, img.height, img.pixels.len()), (1, 1, 1));
-    assert!((img.pixels[0].rgba[3] - 0.5).abs() < 1e-7, "the only ray passes through the centre");
+    assert!(
+        (img.pixels[0].rgba[3] - 0.5).abs() < 1e-7,
+        "the only ray passes through the centre"
+    );
     // 9 × 3 in a view 2 tall and 6 wide: samples 2/3 apart in x and in y. A sphere of
     // radius 0.9 covers the centre and its four neighbours, not the diagonals (0.943).
-    let wide = prepare(scene(9, 3, orthographic(5.0, 2.0), [0.0; 3], vec![], vec![particle([0.0; 3], 0.9, c, 0.5)]));
+    let wide = prepare(scene(
+        9,
+        3,
+        orthographic(5.0, 2.0),
+        [0.0; 3],
+        vec![],
+        vec![particle([0.0; 3], 0.9, c, 0.5)],
+    ));
     let img = render_image(&wide, &RenderSettings::default(), 4);
-    let covered: Vec<usize> = img.pixels.iter().enumerate().filter(|(_, p)| p.rgba[3] > 0.0).map(|(k, _)| k).collect();
-    assert_eq!(covered, vec![4, 12, 13, 14, 22], "alpha row by row: {:?}", img.pixels.iter().map(|p| p.rgba[3]).collect::<Vec<_>>());
+    let covered: Vec<usize> = img
+        .pixels
+        .iter()
+        .enumerate()
+        .filter(|(_, p)| p.rgba[3] > 0.0)
+        .map(|(k, _)| k)
+        .collect();
+    assert_eq!(
+        covered,
+        vec![4, 12, 13, 14, 22],
+        "alpha row by row: {:?}",
+        img.pixels.iter().map(|p| p.rgba[3]).collect::<Vec<_>>()
+    );
 }

@@ -46,7 +46,11 @@ fn render(scene: &Scene, s: &RenderSettings) -> Image {
 fn bounds(scene: &Scene) -> ([f64; 3], [f64; 3]) {
     let mut lo = scene.image.background;
     let mut hi = lo;
-    let cols = scene.particles.iter().map(|p| p.color).chain(scene.lights.iter().map(|l| l.intensity()));
+    let cols = scene
+        .particles
+        .iter()
+        .map(|p| p.color)
+        .chain(scene.lights.iter().map(|l| l.intensity()));
     for c in cols {
         for k in 0..3 {
             lo[k] = lo[k].min(c[k]);

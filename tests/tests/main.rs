@@ -1,5 +1,7 @@
 //! Kugel's integration tests: one binary, a module per topic.
 
+#![allow(clippy::needless_range_loop)]
+
 mod common;
 mod determinism;
 mod hard_cases;

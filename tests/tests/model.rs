@@ -8,7 +8,14 @@ use crate::common::*;
 #[test]
 fn one_sphere_closed_form_eq7() {
     let (c, b) = ([0.9, 0.3, 0.1], [0.1, 0.2, 0.4]);
-    let p = prepare(scene(9, 9, orthographic(10.0, 2.4), b, vec![], vec![particle([0.0; 3], 1.0, c, 0.5)]));
+    let p = prepare(scene(
+        9,
+        9,
+        orthographic(10.0, 2.4),
+        b,
+        vec![],
+        vec![particle([0.0; 3], 1.0, c, 0.5)],
+    ));
     let sigma = -(-0.5f64).ln_1p() / 2.0;
     for j in 0..9 {
         for i in 0..9 {
@@ -18,7 +25,11 @@ fn one_sphere_closed_form_eq7() {
             let theta = 1.0 - (-sigma * ell).exp();
             let want = [0, 1, 2].map(|k| b[k] * (1.0 - theta) + c[k] * theta);
             let got = pixel(&p, &RenderSettings::default(), i, j);
-            assert!(max_abs_diff(got.rgb, want) < 1e-14, "pixel ({i}, {j}): {:?} vs {want:?}", got.rgb);
+            assert!(
+                max_abs_diff(got.rgb, want) < 1e-14,
+                "pixel ({i}, {j}): {:?} vs {want:?}",
+                got.rgb
+            );
             assert!((1.0 - got.transmittance - theta).abs() < 1e-14);
             assert_eq!(got.error, 0.0, "the closed form has no quadrature error");
         }
@@ -59,7 +70,11 @@ pub fn check_backlit(radius: f64, offset: f64, opacity: f64, tol: f64) {
             let ray = p.camera.sample_ray(i, j, 0, 0);
             let (dx, dy) = ((ray.origin.x - offset) / radius, (ray.origin.y - offset) / radius);
             let off2 = dx * dx + dy * dy;
-            let ell = if off2 < 1.0 { 2.0 * radius * (1.0 - off2).sqrt() } else { 0.0 };
+            let ell = if off2 < 1.0 {
+                2.0 * radius * (1.0 - off2).sqrt()
+            } else {
+                0.0
+            };
             let want: [f64; 3] = if opacity == 1.0 && ell > 0.0 {
                 [0, 1, 2].map(|k| (e[k] + c[k]) / 2.0)
             } else {
@@ -67,9 +82,21 @@ pub fn check_backlit(radius: f64, offset: f64, opacity: f64, tol: f64) {
             };
             let got = pixel(&p, &s, i, j);
             let err = max_abs_diff(got.rgb, want);
-            assert!(err <= tol, "r {radius} offset {offset} Θ {opacity}, pixel ({i}, {j}): {:?} vs {want:?} (err {err:e})", got.rgb);
-            assert!(got.error <= 1e-6, "reported bound {:e} above the reference target", got.error);
-            assert!(err <= got.error + 1e-12, "pixel ({i}, {j}): true error {err:e} above the reported bound {:e}", got.error);
+            assert!(
+                err <= tol,
+                "r {radius} offset {offset} Θ {opacity}, pixel ({i}, {j}): {:?} vs {want:?} (err {err:e})",
+                got.rgb
+            );
+            assert!(
+                got.error <= 1e-6,
+                "reported bound {:e} above the reference target",
+                got.error
+            );
+            assert!(
+                err <= got.error + 1e-12,
+                "pixel ({i}, {j}): true error {err:e} above the reported bound {:e}",
+                got.error
+            );
         }
     }
 }
@@ -87,7 +114,14 @@ fn backlit_sphere_matches_closed_form_at_reference() {
 fn opaque_limit_hand_values() {
     check_backlit(1.0, 0.0, 1.0, 1e-15);
     let c = [0.3, 0.5, 0.7];
-    let p = prepare(scene(3, 3, orthographic(5.0, 2.4), [1.0; 3], vec![], vec![particle([0.0; 3], 1.0, c, 1.0)]));
+    let p = prepare(scene(
+        3,
+        3,
+        orthographic(5.0, 2.4),
+        [1.0; 3],
+        vec![],
+        vec![particle([0.0; 3], 1.0, c, 1.0)],
+    ));
     let px = pixel(&p, &RenderSettings::default(), 1, 1);
     assert_eq!(px.rgb, c);
     assert_eq!(px.transmittance, 0.0);
@@ -103,11 +137,22 @@ fn opaque_limit_weights() {
     // ℓ = (sin a, 0, cos a), the normal at the centre entry is n = +z: μ_j = cos a.
     for a in [0.0f64, 0.3, 1.0, 1.5] {
         let dir = [-a.sin(), 0.0, -a.cos()];
-        let p = prepare(scene(1, 1, orthographic(5.0, 0.01), [0.0; 3], vec![directional(dir, e)], vec![particle([0.0; 3], 1.0, c, 1.0)]));
+        let p = prepare(scene(
+            1,
+            1,
+            orthographic(5.0, 0.01),
+            [0.0; 3],
+            vec![directional(dir, e)],
+            vec![particle([0.0; 3], 1.0, c, 1.0)],
+        ));
         let (mu_j, mu_v) = (a.cos(), 1.0);
         let want = [0, 1, 2].map(|k| mu_j / (mu_j + mu_v) * e[k] + mu_v / (mu_j + mu_v) * c[k]);
         let got = pixel(&p, &RenderSettings::default(), 0, 0);
-        assert!(max_abs_diff(got.rgb, want) < 1e-12, "a = {a}: {:?} vs {want:?}", got.rgb);
+        assert!(
+            max_abs_diff(got.rgb, want) < 1e-12,
+            "a = {a}: {:?} vs {want:?}",
+            got.rgb
+        );
     }
 }
 
@@ -119,7 +164,10 @@ fn general_scene() -> kugel_shared::Scene {
         6,
         perspective([0.3, 0.4, 6.0], 40.0),
         [0.05, 0.05, 0.1],
-        vec![directional([-0.5, -1.0, -0.2], [1.0, 0.9, 0.7]), point([2.0, 2.5, 1.5], [0.6, 0.8, 1.0])],
+        vec![
+            directional([-0.5, -1.0, -0.2], [1.0, 0.9, 0.7]),
+            point([2.0, 2.5, 1.5], [0.6, 0.8, 1.0]),
+        ],
         vec![
             particle([-0.5, 0.0, 0.0], 1.0, [0.9, 0.2, 0.1], 0.7),
             particle([0.6, 0.2, -0.3], 0.9, [0.1, 0.5, 0.9], 0.5),
@@ -141,8 +189,16 @@ fn reference_agrees_with_brute_force_and_bounds_its_error() {
         let got = pixel(&p, &s, i, j);
         let err = max_abs_diff(got.rgb, brute);
         // The brute force itself is accurate to ~1e-8 at 20,000 steps per piece.
-        assert!(err < 1e-6, "pixel ({i}, {j}): {:?} vs brute force {brute:?}: {err:e}", got.rgb);
-        assert!(err <= got.error + 2e-8, "pixel ({i}, {j}): error {err:e} above the reported bound {:e}", got.error);
+        assert!(
+            err < 1e-6,
+            "pixel ({i}, {j}): {:?} vs brute force {brute:?}: {err:e}",
+            got.rgb
+        );
+        assert!(
+            err <= got.error + 2e-8,
+            "pixel ({i}, {j}): error {err:e} above the reported bound {:e}",
+            got.error
+        );
     }
 }
 
@@ -151,8 +207,18 @@ fn quadrature_error_falls_as_nodes_grow() {
     let sc = general_scene();
     let p = prepare(sc);
     let (i, j) = (3, 3);
-    let exact = pixel(&p, &RenderSettings::default().with_accuracy(kugel_shared::settings::Accuracy::Reference), i, j).rgb;
-    let errs = |m: QuadratureMethod, ns: &[u32]| -> Vec<f64> { ns.iter().map(|&n| max_abs_diff(pixel(&p, &with_method(m, n), i, j).rgb, exact)).collect() };
+    let exact = pixel(
+        &p,
+        &RenderSettings::default().with_accuracy(kugel_shared::settings::Accuracy::Reference),
+        i,
+        j,
+    )
+    .rgb;
+    let errs = |m: QuadratureMethod, ns: &[u32]| -> Vec<f64> {
+        ns.iter()
+            .map(|&n| max_abs_diff(pixel(&p, &with_method(m, n), i, j).rgb, exact))
+            .collect()
+    };
     let g = errs(QuadratureMethod::Gauss, &[1, 2, 4, 8, 16]);
     let r = errs(QuadratureMethod::Riemann, &[4, 16, 64, 256]);
     assert!(g[4] < g[0] / 100.0 && g[3] < g[1], "Gauss errors {g:?}");
@@ -170,7 +236,11 @@ fn quadrature_error_falls_as_nodes_grow() {
             };
             let px = pixel(&p, &s, i, j);
             let e = max_abs_diff(px.rgb, exact);
-            assert!(e <= px.error + 1e-9, "tolerance {tol}: error {e:e} above bound {:e}", px.error);
+            assert!(
+                e <= px.error + 1e-9,
+                "tolerance {tol}: error {e:e} above bound {:e}",
+                px.error
+            );
             assert!(e <= tol, "tolerance {tol}: error {e:e}");
             e
         })
@@ -190,7 +260,10 @@ fn front_k_zero_is_the_simple_model() {
         ..RenderSettings::default()
     };
     for (i, j) in [(2, 2), (4, 3), (0, 0)] {
-        assert_eq!(pixel(&lit, &k0, i, j).rgb, pixel(&dark, &RenderSettings::default(), i, j).rgb);
+        assert_eq!(
+            pixel(&lit, &k0, i, j).rgb,
+            pixel(&dark, &RenderSettings::default(), i, j).rgb
+        );
     }
 }
 
