@@ -173,6 +173,7 @@ pub struct Scratch {
     cands: Vec<LightCandidates>,
     breaks: Vec<f64>,
     ranks: Vec<(f64, u32)>,
+    taus: Vec<f64>,
 }
 
 /// Quadrature rules, computed once per render.
@@ -410,6 +411,14 @@ fn integrate_extended(
                     );
                 }
             }
+            // Where the primary ray passes closest to a point light, the length of the
+            // secondary ray has a kink (a cusp if the ray passes through the light).
+            if let LightKind::Point { position } = scene.lights[j].kind {
+                let t = (position - ray.origin).dot(ray.dir);
+                if t > t_s && t < t_e {
+                    sc.breaks.push(t);
+                }
+            }
             sc.cands.push(c);
         }
         sc.breaks.sort_unstable_by(f64::total_cmp);
@@ -424,44 +433,92 @@ fn integrate_extended(
     let range = (0..3).map(|c| scene.hi[c] - scene.lo[c]).fold(0.0f64, f64::max);
     let cutoff = 0.1 * budget;
     let density = if w_sum > 0.0 { 0.9 * budget / w_sum } else { 0.0 };
-    let mut tau = 0.0;
-    let mut cut = false;
     let pieces = std::mem::take(&mut sc.pieces);
+    let n = pieces.len();
+    // Optical depth τ_k at each piece's start, and at the end (taus[n]).
+    sc.taus.clear();
+    let mut tau = 0.0;
     for p in &pieces {
-        let trans = libm::exp(-tau);
-        let od = p.sigma * (p.t1 - p.t0);
-        let theta = -libm::expm1(-od);
-        if !cut && p.sigma_ext > 0.0 && trans * range <= cutoff {
-            cut = true;
-            out.error += trans * range;
+        sc.taus.push(tau);
+        tau += p.sigma * (p.t1 - p.t0);
+    }
+    sc.taus.push(tau);
+    let taus = std::mem::take(&mut sc.taus);
+    let cut = (0..n)
+        .find(|&k| pieces[k].sigma_ext > 0.0 && libm::exp(-taus[k]) * range <= cutoff)
+        .unwrap_or(n);
+    if cut < n {
+        out.error += libm::exp(-taus[cut]) * range;
+    }
+    let mut k = 0;
+    while k < n {
+        let p = &pieces[k];
+        if k >= cut || p.sigma_ext == 0.0 {
+            // The simple source (all of it, past the cut-off).
+            let (trans, theta) = (libm::exp(-taus[k]), -libm::expm1(-p.sigma * (p.t1 - p.t0)));
+            for c in 0..3 {
+                out.rgb[c] += trans * p.color[c] * theta;
+            }
+            k += 1;
+            continue;
         }
-        if p.sigma_ext > 0.0 && !cut {
-            let frac = p.sigma_ext / p.sigma;
-            let (j, err) = integrate_piece(
+        // A run of consecutive pieces with the same share of extended source: over it
+        // the integrand is that share times S, smooth between break points, so the
+        // quadrature need not stop at the piece ends (the global form of MODEL.md §6's
+        // substitution: w = 1 − T(0, t), dw = σ T dt).
+        let frac = p.sigma_ext / p.sigma;
+        let mut e = k + 1;
+        while e < cut
+            && pieces[e].sigma_ext > 0.0
+            && (pieces[e].sigma_ext / pieces[e].sigma).to_bits() == frac.to_bits()
+        {
+            e += 1;
+        }
+        for q in k..e {
+            let pq = &pieces[q];
+            let (trans, theta) = (libm::exp(-taus[q]), -libm::expm1(-pq.sigma * (pq.t1 - pq.t0)));
+            for c in 0..3 {
+                out.rgb[c] += trans * pq.emit_simple[c] / pq.sigma * theta;
+            }
+        }
+        let (j, err) = if rules.method == QuadratureMethod::Riemann {
+            let mut acc = ([0.0; 3], 0.0);
+            for q in k..e {
+                let pq = &pieces[q];
+                let (trans, theta) = (libm::exp(-taus[q]), -libm::expm1(-pq.sigma * (pq.t1 - pq.t0)));
+                let (jq, eq) = riemann_piece(&src, rules, ray, pq, theta, range, &sc.cands, &mut sc.source, &mut out);
+                for c in 0..3 {
+                    acc.0[c] += trans * jq[c];
+                }
+                acc.1 += trans * eq;
+            }
+            acc
+        } else {
+            let run = Run {
+                pieces: &pieces[k..e],
+                taus: &taus[k..=e],
+            };
+            integrate_run(
                 &src,
                 rules,
                 ray,
-                p,
-                theta,
+                &run,
                 density,
                 range,
                 &sc.breaks,
                 &sc.cands,
                 &mut sc.source,
                 &mut out,
-            );
-            for c in 0..3 {
-                out.rgb[c] += trans * (frac * j[c] + p.emit_simple[c] / p.sigma * theta);
-            }
-            out.error += trans * frac * err;
-        } else {
-            // The simple source (all of it, if cut off).
-            for c in 0..3 {
-                out.rgb[c] += trans * p.color[c] * theta;
-            }
+            )
+        };
+        for c in 0..3 {
+            out.rgb[c] += frac * j[c];
         }
-        tau += od;
+        out.error += frac * err;
+        k = e;
     }
+    let cut = cut < n;
+    sc.taus = taus;
     sc.pieces = pieces;
     let trans = libm::exp(-tau);
     match t_opaque {
@@ -498,15 +555,79 @@ fn integrate_extended(
     out
 }
 
-/// `J_k = ∫_0^{Θ_k} S(x(t(w))) dw` with `t(w) = t_k − log1p(−w)/σ_k` (MODEL.md §6), and
-/// a bound on its error (largest channel). `density` is the error allowed per unit `w`.
-#[allow(clippy::too_many_arguments)]
-fn integrate_piece(
+/// The seed's eq. 13 on one piece, in t: `n` equal steps, the integrand
+/// `σ S(x(t)) e^{−σ(t − t_k)}` at each step's start. Returns `J_k` (without the
+/// transmittance in front of the piece) and an estimate from the `n/2`-step sum on every
+/// other node (`Θ_k` times the range of the source for `n = 1`).
+fn riemann_piece(
     src: &SourceScene<'_>,
     rules: &Rules,
     ray: &Ray,
     p: &Piece,
     theta: f64,
+    range: f64,
+    cands: &[LightCandidates],
+    scratch: &mut SourceScratch,
+    stats: &mut Sample,
+) -> ([f64; 3], f64) {
+    let n = rules.riemann_n;
+    let dt = (p.t1 - p.t0) / n as f64;
+    let mut total = [0.0; 3];
+    let mut half = [0.0; 3];
+    for i in 0..n {
+        let t = p.t0 + i as f64 * dt;
+        stats.evaluations += 1;
+        let s = src.source(ray.origin + t * ray.dir, cands, scratch);
+        let g = p.sigma * libm::exp(-p.sigma * (t - p.t0)) * dt;
+        for c in 0..3 {
+            total[c] += g * s[c];
+            if i % 2 == 0 {
+                half[c] += 2.0 * g * s[c];
+            }
+        }
+    }
+    stats.intervals += 1;
+    let err = if n >= 2 {
+        (0..3).map(|c| (total[c] - half[c]).abs()).fold(0.0, f64::max)
+    } else {
+        theta * range
+    };
+    (total, err)
+}
+
+/// Consecutive pieces integrated together in `w = 1 − T(0, t)`.
+struct Run<'a> {
+    pieces: &'a [Piece],
+    /// Optical depth at each piece's start, and at the run's end (one more entry).
+    taus: &'a [f64],
+}
+
+impl Run<'_> {
+    /// `t(w)`: invert `τ = −log1p(−w)` piece by piece.
+    fn t_of_w(&self, w: f64) -> f64 {
+        let tau = -libm::log1p(-w);
+        let n = self.pieces.len();
+        let q = self.taus[..n].partition_point(|&x| x <= tau).saturating_sub(1);
+        let p = &self.pieces[q];
+        (p.t0 + (tau - self.taus[q]) / p.sigma).clamp(p.t0, p.t1)
+    }
+
+    /// `w(t) = −expm1(−τ(t))` for `t` within the run (in a gap: the next piece's start).
+    fn w_of_t(&self, t: f64) -> f64 {
+        let q = self.pieces.partition_point(|p| p.t0 <= t).saturating_sub(1);
+        let p = &self.pieces[q];
+        let tau = self.taus[q] + p.sigma * (t.clamp(p.t0, p.t1) - p.t0);
+        -libm::expm1(-tau)
+    }
+}
+
+/// `J = ∫ S(x(t(w))) dw` over a run (MODEL.md §6), and a bound on its error (largest
+/// channel). `density` is the error allowed per unit `w`.
+fn integrate_run(
+    src: &SourceScene<'_>,
+    rules: &Rules,
+    ray: &Ray,
+    run: &Run<'_>,
     density: f64,
     range: f64,
     breaks: &[f64],
@@ -514,57 +635,44 @@ fn integrate_piece(
     scratch: &mut SourceScratch,
     stats: &mut Sample,
 ) -> ([f64; 3], f64) {
-    let t_of_w = |w: f64| (p.t0 - libm::log1p(-w) / p.sigma).clamp(p.t0, p.t1);
-    let w_of_t = |t: f64| -libm::expm1(-p.sigma * (t - p.t0));
+    let (t_start, t_end) = (run.pieces[0].t0, run.pieces[run.pieces.len() - 1].t1);
+    let w_start = -libm::expm1(-run.taus[0]);
+    let w_end = -libm::expm1(-run.taus[run.taus.len() - 1]);
     let evaluations = std::cell::Cell::new(0u32);
     let mut eval = |w: f64| {
         evaluations.set(evaluations.get() + 1);
-        src.source(ray.origin + t_of_w(w) * ray.dir, cands, scratch)
+        src.source(ray.origin + run.t_of_w(w) * ray.dir, cands, scratch)
     };
-    let mut total = [0.0; 3];
-    let mut err = 0.0;
-    if rules.method == QuadratureMethod::Riemann {
-        // The seed's eq. 13 in t: n equal steps, the integrand at each step's start.
-        // The estimate compares with the n/2-step sum on every other node.
-        let n = rules.riemann_n;
-        let mut eval_t = |t: f64| {
-            evaluations.set(evaluations.get() + 1);
-            src.source(ray.origin + t * ray.dir, cands, scratch)
-        };
-        let dt = (p.t1 - p.t0) / n as f64;
-        let mut half = [0.0; 3];
-        for i in 0..n {
-            let t = p.t0 + i as f64 * dt;
-            let s = eval_t(t);
-            let g = p.sigma * libm::exp(-p.sigma * (t - p.t0)) * dt;
-            for c in 0..3 {
-                total[c] += g * s[c];
-                if i % 2 == 0 {
-                    half[c] += 2.0 * g * s[c];
-                }
-            }
-        }
-        stats.intervals += 1;
-        stats.evaluations += evaluations.get();
-        err = if n >= 2 {
-            (0..3).map(|c| (total[c] - half[c]).abs()).fold(0.0, f64::max)
-        } else {
-            theta * range
-        };
-        return (total, err);
-    }
     // Sub-intervals between break points, in w; an end at a tangency is smoothed.
-    let lo = breaks.partition_point(|&t| t <= p.t0);
-    let hi = breaks.partition_point(|&t| t < p.t1);
+    let lo = breaks.partition_point(|&t| t <= t_start);
+    let hi = breaks.partition_point(|&t| t < t_end);
     let mut edges: Vec<(f64, bool)> = Vec::with_capacity(hi - lo + 2);
-    edges.push((0.0, false));
+    edges.push((w_start, false));
     for &t in &breaks[lo..hi] {
-        let w = w_of_t(t);
-        if w > edges.last().map_or(0.0, |e| e.0) && w < theta {
+        let w = run.w_of_t(t);
+        if w > edges.last().map_or(w_start, |e| e.0) && w < w_end {
             edges.push((w, true));
         }
     }
-    edges.push((theta, false));
+    edges.push((w_end, false));
+    let mut total = [0.0; 3];
+    let mut err = 0.0;
+    if rules.method != QuadratureMethod::Gauss {
+        let maps: Vec<Substitution> = edges
+            .windows(2)
+            .filter(|p| p[1].0 > p[0].0)
+            .map(|p| Substitution {
+                wa: p[0].0,
+                wb: p[1].0,
+                left: p[0].1,
+                right: p[1].1,
+            })
+            .collect();
+        let allowed = density * (w_end - w_start);
+        let (v, e) = adaptive(&rules.kronrod, &maps, allowed, &mut eval, &mut stats.intervals);
+        stats.evaluations += evaluations.get();
+        return (v, e);
+    }
     for pair in edges.windows(2) {
         let ((wa, sa), (wb, sb)) = (pair[0], pair[1]);
         if wb <= wa {
@@ -576,32 +684,17 @@ fn integrate_piece(
             left: sa,
             right: sb,
         };
-        let (v, e) = match rules.method {
-            QuadratureMethod::Gauss => {
-                stats.intervals += 1;
-                let full = apply_rule(&rules.gauss.nodes, &rules.gauss.weights, 0.0, 1.0, &map, &mut eval);
-                let e = match &rules.gauss_half {
-                    Some(h) => {
-                        let coarse = apply_rule(&h.nodes, &h.weights, 0.0, 1.0, &map, &mut eval);
-                        (0..3).map(|c| (full[c] - coarse[c]).abs()).fold(0.0, f64::max)
-                    }
-                    None => (wb - wa) * range,
-                };
-                (full, e)
+        stats.intervals += 1;
+        let full = apply_rule(&rules.gauss.nodes, &rules.gauss.weights, 0.0, 1.0, &map, &mut eval);
+        let e = match &rules.gauss_half {
+            Some(h) => {
+                let coarse = apply_rule(&h.nodes, &h.weights, 0.0, 1.0, &map, &mut eval);
+                (0..3).map(|c| (full[c] - coarse[c]).abs()).fold(0.0, f64::max)
             }
-            _ => adaptive(
-                &rules.kronrod,
-                &map,
-                0.0,
-                1.0,
-                density,
-                0,
-                &mut eval,
-                &mut stats.intervals,
-            ),
+            None => (wb - wa) * range,
         };
         for c in 0..3 {
-            total[c] += v[c];
+            total[c] += full[c];
         }
         err += e;
     }
@@ -655,39 +748,92 @@ fn apply_rule(
     acc
 }
 
-/// Adaptive Gauss–Kronrod on `[ua, ub]`: accept when `|K − G|` is within `density`
-/// times the interval's width in `w`, else bisect (at most 40 levels deep). Decisions
-/// depend only on computed values, so the result is deterministic (MODEL.md §6).
-#[allow(clippy::too_many_arguments)]
-fn adaptive(
-    pair: &KronrodPair,
-    map: &Substitution,
+/// One Gauss–Kronrod interval of the global adaptive rule.
+struct Interval {
+    map: usize,
     ua: f64,
     ub: f64,
-    density: f64,
-    depth: u32,
+    value: [f64; 3],
+    err: f64,
+}
+
+/// Apply the Kronrod pair on `[ua, ub]` of substitution `map`.
+fn kronrod_interval(
+    pair: &KronrodPair,
+    maps: &[Substitution],
+    map: usize,
+    ua: f64,
+    ub: f64,
     f: &mut impl FnMut(f64) -> [f64; 3],
-    intervals: &mut u32,
-) -> ([f64; 3], f64) {
+) -> Interval {
     let h = ub - ua;
     let mut k = [0.0; 3];
     let mut g = [0.0; 3];
     for i in 0..pair.nodes.len() {
-        let (w, dw) = map.map(ua + h * pair.nodes[i]);
+        let (w, dw) = maps[map].map(ua + h * pair.nodes[i]);
         let s = f(w);
         for c in 0..3 {
             k[c] += pair.kronrod[i] * h * dw * s[c];
             g[c] += pair.gauss[i] * h * dw * s[c];
         }
     }
-    *intervals += 1;
     let err = (0..3).map(|c| (k[c] - g[c]).abs()).fold(0.0, f64::max);
-    let width_w = map.map(ub).0 - map.map(ua).0;
-    if err <= density * width_w || depth >= 40 || h <= 1e-15 {
-        return (k, err);
+    Interval {
+        map,
+        ua,
+        ub,
+        value: k,
+        err,
     }
-    let mid = ua + 0.5 * h;
-    let (a, ea) = adaptive(pair, map, ua, mid, density, depth + 1, f, intervals);
-    let (b, eb) = adaptive(pair, map, mid, ub, density, depth + 1, f, intervals);
-    ([a[0] + b[0], a[1] + b[1], a[2] + b[2]], ea + eb)
+}
+
+/// Globally adaptive Gauss–Kronrod (QUADPACK's qag strategy) over the sub-intervals
+/// `maps`: bisect the interval with the largest `|K − G|` until the sum of the estimates
+/// is within `allowed`, or 2,000 intervals are in use. Every decision depends only on
+/// computed values (ties: the interval first in order), so the result is deterministic
+/// (MODEL.md §6). Returns the sum of the Kronrod values and of the estimates.
+fn adaptive(
+    pair: &KronrodPair,
+    maps: &[Substitution],
+    allowed: f64,
+    f: &mut impl FnMut(f64) -> [f64; 3],
+    intervals: &mut u32,
+) -> ([f64; 3], f64) {
+    const MAX_INTERVALS: usize = 2000;
+    let mut list: Vec<Interval> = (0..maps.len())
+        .map(|m| kronrod_interval(pair, maps, m, 0.0, 1.0, f))
+        .collect();
+    loop {
+        let total_err: f64 = list.iter().map(|i| i.err).sum();
+        if total_err <= allowed || list.len() >= MAX_INTERVALS {
+            break;
+        }
+        // The worst interval; among equals the first.
+        let mut worst = 0;
+        for (n, iv) in list.iter().enumerate() {
+            if iv.err > list[worst].err {
+                worst = n;
+            }
+        }
+        let iv = &list[worst];
+        let (m, ua, ub) = (iv.map, iv.ua, iv.ub);
+        let mid = 0.5 * (ua + ub);
+        if !(mid > ua && mid < ub) {
+            break;
+        }
+        let left = kronrod_interval(pair, maps, m, ua, mid, f);
+        let right = kronrod_interval(pair, maps, m, mid, ub, f);
+        list[worst] = left;
+        list.insert(worst + 1, right);
+    }
+    *intervals += list.len() as u32;
+    let mut v = [0.0; 3];
+    let mut e = 0.0;
+    for iv in &list {
+        for c in 0..3 {
+            v[c] += iv.value[c];
+        }
+        e += iv.err;
+    }
+    (v, e)
 }
