@@ -134,11 +134,13 @@ fn point_light_inside_a_particle_and_at_a_sample_point() {
             20_000,
         );
         let got = pixel(&p, &reference(), i, j);
+        let err = max_abs_diff(got.rgb, brute);
         assert!(
-            max_abs_diff(got.rgb, brute) < 1e-6,
-            "pixel ({i}, {j}): {:?} vs {brute:?}",
-            got.rgb
+            err <= got.error + 2e-8,
+            "pixel ({i}, {j}): error {err:e} above the bound {:e}",
+            got.error
         );
+        assert!(err < 1e-6, "pixel ({i}, {j}): {:?} vs {brute:?}", got.rgb);
     }
     // At the light's own position the source is the light's intensity (MODEL.md §3).
     let src = SourceScene {
