@@ -195,8 +195,8 @@ impl Rules {
             tolerance,
             gauss: gauss_legendre(n),
             gauss_half: (n >= 2).then(|| gauss_legendre(n / 2)),
-            kronrod: if tolerance >= 1e-5 {
-                KronrodPair::gk7()
+            kronrod: if tolerance >= 1e-2 {
+                KronrodPair::gk15()
             } else {
                 KronrodPair::gk15()
             },
