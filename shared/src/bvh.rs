@@ -90,9 +90,23 @@ fn f32_up(x: f64) -> f32 {
 #[derive(Clone, Copy, Debug)]
 pub struct Triangle(pub DVec3, pub DVec3, pub DVec3);
 
+/// A node of the flattened tree: its box in f64 (local frame, padded), and either two
+/// children at `first` and `first + 1` (`count == 0`) or `count` primitives from
+/// `first` in the primitive list.
+#[derive(Clone, Copy, Debug)]
+struct Node {
+    lo: DVec3,
+    hi: DVec3,
+    first: u32,
+    count: u32,
+}
+
 /// The BVH over a scene's spheres.
 pub struct Bvh {
-    bvh: Bvh2,
+    nodes: Vec<Node>,
+    prims: Vec<u32>,
+    /// Enough stack for a traversal of this tree.
+    stack_depth: usize,
     /// The local frame's origin: the centre of the scene's bounding box.
     frame: DVec3,
     /// Extra padding in world units for the f64 traversal tests.
@@ -106,7 +120,9 @@ impl Bvh {
     pub fn build(spheres: &[Sphere], preset: BvhPreset) -> Bvh {
         if spheres.is_empty() {
             return Bvh {
-                bvh: Bvh2::default(),
+                nodes: Vec::new(),
+                prims: Vec::new(),
+                stack_depth: 0,
                 frame: DVec3::ZERO,
                 pad: 0.0,
                 bounds: None,
@@ -132,13 +148,27 @@ impl Bvh {
             })
             .collect();
         let mut build_time = std::time::Duration::ZERO;
-        let bvh = obvhs::bvh2::builder::build_bvh2(&boxes, preset.params(), &mut build_time);
+        let bvh: Bvh2 = obvhs::bvh2::builder::build_bvh2(&boxes, preset.params(), &mut build_time);
+        drop(boxes);
+        // The boxes already contain their spheres exactly; the padding covers the
+        // rounding of the f64 slab and distance tests, which is far smaller.
+        let pad = 1e-9 * extent.max(f64::MIN_POSITIVE);
+        let nodes = bvh
+            .nodes
+            .iter()
+            .map(|n| Node {
+                lo: DVec3::new(n.aabb.min.x as f64, n.aabb.min.y as f64, n.aabb.min.z as f64) - pad,
+                hi: DVec3::new(n.aabb.max.x as f64, n.aabb.max.y as f64, n.aabb.max.z as f64) + pad,
+                first: n.first_index,
+                count: n.prim_count,
+            })
+            .collect();
         Bvh {
-            bvh,
+            nodes,
+            prims: bvh.primitive_indices,
+            stack_depth: bvh.max_depth + 2,
             frame,
-            // The boxes already contain their spheres exactly; this covers the rounding
-            // of the f64 slab and distance tests below, which is far smaller.
-            pad: 1e-9 * extent.max(f64::MIN_POSITIVE),
+            pad,
             bounds: Some((lo, hi)),
         }
     }
@@ -150,44 +180,51 @@ impl Bvh {
 
     /// Number of nodes, for memory reports.
     pub fn node_count(&self) -> usize {
-        self.bvh.nodes.len()
+        self.nodes.len()
     }
 
     /// Bytes held by the tree.
     pub fn memory_bytes(&self) -> usize {
-        self.bvh.nodes.capacity() * std::mem::size_of::<obvhs::bvh2::node::Bvh2Node>()
-            + self.bvh.primitive_indices.capacity() * 4
+        self.nodes.capacity() * std::mem::size_of::<Node>() + self.prims.capacity() * 4
     }
 
-    fn node_box(&self, i: usize) -> (DVec3, DVec3) {
-        let n = &self.bvh.nodes[i];
-        let lo = DVec3::new(n.aabb.min.x as f64, n.aabb.min.y as f64, n.aabb.min.z as f64) - self.pad;
-        let hi = DVec3::new(n.aabb.max.x as f64, n.aabb.max.y as f64, n.aabb.max.z as f64) + self.pad;
-        (lo, hi)
-    }
-
-    /// Visit every node the predicate accepts; call `leaf` for each primitive of an
-    /// accepted leaf.
+    /// Visit every node whose box the predicate accepts (children are tested before
+    /// they are pushed); call `leaf` for each primitive of an accepted leaf.
+    #[inline]
     fn traverse(&self, mut accept: impl FnMut(DVec3, DVec3) -> bool, mut leaf: impl FnMut(u32)) {
-        if self.bvh.nodes.is_empty() {
+        let Some(root) = self.nodes.first() else {
+            return;
+        };
+        if !accept(root.lo, root.hi) {
             return;
         }
-        let mut stack: Vec<u32> = Vec::with_capacity(64);
-        stack.push(0);
-        while let Some(i) = stack.pop() {
-            let (lo, hi) = self.node_box(i as usize);
-            if !accept(lo, hi) {
-                continue;
-            }
-            let n = &self.bvh.nodes[i as usize];
-            if n.prim_count > 0 {
-                let first = n.first_index as usize;
-                for &p in &self.bvh.primitive_indices[first..first + n.prim_count as usize] {
+        // A fixed stack for the usual tree depths, a heap one for pathological trees.
+        let mut small = [0u32; 128];
+        let mut big = Vec::new();
+        let stack: &mut [u32] = if self.stack_depth <= small.len() {
+            &mut small
+        } else {
+            big.resize(self.stack_depth, 0);
+            &mut big
+        };
+        let mut len = 1;
+        stack[0] = 0;
+        while len > 0 {
+            len -= 1;
+            let n = &self.nodes[stack[len] as usize];
+            if n.count > 0 {
+                let first = n.first as usize;
+                for &p in &self.prims[first..first + n.count as usize] {
                     leaf(p);
                 }
-            } else {
-                stack.push(n.first_index + 1);
-                stack.push(n.first_index);
+                continue;
+            }
+            for c in [n.first + 1, n.first] {
+                let child = &self.nodes[c as usize];
+                if accept(child.lo, child.hi) {
+                    stack[len] = c;
+                    len += 1;
+                }
             }
         }
     }

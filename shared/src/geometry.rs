@@ -57,12 +57,18 @@ pub fn chord(origin: DVec3, dir: DVec3, center: DVec3, radius: f64) -> Option<(f
     let b = f.dot(dir);
     // Perpendicular offset of the centre from the ray: r² − |l|² is the discriminant.
     let l = f - b * dir;
-    let l_len = l.length();
+    // Quick rejection well clear of the surface; the precise test below decides near it.
+    let l2 = l.length_squared();
+    if l2 > radius * radius * (1.0 + 1e-9) {
+        return None;
+    }
+    let l_len = l2.sqrt();
     if l_len >= radius {
         return None;
     }
     let disc = (radius - l_len) * (radius + l_len);
-    let c = (f.length() - radius) * (f.length() + radius);
+    let f_len = f.length();
+    let c = (f_len - radius) * (f_len + radius);
     // q has the sign of −b so that −b and ∓√disc never cancel.
     let q = if b > 0.0 { -b - disc.sqrt() } else { -b + disc.sqrt() };
     let (t0, t1) = (c / q, q);
