@@ -213,6 +213,25 @@ impl Ord for OrdF64 {
 impl Sweep {
     /// Append the pieces of positive length and non-zero `σ` to `out`, in order.
     pub fn pieces(&mut self, chords: &[Chord], spheres: &[Sphere], out: &mut Vec<Piece>) {
+        // Chords that do not overlap are their own pieces: the common case, without the
+        // event queue. The values are the ones the general sweep computes for a single
+        // particle, bit for bit.
+        if chords.windows(2).all(|w| w[1].t_in >= w[0].t_out) {
+            for c in chords {
+                let s = &spheres[c.index as usize];
+                if s.sigma > 0.0 {
+                    out.push(Piece {
+                        t0: c.t_in,
+                        t1: c.t_out,
+                        sigma: s.sigma,
+                        sigma_ext: if c.ext { s.sigma } else { 0.0 },
+                        emit_simple: if c.ext { [0.0; 3] } else { s.color.map(|x| s.sigma * x) },
+                        color: s.color,
+                    });
+                }
+            }
+            return;
+        }
         self.sums.reset(chords.len());
         self.exits.clear();
         let mut next = 0;
@@ -649,6 +668,49 @@ mod tests {
             (out[2].t0, out[2].t1, out[2].sigma, out[2].color),
             (2.0, 3.0, 3.0, [0.0, 1.0, 0.0])
         );
+    }
+
+    #[test]
+    fn separate_chords_give_the_same_pieces_as_the_general_sweep() {
+        let spheres = [
+            sphere([0.0; 3], 1.0, 0.7, [0.1, 0.2, 0.3]),
+            sphere([0.0; 3], 1.0, 2.5, [0.9, 0.8, 0.7]),
+        ];
+        let sep = [
+            Chord {
+                t_in: 0.0,
+                t_out: 1.0,
+                index: 0,
+                ext: true,
+            },
+            Chord {
+                t_in: 1.5,
+                t_out: 2.0,
+                index: 1,
+                ext: false,
+            },
+        ];
+        let mut fast = Vec::new();
+        Sweep::default().pieces(&sep, &spheres, &mut fast);
+        // The same chords plus a third that overlaps nothing of theirs but forces the
+        // general sweep; its pieces must come out unchanged.
+        let spheres3 = [spheres[0], spheres[1], sphere([0.0; 3], 1.0, 1.0, [0.5; 3])];
+        let mut all = sep.to_vec();
+        all.push(Chord {
+            t_in: 3.0,
+            t_out: 5.0,
+            index: 2,
+            ext: true,
+        });
+        all.push(Chord {
+            t_in: 4.0,
+            t_out: 6.0,
+            index: 2,
+            ext: true,
+        });
+        let mut general = Vec::new();
+        Sweep::default().pieces(&all, &spheres3, &mut general);
+        assert_eq!(&general[..2], &fast[..]);
     }
 
     #[test]
