@@ -266,11 +266,11 @@ impl Scene {
             particles.push(particle);
         }
         for set in &file.particles {
-            let loaded = formats::load_set(set, base_dir).map_err(|source| SceneError::Format {
+            // Appends in place: no second copy of a large set.
+            formats::load_set_into(set, base_dir, &mut particles).map_err(|source| SceneError::Format {
                 path: origin.to_owned(),
                 source,
             })?;
-            particles.extend(loaded);
         }
         Ok(Scene {
             image: file.image,

@@ -2,14 +2,44 @@
 //!
 //! A `[[particles]]` table in the scene names a file, its format and the defaults for
 //! what the file does not give (radius, colour, opacity), with optional per-type
-//! overrides.
+//! overrides. One module per format:
+//!
+//! - [`xyz`]: XYZ and extended XYZ (`Properties=`), multi-frame.
+//! - [`lammps`]: LAMMPS text dumps (`ITEM: ATOMS`, any column order, scaled coordinates,
+//!   triclinic boxes), multi-frame.
+//! - [`pdb`]: PDB `ATOM`/`HETATM` records, `MODEL` frames.
+//! - [`csv`]: comma-separated values with a header line.
+//! - [`ply`]: PLY vertices, ASCII and binary of either byte order.
+//! - [`mmpld`]: MegaMol's binary particle lists, versions 1.0 to 1.3.
+//!
+//! [`elements`] holds the element table, `resolve` the precedence rules (file value,
+//! then `[particles.types]`, then the element table, then the set's defaults) and `text`
+//! the parallel line parser the text formats share. `docs/FORMATS.md` is the user's
+//! reference.
+//!
+//! Files are memory-mapped and parsed straight into the caller's `Vec<Particle>`, in
+//! file order (the order is the renderer's tie-breaker, MODEL.md §8); text formats parse
+//! line chunks on all cores. On any error nothing is appended.
+
+pub mod csv;
+pub mod elements;
+pub mod lammps;
+pub mod mmpld;
+pub mod pdb;
+pub mod ply;
+mod resolve;
+mod text;
+pub mod xyz;
 
 use std::collections::BTreeMap;
+use std::fmt;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
 use crate::scene::Particle;
+
+pub use resolve::{DEFAULT_COLOR, DEFAULT_OPACITY};
 
 /// A `[[particles]]` table: one particle set read from a file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -17,51 +47,414 @@ use crate::scene::Particle;
 pub struct ParticleSetSpec {
     /// `file`: path, required; relative paths start at the scene file's folder.
     pub file: PathBuf,
-    /// `format`: optional; inferred from the extension or the content.
+    /// `format`: string, optional: `"xyz"`, `"lammps-dump"`, `"pdb"`, `"csv"`, `"ply"` or
+    /// `"mmpld"` (see [`Format::from_name`] for the aliases). Default: inferred from the
+    /// extension, else from the first bytes of the file.
     #[serde(default)]
     pub format: Option<String>,
-    /// `radius`: default radius for particles the file gives none for.
+    /// `radius`: float `> 0`, world units, optional. Radius for particles that get none
+    /// from the file, `[particles.types]` or the element table. Limitations: a particle
+    /// with no radius from anywhere is an error.
     #[serde(default)]
     pub radius: Option<f64>,
-    /// `color`: default colour, linear RGB.
+    /// `color`: `[r, g, b]`, linear RGB, each `>= 0`, default `[1, 1, 1]`.
     #[serde(default)]
     pub color: Option<[f64; 3]>,
-    /// `opacity`: default `Θ_max`.
+    /// `opacity`: float in `[0, 1]`, default 1. `Θ_max` for particles whose file gives no
+    /// alpha or opacity.
     #[serde(default)]
     pub opacity: Option<f64>,
-    /// `frame`: which frame of a multi-frame file (0-based); default 0.
+    /// `frame`: integer `>= 0`, default 0. Which frame of a multi-frame file (XYZ, LAMMPS,
+    /// PDB `MODEL`s, MMPLD); an error for single-frame formats unless 0.
     #[serde(default)]
     pub frame: Option<usize>,
-    /// `[particles.types]`: per type or element overrides.
+    /// `[particles.types]`: per type or element overrides, keyed by the file's type
+    /// string exactly as written (`1`, `O`, `Fe`).
     #[serde(default)]
     pub types: BTreeMap<String, TypeOverride>,
 }
 
-/// Per-type values in `[particles.types]`.
+/// Per-type values in `[particles.types]`; each overrides the element table and the
+/// set's defaults, and is overridden by the file's per-particle value.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TypeOverride {
+    /// `radius`: float `> 0`, world units.
     #[serde(default)]
     pub radius: Option<f64>,
+    /// `color`: `[r, g, b]`, linear RGB, each `>= 0`.
     #[serde(default)]
     pub color: Option<[f64; 3]>,
+    /// `opacity`: float in `[0, 1]`.
     #[serde(default)]
     pub opacity: Option<f64>,
+}
+
+/// The particle-file formats Kugel reads.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Format {
+    Xyz,
+    LammpsDump,
+    Pdb,
+    Csv,
+    Ply,
+    Mmpld,
+}
+
+impl Format {
+    pub const ALL: [Format; 6] = [Format::Xyz, Format::LammpsDump, Format::Pdb, Format::Csv, Format::Ply, Format::Mmpld];
+
+    /// The canonical name, as written in `format = "..."`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Format::Xyz => "xyz",
+            Format::LammpsDump => "lammps-dump",
+            Format::Pdb => "pdb",
+            Format::Csv => "csv",
+            Format::Ply => "ply",
+            Format::Mmpld => "mmpld",
+        }
+    }
+
+    /// Parse a `format` value (case-insensitive). Aliases: `extxyz`, `lammps`,
+    /// `lammpstrj`.
+    pub fn from_name(name: &str) -> Option<Format> {
+        match name.to_ascii_lowercase().as_str() {
+            "xyz" | "extxyz" => Some(Format::Xyz),
+            "lammps-dump" | "lammps" | "lammpstrj" => Some(Format::LammpsDump),
+            "pdb" => Some(Format::Pdb),
+            "csv" => Some(Format::Csv),
+            "ply" => Some(Format::Ply),
+            "mmpld" => Some(Format::Mmpld),
+            _ => None,
+        }
+    }
+
+    /// The format a file extension implies, if any.
+    pub fn from_extension(path: &Path) -> Option<Format> {
+        let ext = path.extension()?.to_str()?.to_ascii_lowercase();
+        match ext.as_str() {
+            "xyz" | "extxyz" => Some(Format::Xyz),
+            "dump" | "lammpstrj" | "lammps" => Some(Format::LammpsDump),
+            "pdb" | "ent" => Some(Format::Pdb),
+            "csv" => Some(Format::Csv),
+            "ply" => Some(Format::Ply),
+            "mmpld" => Some(Format::Mmpld),
+            _ => None,
+        }
+    }
+
+    /// Guess the format from the first bytes of a file.
+    pub fn sniff(data: &[u8]) -> Option<Format> {
+        if data.starts_with(b"MMPLD\0") {
+            return Some(Format::Mmpld);
+        }
+        if data.starts_with(b"ply\n") || data.starts_with(b"ply\r\n") {
+            return Some(Format::Ply);
+        }
+        if data.starts_with(b"ITEM:") {
+            return Some(Format::LammpsDump);
+        }
+        let first = data.split(|&b| b == b'\n').next().unwrap_or(b"");
+        let first = text::trim(first);
+        if !first.is_empty() && first.iter().all(|b| b.is_ascii_digit()) {
+            return Some(Format::Xyz);
+        }
+        for tag in [&b"ATOM  "[..], b"HETATM", b"HEADER", b"REMARK", b"CRYST1", b"MODEL ", b"TITLE "] {
+            if first.starts_with(tag) {
+                return Some(Format::Pdb);
+            }
+        }
+        if first.contains(&b',') {
+            return Some(Format::Csv);
+        }
+        None
+    }
+}
+
+impl fmt::Display for Format {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Where in a file something went wrong.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Location {
+    /// A 1-based line number (text formats).
+    Line(u64),
+    /// A 0-based byte offset (binary formats).
+    Byte(u64),
+}
+
+impl fmt::Display for Location {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Location::Line(l) => write!(f, "line {l}"),
+            Location::Byte(b) => write!(f, "byte {b}"),
+        }
+    }
 }
 
 /// What is wrong with a particle file, and where.
 #[derive(Debug, thiserror::Error)]
 pub enum FormatError {
+    #[error("cannot read particle file {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The `format` value is unknown, or the format cannot be inferred.
     #[error("{path}: {message}")]
-    Invalid { path: PathBuf, message: String },
+    UnknownFormat { path: PathBuf, message: String },
+    /// A `[[particles]]` value (default or `[particles.types]` entry) is out of range.
+    #[error("{path}: [[particles]] {message}")]
+    Spec { path: PathBuf, message: String },
+    /// The file ends before the format says it should.
+    #[error("{path}: {at}: file truncated: expected {expected}")]
+    Truncated { path: PathBuf, at: Location, expected: String },
+    /// A malformed line or record: wrong column count, not a number, a bad header.
+    #[error("{path}: {at}: {message}")]
+    Syntax { path: PathBuf, at: Location, message: String },
+    /// A particle with no radius from the file, `[particles.types]`, the element table or
+    /// the set's default.
+    #[error("{path}: {at}: {message}")]
+    MissingValue { path: PathBuf, at: Location, message: String },
+    /// A particle whose values fail [`crate::scene::validate_particle`].
+    #[error("{path}: {at}: invalid particle: {message}")]
+    InvalidParticle { path: PathBuf, at: Location, message: String },
+    /// `frame = N` past the file's last frame.
+    #[error("{path}: frame {frame} requested, but the file has {count} frame(s) (frames count from 0)")]
+    FrameOutOfRange { path: PathBuf, frame: usize, count: usize },
+}
+
+impl FormatError {
+    pub(crate) fn syntax(path: &Path, at: Location, message: impl Into<String>) -> FormatError {
+        FormatError::Syntax {
+            path: path.to_owned(),
+            at,
+            message: message.into(),
+        }
+    }
+
+    pub(crate) fn truncated(path: &Path, at: Location, expected: impl Into<String>) -> FormatError {
+        FormatError::Truncated {
+            path: path.to_owned(),
+            at,
+            expected: expected.into(),
+        }
+    }
+}
+
+/// A particle file's bytes: memory-mapped, so that a 10 GB file costs no heap and the
+/// kernel pages it in as the parsers stream over it.
+pub(crate) struct Input {
+    map: Option<memmap2::Mmap>,
+}
+
+impl Input {
+    pub(crate) fn open(path: &Path) -> Result<Input, FormatError> {
+        let io = |source| FormatError::Io {
+            path: path.to_owned(),
+            source,
+        };
+        let file = std::fs::File::open(path).map_err(io)?;
+        let len = file.metadata().map_err(io)?.len();
+        if len == 0 {
+            return Ok(Input { map: None });
+        }
+        // SAFETY: the map is read-only and private to this load. Another process
+        // truncating the file while we read it would fault (SIGBUS); that is the usual
+        // contract of memory-mapped input and the price of not copying gigabytes.
+        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io)?;
+        #[cfg(unix)]
+        let _ = map.advise(memmap2::Advice::Sequential);
+        Ok(Input { map: Some(map) })
+    }
+
+    pub(crate) fn bytes(&self) -> &[u8] {
+        self.map.as_deref().unwrap_or(&[])
+    }
 }
 
 /// Read one particle set. Every particle returned has passed
 /// [`crate::scene::validate_particle`].
 pub fn load_set(spec: &ParticleSetSpec, base_dir: &Path) -> Result<Vec<Particle>, FormatError> {
+    let mut out = Vec::new();
+    load_set_into(spec, base_dir, &mut out)?;
+    Ok(out)
+}
+
+/// Read one particle set and append it to `out`, in file order, without an intermediate
+/// copy. On error `out` is left as it was.
+pub fn load_set_into(spec: &ParticleSetSpec, base_dir: &Path, out: &mut Vec<Particle>) -> Result<(), FormatError> {
     let path = base_dir.join(&spec.file);
-    Err(FormatError::Invalid {
-        path,
-        message: "particle files are not supported by this build yet".into(),
-    })
+    let before = out.len();
+    let result = load_path_into(spec, &path, out);
+    if result.is_err() {
+        out.truncate(before);
+        out.shrink_to(before);
+    }
+    result
+}
+
+fn load_path_into(spec: &ParticleSetSpec, path: &Path, out: &mut Vec<Particle>) -> Result<(), FormatError> {
+    resolve::validate_spec(spec, path)?;
+    let input = Input::open(path)?;
+    let data = input.bytes();
+    let format = match &spec.format {
+        Some(name) => Format::from_name(name).ok_or_else(|| FormatError::UnknownFormat {
+            path: path.to_owned(),
+            message: format!(
+                "unknown format \"{name}\"; expected one of {}",
+                Format::ALL.map(|f| format!("\"{f}\"")).join(", ")
+            ),
+        })?,
+        None => Format::from_extension(path)
+            .or_else(|| Format::sniff(data))
+            .ok_or_else(|| FormatError::UnknownFormat {
+                path: path.to_owned(),
+                message: "cannot infer the format from the extension or the content; set format = \"...\" in the [[particles]] table".into(),
+            })?,
+    };
+    let frame = spec.frame.unwrap_or(0);
+    match format {
+        Format::Xyz => xyz::parse(data, path, spec, frame, out),
+        Format::LammpsDump => lammps::parse(data, path, spec, frame, out),
+        Format::Pdb => pdb::parse(data, path, spec, frame, out),
+        Format::Csv => single_frame(path, frame).and_then(|_| csv::parse(data, path, spec, out)),
+        Format::Ply => single_frame(path, frame).and_then(|_| ply::parse(data, path, spec, out)),
+        Format::Mmpld => mmpld::parse(data, path, spec, frame, out),
+    }
+}
+
+/// Parse `count` fixed-size binary records of `stride` bytes starting at `data[0]` (file
+/// offset `base`) in parallel, appending one particle per record to `out` in order.
+/// `data` must hold `count * stride` bytes. On error nothing is appended; the earliest
+/// failing record's error is returned.
+pub(crate) fn parse_fixed_into<F>(data: &[u8], base: u64, stride: usize, count: usize, out: &mut Vec<Particle>, parse: F) -> Result<(), FormatError>
+where
+    F: Fn(&[u8], Location) -> Result<Particle, FormatError> + Sync,
+{
+    use rayon::prelude::*;
+    const CHUNK: usize = 64 << 10;
+    debug_assert!(data.len() >= count * stride);
+    out.reserve_exact(count);
+    let spare = &mut out.spare_capacity_mut()[..count];
+    let results: Vec<Result<(), FormatError>> = spare
+        .par_chunks_mut(CHUNK)
+        .enumerate()
+        .map(|(c, slots)| {
+            for (k, slot) in slots.iter_mut().enumerate() {
+                let i = c * CHUNK + k;
+                let rec = &data[i * stride..(i + 1) * stride];
+                slot.write(parse(rec, Location::Byte(base + (i * stride) as u64))?);
+            }
+            Ok(())
+        })
+        .collect();
+    for r in results {
+        r?;
+    }
+    // SAFETY: every one of the `count` slots after the old length was written above (all
+    // chunks succeeded), and `Particle` is `Copy`, so the error paths leak nothing.
+    unsafe { out.set_len(out.len() + count) };
+    Ok(())
+}
+
+fn single_frame(path: &Path, frame: usize) -> Result<(), FormatError> {
+    if frame == 0 {
+        Ok(())
+    } else {
+        Err(FormatError::FrameOutOfRange {
+            path: path.to_owned(),
+            frame,
+            count: 1,
+        })
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod test_util {
+    //! Helpers the format tests share.
+
+    use super::*;
+
+    /// A set with the given file and no defaults.
+    pub fn spec(file: &Path) -> ParticleSetSpec {
+        ParticleSetSpec {
+            file: file.to_owned(),
+            format: None,
+            radius: None,
+            color: None,
+            opacity: None,
+            frame: None,
+            types: BTreeMap::new(),
+        }
+    }
+
+    /// Write `bytes` to `name` in a fresh temp dir and load it with `edit` applied to the spec.
+    pub fn load_bytes(name: &str, bytes: &[u8], edit: impl FnOnce(&mut ParticleSetSpec)) -> Result<Vec<Particle>, FormatError> {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(name);
+        std::fs::write(&path, bytes).unwrap();
+        let mut s = spec(Path::new(name));
+        edit(&mut s);
+        load_set(&s, dir.path())
+    }
+
+    pub fn p(center: [f64; 3], radius: f64, color: [f64; 3], opacity: f64) -> Particle {
+        Particle {
+            center,
+            radius,
+            color,
+            opacity,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::test_util::*;
+    use super::*;
+
+    #[test]
+    fn unknown_format_name_is_an_error() {
+        let e = load_bytes("a.txt", b"x,y,z\n0,0,0\n", |s| s.format = Some("vtk".into())).unwrap_err();
+        assert!(matches!(e, FormatError::UnknownFormat { .. }), "{e}");
+        assert!(e.to_string().contains("\"vtk\""), "{e}");
+    }
+
+    #[test]
+    fn format_is_sniffed_without_extension() {
+        let ps = load_bytes("points", b"x,y,z,radius\n1,2,3,0.5\n", |_| {}).unwrap();
+        assert_eq!(ps, vec![p([1.0, 2.0, 3.0], 0.5, DEFAULT_COLOR, DEFAULT_OPACITY)]);
+        let e = load_bytes("points", b"hello world\n", |_| {}).unwrap_err();
+        assert!(matches!(e, FormatError::UnknownFormat { .. }), "{e}");
+    }
+
+    #[test]
+    fn missing_file_is_an_io_error_naming_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let e = load_set(&spec(Path::new("nope.csv")), dir.path()).unwrap_err();
+        assert!(matches!(e, FormatError::Io { .. }));
+        assert!(e.to_string().contains("nope.csv"), "{e}");
+    }
+
+    #[test]
+    fn errors_leave_the_output_untouched() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("a.csv"), "x,y,z,radius\n1,2,3,1\n4,5,x,1\n").unwrap();
+        let mut out = vec![p([0.0; 3], 1.0, [1.0; 3], 1.0)];
+        let e = load_set_into(&spec(Path::new("a.csv")), dir.path(), &mut out).unwrap_err();
+        assert!(e.to_string().contains("line 3"), "{e}");
+        assert_eq!(out.len(), 1);
+    }
+
+    #[test]
+    fn frame_past_a_single_frame_format_is_an_error() {
+        let e = load_bytes("a.csv", b"x,y,z,radius\n1,2,3,1\n", |s| s.frame = Some(1)).unwrap_err();
+        assert!(matches!(e, FormatError::FrameOutOfRange { frame: 1, count: 1, .. }), "{e}");
+    }
 }

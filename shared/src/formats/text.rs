@@ -1,0 +1,419 @@
+//! Text-format plumbing: lines, fields, numbers, column layouts, and the parallel line
+//! parser that writes particles straight into the output in file order.
+//!
+//! The parallel parser makes two passes over a byte range. Pass one splits it into
+//! chunks at line ends and counts each chunk's lines and records (cheap, all cores);
+//! pass two hands every chunk its own slice of the output's spare capacity, so the
+//! chunks parse concurrently and their particles land exactly in file order with no
+//! intermediate buffers. Errors carry the line number; the earliest one in the file wins,
+//! so the error is deterministic too.
+
+use std::mem::MaybeUninit;
+
+use rayon::prelude::*;
+
+use super::resolve::{FileValues, Resolver, TypeCache};
+use super::{FormatError, Location};
+use crate::scene::Particle;
+
+/// Strip ASCII whitespace (including a Windows `\r`) from both ends.
+pub(crate) fn trim(mut s: &[u8]) -> &[u8] {
+    while let [first, rest @ ..] = s {
+        if first.is_ascii_whitespace() {
+            s = rest;
+        } else {
+            break;
+        }
+    }
+    while let [rest @ .., last] = s {
+        if last.is_ascii_whitespace() {
+            s = rest;
+        } else {
+            break;
+        }
+    }
+    s
+}
+
+/// A line without its `\n` and a trailing `\r`.
+fn strip_cr(line: &[u8]) -> &[u8] {
+    line.strip_suffix(b"\r").unwrap_or(line)
+}
+
+/// Whitespace-separated fields.
+pub(crate) fn fields(line: &[u8]) -> impl Iterator<Item = &[u8]> {
+    line.split(|b| b.is_ascii_whitespace()).filter(|t| !t.is_empty())
+}
+
+/// Parse a decimal number (Rust's grammar: `1`, `-2.5e3`, `inf`, `nan`). Non-finite values
+/// parse here and are rejected by particle validation, which names the field.
+pub(crate) fn parse_f64(tok: &[u8]) -> Option<f64> {
+    std::str::from_utf8(tok).ok()?.parse().ok()
+}
+
+/// Show a field in an error message, shortened.
+pub(crate) fn show(tok: &[u8]) -> String {
+    let s = String::from_utf8_lossy(&tok[..tok.len().min(40)]).into_owned();
+    if tok.len() > 40 {
+        s + "..."
+    } else {
+        s
+    }
+}
+
+/// Sequential reader of whole lines with 1-based line numbers, for headers.
+pub(crate) struct Lines<'a> {
+    data: &'a [u8],
+    pub pos: usize,
+    /// Number of the line the next `next()` returns.
+    pub line: u64,
+}
+
+impl<'a> Lines<'a> {
+    pub fn new(data: &'a [u8]) -> Lines<'a> {
+        Lines { data, pos: 0, line: 1 }
+    }
+
+    /// The next line (without line end) and its number; `None` at the end of the data.
+    pub fn next_line(&mut self) -> Option<(&'a [u8], u64)> {
+        if self.pos >= self.data.len() {
+            return None;
+        }
+        let rest = &self.data[self.pos..];
+        let (line, used) = match memchr::memchr(b'\n', rest) {
+            Some(i) => (&rest[..i], i + 1),
+            None => (rest, rest.len()),
+        };
+        self.pos += used;
+        let n = self.line;
+        self.line += 1;
+        Some((strip_cr(line), n))
+    }
+
+    /// Skip `n` lines; returns the byte range they span, or `None` if the data has fewer.
+    pub fn skip(&mut self, n: usize) -> Option<std::ops::Range<usize>> {
+        let start = self.pos;
+        let mut at = self.pos;
+        for _ in 0..n {
+            if at >= self.data.len() {
+                return None;
+            }
+            at = match memchr::memchr(b'\n', &self.data[at..]) {
+                Some(i) => at + i + 1,
+                None => self.data.len(),
+            };
+        }
+        self.pos = at;
+        self.line += n as u64;
+        Some(start..at)
+    }
+}
+
+/// Parse every record line of `data` in parallel and append one particle per record to
+/// `out`, in file order. `first_line` is the number of `data`'s first line; lines for
+/// which `is_record` is false (comments, blank lines) are skipped. Returns the count
+/// appended. On error, nothing is appended.
+pub(crate) fn parse_lines_into<S, R, F>(data: &[u8], first_line: u64, out: &mut Vec<Particle>, is_record: R, parse: F) -> Result<usize, FormatError>
+where
+    S: Default,
+    R: Fn(&[u8]) -> bool + Sync,
+    F: Fn(&[u8], Location, &mut S) -> Result<Particle, FormatError> + Sync,
+{
+    let chunks = split_chunks(data);
+    // Pass one: lines and records per chunk.
+    let counts: Vec<(u64, usize)> = chunks
+        .par_iter()
+        .map(|c| {
+            let mut lines = 0u64;
+            let mut records = 0usize;
+            for line in c.split_inclusive(|&b| b == b'\n') {
+                lines += 1;
+                if is_record(strip_cr(line.strip_suffix(b"\n").unwrap_or(line))) {
+                    records += 1;
+                }
+            }
+            (lines, records)
+        })
+        .collect();
+    let total: usize = counts.iter().map(|c| c.1).sum();
+    out.reserve_exact(total);
+    // Hand each chunk its slice of the spare capacity.
+    let mut slices: Vec<&mut [MaybeUninit<Particle>]> = Vec::with_capacity(chunks.len());
+    let mut rest = &mut out.spare_capacity_mut()[..total];
+    let mut starts = Vec::with_capacity(chunks.len());
+    let mut line = first_line;
+    for &(lines, records) in &counts {
+        let (head, tail) = rest.split_at_mut(records);
+        slices.push(head);
+        rest = tail;
+        starts.push(line);
+        line += lines;
+    }
+    // Pass two: parse.
+    let results: Vec<Result<(), FormatError>> = chunks
+        .par_iter()
+        .zip(slices.into_par_iter())
+        .zip(starts.par_iter())
+        .map(|((chunk, slots), &start)| {
+            let mut state = S::default();
+            let mut k = 0;
+            for (i, line) in chunk.split_inclusive(|&b| b == b'\n').enumerate() {
+                let line = strip_cr(line.strip_suffix(b"\n").unwrap_or(line));
+                if !is_record(line) {
+                    continue;
+                }
+                slots[k].write(parse(line, Location::Line(start + i as u64), &mut state)?);
+                k += 1;
+            }
+            debug_assert_eq!(k, slots.len());
+            Ok(())
+        })
+        .collect();
+    for r in results {
+        r?;
+    }
+    // SAFETY: pass two wrote every one of the `total` slots after the old length (each
+    // chunk wrote exactly as many records as pass one counted with the same predicate),
+    // and `Particle` is `Copy`, so there is nothing to drop on the error paths above.
+    unsafe { out.set_len(out.len() + total) };
+    Ok(total)
+}
+
+/// Split `data` into chunks that end at line ends, a few per thread.
+fn split_chunks(data: &[u8]) -> Vec<&[u8]> {
+    const MIN: usize = 256 << 10;
+    const MAX: usize = 16 << 20;
+    let target = (data.len() / (rayon::current_num_threads() * 8)).clamp(MIN, MAX);
+    let mut chunks = Vec::new();
+    let mut start = 0;
+    while start < data.len() {
+        let mut end = (start + target).min(data.len());
+        if end < data.len() {
+            end = match memchr::memchr(b'\n', &data[end..]) {
+                Some(i) => end + i + 1,
+                None => data.len(),
+            };
+        }
+        chunks.push(&data[start..end]);
+        start = end;
+    }
+    chunks
+}
+
+/// What a column means.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Role {
+    Skip,
+    X,
+    Y,
+    Z,
+    Radius,
+    Diameter,
+    Red,
+    Green,
+    Blue,
+    Opacity,
+    Type,
+}
+
+/// The meaning of each column of a table-like format (CSV, LAMMPS, extended XYZ, ASCII PLY).
+#[derive(Clone, Debug)]
+pub(crate) struct Layout {
+    pub roles: Vec<Role>,
+    pub names: Vec<String>,
+    /// Colour channels are multiplied by this (1/255 for 8-bit PLY colours).
+    pub color_scale: f64,
+    /// Opacity is multiplied by this.
+    pub opacity_scale: f64,
+    /// Extra columns after the last known one are allowed (plain XYZ).
+    pub allow_extra: bool,
+}
+
+/// One parsed row.
+pub(crate) struct Row<'a> {
+    pub pos: [f64; 3],
+    pub file: FileValues,
+    pub ty: Option<&'a [u8]>,
+}
+
+impl Layout {
+    pub fn new(roles: Vec<Role>, names: Vec<String>) -> Layout {
+        Layout {
+            roles,
+            names,
+            color_scale: 1.0,
+            opacity_scale: 1.0,
+            allow_extra: false,
+        }
+    }
+
+    pub fn has(&self, r: Role) -> bool {
+        self.roles.contains(&r)
+    }
+
+    /// Check that positions are complete and colour channels come as a triple.
+    pub fn check(&self) -> Result<(), String> {
+        for (r, n) in [(Role::X, "x"), (Role::Y, "y"), (Role::Z, "z")] {
+            if !self.has(r) {
+                return Err(format!("no {n} column; columns are: {}", self.names.join(" ")));
+            }
+        }
+        let c = [Role::Red, Role::Green, Role::Blue].map(|r| self.has(r));
+        if c.iter().any(|&h| h) && !c.iter().all(|&h| h) {
+            return Err("colour needs all three channels (red, green and blue columns)".into());
+        }
+        Ok(())
+    }
+
+    /// Parse one row of fields.
+    pub fn parse_row<'a>(&self, fields: impl Iterator<Item = &'a [u8]>) -> Result<Row<'a>, String> {
+        let mut pos = [f64::NAN; 3];
+        let mut file = FileValues::default();
+        let mut color = [0.0; 3];
+        let mut ty = None;
+        let mut n = 0;
+        for tok in fields {
+            let Some(&role) = self.roles.get(n) else {
+                // Counted, and rejected below unless extra columns are allowed.
+                n += 1;
+                continue;
+            };
+            let num = || parse_f64(tok).ok_or_else(|| format!("column {} ({}): expected a number, found \"{}\"", n + 1, self.names[n], show(tok)));
+            match role {
+                Role::Skip => {}
+                Role::X => pos[0] = num()?,
+                Role::Y => pos[1] = num()?,
+                Role::Z => pos[2] = num()?,
+                Role::Radius => file.radius = Some(num()?),
+                Role::Diameter => file.radius = Some(0.5 * num()?),
+                Role::Red => color[0] = num()? * self.color_scale,
+                Role::Green => color[1] = num()? * self.color_scale,
+                Role::Blue => color[2] = num()? * self.color_scale,
+                Role::Opacity => file.opacity = Some(num()? * self.opacity_scale),
+                Role::Type => ty = Some(tok),
+            }
+            n += 1;
+        }
+        if n < self.roles.len() || (n > self.roles.len() && !self.allow_extra) {
+            return Err(format!("expected {} columns ({}), found {n}", self.roles.len(), self.names.join(" ")));
+        }
+        if self.has(Role::Red) {
+            file.color = Some(color);
+        }
+        Ok(Row { pos, file, ty })
+    }
+}
+
+/// Parse rows of `layout` (whitespace-separated, or comma-separated with `comma`) in
+/// parallel into `out`; see [`parse_lines_into`]. `map_pos` turns the row's coordinates
+/// into world space (scaled LAMMPS coordinates).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn parse_rows_into<R>(
+    data: &[u8],
+    first_line: u64,
+    out: &mut Vec<Particle>,
+    layout: &Layout,
+    resolver: &Resolver<'_>,
+    comma: bool,
+    is_record: R,
+    map_pos: &(dyn Fn([f64; 3]) -> [f64; 3] + Sync),
+) -> Result<usize, FormatError>
+where
+    R: Fn(&[u8]) -> bool + Sync,
+{
+    let typed = layout.has(Role::Type);
+    let untyped = resolver.untyped();
+    parse_lines_into(data, first_line, out, is_record, |line, at, cache: &mut TypeCache| {
+        let row = if comma {
+            layout.parse_row(line.split(|&b| b == b',').map(|f| unquote(trim(f))))
+        } else {
+            layout.parse_row(fields(line))
+        }
+        .map_err(|m| FormatError::syntax(resolver.path, at, m))?;
+        let (d, name) = match (typed, row.ty) {
+            (true, Some(t)) => (cache.get(resolver, t), Some(t)),
+            _ => (untyped, None),
+        };
+        let name = name.map(String::from_utf8_lossy);
+        resolver.finish(map_pos(row.pos), row.file, &d, name.as_deref(), at)
+    })
+}
+
+/// Strip one pair of surrounding double quotes.
+fn unquote(f: &[u8]) -> &[u8] {
+    f.strip_prefix(b"\"").and_then(|f| f.strip_suffix(b"\"")).unwrap_or(f)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parallel_lines_keep_file_order_and_line_numbers() {
+        // Enough lines for many chunks.
+        let mut text = String::from("# header\n");
+        for i in 0..200_000 {
+            text.push_str(&format!("{i}\r\n"));
+            if i % 1000 == 0 {
+                text.push_str("\n# comment\n");
+            }
+        }
+        let mut out = Vec::new();
+        let n = parse_lines_into(
+            text.as_bytes(),
+            1,
+            &mut out,
+            |l| !l.is_empty() && !l.starts_with(b"#"),
+            |l, at, _: &mut ()| {
+                let v = parse_f64(l).unwrap();
+                Ok(Particle {
+                    center: [v, 0.0, 0.0],
+                    radius: 1.0,
+                    color: [0.0; 3],
+                    opacity: match at {
+                        Location::Line(n) => n as f64,
+                        Location::Byte(_) => -1.0,
+                    },
+                })
+            },
+        )
+        .unwrap();
+        assert_eq!(n, 200_000);
+        for (i, p) in out.iter().enumerate() {
+            assert_eq!(p.center[0], i as f64);
+            // Line of value i: the header, i values, two lines after each multiple of 1000 before it.
+            let i = i as u64;
+            assert_eq!(p.opacity, (2 + i + 2 * i.div_ceil(1000)) as f64);
+        }
+    }
+
+    #[test]
+    fn earliest_error_wins() {
+        let mut text = String::new();
+        for i in 0..100_000 {
+            text.push_str(if i == 70_000 || i == 90_000 { "bad\n" } else { "1\n" });
+        }
+        let mut out = Vec::new();
+        let e = parse_lines_into(text.as_bytes(), 1, &mut out, |_| true, |l, at, _: &mut ()| {
+            parse_f64(l).ok_or_else(|| FormatError::syntax(std::path::Path::new("f"), at, "bad")).map(|v| Particle {
+                center: [v; 3],
+                radius: 1.0,
+                color: [0.0; 3],
+                opacity: 1.0,
+            })
+        })
+        .unwrap_err();
+        assert!(e.to_string().contains("line 70001"), "{e}");
+        assert!(out.is_empty());
+    }
+
+    #[test]
+    fn lines_skip_counts_and_reports_short_input() {
+        let mut l = Lines::new(b"a\r\nb\nc");
+        assert_eq!(l.next_line(), Some((&b"a"[..], 1)));
+        assert_eq!(l.skip(2), Some(3..6));
+        assert_eq!(l.next_line(), None);
+        let mut l = Lines::new(b"a\nb\n");
+        assert_eq!(l.skip(3), None);
+    }
+}
