@@ -34,7 +34,13 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, out: &mut Vec<Par
         match lines.next_line() {
             Some((l, n)) if is_record(l) => break (l, n),
             Some(_) => {}
-            None => return Err(FormatError::truncated(path, Location::Line(lines.line), "a header line (x,y,z,...)")),
+            None => {
+                return Err(FormatError::truncated(
+                    path,
+                    Location::Line(lines.line),
+                    "a header line (x,y,z,...)",
+                ))
+            }
         }
     };
     let names: Vec<String> = header
@@ -67,12 +73,27 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, out: &mut Vec<Par
         })
         .collect();
     let layout = Layout::new(roles, names);
-    layout.check().map_err(|m| FormatError::syntax(path, Location::Line(header_line), format!("CSV header: {m}")))?;
+    layout
+        .check()
+        .map_err(|m| FormatError::syntax(path, Location::Line(header_line), format!("CSV header: {m}")))?;
     if layout.roles.iter().filter(|&&r| r == Role::Type).count() > 1 {
-        return Err(FormatError::syntax(path, Location::Line(header_line), "CSV header: give `type` or `element`, not both"));
+        return Err(FormatError::syntax(
+            path,
+            Location::Line(header_line),
+            "CSV header: give `type` or `element`, not both",
+        ));
     }
     let resolver = Resolver::new(path, spec, atomistic);
-    parse_rows_into(&data[lines.pos..], lines.line, out, &layout, &resolver, true, is_record, &|p| p)?;
+    parse_rows_into(
+        &data[lines.pos..],
+        lines.line,
+        out,
+        &layout,
+        &resolver,
+        true,
+        is_record,
+        &|p| p,
+    )?;
     Ok(())
 }
 
@@ -82,14 +103,18 @@ mod tests {
     use crate::formats::{FormatError, TypeOverride, DEFAULT_COLOR};
     use proptest::prelude::*;
 
-    const SAMPLE: &str = "# made by hand\nid,x,y,z,radius,r,g,b,opacity,type\n0,1,2,3,0.5,1,0,0,0.25,a\n\n1,-1,-2,-3e0,1.5,0,1,0,1,b\n";
+    const SAMPLE: &str =
+        "# made by hand\nid,x,y,z,radius,r,g,b,opacity,type\n0,1,2,3,0.5,1,0,0,0.25,a\n\n1,-1,-2,-3e0,1.5,0,1,0,1,b\n";
 
     #[test]
     fn reads_every_column() {
         let ps = load_bytes("a.csv", SAMPLE.as_bytes(), |_| {}).unwrap();
         assert_eq!(
             ps,
-            vec![p([1.0, 2.0, 3.0], 0.5, [1.0, 0.0, 0.0], 0.25), p([-1.0, -2.0, -3.0], 1.5, [0.0, 1.0, 0.0], 1.0)]
+            vec![
+                p([1.0, 2.0, 3.0], 0.5, [1.0, 0.0, 0.0], 0.25),
+                p([-1.0, -2.0, -3.0], 1.5, [0.0, 1.0, 0.0], 1.0)
+            ]
         );
     }
 
@@ -108,7 +133,13 @@ mod tests {
             );
         })
         .unwrap();
-        assert_eq!(ps, vec![p([1.0, 2.0, 3.0], 2.0, [0.5, 0.5, 0.5], 1.0), p([4.0, 5.0, 6.0], 0.1, DEFAULT_COLOR, 1.0)]);
+        assert_eq!(
+            ps,
+            vec![
+                p([1.0, 2.0, 3.0], 2.0, [0.5, 0.5, 0.5], 1.0),
+                p([4.0, 5.0, 6.0], 0.1, DEFAULT_COLOR, 1.0)
+            ]
+        );
     }
 
     #[test]
@@ -124,8 +155,14 @@ mod tests {
     fn bad_rows_name_the_line() {
         for (text, want) in [
             ("x,y,z,radius\n1,2,3,1\n1,2,3\n", "line 3: expected 4 columns"),
-            ("x,y,z,radius\n1,2,zz,1\n", "line 2: column 3 (z): expected a number, found \"zz\""),
-            ("x,y,z,radius\n1,2,NaN,1\n", "line 2: invalid particle: center must be finite"),
+            (
+                "x,y,z,radius\n1,2,zz,1\n",
+                "line 2: column 3 (z): expected a number, found \"zz\"",
+            ),
+            (
+                "x,y,z,radius\n1,2,NaN,1\n",
+                "line 2: invalid particle: center must be finite",
+            ),
             ("x,y,z,radius\n1,2,3,-1\n", "line 2: invalid particle: radius"),
             ("x,y,z\n1,2,3\n", "line 2: particle has no radius"),
             ("x,y,radius\n1,2,3\n", "line 1: CSV header: no z column"),

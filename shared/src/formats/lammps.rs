@@ -51,7 +51,13 @@ impl SimBox {
 }
 
 /// Parse frame `frame` of a LAMMPS dump into `out`.
-pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, frame: usize, out: &mut Vec<Particle>) -> Result<(), FormatError> {
+pub fn parse(
+    data: &[u8],
+    path: &Path,
+    spec: &ParticleSetSpec,
+    frame: usize,
+    out: &mut Vec<Particle>,
+) -> Result<(), FormatError> {
     let mut lines = Lines::new(data);
     let mut count: Option<usize> = None;
     let mut sim_box: Option<SimBox> = None;
@@ -65,18 +71,28 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, frame: usize, out
         };
         let item = trim(item);
         if item.starts_with(b"NUMBER OF ATOMS") {
-            let (v, vn) = lines.next_line().ok_or_else(|| FormatError::truncated(path, Location::Line(n), "the atom count after ITEM: NUMBER OF ATOMS"))?;
+            let (v, vn) = lines.next_line().ok_or_else(|| {
+                FormatError::truncated(path, Location::Line(n), "the atom count after ITEM: NUMBER OF ATOMS")
+            })?;
             let c = std::str::from_utf8(trim(v)).ok().and_then(|s| s.parse().ok());
             count = Some(c.ok_or_else(|| syntax(vn, format!("expected the atom count, found \"{}\"", show(v))))?);
         } else if item.starts_with(b"BOX BOUNDS") {
             let triclinic = fields(item).any(|f| f == b"xy");
             let mut rows = [[0.0; 3]; 3];
             for row in &mut rows {
-                let (v, vn) = lines.next_line().ok_or_else(|| FormatError::truncated(path, Location::Line(n), "three lines of box bounds"))?;
-                let nums: Vec<f64> = fields(v).map(parse_f64).collect::<Option<_>>().ok_or_else(|| syntax(vn, "box bounds: expected numbers".into()))?;
+                let (v, vn) = lines
+                    .next_line()
+                    .ok_or_else(|| FormatError::truncated(path, Location::Line(n), "three lines of box bounds"))?;
+                let nums: Vec<f64> = fields(v)
+                    .map(parse_f64)
+                    .collect::<Option<_>>()
+                    .ok_or_else(|| syntax(vn, "box bounds: expected numbers".into()))?;
                 let want = if triclinic { 3 } else { 2 };
                 if nums.len() != want || nums.iter().any(|x| !x.is_finite()) {
-                    return Err(syntax(vn, format!("box bounds: expected {want} finite numbers, found \"{}\"", show(v))));
+                    return Err(syntax(
+                        vn,
+                        format!("box bounds: expected {want} finite numbers, found \"{}\"", show(v)),
+                    ));
                 }
                 row[..want].copy_from_slice(&nums);
             }
@@ -98,13 +114,23 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, frame: usize, out
                 return Err(syntax(n, "ITEM: ATOMS before ITEM: NUMBER OF ATOMS".into()));
             };
             let first = lines.line;
-            let range = lines
-                .skip(count)
-                .ok_or_else(|| FormatError::truncated(path, Location::Line(n), format!("{count} atom lines after ITEM: ATOMS (frame {index})")))?;
+            let range = lines.skip(count).ok_or_else(|| {
+                FormatError::truncated(
+                    path,
+                    Location::Line(n),
+                    format!("{count} atom lines after ITEM: ATOMS (frame {index})"),
+                )
+            })?;
             if index == frame {
-                let (layout, scaled, atomistic) = layout(&item[5..]).map_err(|m| syntax(n, format!("ITEM: ATOMS: {m}")))?;
+                let (layout, scaled, atomistic) =
+                    layout(&item[5..]).map_err(|m| syntax(n, format!("ITEM: ATOMS: {m}")))?;
                 let unscale: Box<dyn Fn([f64; 3]) -> [f64; 3] + Sync> = if scaled {
-                    let b = sim_box.ok_or_else(|| syntax(n, "scaled coordinates (xs ys zs) need ITEM: BOX BOUNDS before ITEM: ATOMS".into()))?;
+                    let b = sim_box.ok_or_else(|| {
+                        syntax(
+                            n,
+                            "scaled coordinates (xs ys zs) need ITEM: BOX BOUNDS before ITEM: ATOMS".into(),
+                        )
+                    })?;
                     Box::new(move |s| b.unscale(s))
                 } else {
                     Box::new(|p| p)
@@ -117,7 +143,11 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, frame: usize, out
         }
     }
     if index == 0 {
-        return Err(FormatError::truncated(path, Location::Line(lines.line), "an ITEM: ATOMS section"));
+        return Err(FormatError::truncated(
+            path,
+            Location::Line(lines.line),
+            "an ITEM: ATOMS section",
+        ));
     }
     Err(FormatError::FrameOutOfRange {
         path: path.to_owned(),
@@ -129,7 +159,9 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, frame: usize, out
 /// Column roles from the names after `ITEM: ATOMS`; also whether coordinates are scaled
 /// and whether types are element symbols.
 fn layout(columns: &[u8]) -> Result<(Layout, bool, bool), String> {
-    let names: Vec<String> = fields(columns).map(|f| String::from_utf8_lossy(f).into_owned()).collect();
+    let names: Vec<String> = fields(columns)
+        .map(|f| String::from_utf8_lossy(f).into_owned())
+        .collect();
     let has = |n: &str| names.iter().any(|c| c == n);
     let real = ["x", "xu"].iter().any(|n| has(n));
     let element = has("element");
@@ -159,10 +191,18 @@ fn layout(columns: &[u8]) -> Result<(Layout, bool, bool), String> {
         .collect::<Vec<_>>();
     for axis in [Role::X, Role::Y, Role::Z] {
         if roles.iter().filter(|&&r| r == axis).count() > 1 {
-            return Err(format!("two columns for the same coordinate in \"{}\"; give one of x/xu (or xs/xsu)", names.join(" ")));
+            return Err(format!(
+                "two columns for the same coordinate in \"{}\"; give one of x/xu (or xs/xsu)",
+                names.join(" ")
+            ));
         }
     }
-    if roles.iter().filter(|&&r| r == Role::Radius || r == Role::Diameter).count() > 1 {
+    if roles
+        .iter()
+        .filter(|&&r| r == Role::Radius || r == Role::Diameter)
+        .count()
+        > 1
+    {
         return Err("give radius or diameter, not both".into());
     }
     let layout = Layout::new(roles, names);
@@ -177,7 +217,8 @@ mod tests {
     use crate::formats::{FormatError, TypeOverride, DEFAULT_COLOR};
     use proptest::prelude::*;
 
-    const TWO_FRAMES: &str = "ITEM: TIMESTEP\n0\nITEM: NUMBER OF ATOMS\n2\nITEM: BOX BOUNDS pp pp pp\n0 10\n0 20\n-5 5\n\
+    const TWO_FRAMES: &str =
+        "ITEM: TIMESTEP\n0\nITEM: NUMBER OF ATOMS\n2\nITEM: BOX BOUNDS pp pp pp\n0 10\n0 20\n-5 5\n\
         ITEM: ATOMS id type xs ys zs\n7 1 0.5 0.5 0.5\n3 2 0 1 0\n\
         ITEM: TIMESTEP\n100\nITEM: NUMBER OF ATOMS\n1\nITEM: BOX BOUNDS pp pp pp\n0 1\n0 1\n0 1\n\
         ITEM: ATOMS type diameter z y x vx\n2 3.0 9 8 7 0.1\n";
@@ -199,7 +240,13 @@ mod tests {
     #[test]
     fn scaled_coordinates_and_types() {
         let ps = load_bytes("run.dump", TWO_FRAMES.as_bytes(), types()).unwrap();
-        assert_eq!(ps, vec![p([5.0, 10.0, 0.0], 0.5, DEFAULT_COLOR, 1.0), p([0.0, 20.0, -5.0], 0.7, [0.0, 0.0, 1.0], 1.0)]);
+        assert_eq!(
+            ps,
+            vec![
+                p([5.0, 10.0, 0.0], 0.5, DEFAULT_COLOR, 1.0),
+                p([0.0, 20.0, -5.0], 0.7, [0.0, 0.0, 1.0], 1.0)
+            ]
+        );
     }
 
     #[test]
@@ -221,7 +268,10 @@ mod tests {
         let text = "ITEM: TIMESTEP\r\n5\r\nITEM: NUMBER OF ATOMS\r\n1\r\nITEM: BOX BOUNDS xy xz yz pp pp pp\r\n0 11 1\r\n0 10 0\r\n0 10 0\r\n\
                     ITEM: ATOMS id xs ys zs radius red green blue opacity\r\n1 0.5 1.0 0.0 2 0.1 0.2 0.3 0.4\r\n";
         let ps = load_bytes("t.dump", text.as_bytes(), |_| {}).unwrap();
-        assert_eq!(ps, vec![p([0.0 + 0.5 * 10.0 + 1.0 * 1.0, 10.0, 0.0], 2.0, [0.1, 0.2, 0.3], 0.4)]);
+        assert_eq!(
+            ps,
+            vec![p([0.0 + 0.5 * 10.0 + 1.0 * 1.0, 10.0, 0.0], 2.0, [0.1, 0.2, 0.3], 0.4)]
+        );
     }
 
     #[test]
@@ -234,13 +284,28 @@ mod tests {
     #[test]
     fn bad_input_is_reported() {
         for (text, want) in [
-            ("ITEM: NUMBER OF ATOMS\n3\nITEM: ATOMS x y z radius\n0 0 0 1\n", "truncated: expected 3 atom lines"),
-            ("ITEM: NUMBER OF ATOMS\n1\nITEM: ATOMS x y z radius\n0 0 0\n", "line 4: expected 4 columns"),
-            ("ITEM: NUMBER OF ATOMS\n1\nITEM: ATOMS x y radius\n0 0 0\n", "line 3: ITEM: ATOMS: no z column"),
-            ("ITEM: NUMBER OF ATOMS\n1\nITEM: ATOMS xs ys zs radius\n0 0 0 1\n", "need ITEM: BOX BOUNDS"),
+            (
+                "ITEM: NUMBER OF ATOMS\n3\nITEM: ATOMS x y z radius\n0 0 0 1\n",
+                "truncated: expected 3 atom lines",
+            ),
+            (
+                "ITEM: NUMBER OF ATOMS\n1\nITEM: ATOMS x y z radius\n0 0 0\n",
+                "line 4: expected 4 columns",
+            ),
+            (
+                "ITEM: NUMBER OF ATOMS\n1\nITEM: ATOMS x y radius\n0 0 0\n",
+                "line 3: ITEM: ATOMS: no z column",
+            ),
+            (
+                "ITEM: NUMBER OF ATOMS\n1\nITEM: ATOMS xs ys zs radius\n0 0 0 1\n",
+                "need ITEM: BOX BOUNDS",
+            ),
             ("ITEM: NUMBER OF ATOMS\nmany\n", "line 2: expected the atom count"),
             ("ITEM: ATOMS x y z\n", "before ITEM: NUMBER OF ATOMS"),
-            ("ITEM: NUMBER OF ATOMS\n1\nITEM: ATOMS type x y z\n1 0 0 0\n", "\"1\" = { radius = ... }"),
+            (
+                "ITEM: NUMBER OF ATOMS\n1\nITEM: ATOMS type x y z\n1 0 0 0\n",
+                "\"1\" = { radius = ... }",
+            ),
             ("ITEM: TIMESTEP\n0\n", "an ITEM: ATOMS section"),
         ] {
             let e = load_bytes("a.dump", text.as_bytes(), |_| {}).unwrap_err().to_string();

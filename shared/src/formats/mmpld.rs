@@ -70,7 +70,11 @@ impl Cursor<'_> {
     fn take(&mut self, n: usize, what: &str) -> Result<&[u8], FormatError> {
         let end = self.at.checked_add(n).filter(|&e| e <= self.data.len());
         let Some(end) = end else {
-            return Err(FormatError::truncated(self.path, Location::Byte(self.at as u64), what.to_owned()));
+            return Err(FormatError::truncated(
+                self.path,
+                Location::Byte(self.at as u64),
+                what.to_owned(),
+            ));
         };
         let b = &self.data[self.at..end];
         self.at = end;
@@ -94,7 +98,13 @@ impl Cursor<'_> {
 }
 
 /// Walk one frame's list headers from `start`; returns the lists and where the frame ends.
-fn walk_frame(data: &[u8], path: &Path, start: usize, version: u16, timestamp: bool) -> Result<(Vec<ListHeader>, usize), FormatError> {
+fn walk_frame(
+    data: &[u8],
+    path: &Path,
+    start: usize,
+    version: u16,
+    timestamp: bool,
+) -> Result<(Vec<ListHeader>, usize), FormatError> {
     let mut c = Cursor { data, at: start, path };
     if timestamp {
         c.f32("the frame timestamp")?;
@@ -106,14 +116,34 @@ fn walk_frame(data: &[u8], path: &Path, start: usize, version: u16, timestamp: b
         let vertex_type = c.u8("a list's vertex type")?;
         let colour_type = c.u8("a list's colour type")?;
         if vertex_type > 4 {
-            return Err(FormatError::syntax(path, Location::Byte(at as u64), format!("list {li}: unknown vertex type {vertex_type} (expected 0 to 4)")));
+            return Err(FormatError::syntax(
+                path,
+                Location::Byte(at as u64),
+                format!("list {li}: unknown vertex type {vertex_type} (expected 0 to 4)"),
+            ));
         }
         if colour_type > 7 {
-            return Err(FormatError::syntax(path, Location::Byte(at as u64 + 1), format!("list {li}: unknown colour type {colour_type} (expected 0 to 7)")));
+            return Err(FormatError::syntax(
+                path,
+                Location::Byte(at as u64 + 1),
+                format!("list {li}: unknown colour type {colour_type} (expected 0 to 7)"),
+            ));
         }
-        let global_radius = if matches!(vertex_type, 1 | 3 | 4) { Some(c.f32("the list's global radius")?) } else { None };
-        let global_rgba = if colour_type == 0 { Some(c.take(4, "the list's global colour")?.try_into().expect("4 bytes")) } else { None };
-        let intensity_range = if matches!(colour_type, 3 | 7) { Some([c.f32("the intensity range")?, c.f32("the intensity range")?]) } else { None };
+        let global_radius = if matches!(vertex_type, 1 | 3 | 4) {
+            Some(c.f32("the list's global radius")?)
+        } else {
+            None
+        };
+        let global_rgba = if colour_type == 0 {
+            Some(c.take(4, "the list's global colour")?.try_into().expect("4 bytes"))
+        } else {
+            None
+        };
+        let intensity_range = if matches!(colour_type, 3 | 7) {
+            Some([c.f32("the intensity range")?, c.f32("the intensity range")?])
+        } else {
+            None
+        };
         let count = c.u64("the list's particle count")?;
         if version == 103 {
             c.take(24, "the list's bounding box")?;
@@ -129,9 +159,16 @@ fn walk_frame(data: &[u8], path: &Path, start: usize, version: u16, timestamp: b
         };
         let bytes = usize::try_from(count).ok().and_then(|n| n.checked_mul(h.stride()));
         let Some(bytes) = bytes else {
-            return Err(FormatError::truncated(path, Location::Byte(c.at as u64), format!("{count} particles")));
+            return Err(FormatError::truncated(
+                path,
+                Location::Byte(c.at as u64),
+                format!("{count} particles"),
+            ));
         };
-        c.take(bytes, &format!("{count} particles of {} bytes in list {li}", h.stride()))?;
+        c.take(
+            bytes,
+            &format!("{count} particles of {} bytes in list {li}", h.stride()),
+        )?;
         if version == 101 {
             c.u32("the list's cluster count")?;
             let n = c.u64("the list's cluster data size")?;
@@ -145,14 +182,28 @@ fn walk_frame(data: &[u8], path: &Path, start: usize, version: u16, timestamp: b
 }
 
 /// Parse frame `frame` of an MMPLD file into `out`.
-pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, frame: usize, out: &mut Vec<Particle>) -> Result<(), FormatError> {
+pub fn parse(
+    data: &[u8],
+    path: &Path,
+    spec: &ParticleSetSpec,
+    frame: usize,
+    out: &mut Vec<Particle>,
+) -> Result<(), FormatError> {
     let mut c = Cursor { data, at: 0, path };
     if c.take(6, "the MMPLD magic")? != b"MMPLD\0" {
-        return Err(FormatError::syntax(path, Location::Byte(0), "not an MMPLD file: expected the magic \"MMPLD\\0\""));
+        return Err(FormatError::syntax(
+            path,
+            Location::Byte(0),
+            "not an MMPLD file: expected the magic \"MMPLD\\0\"",
+        ));
     }
     let version = c.u16("the version")?;
     if !(100..=103).contains(&version) {
-        return Err(FormatError::syntax(path, Location::Byte(6), format!("MMPLD version {version} is not supported (expected 100 to 103)")));
+        return Err(FormatError::syntax(
+            path,
+            Location::Byte(6),
+            format!("MMPLD version {version} is not supported (expected 100 to 103)"),
+        ));
     }
     let frames = c.u32("the frame count")? as usize;
     c.take(48, "the bounding and clipping boxes")?;
@@ -170,10 +221,18 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, frame: usize, out
     let end = c.u64("the frame table")?;
     let table_end = HEADER + 8 * (frames + 1);
     if start < table_end as u64 || end < start {
-        return Err(FormatError::syntax(path, Location::Byte((HEADER + 8 * frame) as u64), format!("frame table entries {start}..{end} of frame {frame} are not increasing offsets past the table")));
+        return Err(FormatError::syntax(
+            path,
+            Location::Byte((HEADER + 8 * frame) as u64),
+            format!("frame table entries {start}..{end} of frame {frame} are not increasing offsets past the table"),
+        ));
     }
     if end > data.len() as u64 {
-        return Err(FormatError::truncated(path, Location::Byte(data.len() as u64), format!("frame {frame} up to byte {end}")));
+        return Err(FormatError::truncated(
+            path,
+            Location::Byte(data.len() as u64),
+            format!("frame {frame} up to byte {end}"),
+        ));
     }
     let (start, end) = (start as usize, end as usize);
     let with = walk_frame(data, path, start, version, version >= 102);
@@ -181,12 +240,22 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, frame: usize, out
         Ok((lists, e)) if e == end => lists,
         other => {
             // A "1.3" file without timestamps, or padding after the frame.
-            let without = if version >= 102 { walk_frame(data, path, start, version, false).ok().filter(|(_, e)| *e == end) } else { None };
+            let without = if version >= 102 {
+                walk_frame(data, path, start, version, false)
+                    .ok()
+                    .filter(|(_, e)| *e == end)
+            } else {
+                None
+            };
             match (without, other) {
                 (Some((lists, _)), _) => lists,
                 (None, Ok((lists, e))) if e <= end => lists,
                 (None, Ok((_, e))) => {
-                    return Err(FormatError::syntax(path, Location::Byte(end as u64), format!("frame {frame} runs past its frame-table end (to byte {e})")));
+                    return Err(FormatError::syntax(
+                        path,
+                        Location::Byte(end as u64),
+                        format!("frame {frame} runs past its frame-table end (to byte {e})"),
+                    ));
                 }
                 (None, Err(err)) => return Err(err),
             }
@@ -210,7 +279,13 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, frame: usize, out
     Ok(())
 }
 
-fn parse_list(data: &[u8], l: &ListHeader, resolver: &Resolver<'_>, d: &TypeDefaults, out: &mut Vec<Particle>) -> Result<(), FormatError> {
+fn parse_list(
+    data: &[u8],
+    l: &ListHeader,
+    resolver: &Resolver<'_>,
+    d: &TypeDefaults,
+    out: &mut Vec<Particle>,
+) -> Result<(), FormatError> {
     let count = l.count as usize;
     let vsize = l.vertex_size();
     let (vt, ct) = (l.vertex_type, l.colour_type);
@@ -257,10 +332,18 @@ fn parse_list(data: &[u8], l: &ListHeader, resolver: &Resolver<'_>, d: &TypeDefa
     })
 }
 
+/// One list for [`write_for_tests`]: `(vertex_type, colour_type, global_radius, global_rgba,
+/// particle bytes, count)`.
+pub type TestList = (u8, u8, f32, [u8; 4], Vec<u8>, u64);
+
 /// Write an MMPLD file (little-endian): for tests and the load benchmark. Each frame is a
 /// list of `(vertex_type, colour_type, global_radius, global_rgba, particle bytes, count)`.
 #[doc(hidden)]
-pub fn write_for_tests(version: u16, timestamps: bool, frames: &[Vec<(u8, u8, f32, [u8; 4], Vec<u8>, u64)>]) -> Vec<u8> {
+pub fn write_for_tests(
+    version: u16,
+    timestamps: bool,
+    frames: &[Vec<TestList>],
+) -> Vec<u8> {
     let mut b = b"MMPLD\0".to_vec();
     b.extend(version.to_le_bytes());
     b.extend((frames.len() as u32).to_le_bytes());
@@ -315,7 +398,7 @@ mod tests {
     }
 
     /// Two lists: float xyzr + u8 rgba, and double xyz with a global radius and colour.
-    fn two_lists() -> Vec<(u8, u8, f32, [u8; 4], Vec<u8>, u64)> {
+    fn two_lists() -> Vec<TestList> {
         let mut a = f32s(&[1.0, 2.0, 3.0, 0.5]);
         a.extend([255, 0, 0, 51]);
         a.extend(f32s(&[4.0, 5.0, 6.0, 0.25]));
@@ -336,7 +419,11 @@ mod tests {
     fn every_version_and_several_lists() {
         for (version, ts) in [(100, false), (101, false), (102, true), (103, true), (103, false)] {
             let bytes = write_for_tests(version, ts, &[two_lists()]);
-            assert_eq!(load_bytes("a.mmpld", &bytes, |_| {}).unwrap(), expected(), "version {version} timestamps {ts}");
+            assert_eq!(
+                load_bytes("a.mmpld", &bytes, |_| {}).unwrap(),
+                expected(),
+                "version {version} timestamps {ts}"
+            );
         }
     }
 
@@ -348,7 +435,12 @@ mod tests {
         let mut s: Vec<u8> = [1u16, 2, 3].iter().flat_map(|x| x.to_le_bytes()).collect();
         s.extend([65535u16, 0, 0, 65535].iter().flat_map(|x| x.to_le_bytes()));
         let rgb = f32s(&[1.0, 1.0, 1.0, 0.1, 0.2, 0.3]);
-        let frame1 = vec![(1, 3, 0.5, [0; 4], i, 1), (3, 6, 2.0, [0; 4], s, 1), (1, 4, 1.0, [0; 4], rgb, 1), (0, 0, 0.0, [0; 4], vec![], 5)];
+        let frame1 = vec![
+            (1, 3, 0.5, [0; 4], i, 1),
+            (3, 6, 2.0, [0; 4], s, 1),
+            (1, 4, 1.0, [0; 4], rgb, 1),
+            (0, 0, 0.0, [0; 4], vec![], 5),
+        ];
         let bytes = write_for_tests(103, true, &[two_lists(), frame1]);
         let ps = load_bytes("a.mmpld", &bytes, |s| {
             s.frame = Some(1);
@@ -384,16 +476,25 @@ mod tests {
         assert!(matches!(e, FormatError::Truncated { .. }), "{e}");
         let mut bad = good.clone();
         bad[6] = 99;
-        assert!(load_bytes("a.mmpld", &bad, |_| {}).unwrap_err().to_string().contains("version"));
+        assert!(load_bytes("a.mmpld", &bad, |_| {})
+            .unwrap_err()
+            .to_string()
+            .contains("version"));
         let mut neg = good.clone();
         // The first particle's radius (after magic, header, table, timestamp, list count, list header).
         let r = HEADER + 16 + 4 + 4 + 2 + 8 + 12;
         neg[r..r + 4].copy_from_slice(&(-1f32).to_le_bytes());
         let e = load_bytes("a.mmpld", &neg, |_| {}).unwrap_err();
-        assert!(matches!(e, FormatError::InvalidParticle { at: Location::Byte(b), .. } if b == (r - 12) as u64), "{e}");
+        assert!(
+            matches!(e, FormatError::InvalidParticle { at: Location::Byte(b), .. } if b == (r - 12) as u64),
+            "{e}"
+        );
         let mut vt = good;
         vt[HEADER + 16 + 8] = 9;
-        assert!(load_bytes("a.mmpld", &vt, |_| {}).unwrap_err().to_string().contains("unknown vertex type 9"));
+        assert!(load_bytes("a.mmpld", &vt, |_| {})
+            .unwrap_err()
+            .to_string()
+            .contains("unknown vertex type 9"));
     }
 
     proptest! {

@@ -102,7 +102,14 @@ pub enum Format {
 }
 
 impl Format {
-    pub const ALL: [Format; 6] = [Format::Xyz, Format::LammpsDump, Format::Pdb, Format::Csv, Format::Ply, Format::Mmpld];
+    pub const ALL: [Format; 6] = [
+        Format::Xyz,
+        Format::LammpsDump,
+        Format::Pdb,
+        Format::Csv,
+        Format::Ply,
+        Format::Mmpld,
+    ];
 
     /// The canonical name, as written in `format = "..."`.
     pub fn name(self) -> &'static str {
@@ -160,7 +167,15 @@ impl Format {
         if !first.is_empty() && first.iter().all(|b| b.is_ascii_digit()) {
             return Some(Format::Xyz);
         }
-        for tag in [&b"ATOM  "[..], b"HETATM", b"HEADER", b"REMARK", b"CRYST1", b"MODEL ", b"TITLE "] {
+        for tag in [
+            &b"ATOM  "[..],
+            b"HETATM",
+            b"HEADER",
+            b"REMARK",
+            b"CRYST1",
+            b"MODEL ",
+            b"TITLE ",
+        ] {
             if first.starts_with(tag) {
                 return Some(Format::Pdb);
             }
@@ -213,17 +228,33 @@ pub enum FormatError {
     Spec { path: PathBuf, message: String },
     /// The file ends before the format says it should.
     #[error("{path}: {at}: file truncated: expected {expected}")]
-    Truncated { path: PathBuf, at: Location, expected: String },
+    Truncated {
+        path: PathBuf,
+        at: Location,
+        expected: String,
+    },
     /// A malformed line or record: wrong column count, not a number, a bad header.
     #[error("{path}: {at}: {message}")]
-    Syntax { path: PathBuf, at: Location, message: String },
+    Syntax {
+        path: PathBuf,
+        at: Location,
+        message: String,
+    },
     /// A particle with no radius from the file, `[particles.types]`, the element table or
     /// the set's default.
     #[error("{path}: {at}: {message}")]
-    MissingValue { path: PathBuf, at: Location, message: String },
+    MissingValue {
+        path: PathBuf,
+        at: Location,
+        message: String,
+    },
     /// A particle whose values fail [`crate::scene::validate_particle`].
     #[error("{path}: {at}: invalid particle: {message}")]
-    InvalidParticle { path: PathBuf, at: Location, message: String },
+    InvalidParticle {
+        path: PathBuf,
+        at: Location,
+        message: String,
+    },
     /// `frame = N` past the file's last frame.
     #[error("{path}: frame {frame} requested, but the file has {count} frame(s) (frames count from 0)")]
     FrameOutOfRange { path: PathBuf, frame: usize, count: usize },
@@ -333,7 +364,14 @@ fn load_path_into(spec: &ParticleSetSpec, path: &Path, out: &mut Vec<Particle>) 
 /// offset `base`) in parallel, appending one particle per record to `out` in order.
 /// `data` must hold `count * stride` bytes. On error nothing is appended; the earliest
 /// failing record's error is returned.
-pub(crate) fn parse_fixed_into<F>(data: &[u8], base: u64, stride: usize, count: usize, out: &mut Vec<Particle>, parse: F) -> Result<(), FormatError>
+pub(crate) fn parse_fixed_into<F>(
+    data: &[u8],
+    base: u64,
+    stride: usize,
+    count: usize,
+    out: &mut Vec<Particle>,
+    parse: F,
+) -> Result<(), FormatError>
 where
     F: Fn(&[u8], Location) -> Result<Particle, FormatError> + Sync,
 {
@@ -395,7 +433,11 @@ pub(crate) mod test_util {
     }
 
     /// Write `bytes` to `name` in a fresh temp dir and load it with `edit` applied to the spec.
-    pub fn load_bytes(name: &str, bytes: &[u8], edit: impl FnOnce(&mut ParticleSetSpec)) -> Result<Vec<Particle>, FormatError> {
+    pub fn load_bytes(
+        name: &str,
+        bytes: &[u8],
+        edit: impl FnOnce(&mut ParticleSetSpec),
+    ) -> Result<Vec<Particle>, FormatError> {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join(name);
         std::fs::write(&path, bytes).unwrap();
@@ -455,6 +497,9 @@ mod tests {
     #[test]
     fn frame_past_a_single_frame_format_is_an_error() {
         let e = load_bytes("a.csv", b"x,y,z,radius\n1,2,3,1\n", |s| s.frame = Some(1)).unwrap_err();
-        assert!(matches!(e, FormatError::FrameOutOfRange { frame: 1, count: 1, .. }), "{e}");
+        assert!(
+            matches!(e, FormatError::FrameOutOfRange { frame: 1, count: 1, .. }),
+            "{e}"
+        );
     }
 }

@@ -57,7 +57,13 @@ fn element(line: &[u8]) -> Option<([u8; 2], usize)> {
 }
 
 /// Parse model `frame` of a PDB file into `out`.
-pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, frame: usize, out: &mut Vec<Particle>) -> Result<(), FormatError> {
+pub fn parse(
+    data: &[u8],
+    path: &Path,
+    spec: &ParticleSetSpec,
+    frame: usize,
+    out: &mut Vec<Particle>,
+) -> Result<(), FormatError> {
     // Find the frame's byte range and first line: a cheap sequential scan of line starts.
     let mut lines = Lines::new(data);
     let mut models = 0;
@@ -92,22 +98,43 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, frame: usize, out
         }
     };
     let resolver = Resolver::new(path, spec, true);
-    parse_lines_into(&data[start..end], first, out, is_atom, |line, at, cache: &mut TypeCache| {
-        let coord = |a, b, axis: &str| {
-            let f = trim(cols(line, a, b));
-            if line.len() < b {
-                return Err(FormatError::syntax(path, at, format!("{} record too short: expected {axis} in columns {a}-{b}", show(trim(&line[..6.min(line.len())])))));
-            }
-            parse_f64(f).ok_or_else(|| FormatError::syntax(path, at, format!("columns {a}-{b} ({axis}): expected a number, found \"{}\"", show(f))))
-        };
-        let center = [coord(31, 38, "x")?, coord(39, 46, "y")?, coord(47, 54, "z")?];
-        let (d, name) = match element(line) {
-            Some((buf, n)) => (cache.get(&resolver, &buf[..n]), Some(buf)),
-            None => (resolver.untyped(), None),
-        };
-        let name = name.as_ref().map(|b| String::from_utf8_lossy(&b[..if b[1] == 0 { 1 } else { 2 }]).into_owned());
-        resolver.finish(center, FileValues::default(), &d, name.as_deref(), at)
-    })?;
+    parse_lines_into(
+        &data[start..end],
+        first,
+        out,
+        is_atom,
+        |line, at, cache: &mut TypeCache| {
+            let coord = |a, b, axis: &str| {
+                let f = trim(cols(line, a, b));
+                if line.len() < b {
+                    return Err(FormatError::syntax(
+                        path,
+                        at,
+                        format!(
+                            "{} record too short: expected {axis} in columns {a}-{b}",
+                            show(trim(&line[..6.min(line.len())]))
+                        ),
+                    ));
+                }
+                parse_f64(f).ok_or_else(|| {
+                    FormatError::syntax(
+                        path,
+                        at,
+                        format!("columns {a}-{b} ({axis}): expected a number, found \"{}\"", show(f)),
+                    )
+                })
+            };
+            let center = [coord(31, 38, "x")?, coord(39, 46, "y")?, coord(47, 54, "z")?];
+            let (d, name) = match element(line) {
+                Some((buf, n)) => (cache.get(&resolver, &buf[..n]), Some(buf)),
+                None => (resolver.untyped(), None),
+            };
+            let name = name
+                .as_ref()
+                .map(|b| String::from_utf8_lossy(&b[..if b[1] == 0 { 1 } else { 2 }]).into_owned());
+            resolver.finish(center, FileValues::default(), &d, name.as_deref(), at)
+        },
+    )?;
     Ok(())
 }
 
@@ -136,7 +163,12 @@ END\n";
     #[test]
     fn atoms_and_elements_from_columns_or_names() {
         let ps = load_bytes("a.pdb", SAMPLE.as_bytes(), |_| {}).unwrap();
-        let want = [("N", [11.104, 6.134, -6.504]), ("C", [11.639, 6.071, -5.147]), ("Ca", [1.0, 2.0, 3.0]), ("Fe", [-1.0, -2.0, -3.0])];
+        let want = [
+            ("N", [11.104, 6.134, -6.504]),
+            ("C", [11.639, 6.071, -5.147]),
+            ("Ca", [1.0, 2.0, 3.0]),
+            ("Fe", [-1.0, -2.0, -3.0]),
+        ];
         assert_eq!(ps.len(), want.len());
         for (got, (e, c)) in ps.iter().zip(want) {
             let (r, col) = el(e);
@@ -168,9 +200,18 @@ END\n";
     #[test]
     fn bad_records_are_reported() {
         for (text, want) in [
-            ("ATOM      1  N   ALA A   1      11.104   6.1", "line 1: ATOM record too short: expected y in columns 39-46"),
-            ("ATOM      1  N   ALA A   1      11.104   x.134  -6.504\n", "columns 39-46 (y): expected a number"),
-            ("ATOM      1  N   ALA A   1      11.104   6.134  -6.504  1.00  0.00          XX\n", "unknown element \"Xx\""),
+            (
+                "ATOM      1  N   ALA A   1      11.104   6.1",
+                "line 1: ATOM record too short: expected y in columns 39-46",
+            ),
+            (
+                "ATOM      1  N   ALA A   1      11.104   x.134  -6.504\n",
+                "columns 39-46 (y): expected a number",
+            ),
+            (
+                "ATOM      1  N   ALA A   1      11.104   6.134  -6.504  1.00  0.00          XX\n",
+                "unknown element \"Xx\"",
+            ),
         ] {
             let e = load_bytes("a.pdb", text.as_bytes(), |_| {}).unwrap_err().to_string();
             assert!(e.contains(want), "{text:?}: {e}");

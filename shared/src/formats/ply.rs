@@ -83,7 +83,11 @@ impl Scalar {
         macro_rules! get {
             ($t:ty, $n:expr) => {{
                 let a: [u8; $n] = b[..$n].try_into().expect("caller checked the length");
-                (if big { <$t>::from_be_bytes(a) } else { <$t>::from_le_bytes(a) }) as f64
+                (if big {
+                    <$t>::from_be_bytes(a)
+                } else {
+                    <$t>::from_le_bytes(a)
+                }) as f64
             }};
         }
         match self {
@@ -140,7 +144,10 @@ fn read_header(data: &[u8], path: &Path) -> Result<Header, FormatError> {
             [b"comment", ..] | [b"obj_info", ..] => {}
             [b"format", enc, ver] => {
                 if *ver != b"1.0" {
-                    return Err(syntax(n, format!("PLY version \"{}\" is not supported (expected 1.0)", show(ver))));
+                    return Err(syntax(
+                        n,
+                        format!("PLY version \"{}\" is not supported (expected 1.0)", show(ver)),
+                    ));
                 }
                 encoding = Some(match *enc {
                     b"ascii" => Encoding::Ascii,
@@ -164,7 +171,9 @@ fn read_header(data: &[u8], path: &Path) -> Result<Header, FormatError> {
                 let (Some(count), Some(item)) = (Scalar::from_name(count), Scalar::from_name(item)) else {
                     return Err(syntax(n, format!("unknown list property types in \"{}\"", show(line))));
                 };
-                let e = elements.last_mut().ok_or_else(|| syntax(n, "property before any element".into()))?;
+                let e = elements
+                    .last_mut()
+                    .ok_or_else(|| syntax(n, "property before any element".into()))?;
                 e.props.push(Property::List {
                     name: String::from_utf8_lossy(name).into_owned(),
                     count,
@@ -172,8 +181,11 @@ fn read_header(data: &[u8], path: &Path) -> Result<Header, FormatError> {
                 });
             }
             [b"property", ty, name] => {
-                let ty = Scalar::from_name(ty).ok_or_else(|| syntax(n, format!("unknown property type \"{}\"", show(ty))))?;
-                let e = elements.last_mut().ok_or_else(|| syntax(n, "property before any element".into()))?;
+                let ty = Scalar::from_name(ty)
+                    .ok_or_else(|| syntax(n, format!("unknown property type \"{}\"", show(ty))))?;
+                let e = elements
+                    .last_mut()
+                    .ok_or_else(|| syntax(n, "property before any element".into()))?;
                 e.props.push(Property::Scalar {
                     name: String::from_utf8_lossy(name).into_owned(),
                     ty,
@@ -220,29 +232,47 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, out: &mut Vec<Par
         match p {
             Property::Scalar { name, ty } => types.push((role(name), *ty, name.clone())),
             Property::List { name, .. } => {
-                return Err(FormatError::syntax(path, Location::Line(1), format!("list property \"{name}\" in the vertex element is not supported")));
+                return Err(FormatError::syntax(
+                    path,
+                    Location::Line(1),
+                    format!("list property \"{name}\" in the vertex element is not supported"),
+                ));
             }
         }
     }
     let colour_unit = types.iter().find(|t| t.0 == Role::Red).map_or(1.0, |t| t.1.unit());
     let alpha_unit = types.iter().find(|t| t.0 == Role::Opacity).map_or(1.0, |t| t.1.unit());
-    let mut layout = Layout::new(types.iter().map(|t| t.0).collect(), types.iter().map(|t| t.2.clone()).collect());
+    let mut layout = Layout::new(
+        types.iter().map(|t| t.0).collect(),
+        types.iter().map(|t| t.2.clone()).collect(),
+    );
     layout.color_scale = 1.0 / colour_unit;
     layout.opacity_scale = 1.0 / alpha_unit;
-    layout.check().map_err(|m| FormatError::syntax(path, Location::Line(1), format!("PLY vertex element: {m}")))?;
+    layout
+        .check()
+        .map_err(|m| FormatError::syntax(path, Location::Line(1), format!("PLY vertex element: {m}")))?;
     let resolver = Resolver::new(path, spec, false);
     let body = &data[h.body..];
     if h.encoding == Encoding::Ascii {
         // One line per element instance: skip the elements before the vertices.
         let mut lines = Lines::new(body);
         lines.line = h.body_line;
-        let before = h.elements[..vi].iter().try_fold(0usize, |a, e| a.checked_add(e.count)).unwrap_or(usize::MAX);
-        lines.skip(before).ok_or_else(|| FormatError::truncated(path, Location::Line(h.body_line), format!("{before} lines of elements before the vertices")))?;
+        let before = h.elements[..vi]
+            .iter()
+            .try_fold(0usize, |a, e| a.checked_add(e.count))
+            .unwrap_or(usize::MAX);
+        lines.skip(before).ok_or_else(|| {
+            FormatError::truncated(
+                path,
+                Location::Line(h.body_line),
+                format!("{before} lines of elements before the vertices"),
+            )
+        })?;
         let first = lines.line;
         let start = lines.pos;
-        let range = lines
-            .skip(vertex.count)
-            .ok_or_else(|| FormatError::truncated(path, Location::Line(first), format!("{} vertex lines", vertex.count)))?;
+        let range = lines.skip(vertex.count).ok_or_else(|| {
+            FormatError::truncated(path, Location::Line(first), format!("{} vertex lines", vertex.count))
+        })?;
         debug_assert_eq!(range.start, start);
         parse_rows_into(&body[range], first, out, &layout, &resolver, false, |_| true, &|p| p)?;
         return Ok(());
@@ -253,8 +283,21 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, out: &mut Vec<Par
     let truncated = |at: usize, what: &str| FormatError::truncated(path, Location::Byte(at as u64), what.to_owned());
     for e in &h.elements[..vi] {
         if e.props.iter().all(|p| matches!(p, Property::Scalar { .. })) {
-            let size: usize = e.props.iter().map(|p| if let Property::Scalar { ty, .. } = p { ty.size() } else { 0 }).sum();
-            let total = size.checked_mul(e.count).filter(|t| at.checked_add(*t).is_some_and(|end| end <= data.len())).ok_or_else(|| truncated(at, &format!("{} {} records", e.count, e.name)))?;
+            let size: usize = e
+                .props
+                .iter()
+                .map(|p| {
+                    if let Property::Scalar { ty, .. } = p {
+                        ty.size()
+                    } else {
+                        0
+                    }
+                })
+                .sum();
+            let total = size
+                .checked_mul(e.count)
+                .filter(|t| at.checked_add(*t).is_some_and(|end| end <= data.len()))
+                .ok_or_else(|| truncated(at, &format!("{} {} records", e.count, e.name)))?;
             at += total;
             continue;
         }
@@ -263,10 +306,16 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, out: &mut Vec<Par
                 match p {
                     Property::Scalar { ty, .. } => at += ty.size(),
                     Property::List { count, item, name } => {
-                        let b = data.get(at..at + count.size()).ok_or_else(|| truncated(at, &format!("the length of list {name}")))?;
+                        let b = data
+                            .get(at..at + count.size())
+                            .ok_or_else(|| truncated(at, &format!("the length of list {name}")))?;
                         let n = count.read(b, big);
-                        if !(n >= 0.0) {
-                            return Err(FormatError::syntax(path, Location::Byte(at as u64), format!("negative list length in {name}")));
+                        if n < 0.0 {
+                            return Err(FormatError::syntax(
+                                path,
+                                Location::Byte(at as u64),
+                                format!("negative list length in {name}"),
+                            ));
                         }
                         at = (n as usize)
                             .checked_mul(item.size())
@@ -286,7 +335,9 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, out: &mut Vec<Par
         offsets.push(stride);
         stride += t.1.size();
     }
-    let need = stride.checked_mul(vertex.count).filter(|n| at.checked_add(*n).is_some_and(|end| end <= data.len()));
+    let need = stride
+        .checked_mul(vertex.count)
+        .filter(|n| at.checked_add(*n).is_some_and(|end| end <= data.len()));
     if need.is_none() {
         return Err(truncated(at, &format!("{} vertices of {stride} bytes", vertex.count)));
     }
@@ -325,7 +376,11 @@ mod tests {
 
     /// A binary PLY with a leading list element, three vertices and a face after them.
     pub fn binary(big: bool) -> Vec<u8> {
-        let enc = if big { "binary_big_endian" } else { "binary_little_endian" };
+        let enc = if big {
+            "binary_big_endian"
+        } else {
+            "binary_little_endian"
+        };
         let mut b = format!(
             "ply\nformat {enc} 1.0\ncomment x\nelement camera 1\nproperty list uchar int ids\nproperty float k\nelement vertex 3\nproperty float x\nproperty float y\nproperty double z\nproperty float nx\nproperty float radius\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nproperty uchar alpha\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
         )
@@ -355,7 +410,16 @@ mod tests {
     }
 
     fn expected() -> Vec<crate::scene::Particle> {
-        (0..3).map(|i| p([i as f64, -i as f64, 0.5 * i as f64], 0.25 + i as f64, [1.0, 0.0, (51 * i) as f64 / 255.0], 1.0)).collect()
+        (0..3)
+            .map(|i| {
+                p(
+                    [i as f64, -i as f64, 0.5 * i as f64],
+                    0.25 + i as f64,
+                    [1.0, 0.0, (51 * i) as f64 / 255.0],
+                    1.0,
+                )
+            })
+            .collect()
     }
 
     #[test]
@@ -369,7 +433,13 @@ mod tests {
         let text = "ply\r\nformat ascii 1.0\r\nelement material 1\r\nproperty float k\r\nelement vertex 2\r\nproperty float x\r\nproperty float y\r\nproperty float z\r\nproperty uchar red\r\nproperty uchar green\r\nproperty uchar blue\r\nend_header\r\n\
                     0.5\r\n1 2 3 255 0 0\r\n4 5 6 0 255 0\r\n";
         let ps = load_bytes("a.ply", text.as_bytes(), |s| s.radius = Some(0.5)).unwrap();
-        assert_eq!(ps, vec![p([1.0, 2.0, 3.0], 0.5, [1.0, 0.0, 0.0], 1.0), p([4.0, 5.0, 6.0], 0.5, [0.0, 1.0, 0.0], 1.0)]);
+        assert_eq!(
+            ps,
+            vec![
+                p([1.0, 2.0, 3.0], 0.5, [1.0, 0.0, 0.0], 1.0),
+                p([4.0, 5.0, 6.0], 0.5, [0.0, 1.0, 0.0], 1.0)
+            ]
+        );
     }
 
     #[test]

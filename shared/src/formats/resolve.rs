@@ -39,7 +39,9 @@ pub(crate) fn validate_spec(spec: &ParticleSetSpec, path: &Path) -> Result<(), F
         }
         if let Some(c) = c {
             if c.iter().any(|x| !(x.is_finite() && *x >= 0.0)) {
-                return Err(bad(format!("{what}color must be finite and >= 0 in every channel, got {c:?}")));
+                return Err(bad(format!(
+                    "{what}color must be finite and >= 0 in every channel, got {c:?}"
+                )));
             }
         }
         if let Some(o) = o {
@@ -110,9 +112,18 @@ impl<'a> Resolver<'a> {
         let over = self.spec.types.get(name);
         let element = if self.atomistic { elements::lookup(name) } else { None };
         TypeDefaults {
-            radius: over.and_then(|o| o.radius).or(element.map(|e| e.vdw_radius)).or(self.spec.radius),
-            color: over.and_then(|o| o.color).or(element.map(|e| e.color_linear())).or(self.spec.color),
-            opacity: over.and_then(|o| o.opacity).or(self.spec.opacity).unwrap_or(DEFAULT_OPACITY),
+            radius: over
+                .and_then(|o| o.radius)
+                .or(element.map(|e| e.vdw_radius))
+                .or(self.spec.radius),
+            color: over
+                .and_then(|o| o.color)
+                .or(element.map(|e| e.color_linear()))
+                .or(self.spec.color),
+            opacity: over
+                .and_then(|o| o.opacity)
+                .or(self.spec.opacity)
+                .unwrap_or(DEFAULT_OPACITY),
             unknown_element: self.atomistic && element.is_none() && over.is_none(),
         }
     }
@@ -124,14 +135,25 @@ impl<'a> Resolver<'a> {
         TypeDefaults {
             radius: over.and_then(|o| o.radius).or(list.radius).or(self.spec.radius),
             color: over.and_then(|o| o.color).or(list.color).or(self.spec.color),
-            opacity: over.and_then(|o| o.opacity).or(list.opacity).or(self.spec.opacity).unwrap_or(DEFAULT_OPACITY),
+            opacity: over
+                .and_then(|o| o.opacity)
+                .or(list.opacity)
+                .or(self.spec.opacity)
+                .unwrap_or(DEFAULT_OPACITY),
             unknown_element: false,
         }
     }
 
     /// Combine the file's values with the type's defaults, and validate the particle.
     /// `type_name` only feeds the error messages.
-    pub fn finish(&self, center: [f64; 3], file: FileValues, d: &TypeDefaults, type_name: Option<&str>, at: Location) -> Result<Particle, FormatError> {
+    pub fn finish(
+        &self,
+        center: [f64; 3],
+        file: FileValues,
+        d: &TypeDefaults,
+        type_name: Option<&str>,
+        at: Location,
+    ) -> Result<Particle, FormatError> {
         let unknown = |what: &str| {
             let t = type_name.unwrap_or("?");
             FormatError::MissingValue {
@@ -237,12 +259,16 @@ mod tests {
         let p = r.finish([0.0; 3], file, &d, Some("O"), at).unwrap();
         assert_eq!((p.radius, p.color, p.opacity), (2.0, [1.0, 0.0, 0.0], 0.1));
         // C: radius from the element table, opacity from the set.
-        let p = r.finish([0.0; 3], FileValues::default(), &r.for_type("C"), Some("C"), at).unwrap();
+        let p = r
+            .finish([0.0; 3], FileValues::default(), &r.for_type("C"), Some("C"), at)
+            .unwrap();
         assert_eq!(p.radius, elements::lookup("C").unwrap().vdw_radius);
         assert_eq!(p.opacity, 0.3);
         // Not atomistic: the element table is not consulted.
         let r = Resolver::new(Path::new("f"), &s, false);
-        let p = r.finish([0.0; 3], FileValues::default(), &r.for_type("C"), Some("C"), at).unwrap();
+        let p = r
+            .finish([0.0; 3], FileValues::default(), &r.for_type("C"), Some("C"), at)
+            .unwrap();
         assert_eq!((p.radius, p.color), (0.5, [0.2, 0.2, 0.2]));
     }
 
@@ -250,11 +276,30 @@ mod tests {
     fn no_radius_names_the_fix() {
         let s = spec(Path::new("f"));
         let r = Resolver::new(Path::new("run.dump"), &s, false);
-        let e = r.finish([0.0; 3], FileValues::default(), &r.for_type("2"), Some("2"), Location::Line(10)).unwrap_err();
+        let e = r
+            .finish(
+                [0.0; 3],
+                FileValues::default(),
+                &r.for_type("2"),
+                Some("2"),
+                Location::Line(10),
+            )
+            .unwrap_err();
         let m = e.to_string();
-        assert!(m.contains("run.dump") && m.contains("line 10") && m.contains("radius"), "{m}");
+        assert!(
+            m.contains("run.dump") && m.contains("line 10") && m.contains("radius"),
+            "{m}"
+        );
         let r = Resolver::new(Path::new("a.xyz"), &s, true);
-        let e = r.finish([0.0; 3], FileValues::default(), &r.for_type("Qq"), Some("Qq"), Location::Line(3)).unwrap_err();
+        let e = r
+            .finish(
+                [0.0; 3],
+                FileValues::default(),
+                &r.for_type("Qq"),
+                Some("Qq"),
+                Location::Line(3),
+            )
+            .unwrap_err();
         assert!(e.to_string().contains("unknown element \"Qq\""), "{e}");
     }
 
@@ -266,12 +311,35 @@ mod tests {
             radius: Some(-1.0),
             ..FileValues::default()
         };
-        let e = r.finish([0.0; 3], file, &r.untyped(), None, Location::Byte(7)).unwrap_err();
-        assert!(matches!(e, FormatError::InvalidParticle { at: Location::Byte(7), .. }), "{e}");
-        let e = r.finish([f64::NAN, 0.0, 0.0], FileValues { radius: Some(1.0), ..FileValues::default() }, &r.untyped(), None, Location::Byte(7));
+        let e = r
+            .finish([0.0; 3], file, &r.untyped(), None, Location::Byte(7))
+            .unwrap_err();
+        assert!(
+            matches!(
+                e,
+                FormatError::InvalidParticle {
+                    at: Location::Byte(7),
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        let e = r.finish(
+            [f64::NAN, 0.0, 0.0],
+            FileValues {
+                radius: Some(1.0),
+                ..FileValues::default()
+            },
+            &r.untyped(),
+            None,
+            Location::Byte(7),
+        );
         assert!(e.is_err());
         let mut bad = spec(Path::new("f"));
         bad.opacity = Some(2.0);
-        assert!(matches!(validate_spec(&bad, Path::new("f")), Err(FormatError::Spec { .. })));
+        assert!(matches!(
+            validate_spec(&bad, Path::new("f")),
+            Err(FormatError::Spec { .. })
+        ));
     }
 }

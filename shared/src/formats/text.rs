@@ -113,7 +113,13 @@ impl<'a> Lines<'a> {
 /// `out`, in file order. `first_line` is the number of `data`'s first line; lines for
 /// which `is_record` is false (comments, blank lines) are skipped. Returns the count
 /// appended. On error, nothing is appended.
-pub(crate) fn parse_lines_into<S, R, F>(data: &[u8], first_line: u64, out: &mut Vec<Particle>, is_record: R, parse: F) -> Result<usize, FormatError>
+pub(crate) fn parse_lines_into<S, R, F>(
+    data: &[u8],
+    first_line: u64,
+    out: &mut Vec<Particle>,
+    is_record: R,
+    parse: F,
+) -> Result<usize, FormatError>
 where
     S: Default,
     R: Fn(&[u8]) -> bool + Sync,
@@ -278,7 +284,16 @@ impl Layout {
                 n += 1;
                 continue;
             };
-            let num = || parse_f64(tok).ok_or_else(|| format!("column {} ({}): expected a number, found \"{}\"", n + 1, self.names[n], show(tok)));
+            let num = || {
+                parse_f64(tok).ok_or_else(|| {
+                    format!(
+                        "column {} ({}): expected a number, found \"{}\"",
+                        n + 1,
+                        self.names[n],
+                        show(tok)
+                    )
+                })
+            };
             match role {
                 Role::Skip => {}
                 Role::X => pos[0] = num()?,
@@ -295,7 +310,11 @@ impl Layout {
             n += 1;
         }
         if n < self.roles.len() || (n > self.roles.len() && !self.allow_extra) {
-            return Err(format!("expected {} columns ({}), found {n}", self.roles.len(), self.names.join(" ")));
+            return Err(format!(
+                "expected {} columns ({}), found {n}",
+                self.roles.len(),
+                self.names.join(" ")
+            ));
         }
         if self.has(Role::Red) {
             file.color = Some(color);
@@ -394,14 +413,22 @@ mod tests {
             text.push_str(if i == 70_000 || i == 90_000 { "bad\n" } else { "1\n" });
         }
         let mut out = Vec::new();
-        let e = parse_lines_into(text.as_bytes(), 1, &mut out, |_| true, |l, at, _: &mut ()| {
-            parse_f64(l).ok_or_else(|| FormatError::syntax(std::path::Path::new("f"), at, "bad")).map(|v| Particle {
-                center: [v; 3],
-                radius: 1.0,
-                color: [0.0; 3],
-                opacity: 1.0,
-            })
-        })
+        let e = parse_lines_into(
+            text.as_bytes(),
+            1,
+            &mut out,
+            |_| true,
+            |l, at, _: &mut ()| {
+                parse_f64(l)
+                    .ok_or_else(|| FormatError::syntax(std::path::Path::new("f"), at, "bad"))
+                    .map(|v| Particle {
+                        center: [v; 3],
+                        radius: 1.0,
+                        color: [0.0; 3],
+                        opacity: 1.0,
+                    })
+            },
+        )
         .unwrap_err();
         assert!(e.to_string().contains("line 70001"), "{e}");
         assert!(out.is_empty());

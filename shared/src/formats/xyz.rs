@@ -26,7 +26,13 @@ use super::{FormatError, Location, ParticleSetSpec};
 use crate::scene::Particle;
 
 /// Parse frame `frame` of an XYZ file into `out`.
-pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, frame: usize, out: &mut Vec<Particle>) -> Result<(), FormatError> {
+pub fn parse(
+    data: &[u8],
+    path: &Path,
+    spec: &ParticleSetSpec,
+    frame: usize,
+    out: &mut Vec<Particle>,
+) -> Result<(), FormatError> {
     let mut lines = Lines::new(data);
     let mut index = 0;
     loop {
@@ -35,7 +41,13 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, frame: usize, out
             match lines.next_line() {
                 Some((l, n)) if !trim(l).is_empty() => break (l, n),
                 Some(_) => {}
-                None if index == 0 => return Err(FormatError::truncated(path, Location::Line(lines.line), "the atom count on the first line")),
+                None if index == 0 => {
+                    return Err(FormatError::truncated(
+                        path,
+                        Location::Line(lines.line),
+                        "the atom count on the first line",
+                    ))
+                }
                 None => {
                     return Err(FormatError::FrameOutOfRange {
                         path: path.to_owned(),
@@ -48,16 +60,34 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, frame: usize, out
         let count: usize = std::str::from_utf8(trim(count_line))
             .ok()
             .and_then(|s| s.parse().ok())
-            .ok_or_else(|| FormatError::syntax(path, Location::Line(n_line), format!("expected the atom count of frame {index}, found \"{}\"", show(count_line))))?;
+            .ok_or_else(|| {
+                FormatError::syntax(
+                    path,
+                    Location::Line(n_line),
+                    format!(
+                        "expected the atom count of frame {index}, found \"{}\"",
+                        show(count_line)
+                    ),
+                )
+            })?;
         let Some((comment, _)) = lines.next_line() else {
-            return Err(FormatError::truncated(path, Location::Line(lines.line), "the comment line after the atom count"));
+            return Err(FormatError::truncated(
+                path,
+                Location::Line(lines.line),
+                "the comment line after the atom count",
+            ));
         };
         let first = lines.line;
         let Some(range) = lines.skip(count) else {
-            return Err(FormatError::truncated(path, Location::Line(n_line), format!("{count} atom lines in frame {index}")));
+            return Err(FormatError::truncated(
+                path,
+                Location::Line(n_line),
+                format!("{count} atom lines in frame {index}"),
+            ));
         };
         if index == frame {
-            let layout = layout_from_comment(comment).map_err(|m| FormatError::syntax(path, Location::Line(n_line + 1), m))?;
+            let layout =
+                layout_from_comment(comment).map_err(|m| FormatError::syntax(path, Location::Line(n_line + 1), m))?;
             let resolver = Resolver::new(path, spec, true);
             parse_rows_into(&data[range], first, out, &layout, &resolver, false, |_| true, &|p| p)?;
             return Ok(());
@@ -68,26 +98,43 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, frame: usize, out
 
 /// The column layout of a frame: from `Properties=` if the comment has one, else plain.
 fn layout_from_comment(comment: &[u8]) -> Result<Layout, String> {
-    let Some(props) = key_values(comment).into_iter().find(|(k, _)| k.eq_ignore_ascii_case("properties")).map(|(_, v)| v) else {
-        let mut l = Layout::new(vec![Role::Type, Role::X, Role::Y, Role::Z], ["species", "x", "y", "z"].map(String::from).to_vec());
+    let Some(props) = key_values(comment)
+        .into_iter()
+        .find(|(k, _)| k.eq_ignore_ascii_case("properties"))
+        .map(|(_, v)| v)
+    else {
+        let mut l = Layout::new(
+            vec![Role::Type, Role::X, Role::Y, Role::Z],
+            ["species", "x", "y", "z"].map(String::from).to_vec(),
+        );
         l.allow_extra = true;
         return Ok(l);
     };
     let parts: Vec<&str> = props.split(':').collect();
-    if parts.len() % 3 != 0 {
+    if !parts.len().is_multiple_of(3) {
         return Err(format!("Properties=\"{props}\": expected name:type:count triples"));
     }
     let mut roles = Vec::new();
     let mut names = Vec::new();
-    let has_species = parts.chunks(3).any(|c| matches!(c[0].to_ascii_lowercase().as_str(), "species" | "element" | "symbol"));
+    let has_species = parts
+        .chunks(3)
+        .any(|c| matches!(c[0].to_ascii_lowercase().as_str(), "species" | "element" | "symbol"));
     for c in parts.chunks(3) {
         let (name, ty) = (c[0].to_ascii_lowercase(), c[1].to_ascii_uppercase());
-        let n: usize = c[2].parse().map_err(|_| format!("Properties: count of \"{}\" is not an integer: \"{}\"", c[0], c[2]))?;
+        let n: usize = c[2]
+            .parse()
+            .map_err(|_| format!("Properties: count of \"{}\" is not an integer: \"{}\"", c[0], c[2]))?;
         if n == 0 || n > 1024 {
-            return Err(format!("Properties: count of \"{}\" must be in 1..=1024, got {n}", c[0]));
+            return Err(format!(
+                "Properties: count of \"{}\" must be in 1..=1024, got {n}",
+                c[0]
+            ));
         }
         if !matches!(ty.as_str(), "R" | "I" | "S" | "L") {
-            return Err(format!("Properties: type of \"{}\" must be R, I, S or L, got \"{}\"", c[0], c[1]));
+            return Err(format!(
+                "Properties: type of \"{}\" must be R, I, S or L, got \"{}\"",
+                c[0], c[1]
+            ));
         }
         let real = ty == "R" || ty == "I";
         let want: Option<&[Role]> = match (name.as_str(), n) {
@@ -97,7 +144,9 @@ fn layout_from_comment(comment: &[u8]) -> Result<Layout, String> {
             ("radius" | "radii", 1) if real => Some(&[Role::Radius]),
             ("diameter", 1) if real => Some(&[Role::Diameter]),
             ("color" | "colour" | "colors" | "colours", 3) if real => Some(&[Role::Red, Role::Green, Role::Blue]),
-            ("color" | "colour" | "colors" | "colours", 4) if real => Some(&[Role::Red, Role::Green, Role::Blue, Role::Opacity]),
+            ("color" | "colour" | "colors" | "colours", 4) if real => {
+                Some(&[Role::Red, Role::Green, Role::Blue, Role::Opacity])
+            }
             ("opacity" | "alpha", 1) if real => Some(&[Role::Opacity]),
             _ => None,
         };
@@ -106,11 +155,17 @@ fn layout_from_comment(comment: &[u8]) -> Result<Layout, String> {
             None => roles.extend(std::iter::repeat_n(Role::Skip, n)),
         }
         for k in 0..n {
-            names.push(if n == 1 { c[0].to_owned() } else { format!("{}[{k}]", c[0]) });
+            names.push(if n == 1 {
+                c[0].to_owned()
+            } else {
+                format!("{}[{k}]", c[0])
+            });
         }
     }
     let layout = Layout::new(roles, names);
-    layout.check().map_err(|m| format!("Properties=\"{props}\": {m} (expected pos:R:3)"))?;
+    layout
+        .check()
+        .map_err(|m| format!("Properties=\"{props}\": {m} (expected pos:R:3)"))?;
     Ok(layout)
 }
 
@@ -171,13 +226,27 @@ mod tests {
 
     #[test]
     fn plain_xyz_with_elements_and_two_frames() {
-        let text = "3\nwater\nO 0.0 0.0 0.0\nH 0.96 0 0 extra columns\nH -0.24 0.93 0\n2\nframe two\nC 1 1 1\nN 2 2 2\n";
+        let text =
+            "3\nwater\nO 0.0 0.0 0.0\nH 0.96 0 0 extra columns\nH -0.24 0.93 0\n2\nframe two\nC 1 1 1\nN 2 2 2\n";
         let ps = load_bytes("w.xyz", text.as_bytes(), |_| {}).unwrap();
         let (ro, co) = el("O");
         let (rh, ch) = el("H");
-        assert_eq!(ps, vec![p([0.0; 3], ro, co, 1.0), p([0.96, 0.0, 0.0], rh, ch, 1.0), p([-0.24, 0.93, 0.0], rh, ch, 1.0)]);
+        assert_eq!(
+            ps,
+            vec![
+                p([0.0; 3], ro, co, 1.0),
+                p([0.96, 0.0, 0.0], rh, ch, 1.0),
+                p([-0.24, 0.93, 0.0], rh, ch, 1.0)
+            ]
+        );
         let ps = load_bytes("w.xyz", text.as_bytes(), |s| s.frame = Some(1)).unwrap();
-        assert_eq!(ps, vec![p([1.0; 3], el("C").0, el("C").1, 1.0), p([2.0; 3], el("N").0, el("N").1, 1.0)]);
+        assert_eq!(
+            ps,
+            vec![
+                p([1.0; 3], el("C").0, el("C").1, 1.0),
+                p([2.0; 3], el("N").0, el("N").1, 1.0)
+            ]
+        );
         let e = load_bytes("w.xyz", text.as_bytes(), |s| s.frame = Some(2)).unwrap_err();
         assert!(matches!(e, FormatError::FrameOutOfRange { count: 2, .. }), "{e}");
     }
@@ -188,7 +257,13 @@ mod tests {
                     Fe 1 2 3 9 9 9 0.7 1 0 0 0.5\r\nXx 4 5 6 9 9 9 0.8 0 0 1 1\r\n";
         assert!(is_extended(text.lines().nth(1).unwrap().as_bytes()));
         let ps = load_bytes("a.extxyz", text.as_bytes(), |_| {}).unwrap();
-        assert_eq!(ps, vec![p([1.0, 2.0, 3.0], 0.7, [1.0, 0.0, 0.0], 0.5), p([4.0, 5.0, 6.0], 0.8, [0.0, 0.0, 1.0], 1.0)]);
+        assert_eq!(
+            ps,
+            vec![
+                p([1.0, 2.0, 3.0], 0.7, [1.0, 0.0, 0.0], 0.5),
+                p([4.0, 5.0, 6.0], 0.8, [0.0, 0.0, 1.0], 1.0)
+            ]
+        );
     }
 
     #[test]
@@ -217,7 +292,10 @@ mod tests {
             ("1\n\nO 0 0 x\n", "line 3: column 4 (z)"),
             ("1\n\nQq 0 0 0\n", "unknown element \"Qq\""),
             ("1\nProperties=species:S:1:pos:R:2\nO 0 0\n", "line 2: Properties"),
-            ("1\nProperties=species:S:1:pos:R:3:radius:R:1\nO 0 0 0 inf\n", "radius must be finite"),
+            (
+                "1\nProperties=species:S:1:pos:R:3:radius:R:1\nO 0 0 0 inf\n",
+                "radius must be finite",
+            ),
             ("", "truncated"),
         ] {
             let e = load_bytes("a.xyz", text.as_bytes(), |_| {}).unwrap_err().to_string();
