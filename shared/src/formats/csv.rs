@@ -19,7 +19,7 @@ use std::path::Path;
 
 use super::resolve::Resolver;
 use super::text::{parse_rows_into, trim, Layout, Lines, Role};
-use super::{FormatError, Location, ParticleSetSpec};
+use super::{FormatError, Location, ParticleSetSpec, Source};
 use crate::scene::Particle;
 
 fn is_record(line: &[u8]) -> bool {
@@ -28,7 +28,13 @@ fn is_record(line: &[u8]) -> bool {
 }
 
 /// Parse a CSV file into `out`.
-pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, out: &mut Vec<Particle>) -> Result<(), FormatError> {
+pub(crate) fn parse(
+    src: &Source<'_>,
+    path: &Path,
+    spec: &ParticleSetSpec,
+    out: &mut Vec<Particle>,
+) -> Result<(), FormatError> {
+    let data = src.bytes();
     let mut lines = Lines::new(data);
     let (header, header_line) = loop {
         match lines.next_line() {
@@ -85,6 +91,7 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, out: &mut Vec<Par
     }
     let resolver = Resolver::new(path, spec, atomistic);
     parse_rows_into(
+        src,
         &data[lines.pos..],
         lines.line,
         out,

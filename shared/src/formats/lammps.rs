@@ -25,7 +25,7 @@ use std::path::Path;
 
 use super::resolve::Resolver;
 use super::text::{fields, parse_f64, parse_rows_into, show, trim, Layout, Lines, Role};
-use super::{FormatError, Location, ParticleSetSpec};
+use super::{FormatError, Location, ParticleSetSpec, Source};
 use crate::scene::Particle;
 
 /// The simulation box: origin and the three edge vectors' components (LAMMPS' restricted
@@ -51,13 +51,14 @@ impl SimBox {
 }
 
 /// Parse frame `frame` of a LAMMPS dump into `out`.
-pub fn parse(
-    data: &[u8],
+pub(crate) fn parse(
+    src: &Source<'_>,
     path: &Path,
     spec: &ParticleSetSpec,
     frame: usize,
     out: &mut Vec<Particle>,
 ) -> Result<(), FormatError> {
+    let data = src.bytes();
     let mut lines = Lines::new(data);
     let mut count: Option<usize> = None;
     let mut sim_box: Option<SimBox> = None;
@@ -114,7 +115,7 @@ pub fn parse(
                 return Err(syntax(n, "ITEM: ATOMS before ITEM: NUMBER OF ATOMS".into()));
             };
             let first = lines.line;
-            let range = lines.skip(count).ok_or_else(|| {
+            let range = lines.skip_releasing(count, Some(src)).ok_or_else(|| {
                 FormatError::truncated(
                     path,
                     Location::Line(n),
@@ -136,7 +137,17 @@ pub fn parse(
                     Box::new(|p| p)
                 };
                 let resolver = Resolver::new(path, spec, atomistic);
-                parse_rows_into(&data[range], first, out, &layout, &resolver, false, |_| true, &*unscale)?;
+                parse_rows_into(
+                    src,
+                    &data[range],
+                    first,
+                    out,
+                    &layout,
+                    &resolver,
+                    false,
+                    |_| true,
+                    &*unscale,
+                )?;
                 return Ok(());
             }
             index += 1;

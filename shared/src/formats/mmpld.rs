@@ -31,7 +31,7 @@
 use std::path::Path;
 
 use super::resolve::{FileValues, Resolver, TypeDefaults};
-use super::{parse_fixed_into, FormatError, Location, ParticleSetSpec};
+use super::{parse_fixed_into, FormatError, Location, ParticleSetSpec, Source};
 use crate::scene::Particle;
 
 const HEADER: usize = 60;
@@ -182,13 +182,14 @@ fn walk_frame(
 }
 
 /// Parse frame `frame` of an MMPLD file into `out`.
-pub fn parse(
-    data: &[u8],
+pub(crate) fn parse(
+    src: &Source<'_>,
     path: &Path,
     spec: &ParticleSetSpec,
     frame: usize,
     out: &mut Vec<Particle>,
 ) -> Result<(), FormatError> {
+    let data = src.bytes();
     let mut c = Cursor { data, at: 0, path };
     if c.take(6, "the MMPLD magic")? != b"MMPLD\0" {
         return Err(FormatError::syntax(
@@ -274,18 +275,19 @@ pub fn parse(
             opacity: list.global_rgba.map(|c| c[3] as f64 / 255.0),
         };
         let d = resolver.for_list(&li.to_string(), global);
-        parse_list(data, list, &resolver, &d, out)?;
+        parse_list(src, list, &resolver, &d, out)?;
     }
     Ok(())
 }
 
 fn parse_list(
-    data: &[u8],
+    src: &Source<'_>,
     l: &ListHeader,
     resolver: &Resolver<'_>,
     d: &TypeDefaults,
     out: &mut Vec<Particle>,
 ) -> Result<(), FormatError> {
+    let data = src.bytes();
     let count = l.count as usize;
     let vsize = l.vertex_size();
     let (vt, ct) = (l.vertex_type, l.colour_type);
@@ -294,7 +296,7 @@ fn parse_list(
         let g = if imax > imin { (i - imin) / (imax - imin) } else { i };
         g.clamp(0.0, 1.0)
     };
-    parse_fixed_into(&data[l.data..], l.data as u64, l.stride(), count, out, |r, at| {
+    parse_fixed_into(src, &data[l.data..], l.data as u64, l.stride(), count, out, |r, at| {
         let f = |o: usize| f32::from_le_bytes(r[o..o + 4].try_into().expect("4 bytes")) as f64;
         let d64 = |o: usize| f64::from_le_bytes(r[o..o + 8].try_into().expect("8 bytes"));
         let u16v = |o: usize| u16::from_le_bytes(r[o..o + 2].try_into().expect("2 bytes")) as f64;
@@ -339,11 +341,7 @@ pub type TestList = (u8, u8, f32, [u8; 4], Vec<u8>, u64);
 /// Write an MMPLD file (little-endian): for tests and the load benchmark. Each frame is a
 /// list of `(vertex_type, colour_type, global_radius, global_rgba, particle bytes, count)`.
 #[doc(hidden)]
-pub fn write_for_tests(
-    version: u16,
-    timestamps: bool,
-    frames: &[Vec<TestList>],
-) -> Vec<u8> {
+pub fn write_for_tests(version: u16, timestamps: bool, frames: &[Vec<TestList>]) -> Vec<u8> {
     let mut b = b"MMPLD\0".to_vec();
     b.extend(version.to_le_bytes());
     b.extend((frames.len() as u32).to_le_bytes());

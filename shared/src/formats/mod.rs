@@ -304,10 +304,58 @@ impl Input {
         Ok(Input { map: Some(map) })
     }
 
-    pub(crate) fn bytes(&self) -> &[u8] {
-        self.map.as_deref().unwrap_or(&[])
+    pub(crate) fn source(&self) -> Source<'_> {
+        Source {
+            data: self.map.as_deref().unwrap_or(&[]),
+            map: self.map.as_ref(),
+        }
     }
 }
+
+/// The bytes a parser reads, and a way to hand back the pages it has finished with.
+///
+/// Resident pages of a memory map count towards the process's memory until unmapped;
+/// parsers work through the file in windows and release each window once its particles
+/// are in the output, so peak memory stays near the output's size plus one window.
+pub(crate) struct Source<'a> {
+    data: &'a [u8],
+    map: Option<&'a memmap2::Mmap>,
+}
+
+impl<'a> Source<'a> {
+    /// Bytes already in memory (tests): nothing to release.
+    #[cfg(test)]
+    pub(crate) fn in_memory(data: &'a [u8]) -> Source<'a> {
+        Source { data, map: None }
+    }
+
+    pub(crate) fn bytes(&self) -> &'a [u8] {
+        self.data
+    }
+
+    /// The parser is done with `done`, a sub-slice of [`Source::bytes`]: drop its pages
+    /// from this process (they stay in the page cache and fault back in if read again).
+    pub(crate) fn release(&self, done: &[u8]) {
+        let Some(map) = self.map else { return };
+        let offset = (done.as_ptr() as usize).wrapping_sub(self.data.as_ptr() as usize);
+        if done.is_empty() || offset >= self.data.len() || done.len() > self.data.len() - offset {
+            return;
+        }
+        #[cfg(unix)]
+        {
+            // SAFETY: the map is a read-only view of a file. MADV_DONTNEED only drops the
+            // pages from our page tables; a later read faults them in again from the
+            // file with the same bytes, so no live slice into the map changes. Failure
+            // (an unaligned kernel, say) costs memory, not correctness, so it is ignored.
+            let _ = unsafe { map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, offset, done.len()) };
+        }
+        #[cfg(not(unix))]
+        let _ = map;
+    }
+}
+
+/// Bytes per window of the windowed parsers.
+pub(crate) const WINDOW: usize = 64 << 20;
 
 /// Read one particle set. Every particle returned has passed
 /// [`crate::scene::validate_particle`].
@@ -333,7 +381,8 @@ pub fn load_set_into(spec: &ParticleSetSpec, base_dir: &Path, out: &mut Vec<Part
 fn load_path_into(spec: &ParticleSetSpec, path: &Path, out: &mut Vec<Particle>) -> Result<(), FormatError> {
     resolve::validate_spec(spec, path)?;
     let input = Input::open(path)?;
-    let data = input.bytes();
+    let src = input.source();
+    let data = src.bytes();
     let format = match &spec.format {
         Some(name) => Format::from_name(name).ok_or_else(|| FormatError::UnknownFormat {
             path: path.to_owned(),
@@ -351,20 +400,21 @@ fn load_path_into(spec: &ParticleSetSpec, path: &Path, out: &mut Vec<Particle>) 
     };
     let frame = spec.frame.unwrap_or(0);
     match format {
-        Format::Xyz => xyz::parse(data, path, spec, frame, out),
-        Format::LammpsDump => lammps::parse(data, path, spec, frame, out),
-        Format::Pdb => pdb::parse(data, path, spec, frame, out),
-        Format::Csv => single_frame(path, frame).and_then(|_| csv::parse(data, path, spec, out)),
-        Format::Ply => single_frame(path, frame).and_then(|_| ply::parse(data, path, spec, out)),
-        Format::Mmpld => mmpld::parse(data, path, spec, frame, out),
+        Format::Xyz => xyz::parse(&src, path, spec, frame, out),
+        Format::LammpsDump => lammps::parse(&src, path, spec, frame, out),
+        Format::Pdb => pdb::parse(&src, path, spec, frame, out),
+        Format::Csv => single_frame(path, frame).and_then(|_| csv::parse(&src, path, spec, out)),
+        Format::Ply => single_frame(path, frame).and_then(|_| ply::parse(&src, path, spec, out)),
+        Format::Mmpld => mmpld::parse(&src, path, spec, frame, out),
     }
 }
 
 /// Parse `count` fixed-size binary records of `stride` bytes starting at `data[0]` (file
-/// offset `base`) in parallel, appending one particle per record to `out` in order.
-/// `data` must hold `count * stride` bytes. On error nothing is appended; the earliest
-/// failing record's error is returned.
+/// offset `base`) in parallel, appending one particle per record to `out` in order, one
+/// window at a time. `data` must hold `count * stride` bytes. On error nothing is
+/// appended; the earliest failing record's error is returned.
 pub(crate) fn parse_fixed_into<F>(
+    src: &Source<'_>,
     data: &[u8],
     base: u64,
     stride: usize,
@@ -376,28 +426,41 @@ where
     F: Fn(&[u8], Location) -> Result<Particle, FormatError> + Sync,
 {
     use rayon::prelude::*;
-    const CHUNK: usize = 64 << 10;
+    const CHUNK: usize = 16 << 10;
     debug_assert!(data.len() >= count * stride);
+    let before = out.len();
     out.reserve_exact(count);
-    let spare = &mut out.spare_capacity_mut()[..count];
-    let results: Vec<Result<(), FormatError>> = spare
-        .par_chunks_mut(CHUNK)
-        .enumerate()
-        .map(|(c, slots)| {
-            for (k, slot) in slots.iter_mut().enumerate() {
-                let i = c * CHUNK + k;
-                let rec = &data[i * stride..(i + 1) * stride];
-                slot.write(parse(rec, Location::Byte(base + (i * stride) as u64))?);
-            }
-            Ok(())
-        })
-        .collect();
-    for r in results {
-        r?;
+    let per_window = if stride == 0 {
+        count.max(1)
+    } else {
+        (WINDOW / stride).max(1)
+    };
+    let mut first = 0;
+    while first < count {
+        let n = per_window.min(count - first);
+        let spare = &mut out.spare_capacity_mut()[..n];
+        let results: Vec<Result<(), FormatError>> = spare
+            .par_chunks_mut(CHUNK)
+            .enumerate()
+            .map(|(c, slots)| {
+                for (k, slot) in slots.iter_mut().enumerate() {
+                    let i = first + c * CHUNK + k;
+                    let rec = &data[i * stride..(i + 1) * stride];
+                    slot.write(parse(rec, Location::Byte(base + (i * stride) as u64))?);
+                }
+                Ok(())
+            })
+            .collect();
+        if let Some(e) = results.into_iter().find_map(Result::err) {
+            out.truncate(before);
+            return Err(e);
+        }
+        // SAFETY: every one of the `n` slots after the current length was written above
+        // (all chunks succeeded), and `Particle` is `Copy`, so error paths leak nothing.
+        unsafe { out.set_len(out.len() + n) };
+        src.release(&data[first * stride..(first + n) * stride]);
+        first += n;
     }
-    // SAFETY: every one of the `count` slots after the old length was written above (all
-    // chunks succeeded), and `Particle` is `Copy`, so the error paths leak nothing.
-    unsafe { out.set_len(out.len() + count) };
     Ok(())
 }
 

@@ -15,7 +15,7 @@ use std::path::Path;
 
 use super::resolve::{FileValues, Resolver, TypeCache};
 use super::text::{parse_f64, parse_lines_into, show, trim, Lines};
-use super::{FormatError, ParticleSetSpec};
+use super::{FormatError, ParticleSetSpec, Source};
 use crate::scene::Particle;
 
 fn is_atom(line: &[u8]) -> bool {
@@ -57,20 +57,26 @@ fn element(line: &[u8]) -> Option<([u8; 2], usize)> {
 }
 
 /// Parse model `frame` of a PDB file into `out`.
-pub fn parse(
-    data: &[u8],
+pub(crate) fn parse(
+    src: &Source<'_>,
     path: &Path,
     spec: &ParticleSetSpec,
     frame: usize,
     out: &mut Vec<Particle>,
 ) -> Result<(), FormatError> {
+    let data = src.bytes();
     // Find the frame's byte range and first line: a cheap sequential scan of line starts.
     let mut lines = Lines::new(data);
     let mut models = 0;
     let mut range: Option<(usize, u64, usize)> = None;
     let mut open: Option<(usize, u64)> = None;
+    let mut released = 0;
     loop {
         let pos = lines.pos;
+        if pos - released > super::WINDOW {
+            src.release(&data[released..pos]);
+            released = pos;
+        }
         let Some((line, _)) = lines.next_line() else { break };
         if line.starts_with(b"MODEL") {
             if models == frame {
@@ -99,6 +105,7 @@ pub fn parse(
     };
     let resolver = Resolver::new(path, spec, true);
     parse_lines_into(
+        src,
         &data[start..end],
         first,
         out,

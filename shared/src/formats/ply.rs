@@ -18,7 +18,7 @@ use std::path::Path;
 
 use super::resolve::{FileValues, Resolver};
 use super::text::{fields, parse_rows_into, show, trim, Layout, Lines, Role};
-use super::{parse_fixed_into, FormatError, Location, ParticleSetSpec};
+use super::{parse_fixed_into, FormatError, Location, ParticleSetSpec, Source};
 use crate::scene::Particle;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -219,7 +219,13 @@ fn role(name: &str) -> Role {
 }
 
 /// Parse the vertices of a PLY file into `out`.
-pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, out: &mut Vec<Particle>) -> Result<(), FormatError> {
+pub(crate) fn parse(
+    src: &Source<'_>,
+    path: &Path,
+    spec: &ParticleSetSpec,
+    out: &mut Vec<Particle>,
+) -> Result<(), FormatError> {
+    let data = src.bytes();
     let h = read_header(data, path)?;
     let vi = h
         .elements
@@ -261,7 +267,7 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, out: &mut Vec<Par
             .iter()
             .try_fold(0usize, |a, e| a.checked_add(e.count))
             .unwrap_or(usize::MAX);
-        lines.skip(before).ok_or_else(|| {
+        lines.skip_releasing(before, Some(src)).ok_or_else(|| {
             FormatError::truncated(
                 path,
                 Location::Line(h.body_line),
@@ -270,11 +276,21 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, out: &mut Vec<Par
         })?;
         let first = lines.line;
         let start = lines.pos;
-        let range = lines.skip(vertex.count).ok_or_else(|| {
+        let range = lines.skip_releasing(vertex.count, Some(src)).ok_or_else(|| {
             FormatError::truncated(path, Location::Line(first), format!("{} vertex lines", vertex.count))
         })?;
         debug_assert_eq!(range.start, start);
-        parse_rows_into(&body[range], first, out, &layout, &resolver, false, |_| true, &|p| p)?;
+        parse_rows_into(
+            src,
+            &body[range],
+            first,
+            out,
+            &layout,
+            &resolver,
+            false,
+            |_| true,
+            &|p| p,
+        )?;
         return Ok(());
     }
     let big = h.encoding == Encoding::Big;
@@ -342,7 +358,7 @@ pub fn parse(data: &[u8], path: &Path, spec: &ParticleSetSpec, out: &mut Vec<Par
         return Err(truncated(at, &format!("{} vertices of {stride} bytes", vertex.count)));
     }
     let untyped = resolver.untyped();
-    parse_fixed_into(&data[at..], at as u64, stride, vertex.count, out, |rec, loc| {
+    parse_fixed_into(src, &data[at..], at as u64, stride, vertex.count, out, |rec, loc| {
         let mut pos = [0.0; 3];
         let mut file = FileValues::default();
         let mut colour = [0.0; 3];

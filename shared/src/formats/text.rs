@@ -13,7 +13,7 @@ use std::mem::MaybeUninit;
 use rayon::prelude::*;
 
 use super::resolve::{FileValues, Resolver, TypeCache};
-use super::{FormatError, Location};
+use super::{FormatError, Location, Source, WINDOW};
 use crate::scene::Particle;
 
 /// Strip ASCII whitespace (including a Windows `\r`) from both ends.
@@ -92,9 +92,22 @@ impl<'a> Lines<'a> {
 
     /// Skip `n` lines; returns the byte range they span, or `None` if the data has fewer.
     pub fn skip(&mut self, n: usize) -> Option<std::ops::Range<usize>> {
+        self.skip_releasing(n, None)
+    }
+
+    /// [`Lines::skip`], releasing the scanned pages of `src` (whose bytes these lines are)
+    /// every [`WINDOW`] bytes, so that a scan over a huge file keeps few pages resident.
+    pub fn skip_releasing(&mut self, n: usize, src: Option<&Source<'_>>) -> Option<std::ops::Range<usize>> {
         let start = self.pos;
         let mut at = self.pos;
+        let mut released = at;
         for _ in 0..n {
+            if at - released > WINDOW {
+                if let Some(src) = src {
+                    src.release(&self.data[released..at]);
+                }
+                released = at;
+            }
             if at >= self.data.len() {
                 return None;
             }
@@ -109,17 +122,61 @@ impl<'a> Lines<'a> {
     }
 }
 
-/// Parse every record line of `data` in parallel and append one particle per record to
-/// `out`, in file order. `first_line` is the number of `data`'s first line; lines for
-/// which `is_record` is false (comments, blank lines) are skipped. Returns the count
-/// appended. On error, nothing is appended.
+/// Parse every record line of `data` (a sub-slice of `src`) in parallel and append one
+/// particle per record to `out`, in file order, one window of [`WINDOW`] bytes at a time
+/// (each window's pages are released once parsed). `first_line` is the number of
+/// `data`'s first line; lines for which `is_record` is false (comments, blank lines) are
+/// skipped. Returns the count appended. On error, nothing is appended.
 pub(crate) fn parse_lines_into<S, R, F>(
+    src: &Source<'_>,
     data: &[u8],
     first_line: u64,
     out: &mut Vec<Particle>,
     is_record: R,
     parse: F,
 ) -> Result<usize, FormatError>
+where
+    S: Default,
+    R: Fn(&[u8]) -> bool + Sync,
+    F: Fn(&[u8], Location, &mut S) -> Result<Particle, FormatError> + Sync,
+{
+    let before = out.len();
+    let mut start = 0;
+    let mut line = first_line;
+    while start < data.len() {
+        let end = line_end_after(data, start + WINDOW);
+        match parse_window(&data[start..end], line, out, &is_record, &parse) {
+            Ok(lines) => line += lines,
+            Err(e) => {
+                out.truncate(before);
+                return Err(e);
+            }
+        }
+        src.release(&data[start..end]);
+        start = end;
+    }
+    Ok(out.len() - before)
+}
+
+/// The index just past the first line end at or after `at` (or the end of `data`).
+fn line_end_after(data: &[u8], at: usize) -> usize {
+    if at >= data.len() {
+        return data.len();
+    }
+    match memchr::memchr(b'\n', &data[at..]) {
+        Some(i) => at + i + 1,
+        None => data.len(),
+    }
+}
+
+/// One window of [`parse_lines_into`]: the two passes. Returns the window's line count.
+fn parse_window<S, R, F>(
+    data: &[u8],
+    first_line: u64,
+    out: &mut Vec<Particle>,
+    is_record: &R,
+    parse: &F,
+) -> Result<u64, FormatError>
 where
     S: Default,
     R: Fn(&[u8]) -> bool + Sync,
@@ -182,7 +239,7 @@ where
     // chunk wrote exactly as many records as pass one counted with the same predicate),
     // and `Particle` is `Copy`, so there is nothing to drop on the error paths above.
     unsafe { out.set_len(out.len() + total) };
-    Ok(total)
+    Ok(line - first_line)
 }
 
 /// Split `data` into chunks that end at line ends, a few per thread.
@@ -328,6 +385,7 @@ impl Layout {
 /// into world space (scaled LAMMPS coordinates).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn parse_rows_into<R>(
+    src: &Source<'_>,
     data: &[u8],
     first_line: u64,
     out: &mut Vec<Particle>,
@@ -342,20 +400,27 @@ where
 {
     let typed = layout.has(Role::Type);
     let untyped = resolver.untyped();
-    parse_lines_into(data, first_line, out, is_record, |line, at, cache: &mut TypeCache| {
-        let row = if comma {
-            layout.parse_row(line.split(|&b| b == b',').map(|f| unquote(trim(f))))
-        } else {
-            layout.parse_row(fields(line))
-        }
-        .map_err(|m| FormatError::syntax(resolver.path, at, m))?;
-        let (d, name) = match (typed, row.ty) {
-            (true, Some(t)) => (cache.get(resolver, t), Some(t)),
-            _ => (untyped, None),
-        };
-        let name = name.map(String::from_utf8_lossy);
-        resolver.finish(map_pos(row.pos), row.file, &d, name.as_deref(), at)
-    })
+    parse_lines_into(
+        src,
+        data,
+        first_line,
+        out,
+        is_record,
+        |line, at, cache: &mut TypeCache| {
+            let row = if comma {
+                layout.parse_row(line.split(|&b| b == b',').map(|f| unquote(trim(f))))
+            } else {
+                layout.parse_row(fields(line))
+            }
+            .map_err(|m| FormatError::syntax(resolver.path, at, m))?;
+            let (d, name) = match (typed, row.ty) {
+                (true, Some(t)) => (cache.get(resolver, t), Some(t)),
+                _ => (untyped, None),
+            };
+            let name = name.map(String::from_utf8_lossy);
+            resolver.finish(map_pos(row.pos), row.file, &d, name.as_deref(), at)
+        },
+    )
 }
 
 /// Strip one pair of surrounding double quotes.
@@ -379,6 +444,7 @@ mod tests {
         }
         let mut out = Vec::new();
         let n = parse_lines_into(
+            &Source::in_memory(text.as_bytes()),
             text.as_bytes(),
             1,
             &mut out,
@@ -414,6 +480,7 @@ mod tests {
         }
         let mut out = Vec::new();
         let e = parse_lines_into(
+            &Source::in_memory(text.as_bytes()),
             text.as_bytes(),
             1,
             &mut out,

@@ -22,17 +22,18 @@ use std::path::Path;
 
 use super::resolve::Resolver;
 use super::text::{fields, parse_rows_into, show, trim, Layout, Lines, Role};
-use super::{FormatError, Location, ParticleSetSpec};
+use super::{FormatError, Location, ParticleSetSpec, Source};
 use crate::scene::Particle;
 
 /// Parse frame `frame` of an XYZ file into `out`.
-pub fn parse(
-    data: &[u8],
+pub(crate) fn parse(
+    src: &Source<'_>,
     path: &Path,
     spec: &ParticleSetSpec,
     frame: usize,
     out: &mut Vec<Particle>,
 ) -> Result<(), FormatError> {
+    let data = src.bytes();
     let mut lines = Lines::new(data);
     let mut index = 0;
     loop {
@@ -78,7 +79,7 @@ pub fn parse(
             ));
         };
         let first = lines.line;
-        let Some(range) = lines.skip(count) else {
+        let Some(range) = lines.skip_releasing(count, Some(src)) else {
             return Err(FormatError::truncated(
                 path,
                 Location::Line(n_line),
@@ -89,7 +90,17 @@ pub fn parse(
             let layout =
                 layout_from_comment(comment).map_err(|m| FormatError::syntax(path, Location::Line(n_line + 1), m))?;
             let resolver = Resolver::new(path, spec, true);
-            parse_rows_into(&data[range], first, out, &layout, &resolver, false, |_| true, &|p| p)?;
+            parse_rows_into(
+                src,
+                &data[range],
+                first,
+                out,
+                &layout,
+                &resolver,
+                false,
+                |_| true,
+                &|p| p,
+            )?;
             return Ok(());
         }
         index += 1;
