@@ -5,7 +5,8 @@
 //! cargo run --release -p kugel-shared --example load_bench -- [N] [format ...]
 //! ```
 //!
-//! `N` defaults to 1000000; formats default to all of `csv lammps xyz pdb ply-ascii
+//! `--write DIR N FORMAT` writes one file and keeps it; `--load FILE` loads one and
+//! prints `particles seconds cpu_seconds VmHWM RssAnon RssFile`. `N` defaults to 1000000; formats default to all of `csv lammps xyz pdb ply-ascii
 //! ply-binary mmpld`. Each load runs in its own process (this binary re-run with
 //! `--load`), so peak RSS (`VmHWM` in /proc/self/status) is that load's alone. Peak RSS
 //! counts the memory-mapped file's resident pages (`RssFile`) as well as the heap
@@ -167,7 +168,18 @@ fn memory() -> [u64; 3] {
     })
 }
 
-/// Child: load one file, print `count seconds hwm anon file`.
+/// User plus system CPU time of this process so far, seconds (/proc/self/stat fields 14
+/// and 15, in clock ticks of 1/100 s, the Linux default).
+fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // Fields after the parenthesised command name, which may contain spaces.
+    let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+    let f: Vec<f64> = rest.split_whitespace().filter_map(|x| x.parse().ok()).collect();
+    // `rest` starts at field 3 (state, not a number), so utime/stime are at 14-4 and 15-4.
+    f.get(10).zip(f.get(11)).map_or(0.0, |(u, s)| (u + s) / 100.0)
+}
+
+/// Child: load one file, print `count seconds cpu_seconds hwm anon file`.
 fn load_one(path: &Path) -> Result<(), String> {
     let spec = ParticleSetSpec {
         file: path.to_owned(),
@@ -178,11 +190,13 @@ fn load_one(path: &Path) -> Result<(), String> {
         frame: None,
         types: Default::default(),
     };
+    let cpu0 = cpu_seconds();
     let t = Instant::now();
     let ps = load_set(&spec, Path::new(".")).map_err(|e| e.to_string())?;
     let secs = t.elapsed().as_secs_f64();
+    let cpu = cpu_seconds() - cpu0;
     let [hwm, anon, file] = memory();
-    println!("{} {secs} {hwm} {anon} {file}", ps.len());
+    println!("{} {secs} {cpu} {hwm} {anon} {file}", ps.len());
     Ok(())
 }
 
@@ -190,6 +204,16 @@ fn main() -> Result<(), String> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     if args.first().map(String::as_str) == Some("--load") {
         return load_one(Path::new(args.get(1).ok_or("--load needs a file")?));
+    }
+    if args.first().map(String::as_str) == Some("--write") {
+        // `--write DIR N FORMAT`: keep a file for loading by hand (`--load FILE`).
+        let [_, dir, n, f] = &args[..] else {
+            return Err("usage: --write DIR N FORMAT".into());
+        };
+        let n = n.parse().map_err(|_| format!("N must be an integer, got {n}"))?;
+        let path = write_file(Path::new(dir), f, n).map_err(|e| e.to_string())?;
+        println!("{}", path.display());
+        return Ok(());
     }
     let n: usize = match args.first() {
         Some(a) => a.parse().map_err(|_| format!("N must be an integer, got {a}"))?,
@@ -201,9 +225,14 @@ fn main() -> Result<(), String> {
     }
     let dir = tempfile::tempdir().map_err(|e| e.to_string())?;
     let exe = std::env::current_exe().map_err(|e| e.to_string())?;
-    println!("threads: {}, N = {n}", rayon::current_num_threads());
-    println!("| format | particles | file MB | load s | M particles/s | peak RSS MB | RssAnon MB | RssFile MB | peak B/particle |");
-    println!("|---|---|---|---|---|---|---|---|---|");
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    println!(
+        "threads: {}, N = {n}, load average at start: {}",
+        rayon::current_num_threads(),
+        load.trim()
+    );
+    println!("| format | particles | file MB | load s (wall) | CPU s | M particles/s (wall) | peak RSS MB | RssAnon MB | RssFile MB | peak B/particle |");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     for f in formats {
         let path = write_file(dir.path(), f, n).map_err(|e| format!("writing {f}: {e}"))?;
         let size = std::fs::metadata(&path).map_err(|e| e.to_string())?.len();
@@ -217,12 +246,12 @@ fn main() -> Result<(), String> {
         }
         let text = String::from_utf8_lossy(&out.stdout);
         let v: Vec<f64> = text.split_whitespace().filter_map(|x| x.parse().ok()).collect();
-        let [count, secs, hwm, anon, file] = v[..] else {
+        let [count, secs, cpu, hwm, anon, file] = v[..] else {
             return Err(format!("{f}: unexpected child output {text:?}"));
         };
         let mb = |b: f64| b / (1u64 << 20) as f64;
         println!(
-            "| {f} | {count} | {:.0} | {secs:.2} | {:.1} | {:.0} | {:.0} | {:.0} | {:.0} |",
+            "| {f} | {count} | {:.0} | {secs:.2} | {cpu:.2} | {:.1} | {:.0} | {:.0} | {:.0} | {:.0} |",
             mb(size as f64),
             count / secs / 1e6,
             mb(hwm),
