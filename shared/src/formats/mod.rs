@@ -430,11 +430,7 @@ where
     debug_assert!(data.len() >= count * stride);
     let before = out.len();
     out.reserve_exact(count);
-    let per_window = if stride == 0 {
-        count.max(1)
-    } else {
-        (WINDOW / stride).max(1)
-    };
+    let per_window = WINDOW.checked_div(stride).map_or(count, |n| n.max(1)).max(1);
     let mut first = 0;
     while first < count {
         let n = per_window.min(count - first);
