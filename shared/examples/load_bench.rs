@@ -5,7 +5,8 @@
 //! cargo run --release -p kugel-shared --example load_bench -- [N] [format ...]
 //! ```
 //!
-//! `--write DIR N FORMAT` writes one file and keeps it; `--load FILE` loads one and
+//! `--write DIR N FORMAT` writes one file and keeps it; `--render FILE` loads it through a
+//! scene file, prepares it (BVH) and renders 16×16 pixels; `--load FILE` loads one and
 //! prints `particles seconds cpu_seconds VmHWM RssAnon RssFile`. `N` defaults to 1000000; formats default to all of `csv lammps xyz pdb ply-ascii
 //! ply-binary mmpld`. Each load runs in its own process (this binary re-run with
 //! `--load`), so peak RSS (`VmHWM` in /proc/self/status) is that load's alone. Peak RSS
@@ -200,10 +201,48 @@ fn load_one(path: &Path) -> Result<(), String> {
     Ok(())
 }
 
+/// `--render FILE`: the whole path a user takes, through the scene file: load, prepare
+/// (spheres and BVH), render a 16×16 image; prints the times and the peak RSS.
+fn render_one(path: &Path) -> Result<(), String> {
+    use kugel_shared::bvh::BvhPreset;
+    use kugel_shared::render::{render_image, PreparedScene};
+    use kugel_shared::{RenderSettings, Scene};
+    let file = path.canonicalize().map_err(|e| e.to_string())?;
+    let text = format!(
+        "[image]\nwidth = 16\nheight = 16\n[camera]\neye = [50.0, 50.0, 300.0]\nlook_at = [50.0, 50.0, 50.0]\n\
+         [[light]]\nkind = \"directional\"\ndirection = [0.0, -1.0, 0.0]\n\
+         [[particles]]\nfile = {:?}\nradius = 0.5\nopacity = 0.5\n",
+        file.display().to_string()
+    );
+    let t = Instant::now();
+    let scene =
+        Scene::from_toml_str(&text, Path::new("bench-scene.toml"), Path::new("/")).map_err(|e| e.to_string())?;
+    let n = scene.particles.len();
+    let load = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let prepared = PreparedScene::new(scene, BvhPreset::Fast);
+    let prepare = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let image = render_image(&prepared, &RenderSettings::default(), 16);
+    let render = t.elapsed().as_secs_f64();
+    let [hwm, _, _] = memory();
+    println!(
+        "{n} particles: load {load:.2} s, prepare {prepare:.2} s, render 16x16 {render:.2} s, prepared {:.0} MB, peak RSS {:.0} MB ({:.0} B/particle), image {}",
+        prepared.memory_bytes() as f64 / (1u64 << 20) as f64,
+        hwm as f64 / (1u64 << 20) as f64,
+        hwm as f64 / n as f64,
+        image.hash().to_hex()
+    );
+    Ok(())
+}
+
 fn main() -> Result<(), String> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     if args.first().map(String::as_str) == Some("--load") {
         return load_one(Path::new(args.get(1).ok_or("--load needs a file")?));
+    }
+    if args.first().map(String::as_str) == Some("--render") {
+        return render_one(Path::new(args.get(1).ok_or("--render needs a file")?));
     }
     if args.first().map(String::as_str) == Some("--write") {
         // `--write DIR N FORMAT`: keep a file for loading by hand (`--load FILE`).
