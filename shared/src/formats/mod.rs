@@ -355,7 +355,11 @@ impl<'a> Source<'a> {
 }
 
 /// Bytes per window of the windowed parsers.
+#[cfg(not(test))]
 pub(crate) const WINDOW: usize = 64 << 20;
+/// Small under test, so that the unit tests cross window boundaries.
+#[cfg(test)]
+pub(crate) const WINDOW: usize = 64 << 10;
 
 /// Read one particle set. Every particle returned has passed
 /// [`crate::scene::validate_particle`].
@@ -550,6 +554,34 @@ mod tests {
         let mut out = vec![p([0.0; 3], 1.0, [1.0; 3], 1.0)];
         let e = load_set_into(&spec(Path::new("a.csv")), dir.path(), &mut out).unwrap_err();
         assert!(e.to_string().contains("line 3"), "{e}");
+        assert_eq!(out.len(), 1);
+    }
+
+    #[test]
+    fn fixed_records_cross_windows_in_order() {
+        // 20 000 records of 8 bytes span three windows under test.
+        let n = 20_000;
+        let data: Vec<u8> = (0..n).flat_map(|i| (i as f64).to_le_bytes()).collect();
+        let parse = |r: &[u8], at: Location| {
+            let x = f64::from_le_bytes(r.try_into().unwrap());
+            if x == 15_000.5 {
+                return Err(FormatError::syntax(Path::new("f"), at, "bad"));
+            }
+            Ok(p([x, 0.0, 0.0], 1.0, [1.0; 3], 1.0))
+        };
+        let mut out = vec![p([-1.0; 3], 1.0, [1.0; 3], 1.0)];
+        parse_fixed_into(&Source::in_memory(&data), &data, 100, 8, n, &mut out, parse).unwrap();
+        assert_eq!(out.len(), n + 1);
+        assert!(out[1..].iter().enumerate().all(|(i, q)| q.center[0] == i as f64));
+        // An error in the third window leaves the output as it was.
+        let mut data = data;
+        data[15_000 * 8..15_001 * 8].copy_from_slice(&15_000.5f64.to_le_bytes());
+        let mut out = vec![p([-1.0; 3], 1.0, [1.0; 3], 1.0)];
+        let e = parse_fixed_into(&Source::in_memory(&data), &data, 100, 8, n, &mut out, parse).unwrap_err();
+        assert!(
+            matches!(e, FormatError::Syntax { at: Location::Byte(b), .. } if b == 100 + 15_000 * 8),
+            "{e}"
+        );
         assert_eq!(out.len(), 1);
     }
 
