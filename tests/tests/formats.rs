@@ -211,3 +211,21 @@ fn errors_reach_the_scene_with_file_and_line() {
     let e = load(dir.path(), "bad.csv", b"x,y,z\n1,2,3\n", "radios = 0.5\n").unwrap_err();
     assert!(matches!(e, SceneError::Parse { .. }), "{e}");
 }
+
+#[test]
+fn scene_types_table_overrides_per_type() {
+    let dir = tempfile::tempdir().unwrap();
+    let dump = "ITEM: TIMESTEP\n0\nITEM: NUMBER OF ATOMS\n3\nITEM: BOX BOUNDS pp pp pp\n0 1\n0 1\n0 1\n\
+                ITEM: ATOMS id type x y z\n1 1 0 0 0\n2 2 1 0 0\n3 3 0 1 0\n";
+    let extra = "radius = 0.25\ncolor = [0.5, 0.5, 0.5]\n[particles.types]\n1 = { radius = 0.6, color = [0.9, 0.1, 0.1] }\n\"2\" = { opacity = 0.2 }\n";
+    let s = load(dir.path(), "run42.dump", dump.as_bytes(), extra).unwrap();
+    let got: Vec<(f64, [f64; 3], f64)> = s.particles.iter().map(|p| (p.radius, p.color, p.opacity)).collect();
+    assert_eq!(
+        got,
+        vec![
+            (0.6, [0.9, 0.1, 0.1], 1.0),
+            (0.25, [0.5, 0.5, 0.5], 0.2),
+            (0.25, [0.5, 0.5, 0.5], 1.0)
+        ]
+    );
+}
