@@ -21,7 +21,7 @@
 use std::path::Path;
 
 use super::resolve::Resolver;
-use super::text::{fields, parse_rows_into, show, trim, Layout, Lines, Role};
+use super::text::{parse_rows_into, show, trim, Layout, Lines, Role};
 use super::{FormatError, Location, ParticleSetSpec, Source};
 use crate::scene::Particle;
 
@@ -218,11 +218,6 @@ fn key_values(line: &[u8]) -> Vec<(String, String)> {
     out
 }
 
-/// Whether a comment line is an extended XYZ header (for tests and sniffing).
-pub fn is_extended(comment: &[u8]) -> bool {
-    fields(comment).any(|f| f.len() > 11 && f[..11].eq_ignore_ascii_case(b"properties="))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -266,7 +261,6 @@ mod tests {
     fn extended_xyz_properties_and_crlf() {
         let text = "2\r\nLattice=\"10 0 0 0 10 0 0 0 10\" Properties=species:S:1:pos:R:3:forces:R:3:radius:R:1:color:R:4 pbc=\"T T T\"\r\n\
                     Fe 1 2 3 9 9 9 0.7 1 0 0 0.5\r\nXx 4 5 6 9 9 9 0.8 0 0 1 1\r\n";
-        assert!(is_extended(text.lines().nth(1).unwrap().as_bytes()));
         let ps = load_bytes("a.extxyz", text.as_bytes(), |_| {}).unwrap();
         assert_eq!(
             ps,
