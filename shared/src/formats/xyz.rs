@@ -220,7 +220,6 @@ fn key_values(line: &[u8]) -> Vec<(String, String)> {
 
 #[cfg(test)]
 mod tests {
-    use super::*;
     use crate::formats::test_util::*;
     use crate::formats::{elements, FormatError, TypeOverride};
     use proptest::prelude::*;
