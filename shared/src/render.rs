@@ -196,7 +196,7 @@ impl Rules {
             gauss: gauss_legendre(n),
             gauss_half: (n >= 2).then(|| gauss_legendre(n / 2)),
             kronrod: if tolerance >= 1e-2 {
-                KronrodPair::gk15()
+                KronrodPair::gk7()
             } else {
                 KronrodPair::gk15()
             },

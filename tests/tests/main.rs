@@ -4,6 +4,7 @@
 
 mod common;
 mod determinism;
+mod formats;
 mod hard_cases;
 mod invariants;
 mod model;
