@@ -13,6 +13,7 @@ use glam::{DVec3, Vec3A};
 use obvhs::aabb::Aabb;
 use obvhs::bvh2::Bvh2;
 use obvhs::{Boundable, BvhBuildParams};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::Sphere;
@@ -56,6 +57,23 @@ impl std::str::FromStr for BvhPreset {
             _ => Err(format!("BVH preset must be fastest, fast, medium or slow, got {s:?}")),
         }
     }
+}
+
+/// Scenes with more spheres than this are built over clusters of 8 (see [`Bvh::build`]).
+pub const CLUSTER_ABOVE: usize = 4_000_000;
+
+/// The 63-bit Morton code of a point in the unit cube (21 bits per axis).
+fn morton(p: DVec3) -> u64 {
+    fn spread(v: f64) -> u64 {
+        let mut x = ((v.clamp(0.0, 1.0) * ((1u64 << 21) - 1) as f64) as u64) & 0x1f_ffff;
+        x = (x | x << 32) & 0x1f_0000_0000_ffff;
+        x = (x | x << 16) & 0x1f_0000_ff00_00ff;
+        x = (x | x << 8) & 0x100f_00f0_0f00_f00f;
+        x = (x | x << 4) & 0x10c3_0c30_c30c_30c3;
+        x = (x | x << 2) & 0x1249_2492_4924_9249;
+        x
+    }
+    spread(p.x) | spread(p.y) << 1 | spread(p.z) << 2
 }
 
 struct PrimBox(Aabb);
@@ -117,7 +135,17 @@ pub struct Bvh {
 
 impl Bvh {
     /// Build over `spheres`; the primitive id of sphere `i` is `i`.
+    ///
+    /// Scenes of more than [`CLUSTER_ABOVE`] spheres are built over clusters of 8 (see
+    /// below): obvhs' build needs some 300 bytes per primitive, which 100 million
+    /// spheres could not afford, while clusters cost about a third more traversal work.
     pub fn build(spheres: &[Sphere], preset: BvhPreset) -> Bvh {
+        let cluster = if spheres.len() > CLUSTER_ABOVE { 8 } else { 1 };
+        Bvh::build_clustered(spheres, preset, cluster)
+    }
+
+    /// Build with `cluster` spheres per tree primitive.
+    pub fn build_clustered(spheres: &[Sphere], preset: BvhPreset, cluster: usize) -> Bvh {
         if spheres.is_empty() {
             return Bvh {
                 nodes: Vec::new(),
@@ -136,36 +164,79 @@ impl Bvh {
         }
         let frame = (lo + hi) * 0.5;
         let extent = (hi - lo).max_element();
-        let boxes: Vec<PrimBox> = spheres
-            .iter()
-            .map(|s| {
-                let a = s.center - frame - s.radius;
-                let b = s.center - frame + s.radius;
-                PrimBox(Aabb::new(
-                    Vec3A::new(f32_down(a.x), f32_down(a.y), f32_down(a.z)),
-                    Vec3A::new(f32_up(b.x), f32_up(b.y), f32_up(b.z)),
-                ))
+        // Cluster the spheres: sort them along a Morton curve (ties by index) and take
+        // runs of `cluster` as the tree's primitives. The tree is then built over N/8
+        // boxes, which keeps obvhs' build memory to about 40 bytes per sphere, and its
+        // leaves hold one cluster each. With `cluster = 1` the tree is obvhs' own.
+        let cluster = cluster.max(1);
+        let order: Vec<u32> = if cluster > 1 {
+            let scale = if extent > 0.0 { 1.0 / extent } else { 0.0 };
+            let mut keyed: Vec<(u64, u32)> = spheres
+                .par_iter()
+                .enumerate()
+                .map(|(i, s)| (morton((s.center - lo) * scale), i as u32))
+                .collect();
+            keyed.par_sort_unstable();
+            keyed.iter().map(|k| k.1).collect()
+        } else {
+            (0..spheres.len() as u32).collect()
+        };
+        let local_box = |s: &Sphere| {
+            let a = s.center - frame - s.radius;
+            let b = s.center - frame + s.radius;
+            Aabb::new(
+                Vec3A::new(f32_down(a.x), f32_down(a.y), f32_down(a.z)),
+                Vec3A::new(f32_up(b.x), f32_up(b.y), f32_up(b.z)),
+            )
+        };
+        let boxes: Vec<PrimBox> = order
+            .par_chunks(cluster)
+            .map(|c| {
+                let mut bx = local_box(&spheres[c[0] as usize]);
+                for &i in &c[1..] {
+                    bx = bx.union(&local_box(&spheres[i as usize]));
+                }
+                PrimBox(bx)
             })
             .collect();
+        let mut params = preset.params();
+        if cluster > 1 {
+            params.max_prims_per_leaf = 1;
+        }
         let mut build_time = std::time::Duration::ZERO;
-        let bvh: Bvh2 = obvhs::bvh2::builder::build_bvh2(&boxes, preset.params(), &mut build_time);
+        let bvh: Bvh2 = obvhs::bvh2::builder::build_bvh2(&boxes, params, &mut build_time);
         drop(boxes);
         // The boxes already contain their spheres exactly; the padding covers the
         // rounding of the f64 slab and distance tests, which is far smaller.
         let pad = 1e-9 * extent.max(f64::MIN_POSITIVE);
+        // Flatten: each leaf lists its spheres contiguously in `prims`.
+        let mut prims = Vec::with_capacity(spheres.len());
         let nodes = bvh
             .nodes
             .iter()
-            .map(|n| Node {
-                lo: DVec3::new(n.aabb.min.x as f64, n.aabb.min.y as f64, n.aabb.min.z as f64) - pad,
-                hi: DVec3::new(n.aabb.max.x as f64, n.aabb.max.y as f64, n.aabb.max.z as f64) + pad,
-                first: n.first_index,
-                count: n.prim_count,
+            .map(|n| {
+                let (first, count) = if n.prim_count > 0 {
+                    let start = prims.len();
+                    let ids = &bvh.primitive_indices[n.first_index as usize..(n.first_index + n.prim_count) as usize];
+                    for &c in ids {
+                        let c = c as usize * cluster;
+                        prims.extend_from_slice(&order[c..(c + cluster).min(order.len())]);
+                    }
+                    (start as u32, (prims.len() - start) as u32)
+                } else {
+                    (n.first_index, 0)
+                };
+                Node {
+                    lo: DVec3::new(n.aabb.min.x as f64, n.aabb.min.y as f64, n.aabb.min.z as f64) - pad,
+                    hi: DVec3::new(n.aabb.max.x as f64, n.aabb.max.y as f64, n.aabb.max.z as f64) + pad,
+                    first,
+                    count,
+                }
             })
             .collect();
         Bvh {
             nodes,
-            prims: bvh.primitive_indices,
+            prims,
             stack_depth: bvh.max_depth + 2,
             frame,
             pad,
@@ -350,8 +421,8 @@ mod tests {
     #[test]
     fn ray_candidates_include_every_hit() {
         let s = spheres(500);
-        for preset in BvhPreset::ALL {
-            let bvh = Bvh::build(&s, preset);
+        for (preset, cluster) in BvhPreset::ALL.into_iter().flat_map(|p| [(p, 1), (p, 8), (p, 3)]) {
+            let bvh = Bvh::build_clustered(&s, preset, cluster);
             for k in 0..200 {
                 let o = DVec3::new(-1.0, (k % 20) as f64 * 0.5, (k / 20) as f64);
                 let d = DVec3::new(1.0, 0.013 * k as f64 % 0.3, 0.02).normalize();
@@ -374,7 +445,7 @@ mod tests {
     #[test]
     fn region_candidates_include_every_meeting_sphere() {
         let s = spheres(500);
-        let bvh = Bvh::build(&s, BvhPreset::Fast);
+        let bvh = Bvh::build_clustered(&s, BvhPreset::Fast, 8);
         let tri = Triangle(
             DVec3::new(0.0, 0.0, 0.0),
             DVec3::new(10.0, 3.0, 5.0),
