@@ -1,6 +1,6 @@
 //! MODEL.md §8: the image bytes do not depend on threads, tile size, tile order or BVH.
 
-use kugel_shared::bvh::BvhPreset;
+use kugel_shared::bvh::{Bvh, BvhPreset};
 use kugel_shared::image::{Image, Tile};
 use kugel_shared::render::{render_tile, PreparedScene};
 use kugel_shared::scene::Scene;
@@ -68,11 +68,18 @@ fn bytes_do_not_depend_on_threads_tiles_order_or_bvh() {
         );
     }
     for preset in BvhPreset::ALL {
-        let p = PreparedScene::new(cloud_scene(24, 16), preset);
+        let mut p = PreparedScene::new(cloud_scene(24, 16), preset);
         assert_eq!(
             render_with(&p, &s, 2, 8, false).hash(),
             want.hash(),
             "BVH preset {preset:?}"
+        );
+        // The clustered tree that scenes of millions of particles get.
+        p.bvh = Bvh::build_clustered(&p.spheres, preset, 8);
+        assert_eq!(
+            render_with(&p, &s, 2, 8, false).hash(),
+            want.hash(),
+            "clustered BVH, preset {preset:?}"
         );
     }
 }
