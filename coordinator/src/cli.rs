@@ -101,12 +101,33 @@ pub struct RenderArgs {
 /// Render a scene on this machine and write the EXR and PNG.
 pub fn run_render(args: &RenderArgs) -> Result<()> {
     let t0 = Instant::now();
-    let scene = load_scene(&args.scene)?;
-    let settings = args.settings.settings(&scene)?;
     check_output_path(&args.output)?;
     let pool = thread_pool(args.threads)?;
+    let spinner = stage("loading the scene and its particle files");
+    let scene = pool.install(|| load_scene(&args.scene));
+    spinner.finish_and_clear();
+    let scene = scene?;
+    let settings = args.settings.settings(&scene)?;
+    let spinner = stage(&format!("building the BVH over {} particles", scene.particles.len()));
     let prepared = pool.install(|| PreparedScene::new(scene, args.settings.bvh));
+    spinner.finish_and_clear();
     let t_load = t0.elapsed();
+    if let Some((lo, hi)) = prepared.bvh.bounds() {
+        eprintln!(
+            "{} particles ({} dropped with opacity 0, {} opaque), bounds [{:.4}, {:.4}, {:.4}] .. [{:.4}, {:.4}, {:.4}], {:.1} MiB, prepared in {:.2} s",
+            prepared.spheres.len(),
+            prepared.dropped_transparent,
+            prepared.opaque_count,
+            lo.x,
+            lo.y,
+            lo.z,
+            hi.x,
+            hi.y,
+            hi.z,
+            prepared.memory_bytes() as f64 / (1 << 20) as f64,
+            t_load.as_secs_f64()
+        );
+    }
     let image = pool.install(|| render_with_progress(&prepared, &settings, args.tile_size.max(1)));
     let t_render = t0.elapsed() - t_load;
     image.write_exr(&args.output)?;
@@ -133,6 +154,17 @@ pub fn run_render(args: &RenderArgs) -> Result<()> {
         image.max_error() as f64 / prepared.l_scale.max(f64::MIN_POSITIVE),
     );
     Ok(())
+}
+
+/// A spinner for a stage without a known length, on a terminal only.
+fn stage(message: &str) -> ProgressBar {
+    if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+        return ProgressBar::hidden();
+    }
+    let b = ProgressBar::new_spinner();
+    b.set_message(message.to_owned());
+    b.enable_steady_tick(std::time::Duration::from_millis(120));
+    b
 }
 
 fn yes_no(b: bool) -> &'static str {
