@@ -129,16 +129,24 @@ impl Image {
     }
 
     /// Write RGBA f32 linear OpenEXR, atomically: a temporary file beside `path`, then a
-    /// rename, so an interrupted run never leaves a half-written image.
+    /// rename, so an interrupted run never leaves a half-written image. The file's bytes
+    /// are a function of the pixels alone.
     pub fn write_exr(&self, path: &Path) -> Result<(), OutputError> {
         use exr::prelude::*;
         let w = self.width as usize;
         write_atomically(path, |tmp| {
-            write_rgba_file(tmp, w, self.height as usize, |x, y| {
+            let channels = SpecificChannels::rgba(|Vec2(x, y): Vec2<usize>| {
                 let p = self.pixels[y * w + x].rgba;
                 (p[0], p[1], p[2], p[3])
-            })
-            .map_err(|e| e.to_string())
+            });
+            // Compress and write block by block in order: parallel compression writes
+            // blocks as they finish, so the file's bytes would vary from run to run
+            // although its pixels do not. The same image gives the same file.
+            exr::image::Image::from_channels((w, self.height as usize), channels)
+                .write()
+                .non_parallel()
+                .to_file(tmp)
+                .map_err(|e| e.to_string())
         })
     }
 
@@ -233,6 +241,22 @@ mod tests {
         assert_eq!(srgb8(0.0), 0);
         assert_eq!(srgb8(1.0), 255);
         assert_eq!(srgb8(0.5), 188);
+    }
+
+    #[test]
+    fn exr_files_are_byte_identical_for_identical_images() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut im = Image::new(97, 61);
+        for (k, p) in im.pixels.iter_mut().enumerate() {
+            let v = (k as f32 * 0.37).sin().abs();
+            p.rgba = [v, 1.0 - v, v * v, 0.5];
+        }
+        let (a, b) = (dir.path().join("a.exr"), dir.path().join("b.exr"));
+        im.write_exr(&a).unwrap();
+        for _ in 0..3 {
+            im.write_exr(&b).unwrap();
+            assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+        }
     }
 
     #[test]

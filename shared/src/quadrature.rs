@@ -1,4 +1,4 @@
-//! Quadrature rules on `[0, 1]`: Gauss–Legendre of any order, the embedded
+//! Quadrature on `[0, 1]` and its drivers: Gauss–Legendre of any order, the embedded
 //! Gauss–Kronrod pairs G3/K7 and G7/K15, and the seed's left Riemann sum (MODEL.md §6).
 //!
 //! Every rule here has positive weights that sum to 1 (up to rounding), so a quadrature
@@ -178,6 +178,142 @@ pub fn smooth_left(u: f64) -> (f64, f64) {
 pub fn smooth_right(u: f64) -> (f64, f64) {
     let v = 1.0 - u;
     (1.0 - v * v, 2.0 * v)
+}
+
+/// The map from `u ∈ [0, 1]` to `w ∈ [wa, wb]`, smoothing tangency ends.
+pub struct Substitution {
+    pub wa: f64,
+    pub wb: f64,
+    pub left: bool,
+    pub right: bool,
+}
+
+impl Substitution {
+    #[inline]
+    pub fn map(&self, u: f64) -> (f64, f64) {
+        let (s, ds) = match (self.left, self.right) {
+            (true, true) => smooth_step(u),
+            (true, false) => smooth_left(u),
+            (false, true) => smooth_right(u),
+            (false, false) => (u, 1.0),
+        };
+        let h = self.wb - self.wa;
+        (self.wa + h * s, h * ds)
+    }
+}
+
+/// `∫_{ua}^{ub} S(w(u)) w'(u) du` by the rule `(nodes, weights)` on `[0, 1]`.
+pub fn apply_rule(
+    nodes: &[f64],
+    weights: &[f64],
+    ua: f64,
+    ub: f64,
+    map: &Substitution,
+    f: &mut impl FnMut(f64) -> [f64; 3],
+) -> [f64; 3] {
+    let h = ub - ua;
+    let mut acc = [0.0; 3];
+    for (&x, &wt) in nodes.iter().zip(weights) {
+        if wt == 0.0 {
+            continue;
+        }
+        let (w, dw) = map.map(ua + h * x);
+        let s = f(w);
+        for c in 0..3 {
+            acc[c] += wt * h * dw * s[c];
+        }
+    }
+    acc
+}
+
+/// One Gauss–Kronrod interval of the global adaptive rule.
+struct Interval {
+    map: usize,
+    ua: f64,
+    ub: f64,
+    value: [f64; 3],
+    err: f64,
+}
+
+/// Apply the Kronrod pair on `[ua, ub]` of substitution `map`.
+fn kronrod_interval(
+    pair: &KronrodPair,
+    maps: &[Substitution],
+    map: usize,
+    ua: f64,
+    ub: f64,
+    f: &mut impl FnMut(f64) -> [f64; 3],
+) -> Interval {
+    let h = ub - ua;
+    let mut k = [0.0; 3];
+    let mut g = [0.0; 3];
+    for i in 0..pair.nodes.len() {
+        let (w, dw) = maps[map].map(ua + h * pair.nodes[i]);
+        let s = f(w);
+        for c in 0..3 {
+            k[c] += pair.kronrod[i] * h * dw * s[c];
+            g[c] += pair.gauss[i] * h * dw * s[c];
+        }
+    }
+    let err = (0..3).map(|c| (k[c] - g[c]).abs()).fold(0.0, f64::max);
+    Interval {
+        map,
+        ua,
+        ub,
+        value: k,
+        err,
+    }
+}
+
+/// Globally adaptive Gauss–Kronrod (QUADPACK's qag strategy) over the sub-intervals
+/// `maps`: bisect the interval with the largest `|K − G|` until the sum of the estimates
+/// is within `allowed`, or 2,000 intervals are in use. Every decision depends only on
+/// computed values (ties: the interval first in order), so the result is deterministic
+/// (MODEL.md §6). Returns the sum of the Kronrod values and of the estimates.
+pub fn adaptive(
+    pair: &KronrodPair,
+    maps: &[Substitution],
+    allowed: f64,
+    f: &mut impl FnMut(f64) -> [f64; 3],
+    intervals: &mut u32,
+) -> ([f64; 3], f64) {
+    const MAX_INTERVALS: usize = 2000;
+    let mut list: Vec<Interval> = (0..maps.len())
+        .map(|m| kronrod_interval(pair, maps, m, 0.0, 1.0, f))
+        .collect();
+    loop {
+        let total_err: f64 = list.iter().map(|i| i.err).sum();
+        if total_err <= allowed || list.len() >= MAX_INTERVALS {
+            break;
+        }
+        // The worst interval; among equals the first.
+        let mut worst = 0;
+        for (n, iv) in list.iter().enumerate() {
+            if iv.err > list[worst].err {
+                worst = n;
+            }
+        }
+        let iv = &list[worst];
+        let (m, ua, ub) = (iv.map, iv.ua, iv.ub);
+        let mid = 0.5 * (ua + ub);
+        if !(mid > ua && mid < ub) {
+            break;
+        }
+        let left = kronrod_interval(pair, maps, m, ua, mid, f);
+        let right = kronrod_interval(pair, maps, m, mid, ub, f);
+        list[worst] = left;
+        list.insert(worst + 1, right);
+    }
+    *intervals += list.len() as u32;
+    let mut v = [0.0; 3];
+    let mut e = 0.0;
+    for iv in &list {
+        for c in 0..3 {
+            v[c] += iv.value[c];
+        }
+        e += iv.err;
+    }
+    (v, e)
 }
 
 #[cfg(test)]
