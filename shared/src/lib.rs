@@ -21,9 +21,11 @@ pub mod formats;
 pub mod geometry;
 pub mod image;
 pub mod model;
+pub mod protocol;
 pub mod quadrature;
 pub mod render;
 pub mod scene;
+pub mod scheduler;
 pub mod settings;
 
 pub use render::{render_tile, PreparedScene};
