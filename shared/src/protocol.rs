@@ -34,6 +34,7 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
 
+use crate::bvh::BvhPreset;
 use crate::image::{Tile, TileImage};
 use crate::settings::RenderSettings;
 
@@ -116,6 +117,8 @@ pub struct JobInfo {
     /// Size of the postcard-encoded scene the coordinator would send.
     pub scene_bytes: u64,
     pub settings: RenderSettings,
+    /// The tree the worker should build (changes speed, never pixels).
+    pub bvh: BvhPreset,
     /// How often the worker must send a heartbeat while it holds leases.
     pub heartbeat_ms: u64,
 }
@@ -488,6 +491,78 @@ where
         Ok(Ok(None)) => Err(ProtocolError::Closed(expected)),
         Ok(Err(e)) => Err(e),
     }
+}
+
+/// Why a client's handshake failed.
+#[derive(Debug, thiserror::Error)]
+pub enum HandshakeError {
+    #[error(transparent)]
+    Protocol(#[from] ProtocolError),
+    #[error("the coordinator refused us: {0}")]
+    Refused(String),
+    #[error("the coordinator could not prove it holds our token: wrong token on one side (KUGEL_TOKEN / --token-file), or not our coordinator")]
+    CoordinatorProof,
+}
+
+/// The client's side of the handshake, as a worker or a status client: returns the
+/// authenticated connection. Fails if the coordinator cannot prove it holds the token.
+pub async fn client_handshake(
+    stream: tokio::net::TcpStream,
+    key: &AuthKey,
+    role: Role,
+    name: &str,
+    threads: u32,
+) -> Result<Connection<tokio::net::TcpStream>, HandshakeError> {
+    let mut conn = Connection::new(stream);
+    let nonce = random_bytes::<32>();
+    conn.send(&WorkerMsg::Hello {
+        magic: MAGIC,
+        version: PROTOCOL_VERSION,
+        role,
+        name: name.to_owned(),
+        threads,
+        nonce,
+    })
+    .await?;
+    let hs = std::time::Duration::from_secs(30);
+    let challenge: CoordMsg = expect_frame(&mut conn, "Challenge", hs).await?;
+    let (cnonce, proof) = match challenge {
+        CoordMsg::Challenge {
+            magic,
+            version,
+            nonce: cnonce,
+            proof,
+        } => {
+            if magic != MAGIC {
+                return Err(ProtocolError::BadMagic.into());
+            }
+            if version != PROTOCOL_VERSION {
+                return Err(ProtocolError::Version {
+                    theirs: version,
+                    ours: PROTOCOL_VERSION,
+                }
+                .into());
+            }
+            (cnonce, proof)
+        }
+        CoordMsg::Refused { reason } => return Err(HandshakeError::Refused(reason)),
+        other => {
+            return Err(ProtocolError::Unexpected {
+                got: coord_msg_name(&other).into(),
+                expected: "Challenge",
+            }
+            .into())
+        }
+    };
+    if key.coordinator_proof(&nonce, &cnonce) != blake3::Hash::from(proof) {
+        return Err(HandshakeError::CoordinatorProof);
+    }
+    conn.send(&WorkerMsg::Auth {
+        proof: *key.worker_proof(&cnonce, &nonce).as_bytes(),
+    })
+    .await?;
+    conn.set_max_frame(MAX_FRAME);
+    Ok(conn)
 }
 
 #[cfg(test)]

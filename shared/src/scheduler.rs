@@ -331,7 +331,7 @@ impl Scheduler {
 
     /// A result from `w` for `tile` with hash `hash`.
     pub fn submit(&mut self, w: WorkerId, tile: u32, hash: Hash) -> Verdict {
-        if !self.workers.get(&w).is_some_and(|s| !s.excluded) {
+        if self.workers.get(&w).is_none_or(|s| s.excluded) {
             return Verdict::Excluded;
         }
         let Some(slot) = self.slots.get_mut(tile as usize) else {
@@ -393,14 +393,17 @@ impl Scheduler {
         Verdict::Recorded
     }
 
-    /// The accepted tile is durable: it counts as done.
-    pub fn committed(&mut self, tile: u32) {
+    /// The accepted tile is durable: it counts as done. False if the tile was not
+    /// awaiting commit (it was revoked meanwhile, or is already done).
+    pub fn committed(&mut self, tile: u32) -> bool {
         if let Some(slot) = self.slots.get_mut(tile as usize) {
             if let Phase::Committing(h) = slot.phase {
                 slot.phase = Phase::Done(h);
                 self.done += 1;
+                return true;
             }
         }
+        false
     }
 
     /// The committed hash of every tile, in order, once all are done.
@@ -433,7 +436,8 @@ mod tests {
 
     fn accept_and_commit(s: &mut Scheduler, w: WorkerId, t: u32, hash: Hash) {
         assert!(matches!(s.submit(w, t, hash), Verdict::Accept { .. }));
-        s.committed(t);
+        assert!(s.committed(t));
+        assert!(!s.committed(t), "committing twice counts once");
     }
 
     #[test]

@@ -1,0 +1,354 @@
+//! The `kugel-worker` process: joins a coordinator, loads the job's scene, renders the
+//! tiles it leases and returns each with the BLAKE3 hash of its canonical bytes.
+//!
+//! The async runtime only talks to the coordinator; tiles render on a dedicated rayon
+//! pool and come back over a channel, so a long tile never delays a heartbeat.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{anyhow, bail, Context, Result};
+use kugel_shared::image::TileImage;
+use kugel_shared::protocol::{
+    client_handshake, coord_msg_name, expect_frame, hex, AuthKey, Connection, CoordMsg, JobInfo,
+    ProtocolError, Role, TileResult, WorkerMsg,
+};
+use kugel_shared::{render_tile, PreparedScene, Scene};
+use tokio::net::TcpStream;
+use tokio::sync::mpsc;
+use tracing::{info, warn};
+
+/// The environment variable that makes a worker deliberately wrong, for testing the
+/// coordinator's verification: `flip-bit:N` flips one bit of tile `N`'s first pixel.
+pub const FAULT_ENV: &str = "KUGEL_WORKER_FAULT";
+
+/// A deliberate fault (tests only).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Fault {
+    /// Flip the lowest bit of the red channel of the first pixel of tile `tile`, and hash
+    /// the flipped pixels, so only a second render can notice.
+    FlipBit { tile: u32 },
+}
+
+impl std::str::FromStr for Fault {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Fault, String> {
+        s.strip_prefix("flip-bit:")
+            .and_then(|n| n.parse().ok())
+            .map(|tile| Fault::FlipBit { tile })
+            .ok_or_else(|| format!("{FAULT_ENV} must be flip-bit:N with N a tile index, got {s:?}"))
+    }
+}
+
+/// How a worker runs.
+#[derive(Clone, Debug)]
+pub struct WorkerOptions {
+    /// Rendering threads (default: all cores).
+    pub threads: usize,
+    /// Name for the coordinator's logs and `kugel status`.
+    pub name: String,
+    /// Directory of scenes by hash; a scene found here is not downloaded again.
+    pub cache_dir: Option<PathBuf>,
+    pub fault: Option<Fault>,
+}
+
+impl WorkerOptions {
+    /// Defaults: all cores, `host:pid`, no cache, the fault from `KUGEL_WORKER_FAULT`.
+    pub fn from_env(threads: Option<usize>) -> Result<WorkerOptions> {
+        let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+            .map(|h| h.trim().to_owned())
+            .unwrap_or_else(|_| "worker".into());
+        let fault = match std::env::var(FAULT_ENV) {
+            Ok(v) if !v.is_empty() => Some(v.parse().map_err(|e: String| anyhow!(e))?),
+            _ => None,
+        };
+        Ok(WorkerOptions {
+            threads: threads.unwrap_or_else(|| {
+                std::thread::available_parallelism()
+                    .map(|n| n.get())
+                    .unwrap_or(1)
+            }),
+            name: format!("{host}:{}", std::process::id()),
+            cache_dir: None,
+            fault,
+        })
+    }
+}
+
+/// What a worker did.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct WorkerReport {
+    pub tiles_rendered: u64,
+}
+
+/// Connect to `addr`, retrying until `timeout` (the coordinator may still be starting).
+pub async fn connect(addr: &str, timeout: Duration) -> Result<TcpStream> {
+    let deadline = tokio::time::Instant::now() + timeout;
+    loop {
+        match TcpStream::connect(addr).await {
+            Ok(s) => {
+                let _ = s.set_nodelay(true);
+                return Ok(s);
+            }
+            Err(e) if tokio::time::Instant::now() >= deadline => {
+                bail!(
+                    "cannot connect to the coordinator at {addr} within {} s: {e}",
+                    timeout.as_secs()
+                )
+            }
+            Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
+        }
+    }
+}
+
+/// Work for the coordinator on `stream` until it says the job is done.
+pub async fn run(stream: TcpStream, key: &AuthKey, opts: &WorkerOptions) -> Result<WorkerReport> {
+    let pool = Arc::new(
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(opts.threads.max(1))
+            .thread_name(|i| format!("kugel-render-{i}"))
+            .build()
+            .context("building the render thread pool")?,
+    );
+    let mut conn =
+        client_handshake(stream, key, Role::Worker, &opts.name, opts.threads as u32).await?;
+    let info =
+        match expect_frame::<_, CoordMsg>(&mut conn, "Welcome", Duration::from_secs(30)).await? {
+            CoordMsg::Welcome(info) => info,
+            CoordMsg::Refused { reason } => bail!("the coordinator refused us: {reason}"),
+            other => {
+                return Err(ProtocolError::Unexpected {
+                    got: coord_msg_name(&other).into(),
+                    expected: "Welcome",
+                }
+                .into())
+            }
+        };
+    info!(job = %hex(&info.job_id), scene = %hex(&info.scene_hash), "joined");
+    let scene = obtain_scene(&mut conn, &info, opts.cache_dir.as_deref()).await?;
+    let scene_hash = *scene.content_hash().as_bytes();
+    let prepared = on_pool(&pool, {
+        let bvh = info.bvh;
+        move || PreparedScene::new(scene, bvh)
+    })
+    .await?;
+    conn.send(&WorkerMsg::Ready { scene_hash }).await?;
+    render_loop(conn, pool, Arc::new(prepared), &info, opts).await
+}
+
+/// Run `f` on the render pool and await its result without blocking the runtime.
+async fn on_pool<T: Send + 'static>(
+    pool: &rayon::ThreadPool,
+    f: impl FnOnce() -> T + Send + 'static,
+) -> Result<T> {
+    let (tx, rx) = tokio::sync::oneshot::channel();
+    pool.spawn(move || {
+        let _ = tx.send(f());
+    });
+    rx.await.map_err(|_| anyhow!("a render thread panicked"))
+}
+
+/// The job's scene: from the cache if it holds one with the right hash, else from the
+/// coordinator (then cached).
+async fn obtain_scene(
+    conn: &mut Connection<TcpStream>,
+    info: &JobInfo,
+    cache: Option<&Path>,
+) -> Result<Scene> {
+    let cached = cache.map(|d| d.join(format!("{}.scene", hex(&info.scene_hash))));
+    if let Some(path) = &cached {
+        if let Ok(bytes) = std::fs::read(path) {
+            match decode_scene(bytes, info.scene_hash).await {
+                Ok(s) => {
+                    info!(path = %path.display(), "scene from the cache");
+                    return Ok(s);
+                }
+                Err(e) => warn!(path = %path.display(), "ignoring cached scene: {e}"),
+            }
+        }
+    }
+    conn.send(&WorkerMsg::NeedScene).await?;
+    let bytes = match expect_frame::<_, CoordMsg>(conn, "Scene", Duration::from_secs(600)).await? {
+        CoordMsg::Scene { bytes } => bytes,
+        CoordMsg::Refused { reason } => bail!("the coordinator refused us: {reason}"),
+        other => {
+            return Err(ProtocolError::Unexpected {
+                got: coord_msg_name(&other).into(),
+                expected: "Scene",
+            }
+            .into())
+        }
+    };
+    let to_cache = cached.as_ref().map(|_| bytes.clone());
+    let scene = decode_scene(bytes, info.scene_hash).await?;
+    if let (Some(path), Some(bytes)) = (&cached, to_cache) {
+        if let Some(dir) = path.parent() {
+            let _ = std::fs::create_dir_all(dir);
+        }
+        if let Err(e) = kugel_shared::image::write_bytes_atomically(path, &bytes) {
+            warn!("cannot cache the scene: {e}");
+        }
+    }
+    Ok(scene)
+}
+
+/// Decode a postcard scene and check it against the job's hash (off the runtime: a big
+/// scene takes a while).
+async fn decode_scene(bytes: Vec<u8>, want: [u8; 32]) -> Result<Scene> {
+    tokio::task::spawn_blocking(move || {
+        let scene: Scene =
+            postcard::from_bytes(&bytes).map_err(|e| anyhow!("undecodable scene: {e}"))?;
+        let got = scene.content_hash();
+        if got.as_bytes() != &want {
+            bail!(
+                "scene hash {} differs from the job's {}",
+                got.to_hex(),
+                hex(&want)
+            );
+        }
+        Ok(scene)
+    })
+    .await?
+}
+
+/// Render one tile and hash its canonical bytes (on a pool thread).
+fn render_and_hash(
+    scene: &PreparedScene,
+    info: &JobInfo,
+    index: u32,
+    tile: kugel_shared::image::Tile,
+    fault: Option<Fault>,
+) -> TileResult {
+    let mut img: TileImage = render_tile(scene, &info.settings, tile);
+    if fault == Some(Fault::FlipBit { tile: index }) {
+        if let Some(p) = img.pixels.first_mut() {
+            p.rgba[0] = f32::from_bits(p.rgba[0].to_bits() ^ 1);
+        }
+    }
+    TileResult {
+        job_id: info.job_id,
+        index,
+        hash: *img.hash().as_bytes(),
+        tile: img,
+    }
+}
+
+async fn render_loop(
+    mut conn: Connection<TcpStream>,
+    pool: Arc<rayon::ThreadPool>,
+    scene: Arc<PreparedScene>,
+    info: &JobInfo,
+    opts: &WorkerOptions,
+) -> Result<WorkerReport> {
+    let threads = opts.threads.max(1);
+    // Keep twice as many tiles as threads on hand, and ask for more when the queue falls
+    // to the thread count, so the pool never waits for the network.
+    let depth = (2 * threads) as u32;
+    let (tx, mut rx) = mpsc::unbounded_channel::<TileResult>();
+    let mut in_flight: u32 = 0;
+    let mut requested = true;
+    let mut retry_at: Option<tokio::time::Instant> = None;
+    let mut report = WorkerReport::default();
+    let mut heartbeat = tokio::time::interval(Duration::from_millis(info.heartbeat_ms.max(10)));
+    heartbeat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    conn.send(&WorkerMsg::Request { max: depth }).await?;
+    loop {
+        enum Event {
+            Frame(Option<CoordMsg>),
+            Rendered(TileResult),
+            Heartbeat,
+            Retry,
+        }
+        let event = tokio::select! {
+            f = conn.read_frame::<CoordMsg>() => Event::Frame(f?),
+            Some(r) = rx.recv() => Event::Rendered(r),
+            _ = heartbeat.tick() => Event::Heartbeat,
+            _ = tokio::time::sleep_until(retry_at.unwrap_or_else(tokio::time::Instant::now)), if retry_at.is_some() => Event::Retry,
+        };
+        match event {
+            Event::Frame(None) => {
+                bail!("the coordinator closed the connection before the job was done")
+            }
+            Event::Frame(Some(m)) => match m {
+                CoordMsg::Lease { job_id, tiles } => {
+                    requested = false;
+                    if job_id != info.job_id {
+                        bail!(
+                            "the coordinator leased tiles of job {} in job {}",
+                            hex(&job_id),
+                            hex(&info.job_id)
+                        );
+                    }
+                    for t in tiles {
+                        in_flight += 1;
+                        let (scene, info, tx, fault) =
+                            (scene.clone(), info.clone(), tx.clone(), opts.fault);
+                        pool.spawn_fifo(move || {
+                            let _ = tx.send(render_and_hash(&scene, &info, t.index, t.tile, fault));
+                        });
+                    }
+                }
+                CoordMsg::Wait { retry_ms } => {
+                    requested = false;
+                    retry_at = Some(
+                        tokio::time::Instant::now()
+                            + Duration::from_millis(retry_ms.clamp(1, 10_000) as u64),
+                    );
+                }
+                CoordMsg::Done => {
+                    info!(tiles = report.tiles_rendered, "job done");
+                    return Ok(report);
+                }
+                CoordMsg::Refused { reason } => bail!("the coordinator refused us: {reason}"),
+                CoordMsg::Rejected { index, reason } => {
+                    warn!(tile = index, "the coordinator rejected a result: {reason}")
+                }
+                other => {
+                    return Err(ProtocolError::Unexpected {
+                        got: coord_msg_name(&other).into(),
+                        expected: "Lease, Wait or Done",
+                    }
+                    .into())
+                }
+            },
+            Event::Rendered(r) => {
+                in_flight -= 1;
+                report.tiles_rendered += 1;
+                conn.write_frame(&WorkerMsg::Result(r))?;
+                // Send every result that is ready in the same write.
+                while let Ok(r) = rx.try_recv() {
+                    in_flight -= 1;
+                    report.tiles_rendered += 1;
+                    conn.write_frame(&WorkerMsg::Result(r))?;
+                }
+            }
+            Event::Heartbeat => conn.write_frame(&WorkerMsg::Heartbeat)?,
+            Event::Retry => retry_at = None,
+        }
+        if !requested && retry_at.is_none() && in_flight <= threads as u32 {
+            conn.write_frame(&WorkerMsg::Request {
+                max: depth - in_flight,
+            })?;
+            requested = true;
+        }
+        if conn.pending_write() > 0 {
+            conn.flush().await?;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fault_spec_parses() {
+        assert_eq!(
+            "flip-bit:7".parse::<Fault>(),
+            Ok(Fault::FlipBit { tile: 7 })
+        );
+        assert!("flip-bit:x".parse::<Fault>().is_err());
+        assert!("crash".parse::<Fault>().is_err());
+    }
+}
