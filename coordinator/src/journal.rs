@@ -10,7 +10,7 @@
 //! has the same pixels both times, and a `Revoke` (a tile decided by a worker later found
 //! faulty) reopens it.
 //!
-//! `DIR/scene.postcard` holds the job's scene, so that `kugel resume DIR` needs nothing
+//! `DIR/scene.postcard` holds the job's scene (`protocol::encode_scene`), so that `kugel resume DIR` needs nothing
 //! but the directory.
 
 use std::collections::BTreeMap;
@@ -202,7 +202,7 @@ impl Journal {
         std::fs::create_dir_all(dir).map_err(io_err(dir))?;
         if !path.exists() {
             let scene_path = dir.join(SCENE_FILE);
-            let bytes = postcard::to_stdvec(scene).expect("postcard encodes a Scene");
+            let bytes = kugel_shared::protocol::encode_scene(scene);
             kugel_shared::image::write_bytes_atomically(&scene_path, &bytes).map_err(|e| {
                 JournalError::Decode {
                     path: scene_path.clone(),
@@ -303,10 +303,11 @@ impl Journal {
         let replay = Journal::replay(&dir.join(JOURNAL_FILE))?;
         let scene_path = dir.join(SCENE_FILE);
         let bytes = std::fs::read(&scene_path).map_err(io_err(&scene_path))?;
-        let scene: Scene = postcard::from_bytes(&bytes).map_err(|e| JournalError::Decode {
-            path: scene_path.clone(),
-            message: format!("cannot decode the stored scene: {e}"),
-        })?;
+        let scene =
+            kugel_shared::protocol::decode_scene(&bytes).map_err(|e| JournalError::Decode {
+                path: scene_path.clone(),
+                message: format!("cannot decode the stored scene: {e}"),
+            })?;
         if scene.content_hash().as_bytes() != &replay.header.scene_hash {
             return Err(JournalError::SceneMismatch { path: scene_path });
         }
@@ -418,7 +419,7 @@ mod tests {
         }
         let (hdr, sc) = Journal::load_job(dir.path()).unwrap();
         assert_eq!(hdr, h);
-        assert_eq!(sc, s);
+        assert_eq!(sc.content_hash(), s.content_hash());
     }
 
     #[test]

@@ -189,7 +189,7 @@ impl Job {
         if discarded_bytes > 0 {
             warn!("discarded a torn journal record ({discarded_bytes} bytes) at the end of the journal");
         }
-        let scene_bytes = Arc::new(postcard::to_stdvec(&spec.scene).context("encoding the scene")?);
+        let scene_bytes = Arc::new(kugel_shared::protocol::encode_scene(&spec.scene));
         Ok(Job {
             header,
             bvh: spec.bvh,

@@ -114,7 +114,7 @@ pub struct JobInfo {
     pub job_id: JobId,
     /// `Scene::content_hash` of the job's scene.
     pub scene_hash: [u8; 32],
-    /// Size of the postcard-encoded scene the coordinator would send.
+    /// Size of the encoded scene ([`encode_scene`]) the coordinator would send.
     pub scene_bytes: u64,
     pub settings: RenderSettings,
     /// The tree the worker should build (changes speed, never pixels).
@@ -141,7 +141,7 @@ pub enum CoordMsg {
         proof: [u8; 32],
     },
     Welcome(JobInfo),
-    /// The postcard encoding of the validated `Scene`.
+    /// The validated scene, as [`encode_scene`] writes it.
     Scene {
         bytes: Vec<u8>,
     },
@@ -274,16 +274,10 @@ impl<S: AsyncRead + AsyncWrite + Unpin> Connection<S> {
             }
             let want = self.wanted_len();
             let spare = want.saturating_sub(self.rbuf.len()).clamp(4096, 1 << 20);
-            let old_len = self.rbuf.len();
-            self.rbuf.resize(old_len + spare, 0);
-            let n = match self.stream.read(&mut self.rbuf[old_len..]).await {
-                Ok(n) => n,
-                Err(e) => {
-                    self.rbuf.truncate(old_len);
-                    return Err(e.into());
-                }
-            };
-            self.rbuf.truncate(old_len + n);
+            self.rbuf.reserve(spare);
+            // `read_buf` appends to the Vec only when data has arrived, so dropping this
+            // future midway (a `select!` taking another branch) loses nothing.
+            let n = self.stream.read_buf(&mut self.rbuf).await?;
             if n == 0 {
                 if have == 0 {
                     return Ok(None);
@@ -493,6 +487,94 @@ where
     }
 }
 
+/// The scene as it travels and as journals store it: postcard of plain structs. (The
+/// scene file's `Light` is an internally tagged enum, which only self-describing formats
+/// can decode, so lights travel as [`WireLight`].) The `[render]` table is not sent:
+/// settings travel on their own in [`JobInfo`].
+#[derive(Serialize, Deserialize)]
+struct WireScene {
+    image: crate::scene::ImageSpec,
+    camera: crate::scene::CameraSpec,
+    lights: Vec<WireLight>,
+    particles: Vec<crate::scene::Particle>,
+}
+
+#[derive(Serialize, Deserialize)]
+enum WireLight {
+    Directional {
+        direction: [f64; 3],
+        intensity: [f64; 3],
+    },
+    Point {
+        position: [f64; 3],
+        intensity: [f64; 3],
+    },
+}
+
+/// Encode a validated scene for the wire (lossless: `Scene::content_hash` survives).
+pub fn encode_scene(scene: &crate::Scene) -> Vec<u8> {
+    use crate::scene::Light;
+    let wire = WireScene {
+        image: scene.image.clone(),
+        camera: scene.camera.clone(),
+        lights: scene
+            .lights
+            .iter()
+            .map(|l| match *l {
+                Light::Directional {
+                    direction,
+                    intensity,
+                } => WireLight::Directional {
+                    direction,
+                    intensity,
+                },
+                Light::Point {
+                    position,
+                    intensity,
+                } => WireLight::Point {
+                    position,
+                    intensity,
+                },
+            })
+            .collect(),
+        particles: scene.particles.clone(),
+    };
+    postcard::to_stdvec(&wire).expect("postcard encodes plain structs into a Vec")
+}
+
+/// Decode [`encode_scene`]'s bytes. The caller checks `content_hash` against the job's.
+pub fn decode_scene(bytes: &[u8]) -> Result<crate::Scene, ProtocolError> {
+    use crate::scene::Light;
+    let w: WireScene =
+        postcard::from_bytes(bytes).map_err(|e| ProtocolError::Decode(format!("scene: {e}")))?;
+    Ok(crate::Scene {
+        image: w.image,
+        camera: w.camera,
+        lights: w
+            .lights
+            .into_iter()
+            .map(|l| match l {
+                WireLight::Directional {
+                    direction,
+                    intensity,
+                } => Light::Directional {
+                    direction,
+                    intensity,
+                },
+                WireLight::Point {
+                    position,
+                    intensity,
+                } => Light::Point {
+                    position,
+                    intensity,
+                },
+            })
+            .collect(),
+        particles: w.particles,
+        render: Default::default(),
+    })
+}
+
 /// Why a client's handshake failed.
 #[derive(Debug, thiserror::Error)]
 pub enum HandshakeError {
@@ -625,6 +707,34 @@ mod tests {
     }
 
     #[test]
+    fn a_read_cancelled_midway_loses_no_bytes() {
+        rt().block_on(async {
+            let (mut a, b) = tokio::io::duplex(64);
+            let mut rx = Connection::new(b);
+            rx.set_max_frame(MAX_FRAME);
+            let mut frame = Connection::new(tokio::io::duplex(1).0);
+            frame.write_frame(&WorkerMsg::Request { max: 3 }).unwrap();
+            let bytes = frame.wbuf.clone();
+            // Half a frame, then a read that is cancelled, then the rest.
+            a.write_all(&bytes[..3]).await.unwrap();
+            let r = tokio::time::timeout(
+                std::time::Duration::from_millis(20),
+                rx.read_frame::<WorkerMsg>(),
+            )
+            .await;
+            assert!(
+                r.is_err(),
+                "the frame is incomplete, so the read must still be waiting"
+            );
+            a.write_all(&bytes[3..]).await.unwrap();
+            assert_eq!(
+                rx.read_frame::<WorkerMsg>().await.unwrap(),
+                Some(WorkerMsg::Request { max: 3 })
+            );
+        });
+    }
+
+    #[test]
     fn oversized_length_is_refused_before_allocation() {
         rt().block_on(async {
             let (mut a, b) = tokio::io::duplex(64);
@@ -700,6 +810,43 @@ mod tests {
             AuthKey::from_token("0123456789abcdef-token\n").unwrap().0,
             k.0
         );
+    }
+
+    #[test]
+    fn scenes_round_trip_with_their_hash() {
+        let text = r#"
+            [image]
+            width = 8
+            height = 4
+            [camera]
+            eye = [0.0, 0.1, 5.0]
+            look_at = [0.0, 0.0, 0.0]
+            fov_y_deg = 40.0
+            [[light]]
+            kind = "point"
+            position = [1.0, 2.0, 3.0]
+            [[light]]
+            kind = "directional"
+            direction = [0.0, -1.0, 0.0]
+            [[particle]]
+            center = [0.1, 0.2, 0.3]
+            radius = 0.7
+            color = [0.3, 0.2, 0.1]
+            opacity = 0.5
+        "#;
+        let s = crate::Scene::from_toml_str(
+            text,
+            std::path::Path::new("t.toml"),
+            std::path::Path::new("."),
+        )
+        .unwrap();
+        let back = decode_scene(&encode_scene(&s)).unwrap();
+        assert_eq!(back.content_hash(), s.content_hash());
+        assert_eq!(
+            (back.lights.clone(), back.particles.clone()),
+            (s.lights.clone(), s.particles.clone())
+        );
+        assert!(decode_scene(&[1, 2, 3]).is_err());
     }
 
     #[test]

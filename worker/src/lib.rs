@@ -11,8 +11,8 @@ use std::time::Duration;
 use anyhow::{anyhow, bail, Context, Result};
 use kugel_shared::image::TileImage;
 use kugel_shared::protocol::{
-    client_handshake, coord_msg_name, expect_frame, hex, AuthKey, Connection, CoordMsg, JobInfo,
-    ProtocolError, Role, TileResult, WorkerMsg,
+    client_handshake, coord_msg_name, decode_scene, expect_frame, hex, AuthKey, Connection,
+    CoordMsg, JobInfo, ProtocolError, Role, TileResult, WorkerMsg,
 };
 use kugel_shared::{render_tile, PreparedScene, Scene};
 use tokio::net::TcpStream;
@@ -159,7 +159,7 @@ async fn obtain_scene(
     let cached = cache.map(|d| d.join(format!("{}.scene", hex(&info.scene_hash))));
     if let Some(path) = &cached {
         if let Ok(bytes) = std::fs::read(path) {
-            match decode_scene(bytes, info.scene_hash).await {
+            match decode_checked(bytes, info.scene_hash).await {
                 Ok(s) => {
                     info!(path = %path.display(), "scene from the cache");
                     return Ok(s);
@@ -181,7 +181,7 @@ async fn obtain_scene(
         }
     };
     let to_cache = cached.as_ref().map(|_| bytes.clone());
-    let scene = decode_scene(bytes, info.scene_hash).await?;
+    let scene = decode_checked(bytes, info.scene_hash).await?;
     if let (Some(path), Some(bytes)) = (&cached, to_cache) {
         if let Some(dir) = path.parent() {
             let _ = std::fs::create_dir_all(dir);
@@ -195,10 +195,10 @@ async fn obtain_scene(
 
 /// Decode a postcard scene and check it against the job's hash (off the runtime: a big
 /// scene takes a while).
-async fn decode_scene(bytes: Vec<u8>, want: [u8; 32]) -> Result<Scene> {
+async fn decode_checked(bytes: Vec<u8>, want: [u8; 32]) -> Result<Scene> {
     tokio::task::spawn_blocking(move || {
-        let scene: Scene =
-            postcard::from_bytes(&bytes).map_err(|e| anyhow!("undecodable scene: {e}"))?;
+        let scene = decode_scene(&bytes)
+            .map_err(|e| anyhow!("undecodable scene from the coordinator: {e}"))?;
         let got = scene.content_hash();
         if got.as_bytes() != &want {
             bail!(
