@@ -447,7 +447,13 @@ async fn serve_until_done(
             }
         }
         tokio::select! {
-            _ = &mut shutdown => bail!("interrupted"),
+            _ = &mut shutdown => {
+                // Workers may see the job complete (and exit) a moment before we do.
+                if shared.lock().sched.is_complete() {
+                    return Ok(());
+                }
+                bail!("interrupted");
+            }
             _ = shared.changed.notified() => {}
             _ = ticker.tick() => {
                 let now = shared.now();

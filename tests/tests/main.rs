@@ -1,1 +1,2 @@
 mod placeholder_until_tests_land {}
+mod distributed;

@@ -19,8 +19,10 @@ use tokio::net::TcpStream;
 use tokio::sync::mpsc;
 use tracing::{info, warn};
 
-/// The environment variable that makes a worker deliberately wrong, for testing the
-/// coordinator's verification: `flip-bit:N` flips one bit of tile `N`'s first pixel.
+/// The environment variable that makes a worker misbehave on purpose, for testing the
+/// coordinator: `flip-bit:N` flips one bit of tile `N`'s first pixel; `exit-after:N`
+/// quits (as a crash would: the socket closes) after sending `N` results; `hang-after:N`
+/// goes silent after `N` results, holding its leases and its connection.
 pub const FAULT_ENV: &str = "KUGEL_WORKER_FAULT";
 
 /// A deliberate fault (tests only).
@@ -29,15 +31,28 @@ pub enum Fault {
     /// Flip the lowest bit of the red channel of the first pixel of tile `tile`, and hash
     /// the flipped pixels, so only a second render can notice.
     FlipBit { tile: u32 },
+    /// Stop with an error after sending this many results.
+    ExitAfter(u64),
+    /// Stop all work and all messages after sending this many results, but stay connected.
+    HangAfter(u64),
 }
 
 impl std::str::FromStr for Fault {
     type Err = String;
     fn from_str(s: &str) -> Result<Fault, String> {
-        s.strip_prefix("flip-bit:")
-            .and_then(|n| n.parse().ok())
-            .map(|tile| Fault::FlipBit { tile })
-            .ok_or_else(|| format!("{FAULT_ENV} must be flip-bit:N with N a tile index, got {s:?}"))
+        let (kind, n) = s.split_once(':').unwrap_or((s, ""));
+        let bad = || {
+            format!("{FAULT_ENV} must be flip-bit:N, exit-after:N or hang-after:N with N an integer, got {s:?}")
+        };
+        let n: u64 = n.parse().map_err(|_| bad())?;
+        match kind {
+            "flip-bit" => Ok(Fault::FlipBit {
+                tile: u32::try_from(n).map_err(|_| bad())?,
+            }),
+            "exit-after" => Ok(Fault::ExitAfter(n)),
+            "hang-after" => Ok(Fault::HangAfter(n)),
+            _ => Err(bad()),
+        }
     }
 }
 
@@ -335,6 +350,22 @@ async fn render_loop(
         if conn.pending_write() > 0 {
             conn.flush().await?;
         }
+        match opts.fault {
+            Some(Fault::ExitAfter(n)) if report.tiles_rendered >= n => {
+                bail!(
+                    "fault injection ({FAULT_ENV}): exiting after {} tiles",
+                    report.tiles_rendered
+                )
+            }
+            Some(Fault::HangAfter(n)) if report.tiles_rendered >= n => {
+                warn!(
+                    "fault injection ({FAULT_ENV}): hanging after {} tiles",
+                    report.tiles_rendered
+                );
+                std::future::pending::<()>().await;
+            }
+            _ => {}
+        }
     }
 }
 
@@ -349,6 +380,8 @@ mod tests {
             Ok(Fault::FlipBit { tile: 7 })
         );
         assert!("flip-bit:x".parse::<Fault>().is_err());
+        assert_eq!("exit-after:3".parse::<Fault>(), Ok(Fault::ExitAfter(3)));
+        assert_eq!("hang-after:0".parse::<Fault>(), Ok(Fault::HangAfter(0)));
         assert!("crash".parse::<Fault>().is_err());
     }
 }

@@ -1,0 +1,688 @@
+//! Distributed rendering with real processes on 127.0.0.1: `kugel serve`, `kugel resume`
+//! and `kugel-worker`, against the in-process render of the same tiny scene.
+//!
+//! Every wait is bounded. Tests synchronise on what the processes say (the coordinator's
+//! "listening on" line, log lines, `kugel status`), not on sleeps.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Condvar, Mutex, OnceLock};
+use std::time::{Duration, Instant};
+
+use kugel_coordinator::local::{render_distributed, LocalOptions};
+use kugel_coordinator::manifest::Manifest;
+use kugel_shared::bvh::BvhPreset;
+use kugel_shared::protocol::{AuthKey, CoordMsg, Role, WorkerMsg, MAGIC, PROTOCOL_VERSION};
+use kugel_shared::render::render_image;
+use kugel_shared::settings::RenderSettings;
+use kugel_shared::{PreparedScene, Scene};
+
+const TOKEN: &str = "integration-test-token-0123456789";
+const LIMIT: Duration = Duration::from_secs(60);
+
+/// `target/<profile>/`, from this test binary's path (`target/<profile>/deps/…`).
+fn profile_dir() -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    exe.parent().and_then(Path::parent).unwrap().to_owned()
+}
+
+/// Paths of `kugel` and `kugel-worker`, built (once per test run) with this test's
+/// profile, so the tests never run stale binaries.
+fn bins() -> &'static (PathBuf, PathBuf) {
+    static BINS: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
+    BINS.get_or_init(|| {
+        let dir = profile_dir();
+        if let Ok(cargo) = std::env::var("CARGO") {
+            let mut cmd = Command::new(cargo);
+            cmd.args([
+                "build",
+                "--quiet",
+                "-p",
+                "kugel-coordinator",
+                "-p",
+                "kugel-worker",
+                "--bins",
+            ]);
+            if dir.file_name().is_some_and(|n| n == "release") {
+                cmd.arg("--release");
+            }
+            cmd.arg("--target-dir").arg(dir.parent().unwrap());
+            let status = cmd.status().expect("running cargo build for the binaries");
+            assert!(
+                status.success(),
+                "cargo build of kugel and kugel-worker failed"
+            );
+        }
+        let exe = std::env::consts::EXE_SUFFIX;
+        let (k, w) = (
+            dir.join(format!("kugel{exe}")),
+            dir.join(format!("kugel-worker{exe}")),
+        );
+        assert!(
+            k.is_file() && w.is_file(),
+            "{} or {} missing: cargo build -p kugel-coordinator -p kugel-worker",
+            k.display(),
+            w.display()
+        );
+        (k, w)
+    })
+}
+
+/// A 64×48 scene with three particles and one light: renders in milliseconds.
+fn tiny_scene(dir: &Path, shift: f64) -> PathBuf {
+    let path = dir.join(format!("tiny-{shift}.toml"));
+    let text = format!(
+        r#"
+[image]
+width = 64
+height = 48
+background = [0.02, 0.02, 0.03]
+
+[camera]
+eye = [0.0, 1.5, 9.0]
+look_at = [0.0, 0.0, 0.0]
+fov_y_deg = 35.0
+
+[[light]]
+kind = "directional"
+direction = [-0.4, -1.0, -0.3]
+intensity = [1.0, 0.95, 0.9]
+
+[[particle]]
+center = [{x}, 0.0, 0.0]
+radius = 1.3
+color = [0.9, 0.25, 0.2]
+opacity = 0.6
+
+[[particle]]
+center = [1.0, 0.2, -0.4]
+radius = 1.4
+color = [0.2, 0.5, 0.95]
+opacity = 0.45
+
+[[particle]]
+center = [0.3, -1.2, 1.4]
+radius = 0.5
+color = [0.85, 0.85, 0.85]
+opacity = 1.0
+"#,
+        x = -1.1 + shift
+    );
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// The in-process render's image hash (hex).
+fn reference_hash(scene: &Path) -> String {
+    let s = Scene::load(scene).unwrap();
+    let settings = RenderSettings::from_spec(&s.render);
+    let prepared = PreparedScene::new(s, BvhPreset::default());
+    render_image(&prepared, &settings, 32)
+        .hash()
+        .to_hex()
+        .to_string()
+}
+
+/// Lines a child process writes, collected by a thread, waited on with a deadline.
+#[derive(Clone, Default)]
+struct Log(Arc<(Mutex<Vec<String>>, Condvar)>);
+
+impl Log {
+    fn collect(pipe: impl Read + Send + 'static) -> Log {
+        let log = Log::default();
+        let l = log.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(pipe).lines() {
+                let Ok(line) = line else { break };
+                let (m, c) = &*l.0;
+                m.lock().unwrap().push(line);
+                c.notify_all();
+            }
+            // Mark the end of the stream, so waiters stop early.
+            let (m, c) = &*l.0;
+            m.lock().unwrap().push("\u{0}EOF".into());
+            c.notify_all();
+        });
+        log
+    }
+
+    /// The first line containing `needle`; panics (with the log) after `LIMIT` or at EOF.
+    fn wait_for(&self, needle: &str) -> String {
+        let (m, c) = &*self.0;
+        let deadline = Instant::now() + LIMIT;
+        let mut lines = m.lock().unwrap();
+        loop {
+            if let Some(l) = lines.iter().find(|l| l.contains(needle)) {
+                return l.clone();
+            }
+            let now = Instant::now();
+            if now >= deadline || lines.last().is_some_and(|l| l == "\u{0}EOF") {
+                panic!(
+                    "no line containing {needle:?}; the log was:\n{}",
+                    lines.join("\n")
+                );
+            }
+            lines = c.wait_timeout(lines, deadline - now).unwrap().0;
+        }
+    }
+
+    fn text(&self) -> String {
+        self.0 .0.lock().unwrap().join("\n")
+    }
+}
+
+/// A child process killed when dropped.
+struct Proc {
+    child: Child,
+    stderr: Log,
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Proc {
+    /// Wait for the process to exit; its success.
+    fn wait(&mut self) -> bool {
+        let deadline = Instant::now() + LIMIT;
+        loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                return s.success();
+            }
+            assert!(
+                Instant::now() < deadline,
+                "process did not exit in time; stderr:\n{}",
+                self.stderr.text()
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    fn sigkill(&mut self) {
+        self.child.kill().unwrap();
+        self.child.wait().unwrap();
+    }
+}
+
+/// A coordinator process and the address it listens on.
+struct Coord {
+    proc: Proc,
+    addr: String,
+}
+
+fn serve(args: &[&str]) -> Coord {
+    let mut child = Command::new(&bins().0)
+        .args(args)
+        .args(["--listen", "127.0.0.1:0"])
+        .env("KUGEL_TOKEN", TOKEN)
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stdout = Log::collect(child.stdout.take().unwrap());
+    let stderr = Log::collect(child.stderr.take().unwrap());
+    let proc = Proc { child, stderr };
+    let line = stdout.wait_for("listening on ");
+    let addr = line.trim_start_matches("listening on ").trim().to_owned();
+    Coord { proc, addr }
+}
+
+fn worker(addr: &str, name: &str, env: &[(&str, &str)]) -> Proc {
+    let mut cmd = Command::new(&bins().1);
+    cmd.args(["--connect", addr, "--threads", "2", "--name", name])
+        .env("KUGEL_TOKEN", TOKEN)
+        .env("RUST_LOG", "info")
+        .env_remove("KUGEL_WORKER_FAULT")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    let mut child = cmd.spawn().unwrap();
+    let stderr = Log::collect(child.stderr.take().unwrap());
+    Proc { child, stderr }
+}
+
+fn status(addr: &str) -> serde_json::Value {
+    let out = Command::new(&bins().0)
+        .args(["status", addr, "--json"])
+        .env("KUGEL_TOKEN", TOKEN)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "kugel status failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// Poll `kugel status` until `tiles_done >= n`.
+fn wait_tiles_done(addr: &str, n: u64) -> serde_json::Value {
+    let deadline = Instant::now() + LIMIT;
+    loop {
+        let s = status(addr);
+        if s["tiles_done"].as_u64().unwrap() >= n {
+            return s;
+        }
+        assert!(Instant::now() < deadline, "coordinator stuck at {s}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn manifest_of(out: &Path) -> Manifest {
+    Manifest::read(&out.with_extension("manifest.json")).unwrap()
+}
+
+#[test]
+fn local_render_with_one_and_three_workers_matches_in_process() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_scene(dir.path(), 0.0);
+    let want = reference_hash(&scene);
+    // render_distributed finds kugel-worker in target/<profile>/, beside this test's deps/.
+    bins();
+    let settings = RenderSettings::from_spec(&Scene::load(&scene).unwrap().render);
+    for workers in [1, 3] {
+        let opts = LocalOptions {
+            workers,
+            threads_per_worker: Some(1),
+            tile_size: 8,
+            ..LocalOptions::default()
+        };
+        let image = render_distributed(&scene, &settings, &opts).unwrap();
+        assert_eq!(
+            image.hash().to_hex().to_string(),
+            want,
+            "{workers} worker(s)"
+        );
+    }
+}
+
+#[test]
+fn serve_with_three_workers_writes_image_and_manifest_and_verify_passes() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_scene(dir.path(), 0.0);
+    let out = dir.path().join("out.exr");
+    let mut c = serve(&[
+        "serve",
+        scene.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--tile-size",
+        "8",
+    ]);
+    let mut ws: Vec<Proc> = (0..3)
+        .map(|i| worker(&c.addr, &format!("w{i}"), &[]))
+        .collect();
+    assert!(c.proc.wait(), "{}", c.proc.stderr.text());
+    for w in &mut ws {
+        assert!(w.wait(), "worker failed: {}", w.stderr.text());
+    }
+    let m = manifest_of(&out);
+    assert_eq!(m.image_hash, reference_hash(&scene));
+    assert_eq!(m.tiles.len(), 8 * 6);
+    assert_eq!(m.renderer_version, kugel_shared::RENDERER_VERSION);
+    assert!(out.is_file() && out.with_extension("png").is_file());
+    let v = Command::new(&bins().0)
+        .args([
+            "verify",
+            out.with_extension("manifest.json").to_str().unwrap(),
+            "--sample",
+            "5",
+            "--seed",
+            "7",
+        ])
+        .output()
+        .unwrap();
+    assert!(v.status.success(), "{}", String::from_utf8_lossy(&v.stderr));
+    assert!(String::from_utf8_lossy(&v.stdout).contains("5 of 48 tiles re-rendered, all match"));
+    // A manifest edited after the fact fails verification.
+    let mpath = out.with_extension("manifest.json");
+    let text =
+        std::fs::read_to_string(&mpath)
+            .unwrap()
+            .replacen(&m.tiles[3].hash, &"0".repeat(64), 1);
+    std::fs::write(&mpath, text).unwrap();
+    let v = Command::new(&bins().0)
+        .args(["verify", mpath.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!v.status.success());
+    assert!(String::from_utf8_lossy(&v.stderr).contains("tiles_root does not match"));
+}
+
+#[test]
+fn a_worker_killed_mid_render_is_replaced_and_the_image_is_identical() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_scene(dir.path(), 0.0);
+    let out = dir.path().join("out.exr");
+    // A long lease timeout: recovery must come from noticing the disconnect.
+    let mut c = serve(&[
+        "serve",
+        scene.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--tile-size",
+        "4",
+    ]);
+    let mut a = worker(&c.addr, "doomed", &[("KUGEL_WORKER_FAULT", "hang-after:5")]);
+    a.stderr.wait_for("hanging after 5 tiles");
+    // It holds leases now; kill it for real.
+    a.sigkill();
+    let mut b = worker(&c.addr, "rescuer", &[]);
+    assert!(c.proc.wait(), "{}", c.proc.stderr.text());
+    assert!(b.wait());
+    assert_eq!(manifest_of(&out).image_hash, reference_hash(&scene));
+}
+
+#[test]
+fn a_silent_worker_loses_its_leases_to_others() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_scene(dir.path(), 0.0);
+    let out = dir.path().join("out.exr");
+    let mut c = serve(&[
+        "serve",
+        scene.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--tile-size",
+        "8",
+        "--lease-timeout",
+        "1",
+        "--heartbeat",
+        "0.2",
+    ]);
+    let hung = worker(&c.addr, "hung", &[("KUGEL_WORKER_FAULT", "hang-after:2")]);
+    hung.stderr.wait_for("hanging after 2 tiles");
+    let mut b = worker(&c.addr, "healthy", &[]);
+    assert!(c.proc.wait(), "{}", c.proc.stderr.text());
+    assert!(b.wait());
+    assert_eq!(manifest_of(&out).image_hash, reference_hash(&scene));
+    // Whichever noticed first: the lapsed lease or the silent connection.
+    let log = c.proc.stderr.text();
+    assert!(
+        log.contains("lapsed") || log.contains("silent for"),
+        "{log}"
+    );
+}
+
+#[test]
+fn a_coordinator_killed_and_resumed_re_renders_only_what_was_not_journalled() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_scene(dir.path(), 0.0);
+    let out = dir.path().join("out.exr");
+    let journal = dir.path().join("journal");
+    let args = [
+        "serve",
+        scene.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--tile-size",
+        "8",
+        "--journal",
+        journal.to_str().unwrap(),
+    ];
+    let mut c1 = serve(&args);
+    let a = worker(&c1.addr, "first", &[("KUGEL_WORKER_FAULT", "hang-after:7")]);
+    a.stderr.wait_for("hanging after 7 tiles");
+    let s = wait_tiles_done(&c1.addr, 7);
+    assert_eq!(s["tiles_total"], 48);
+    assert_eq!(s["workers"][0]["name"], "first");
+    c1.proc.sigkill();
+    drop(a);
+    assert!(!out.exists());
+    // A torn record at the end, as a crash in mid-write leaves.
+    let mut f = std::fs::OpenOptions::new()
+        .append(true)
+        .open(journal.join("journal.kgj"))
+        .unwrap();
+    f.write_all(&[200, 0, 0, 0, 1, 2, 3, 4, 5]).unwrap();
+    drop(f);
+
+    let mut c2 = serve(&["resume", journal.to_str().unwrap()]);
+    let mut b = worker(&c2.addr, "second", &[]);
+    assert!(c2.proc.wait(), "{}", c2.proc.stderr.text());
+    assert!(b.wait());
+    c2.proc
+        .stderr
+        .wait_for("(41 rendered in this run, 7 from the journal)");
+    c2.proc.stderr.wait_for("discarded a torn journal record");
+    assert_eq!(manifest_of(&out).image_hash, reference_hash(&scene));
+}
+
+#[test]
+fn a_journal_of_another_scene_or_other_settings_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_scene(dir.path(), 0.0);
+    let other = tiny_scene(dir.path(), 0.25);
+    let out = dir.path().join("out.exr");
+    let journal = dir.path().join("journal");
+    let mut c = serve(&[
+        "serve",
+        scene.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--tile-size",
+        "16",
+        "--journal",
+        journal.to_str().unwrap(),
+    ]);
+    let mut w = worker(&c.addr, "w", &[]);
+    assert!(c.proc.wait() && w.wait());
+    let run = |scene: &Path, extra: &[&str]| {
+        let o = Command::new(&bins().0)
+            .args([
+                "serve",
+                scene.to_str().unwrap(),
+                "-o",
+                out.to_str().unwrap(),
+                "--listen",
+                "127.0.0.1:0",
+            ])
+            .args(["--journal", journal.to_str().unwrap()])
+            .args(extra)
+            .env("KUGEL_TOKEN", TOKEN)
+            .output()
+            .unwrap();
+        assert!(!o.status.success());
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    let e = run(&scene, &["--tile-size", "8"]);
+    assert!(
+        e.contains("belongs to another job") && e.contains("tile size is 16, this render's is 8"),
+        "{e}"
+    );
+    let e = run(&other, &["--tile-size", "16"]);
+    assert!(
+        e.contains("belongs to another job") && e.contains("scene hash"),
+        "{e}"
+    );
+    let e = run(&scene, &["--tile-size", "16", "--accuracy", "preview"]);
+    assert!(e.contains("render settings"), "{e}");
+}
+
+/// Frame and send one message over a plain socket.
+fn send_msg(s: &mut TcpStream, m: &WorkerMsg) {
+    let body = postcard::to_stdvec(m).unwrap();
+    s.write_all(&(body.len() as u32).to_le_bytes()).unwrap();
+    s.write_all(&body).unwrap();
+}
+
+fn read_msg(s: &mut TcpStream) -> Option<CoordMsg> {
+    let mut len = [0u8; 4];
+    s.read_exact(&mut len).ok()?;
+    let mut body = vec![0; u32::from_le_bytes(len) as usize];
+    s.read_exact(&mut body).ok()?;
+    postcard::from_bytes(&body).ok()
+}
+
+/// True if the coordinator closes the connection (EOF or reset) within the limit.
+fn closed_by_peer(s: &mut TcpStream) -> bool {
+    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+    let mut buf = [0u8; 256];
+    loop {
+        match s.read(&mut buf) {
+            Ok(0) => return true,
+            Ok(_) => continue, // e.g. a Refused message before the close
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) =>
+            {
+                return false
+            }
+            Err(_) => return true,
+        }
+    }
+}
+
+fn hello(nonce: [u8; 32]) -> WorkerMsg {
+    WorkerMsg::Hello {
+        magic: MAGIC,
+        version: PROTOCOL_VERSION,
+        role: Role::Worker,
+        name: "test".into(),
+        threads: 1,
+        nonce,
+    }
+}
+
+#[test]
+fn wrong_tokens_and_hostile_peers_are_dropped_and_the_coordinator_carries_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_scene(dir.path(), 0.0);
+    let out = dir.path().join("out.exr");
+    let mut c = serve(&[
+        "serve",
+        scene.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--tile-size",
+        "16",
+    ]);
+    let addr = c.addr.clone();
+    let connect = || TcpStream::connect(&addr).unwrap();
+
+    // A worker with another token refuses the coordinator (and could not lease anyway).
+    let mut bad = worker(
+        &addr,
+        "intruder",
+        &[("KUGEL_TOKEN", "some-other-token-0123456789")],
+    );
+    assert!(!bad.wait());
+    bad.stderr.wait_for("could not prove it holds our token");
+
+    // A client that answers the challenge without the token gets Refused and is dropped.
+    let mut s = connect();
+    send_msg(&mut s, &hello([1; 32]));
+    assert!(matches!(read_msg(&mut s), Some(CoordMsg::Challenge { .. })));
+    send_msg(&mut s, &WorkerMsg::Auth { proof: [0; 32] });
+    match read_msg(&mut s) {
+        Some(CoordMsg::Refused { reason }) => {
+            assert!(reason.contains("authentication failed"), "{reason}")
+        }
+        other => panic!("expected Refused, got {other:?}"),
+    }
+    assert!(closed_by_peer(&mut s));
+
+    // Random bytes.
+    let mut s = connect();
+    let junk: Vec<u8> = (0..2000u32)
+        .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
+        .collect();
+    let _ = s.write_all(&junk);
+    assert!(closed_by_peer(&mut s), "garbage");
+    // A huge length.
+    let mut s = connect();
+    s.write_all(&u32::MAX.to_le_bytes()).unwrap();
+    assert!(closed_by_peer(&mut s), "huge length");
+    // A truncated frame, then EOF.
+    let mut s = connect();
+    s.write_all(&[100, 0, 0, 0, 0, 1, 2]).unwrap();
+    s.shutdown(std::net::Shutdown::Write).unwrap();
+    assert!(closed_by_peer(&mut s), "truncated frame");
+    // Out of order: a result before authenticating.
+    let mut s = connect();
+    send_msg(&mut s, &WorkerMsg::Heartbeat);
+    assert!(closed_by_peer(&mut s), "message out of order");
+    // Authenticated, then a message that does not belong in the handshake.
+    let mut s = connect();
+    let key = AuthKey::from_token(TOKEN).unwrap();
+    send_msg(&mut s, &hello([2; 32]));
+    let Some(CoordMsg::Challenge { nonce, .. }) = read_msg(&mut s) else {
+        panic!("no challenge")
+    };
+    send_msg(
+        &mut s,
+        &WorkerMsg::Auth {
+            proof: *key.worker_proof(&nonce, &[2; 32]).as_bytes(),
+        },
+    );
+    assert!(matches!(read_msg(&mut s), Some(CoordMsg::Welcome(_))));
+    send_msg(&mut s, &WorkerMsg::Request { max: 4 });
+    assert!(closed_by_peer(&mut s), "request before Ready");
+    // A silent client stays connected meanwhile; it must not stall anyone else.
+    let _silent = connect();
+
+    // The coordinator still works for an honest worker.
+    let st = status(&addr);
+    assert_eq!(st["tiles_done"], 0);
+    let mut w = worker(&addr, "honest", &[]);
+    assert!(c.proc.wait(), "{}", c.proc.stderr.text());
+    assert!(w.wait());
+    assert_eq!(manifest_of(&out).image_hash, reference_hash(&scene));
+    let log = c.proc.stderr.text();
+    for reason in [
+        "authentication failed",
+        "exceeds the limit",
+        "in the middle of a frame",
+        "unexpected message",
+    ] {
+        assert!(
+            log.contains(reason),
+            "no {reason:?} in the coordinator's log:\n{log}"
+        );
+    }
+}
+
+#[test]
+fn a_faulty_worker_is_outvoted_reported_and_excluded() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_scene(dir.path(), 0.0);
+    let out = dir.path().join("out.exr");
+    let mut c = serve(&[
+        "serve",
+        scene.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--tile-size",
+        "16",
+        "--verify-fraction",
+        "1",
+    ]);
+    // With two workers and every tile verified, both render every tile, so the faulty
+    // one certainly renders tile 5; the dispute then waits for a third worker.
+    let mut f = worker(&c.addr, "faulty", &[("KUGEL_WORKER_FAULT", "flip-bit:5")]);
+    let mut g1 = worker(&c.addr, "good-1", &[]);
+    c.proc.stderr.wait_for("two workers disagree on tile 5");
+    let mut g2 = worker(&c.addr, "good-2", &[]);
+    assert!(c.proc.wait(), "{}", c.proc.stderr.text());
+    assert!(g1.wait() && g2.wait());
+    assert!(!f.wait(), "the faulty worker is refused");
+    f.stderr.wait_for("excluded");
+    let m = manifest_of(&out);
+    assert_eq!(m.image_hash, reference_hash(&scene));
+    assert_eq!(m.faults.len(), 1, "{:?}", m.faults);
+    assert_eq!(
+        (m.faults[0].worker.as_str(), m.faults[0].tile),
+        ("faulty", 5)
+    );
+    c.proc.stderr.wait_for("FAULTY WORKER");
+}
