@@ -137,12 +137,14 @@ impl Log {
             for line in BufReader::new(pipe).lines() {
                 let Ok(line) = line else { break };
                 let (m, c) = &*l.0;
-                m.lock().unwrap().push(line);
+                m.lock().unwrap_or_else(|p| p.into_inner()).push(line);
                 c.notify_all();
             }
             // Mark the end of the stream, so waiters stop early.
             let (m, c) = &*l.0;
-            m.lock().unwrap().push("\u{0}EOF".into());
+            m.lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .push("\u{0}EOF".into());
             c.notify_all();
         });
         log

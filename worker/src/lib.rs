@@ -328,14 +328,16 @@ async fn render_loop(
                 }
             },
             Event::Rendered(r) => {
-                in_flight -= 1;
-                report.tiles_rendered += 1;
-                conn.write_frame(&WorkerMsg::Result(r))?;
                 // Send every result that is ready in the same write.
-                while let Ok(r) = rx.try_recv() {
+                let mut next = Some(r);
+                while let Some(r) = next.take() {
                     in_flight -= 1;
                     report.tiles_rendered += 1;
                     conn.write_frame(&WorkerMsg::Result(r))?;
+                    if fault_due(opts.fault, report.tiles_rendered) {
+                        break;
+                    }
+                    next = rx.try_recv().ok();
                 }
             }
             Event::Heartbeat => conn.write_frame(&WorkerMsg::Heartbeat)?,
@@ -350,23 +352,20 @@ async fn render_loop(
         if conn.pending_write() > 0 {
             conn.flush().await?;
         }
-        match opts.fault {
-            Some(Fault::ExitAfter(n)) if report.tiles_rendered >= n => {
-                bail!(
-                    "fault injection ({FAULT_ENV}): exiting after {} tiles",
-                    report.tiles_rendered
-                )
+        if fault_due(opts.fault, report.tiles_rendered) {
+            let n = report.tiles_rendered;
+            if let Some(Fault::ExitAfter(_)) = opts.fault {
+                bail!("fault injection ({FAULT_ENV}): exiting after {n} tiles");
             }
-            Some(Fault::HangAfter(n)) if report.tiles_rendered >= n => {
-                warn!(
-                    "fault injection ({FAULT_ENV}): hanging after {} tiles",
-                    report.tiles_rendered
-                );
-                std::future::pending::<()>().await;
-            }
-            _ => {}
+            warn!("fault injection ({FAULT_ENV}): hanging after {n} tiles");
+            std::future::pending::<()>().await;
         }
     }
+}
+
+/// Whether an `exit-after`/`hang-after` fault should strike now.
+fn fault_due(fault: Option<Fault>, sent: u64) -> bool {
+    matches!(fault, Some(Fault::ExitAfter(n) | Fault::HangAfter(n)) if sent >= n)
 }
 
 #[cfg(test)]
