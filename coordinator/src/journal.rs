@@ -18,8 +18,7 @@ use std::fs::{File, OpenOptions};
 use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
-use kugel_shared::image::TileImage;
-use kugel_shared::protocol::{hex, JobId};
+use kugel_shared::protocol::{hex, Bytes, JobId};
 use kugel_shared::settings::RenderSettings;
 use kugel_shared::Scene;
 use serde::{Deserialize, Serialize};
@@ -92,11 +91,11 @@ impl JobHeader {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum Record {
     Header(JobHeader),
-    /// A verified tile: its index in the grid, its hash and its pixels.
+    /// A verified tile: its index in the grid, its hash and its canonical bytes.
     Tile {
         index: u32,
         hash: [u8; 32],
-        tile: TileImage,
+        canonical: Bytes,
     },
     /// The tile's earlier record is void (decided by a worker later excluded as faulty).
     Revoke {
@@ -138,8 +137,8 @@ pub struct Journal {
 /// What replay found.
 pub struct Replay {
     pub header: JobHeader,
-    /// The latest valid record of each tile not revoked since.
-    pub tiles: BTreeMap<u32, ([u8; 32], TileImage)>,
+    /// The latest valid record of each tile not revoked since: hash, canonical bytes.
+    pub tiles: BTreeMap<u32, ([u8; 32], Bytes)>,
     /// Bytes discarded at the end (a torn last record).
     pub discarded_bytes: u64,
     /// True if the journal was created by this call.
@@ -280,8 +279,12 @@ impl Journal {
         let mut tiles = BTreeMap::new();
         for r in it {
             match r {
-                Record::Tile { index, hash, tile } => {
-                    tiles.insert(index, (hash, tile));
+                Record::Tile {
+                    index,
+                    hash,
+                    canonical,
+                } => {
+                    tiles.insert(index, (hash, canonical));
                 }
                 Record::Revoke { index } => {
                     tiles.remove(&index);
@@ -332,7 +335,7 @@ impl Journal {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use kugel_shared::image::{Pixel, Tile};
+    use kugel_shared::image::{Pixel, Tile, TileImage};
 
     fn scene() -> Scene {
         let text = r#"
@@ -384,7 +387,7 @@ mod tests {
         Record::Tile {
             index,
             hash: *t.hash().as_bytes(),
-            tile: t,
+            canonical: Bytes(t.canonical_bytes()),
         }
     }
 

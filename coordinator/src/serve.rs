@@ -19,9 +19,9 @@ use anyhow::{bail, Context, Result};
 use kugel_shared::bvh::BvhPreset;
 use kugel_shared::image::{Image, Tile, TileImage};
 use kugel_shared::protocol::{
-    expect_frame, hex, random_bytes, worker_msg_name, AuthKey, Connection, CoordMsg, JobId,
-    JobInfo, LeasedTile, ProtocolError, Role, StatusReport, TileResult, WorkerMsg, WorkerStatus,
-    MAGIC, MAX_FRAME, PROTOCOL_VERSION,
+    expect_frame, hex, random_bytes, tile_from_canonical, worker_msg_name, AuthKey, Bytes,
+    Connection, CoordMsg, JobId, JobInfo, LeasedTile, ProtocolError, Role, StatusReport,
+    TileResult, WorkerMsg, WorkerStatus, MAGIC, MAX_FRAME, PROTOCOL_VERSION,
 };
 use kugel_shared::scheduler::{LeasePolicy, Scheduler, Verdict, WorkerId};
 use kugel_shared::settings::RenderSettings;
@@ -174,14 +174,15 @@ impl Job {
         let (seed, fraction) = (header.verify_seed, header.verify_fraction);
         let mut sched = Scheduler::new(tiles.len(), |i| in_sample(seed, fraction, i), policy);
         let mut resumed = 0;
-        for (index, (hash, tile)) in restored {
-            let ok = tiles.get(index as usize) == Some(&tile.tile)
-                && tile.pixels.len() == tile.tile.pixel_count()
-                && tile.hash().as_bytes() == &hash;
-            if !ok {
+        for (index, (hash, canonical)) in restored {
+            let tile = tile_from_canonical(&canonical.0).filter(|t| {
+                tiles.get(index as usize) == Some(&t.tile)
+                    && blake3::hash(&canonical.0).as_bytes() == &hash
+            });
+            let Some(tile) = tile else {
                 warn!("journal record of tile {index} does not fit this job's grid or its hash; rendering it again");
                 continue;
-            }
+            };
             sched.restore(index, hash);
             image.insert(&tile);
             resumed += 1;
@@ -238,8 +239,8 @@ struct Peer {
 struct State {
     sched: Scheduler,
     image: Image,
-    /// Pixels of votes on tiles not yet decided.
-    votes: BTreeMap<(u32, WorkerId), TileImage>,
+    /// Hashes of votes on tiles not yet decided (to report a loser's hash).
+    votes: BTreeMap<(u32, WorkerId), [u8; 32]>,
     peers: BTreeMap<WorkerId, Peer>,
     faults: Vec<FaultReport>,
     /// Set when the job cannot finish; `run` returns it as the error.
@@ -252,7 +253,7 @@ enum JournalCmd {
     Tile {
         index: u32,
         hash: [u8; 32],
-        tile: TileImage,
+        canonical: Bytes,
     },
     Revoke {
         index: u32,
@@ -491,15 +492,26 @@ fn journal_loop(mut journal: Journal, rx: std_mpsc::Receiver<JournalCmd>, shared
                 Err(_) => break,
             }
         }
+        // Decode the pixels now, so that the records can take the bytes without a copy.
+        let mut decoded = Vec::new();
         let records: Vec<Record> = batch
-            .iter()
+            .drain(..)
             .map(|c| match c {
-                JournalCmd::Tile { index, hash, tile } => Record::Tile {
-                    index: *index,
-                    hash: *hash,
-                    tile: tile.clone(),
-                },
-                JournalCmd::Revoke { index } => Record::Revoke { index: *index },
+                JournalCmd::Tile {
+                    index,
+                    hash,
+                    canonical,
+                } => {
+                    if let Some(t) = tile_from_canonical(&canonical.0) {
+                        decoded.push((index, t));
+                    }
+                    Record::Tile {
+                        index,
+                        hash,
+                        canonical,
+                    }
+                }
+                JournalCmd::Revoke { index } => Record::Revoke { index },
             })
             .collect();
         if let Err(e) = journal.append(&records) {
@@ -513,10 +525,8 @@ fn journal_loop(mut journal: Journal, rx: std_mpsc::Receiver<JournalCmd>, shared
             return;
         }
         let mut st = shared.lock();
-        for c in batch.drain(..) {
-            if let JournalCmd::Tile { index, tile, .. } = c {
-                mark_committed(&mut st, index, &tile);
-            }
+        for (index, tile) in &decoded {
+            mark_committed(&mut st, *index, tile);
         }
         let complete = st.sched.is_complete();
         drop(st);
@@ -686,7 +696,7 @@ async fn worker_session(
     let mut msg: WorkerMsg = expect_frame(conn, "NeedScene or Ready", hs).await?;
     if msg == WorkerMsg::NeedScene {
         conn.send(&CoordMsg::Scene {
-            bytes: shared.scene_bytes.to_vec(),
+            bytes: Bytes(shared.scene_bytes.to_vec()),
         })
         .await?;
         // Loading and preparing a big scene takes a while: allow a lease timeout for it.
@@ -836,16 +846,27 @@ fn on_result(shared: &Shared, id: WorkerId, r: TileResult) -> Option<CoordMsg> {
             shared.tiles.len()
         ));
     };
-    if r.tile.tile != *expected || r.tile.pixels.len() != expected.pixel_count() {
+    let bytes = &r.canonical.0;
+    let rect = (bytes.len() >= 16).then(|| {
+        let u = |i: usize| u32::from_le_bytes(bytes[4 * i..4 * i + 4].try_into().expect("4 bytes"));
+        Tile {
+            x0: u(0),
+            y0: u(1),
+            width: u(2),
+            height: u(3),
+        }
+    });
+    if rect != Some(*expected) || bytes.len() != 16 + 20 * expected.pixel_count() {
         return reject(format!(
-            "tile {index} is {:?} with {} pixels, expected {:?}",
-            r.tile.tile,
-            r.tile.pixels.len(),
+            "tile {index}: {} canonical bytes for {:?}, expected {} bytes for {:?}",
+            bytes.len(),
+            rect,
+            16 + 20 * expected.pixel_count(),
             expected
         ));
     }
     // Re-hash: the worker's hash must describe the bytes that arrived.
-    let hash = *r.tile.hash().as_bytes();
+    let hash = *blake3::hash(bytes).as_bytes();
     if hash != r.hash {
         return reject(format!(
             "tile {index}: the worker's hash {} does not match its pixels ({})",
@@ -863,16 +884,16 @@ fn on_result(shared: &Shared, id: WorkerId, r: TileResult) -> Option<CoordMsg> {
                 let its = st
                     .votes
                     .get(&(index, f))
-                    .map(|t| t.hash().to_hex().to_string())
+                    .map(|h| hex(h))
                     .unwrap_or_default();
                 exclude(&mut st, f, index, its, hex(&hash));
             }
             st.votes.retain(|k, _| k.0 != index);
-            commit(&mut st, index, hash, r.tile);
+            commit(&mut st, index, hash, r.canonical);
             None
         }
         Verdict::Recorded => {
-            st.votes.insert((index, id), r.tile);
+            st.votes.insert((index, id), hash);
             None
         }
         Verdict::Dispute => {
@@ -880,7 +901,7 @@ fn on_result(shared: &Shared, id: WorkerId, r: TileResult) -> Option<CoordMsg> {
                 tile = index,
                 "two workers disagree on tile {index}; asking a third"
             );
-            st.votes.insert((index, id), r.tile);
+            st.votes.insert((index, id), hash);
             None
         }
         Verdict::Duplicate { matches } => {
@@ -910,15 +931,21 @@ fn on_result(shared: &Shared, id: WorkerId, r: TileResult) -> Option<CoordMsg> {
 }
 
 /// Make an accepted tile durable (journal) or, without a journal, done at once.
-fn commit(st: &mut State, index: u32, hash: [u8; 32], tile: TileImage) {
+fn commit(st: &mut State, index: u32, hash: [u8; 32], canonical: Bytes) {
     match &st.journal_tx {
         Some(tx) => {
             // The journal thread marks the tile done after the fsync. If the thread has
             // died, `fatal` is set and the job is ending anyway.
-            let _ = tx.send(JournalCmd::Tile { index, hash, tile });
+            let _ = tx.send(JournalCmd::Tile {
+                index,
+                hash,
+                canonical,
+            });
         }
         None => {
-            mark_committed(st, index, &tile);
+            if let Some(tile) = tile_from_canonical(&canonical.0) {
+                mark_committed(st, index, &tile);
+            }
         }
     }
 }

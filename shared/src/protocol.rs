@@ -97,15 +97,84 @@ pub enum WorkerMsg {
     StatusQuery,
 }
 
-/// A rendered tile with the worker's hash of its canonical bytes.
+/// A rendered tile: its canonical bytes (`TileImage::canonical_bytes`, which start with
+/// the tile rectangle) and the worker's BLAKE3 hash of them. Sending the canonical bytes
+/// themselves means the coordinator hashes exactly what arrived, and decodes nothing
+/// field by field.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TileResult {
     pub job_id: JobId,
     /// The tile's index in `Tile::grid(width, height, tile_size)`.
     pub index: u32,
-    /// BLAKE3 of `tile.canonical_bytes()`, as computed by the worker.
+    /// BLAKE3 of `canonical`, as computed by the worker.
     pub hash: [u8; 32],
-    pub tile: TileImage,
+    pub canonical: Bytes,
+}
+
+/// A byte string that serializes as one (postcard: a length, then the raw bytes), not
+/// as a sequence of numbers: large payloads then cost a copy, not a loop over bytes.
+#[derive(Clone, Default, PartialEq, Eq)]
+pub struct Bytes(pub Vec<u8>);
+
+impl fmt::Debug for Bytes {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "Bytes({} bytes)", self.0.len())
+    }
+}
+
+impl Serialize for Bytes {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_bytes(&self.0)
+    }
+}
+
+impl<'de> Deserialize<'de> for Bytes {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Bytes, D::Error> {
+        struct V;
+        impl<'de> serde::de::Visitor<'de> for V {
+            type Value = Bytes;
+            fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                f.write_str("a byte string")
+            }
+            fn visit_bytes<E: serde::de::Error>(self, v: &[u8]) -> Result<Bytes, E> {
+                Ok(Bytes(v.to_vec()))
+            }
+            fn visit_byte_buf<E: serde::de::Error>(self, v: Vec<u8>) -> Result<Bytes, E> {
+                Ok(Bytes(v))
+            }
+        }
+        d.deserialize_byte_buf(V)
+    }
+}
+
+/// Parse `TileImage::canonical_bytes` back into a tile; `None` if the length does not
+/// fit the rectangle in its first 16 bytes.
+pub fn tile_from_canonical(bytes: &[u8]) -> Option<TileImage> {
+    if bytes.len() < 16 {
+        return None;
+    }
+    let u = |i: usize| u32::from_le_bytes(bytes[4 * i..4 * i + 4].try_into().expect("4 bytes"));
+    let f = |at: usize| f32::from_le_bytes(bytes[at..at + 4].try_into().expect("4 bytes"));
+    let tile = Tile {
+        x0: u(0),
+        y0: u(1),
+        width: u(2),
+        height: u(3),
+    };
+    let n = (tile.width as u64).checked_mul(tile.height as u64)?;
+    if bytes.len() as u64 != 16 + 20 * n {
+        return None;
+    }
+    let pixels = (0..n as usize)
+        .map(|k| {
+            let at = 16 + 20 * k;
+            crate::image::Pixel {
+                rgba: [f(at), f(at + 4), f(at + 8), f(at + 12)],
+                error: f(at + 16),
+            }
+        })
+        .collect();
+    Some(TileImage { tile, pixels })
 }
 
 /// What a worker needs to know about the job before it loads the scene.
@@ -143,7 +212,7 @@ pub enum CoordMsg {
     Welcome(JobInfo),
     /// The validated scene, as [`encode_scene`] writes it.
     Scene {
-        bytes: Vec<u8>,
+        bytes: Bytes,
     },
     Lease {
         job_id: JobId,
@@ -673,20 +742,26 @@ mod tests {
                 width: 3,
                 height: 1,
             };
+            let image = TileImage {
+                tile,
+                pixels: vec![
+                    Pixel {
+                        rgba: [0.5, 1.0, 2.0, 0.25],
+                        error: 1e-6
+                    };
+                    3
+                ],
+            };
+            assert_eq!(
+                tile_from_canonical(&image.canonical_bytes()),
+                Some(image.clone())
+            );
+            assert_eq!(tile_from_canonical(&image.canonical_bytes()[..30]), None);
             let msg = WorkerMsg::Result(TileResult {
                 job_id: [7; 16],
                 index: 5,
                 hash: [1; 32],
-                tile: TileImage {
-                    tile,
-                    pixels: vec![
-                        Pixel {
-                            rgba: [0.5, 1.0, 2.0, 0.25],
-                            error: 1e-6
-                        };
-                        3
-                    ],
-                },
+                canonical: Bytes(image.canonical_bytes()),
             });
             let sent = msg.clone();
             let writer = tokio::spawn(async move {

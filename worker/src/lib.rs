@@ -11,7 +11,7 @@ use std::time::Duration;
 use anyhow::{anyhow, bail, Context, Result};
 use kugel_shared::image::TileImage;
 use kugel_shared::protocol::{
-    client_handshake, coord_msg_name, decode_scene, expect_frame, hex, AuthKey, Connection,
+    client_handshake, coord_msg_name, decode_scene, expect_frame, hex, AuthKey, Bytes, Connection,
     CoordMsg, JobInfo, ProtocolError, Role, TileResult, WorkerMsg,
 };
 use kugel_shared::{render_tile, PreparedScene, Scene};
@@ -185,7 +185,7 @@ async fn obtain_scene(
     }
     conn.send(&WorkerMsg::NeedScene).await?;
     let bytes = match expect_frame::<_, CoordMsg>(conn, "Scene", Duration::from_secs(600)).await? {
-        CoordMsg::Scene { bytes } => bytes,
+        CoordMsg::Scene { bytes } => bytes.0,
         CoordMsg::Refused { reason } => bail!("the coordinator refused us: {reason}"),
         other => {
             return Err(ProtocolError::Unexpected {
@@ -241,11 +241,12 @@ fn render_and_hash(
             p.rgba[0] = f32::from_bits(p.rgba[0].to_bits() ^ 1);
         }
     }
+    let canonical = img.canonical_bytes();
     TileResult {
         job_id: info.job_id,
         index,
-        hash: *img.hash().as_bytes(),
-        tile: img,
+        hash: *blake3::hash(&canonical).as_bytes(),
+        canonical: Bytes(canonical),
     }
 }
 
