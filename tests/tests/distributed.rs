@@ -630,6 +630,62 @@ fn wrong_tokens_and_hostile_peers_are_dropped_and_the_coordinator_carries_on() {
     assert!(matches!(read_msg(&mut s), Some(CoordMsg::Welcome(_))));
     send_msg(&mut s, &WorkerMsg::Request { max: 4 });
     assert!(closed_by_peer(&mut s), "request before Ready");
+    // Fully joined, then results that must be rejected: another job's, an unknown tile,
+    // a hash that does not match the bytes. The connection stays open throughout.
+    let mut s = connect();
+    send_msg(&mut s, &hello([3; 32]));
+    let Some(CoordMsg::Challenge { nonce, .. }) = read_msg(&mut s) else {
+        panic!("no challenge")
+    };
+    send_msg(
+        &mut s,
+        &WorkerMsg::Auth {
+            proof: *key.worker_proof(&nonce, &[3; 32]).as_bytes(),
+        },
+    );
+    let Some(CoordMsg::Welcome(info)) = read_msg(&mut s) else {
+        panic!("no welcome")
+    };
+    send_msg(
+        &mut s,
+        &WorkerMsg::Ready {
+            scene_hash: info.scene_hash,
+        },
+    );
+    let tile = kugel_shared::image::Tile {
+        x0: 0,
+        y0: 0,
+        width: 16,
+        height: 16,
+    };
+    let image = kugel_shared::image::TileImage {
+        tile,
+        pixels: vec![Default::default(); 256],
+    };
+    let result = |job_id, index, hash: Option<[u8; 32]>| {
+        WorkerMsg::Result(kugel_shared::protocol::TileResult {
+            job_id,
+            index,
+            hash: hash.unwrap_or(*image.hash().as_bytes()),
+            canonical: kugel_shared::protocol::Bytes(image.canonical_bytes()),
+        })
+    };
+    for (msg, why) in [
+        (result([9; 16], 0, None), "result for job"),
+        (result(info.job_id, 9999, None), "unknown tile 9999"),
+        (
+            result(info.job_id, 0, Some([0; 32])),
+            "does not match its pixels",
+        ),
+        (result(info.job_id, 1, None), "expected 5136 bytes"),
+    ] {
+        send_msg(&mut s, &msg);
+        match read_msg(&mut s) {
+            Some(CoordMsg::Rejected { reason, .. }) => assert!(reason.contains(why), "{reason}"),
+            other => panic!("expected Rejected ({why}), got {other:?}"),
+        }
+    }
+    drop(s);
     // A silent client stays connected meanwhile; it must not stall anyone else.
     let _silent = connect();
 
