@@ -264,6 +264,8 @@ struct Shared {
     state: Mutex<State>,
     /// Woken when the job completes or fails.
     changed: Notify,
+    /// Woken when a worker's connection ends.
+    left: Notify,
     key: AuthKey,
     info: JobInfo,
     tiles: Vec<Tile>,
@@ -332,6 +334,7 @@ pub async fn run(
             journal_tx: has_journal.then_some(journal_tx),
         }),
         changed: Notify::new(),
+        left: Notify::new(),
         key,
         info,
         tiles,
@@ -376,6 +379,15 @@ pub async fn run(
                 reason: format!("the coordinator is stopping: {e}"),
             },
         });
+    } // Let the connections deliver that message before the caller drops the runtime.
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(2);
+    while shared.lock().peers.values().any(|p| p.connected) {
+        if tokio::time::timeout_at(deadline, shared.left.notified())
+            .await
+            .is_err()
+        {
+            break;
+        }
     }
     if let Some(t) = journal_thread {
         tokio::task::spawn_blocking(move || t.join())
@@ -554,6 +566,8 @@ async fn handle_peer(shared: Arc<Shared>, stream: TcpStream, addr: SocketAddr, i
         p.connected = false;
         st.sched.disconnect(id);
     }
+    drop(st);
+    shared.left.notify_one();
 }
 
 /// A refusal: tell the peer why (best effort), then fail with the same reason.
