@@ -236,8 +236,13 @@ fn serve(args: &[&str]) -> Coord {
 }
 
 fn worker(addr: &str, name: &str, env: &[(&str, &str)]) -> Proc {
+    worker_with(addr, name, env, &[])
+}
+
+fn worker_with(addr: &str, name: &str, env: &[(&str, &str)], args: &[&str]) -> Proc {
     let mut cmd = Command::new(&bins().1);
     cmd.args(["--connect", addr, "--threads", "2", "--name", name])
+        .args(args)
         .env("KUGEL_TOKEN", TOKEN)
         .env("RUST_LOG", "info")
         .env_remove("KUGEL_WORKER_FAULT")
@@ -686,6 +691,32 @@ fn wrong_tokens_and_hostile_peers_are_dropped_and_the_coordinator_carries_on() {
         }
     }
     drop(s);
+    // A worker that loaded another scene is refused.
+    let mut s = connect();
+    send_msg(&mut s, &hello([4; 32]));
+    let Some(CoordMsg::Challenge { nonce, .. }) = read_msg(&mut s) else {
+        panic!("no challenge")
+    };
+    send_msg(
+        &mut s,
+        &WorkerMsg::Auth {
+            proof: *key.worker_proof(&nonce, &[4; 32]).as_bytes(),
+        },
+    );
+    assert!(matches!(read_msg(&mut s), Some(CoordMsg::Welcome(_))));
+    send_msg(
+        &mut s,
+        &WorkerMsg::Ready {
+            scene_hash: [7; 32],
+        },
+    );
+    match read_msg(&mut s) {
+        Some(CoordMsg::Refused { reason }) => {
+            assert!(reason.contains("worker has scene 0707"), "{reason}")
+        }
+        other => panic!("expected Refused, got {other:?}"),
+    }
+    assert!(closed_by_peer(&mut s), "wrong scene");
     // A silent client stays connected meanwhile; it must not stall anyone else.
     let _silent = connect();
 
@@ -743,4 +774,35 @@ fn a_faulty_worker_is_outvoted_reported_and_excluded() {
         ("faulty", 5)
     );
     c.proc.stderr.wait_for("FAULTY WORKER");
+}
+
+#[test]
+fn a_worker_with_a_scene_cache_downloads_a_scene_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_scene(dir.path(), 0.0);
+    let cache = dir.path().join("cache");
+    for run in 0..2 {
+        let out = dir.path().join(format!("out{run}.exr"));
+        let mut c = serve(&[
+            "serve",
+            scene.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+        ]);
+        let mut w = worker_with(
+            &c.addr,
+            "cached",
+            &[],
+            &["--cache-dir", cache.to_str().unwrap()],
+        );
+        assert!(c.proc.wait() && w.wait());
+        assert_eq!(manifest_of(&out).image_hash, reference_hash(&scene));
+        let log = w.stderr.text();
+        // The first job downloads and caches the scene; the second finds it by hash.
+        assert_eq!(
+            log.contains("scene from the cache"),
+            run == 1,
+            "run {run}: {log}"
+        );
+    }
 }
