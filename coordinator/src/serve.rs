@@ -641,7 +641,12 @@ async fn session(
     let name: String = name.chars().take(128).collect();
     // Authenticated. Nothing a worker sends is bigger than one tile's result, so an
     // authenticated peer cannot make us allocate more than that either.
-    let largest = shared.tiles.iter().map(|t| t.pixel_count()).max().unwrap_or(0);
+    let largest = shared
+        .tiles
+        .iter()
+        .map(|t| t.pixel_count())
+        .max()
+        .unwrap_or(0);
     let limit = (16 + 20 * largest as u64 + 4096).min(MAX_FRAME as u64) as u32;
     conn.set_max_frame(limit);
     match role {
