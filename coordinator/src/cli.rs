@@ -10,7 +10,9 @@ use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use kugel_shared::bvh::BvhPreset;
 use kugel_shared::image::{Image, Tile};
-use kugel_shared::render::{render_pixel, render_tile, PreparedScene, Rules, Scratch};
+use kugel_shared::render::{l_scale, render_pixel, render_tile, Effects, PreparedScene, Rules, Scratch};
+
+use crate::local::{render_scene_distributed, LocalOptions};
 use kugel_shared::settings::{Accuracy, FrontK, QuadratureMethod, RenderSettings};
 use kugel_shared::Scene;
 
@@ -88,9 +90,19 @@ pub struct RenderArgs {
     /// Do not write the PNG preview.
     #[arg(long)]
     pub no_png: bool,
-    /// Rendering threads; default: all cores.
+    /// Rendering threads (per worker process); default: the cores shared among the workers.
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Local worker processes: the render runs as a coordinator on a loopback port with
+    /// these workers, the same path as a distributed render.
+    #[arg(long, default_value_t = 1)]
+    pub workers: usize,
+    /// Render in this process instead, without a coordinator (same pixels).
+    #[arg(long, conflicts_with = "workers")]
+    pub in_process: bool,
+    /// Fraction of tiles rendered twice on different workers and compared (needs --workers 2 or more).
+    #[arg(long, default_value_t = 0.0)]
+    pub verify_fraction: f64,
     /// Tile size in pixels (changes scheduling, never pixels).
     #[arg(long, default_value_t = 32)]
     pub tile_size: u32,
@@ -98,23 +110,76 @@ pub struct RenderArgs {
     pub settings: SettingsArgs,
 }
 
-/// Render a scene on this machine and write the EXR and PNG.
+/// Render a scene on this machine and write the EXR and PNG: by default as a
+/// coordinator with local worker processes, with `--in-process` directly.
 pub fn run_render(args: &RenderArgs) -> Result<()> {
     let t0 = Instant::now();
     check_output_path(&args.output)?;
-    let pool = thread_pool(args.threads)?;
+    if !(0.0..=1.0).contains(&args.verify_fraction) {
+        bail!("--verify-fraction must be in [0, 1], got {}", args.verify_fraction);
+    }
     let spinner = stage("loading the scene and its particle files");
-    let scene = pool.install(|| load_scene(&args.scene));
+    let scene = load_scene(&args.scene);
     spinner.finish_and_clear();
     let scene = scene?;
     let settings = args.settings.settings(&scene)?;
-    let spinner = stage(&format!("building the BVH over {} particles", scene.particles.len()));
-    let prepared = pool.install(|| PreparedScene::new(scene, args.settings.bvh));
-    spinner.finish_and_clear();
+    let effects = Effects::of_scene(&scene, &settings);
+    let l_scale = l_scale(&scene);
     let t_load = t0.elapsed();
+    let (image, how) = if args.in_process {
+        let pool = thread_pool(args.threads)?;
+        let spinner = stage(&format!("building the BVH over {} particles", scene.particles.len()));
+        let prepared = pool.install(|| PreparedScene::new(scene, args.settings.bvh));
+        spinner.finish_and_clear();
+        print_scene_line(&prepared);
+        let image = pool.install(|| render_with_progress(&prepared, &settings, args.tile_size.max(1)));
+        (image, "in process".to_owned())
+    } else {
+        let spinner = stage(&format!("rendering with {} local worker process(es)", args.workers));
+        let opts = LocalOptions {
+            workers: args.workers,
+            threads_per_worker: args.threads,
+            tile_size: args.tile_size.max(1),
+            bvh: args.settings.bvh,
+            verify_fraction: args.verify_fraction,
+            journal: None,
+        };
+        let image = render_scene_distributed(scene, &args.scene, &settings, &opts);
+        spinner.finish_and_clear();
+        (image?.image, format!("{} worker process(es)", args.workers))
+    };
+    let t_render = t0.elapsed() - t_load;
+    image.write_exr(&args.output)?;
+    if !args.no_png {
+        let png = args.png.clone().unwrap_or_else(|| args.output.with_extension("png"));
+        image.write_png(&png)?;
+    }
+    let pixels = image.width as f64 * image.height as f64;
+    eprintln!(
+        "rendered {}x{} in {:.2} s ({how}; load {:.2} s, {:.0} pixels/s); model {}, {} light(s), global shadows {}, opaque limit {}, quadrature {}, accuracy {}, max error bound {:.3e} ({:.2e} of L_scale); image {}",
+        image.width,
+        image.height,
+        t_render.as_secs_f64(),
+        t_load.as_secs_f64(),
+        pixels / t_render.as_secs_f64().max(1e-9),
+        effects.model,
+        effects.lights,
+        yes_no(effects.global_shadows),
+        yes_no(effects.opaque_limit),
+        effects.quadrature,
+        settings.accuracy.name(),
+        image.max_error(),
+        image.max_error() as f64 / l_scale.max(f64::MIN_POSITIVE),
+        image.hash(),
+    );
+    Ok(())
+}
+
+/// Counts, bounds and memory of a prepared scene, on stderr.
+fn print_scene_line(prepared: &PreparedScene) {
     if let Some((lo, hi)) = prepared.bvh.bounds() {
         eprintln!(
-            "{} particles ({} dropped with opacity 0, {} opaque), bounds [{:.4}, {:.4}, {:.4}] .. [{:.4}, {:.4}, {:.4}], {:.1} MiB, prepared in {:.2} s",
+            "{} particles ({} dropped with opacity 0, {} opaque), bounds [{:.4}, {:.4}, {:.4}] .. [{:.4}, {:.4}, {:.4}], {:.1} MiB",
             prepared.spheres.len(),
             prepared.dropped_transparent,
             prepared.opaque_count,
@@ -125,35 +190,8 @@ pub fn run_render(args: &RenderArgs) -> Result<()> {
             hi.y,
             hi.z,
             prepared.memory_bytes() as f64 / (1 << 20) as f64,
-            t_load.as_secs_f64()
         );
     }
-    let image = pool.install(|| render_with_progress(&prepared, &settings, args.tile_size.max(1)));
-    let t_render = t0.elapsed() - t_load;
-    image.write_exr(&args.output)?;
-    if !args.no_png {
-        let png = args.png.clone().unwrap_or_else(|| args.output.with_extension("png"));
-        image.write_png(&png)?;
-    }
-    let e = prepared.effects(&settings);
-    let pixels = image.width as f64 * image.height as f64;
-    eprintln!(
-        "rendered {}x{} in {:.2} s (load {:.2} s, {:.0} pixels/s); model {}, {} light(s), global shadows {}, opaque limit {}, quadrature {}, accuracy {}, max error bound {:.3e} ({:.2e} of L_scale)",
-        image.width,
-        image.height,
-        t_render.as_secs_f64(),
-        t_load.as_secs_f64(),
-        pixels / t_render.as_secs_f64().max(1e-9),
-        e.model,
-        e.lights,
-        yes_no(e.global_shadows),
-        yes_no(e.opaque_limit),
-        e.quadrature,
-        settings.accuracy.name(),
-        image.max_error(),
-        image.max_error() as f64 / prepared.l_scale.max(f64::MIN_POSITIVE),
-    );
-    Ok(())
 }
 
 /// A spinner for a stage without a known length, on a terminal only.

@@ -1,7 +1,7 @@
 //! `kugel`: render particle scenes with the exact emission–absorption model.
 
 use clap::{Parser, Subcommand};
-use kugel_coordinator::cli;
+use kugel_coordinator::{cli, dist};
 
 #[derive(Parser)]
 #[command(
@@ -16,20 +16,33 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Render a scene to an RGBA f32 EXR (and an sRGB PNG preview).
+    /// Render a scene to an RGBA f32 EXR (and an sRGB PNG preview) on this machine.
     Render(cli::RenderArgs),
     /// Print one pixel as a JSON line: f64 radiance, alpha, error bound, effects.
     Probe(cli::ProbeArgs),
     /// Describe a scene and what a render of it will simulate.
     Info(cli::InfoArgs),
+    /// Coordinate a distributed render: lease tiles to `kugel-worker`s, verify, journal, assemble.
+    Serve(dist::ServeArgs),
+    /// Continue a journalled render (`kugel serve --resume DIR`).
+    Resume(dist::ResumeArgs),
+    /// Re-render a seeded sample of tiles and check them against a manifest.
+    Verify(dist::VerifyArgs),
+    /// Show a running coordinator's progress: tiles done, workers, tiles/s, ETA.
+    Status(dist::StatusArgs),
 }
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
+    dist::init_logging();
     let result = match &cli.command {
         Command::Render(a) => cli::run_render(a),
         Command::Probe(a) => cli::run_probe(a).map(|s| println!("{s}")),
         Command::Info(a) => cli::run_info(a).map(|s| print!("{s}")),
+        Command::Serve(a) => dist::run_serve(a),
+        Command::Resume(a) => dist::run_resume(a),
+        Command::Verify(a) => dist::run_verify(a).map(|s| print!("{s}")),
+        Command::Status(a) => dist::run_status(a).map(|s| print!("{s}")),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

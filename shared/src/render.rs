@@ -55,6 +55,42 @@ pub struct Effects {
     pub quadrature: &'static str,
 }
 
+impl Effects {
+    /// The effects for `lights` lights and `visible` particles (`Θ > 0`) of which
+    /// `opaque` have `Θ = 1`.
+    pub fn new(lights: usize, visible: usize, opaque: usize, settings: &RenderSettings) -> Effects {
+        let extended = lights > 0 && settings.front_k.count() > 0 && visible > 0;
+        Effects {
+            model: if extended { "extended" } else { "closed-form" },
+            lights,
+            global_shadows: extended,
+            opaque_limit: opaque > 0,
+            overlapping_possible: visible > 1,
+            quadrature: if extended { settings.quadrature.name() } else { "none" },
+        }
+    }
+
+    /// The effects of a scene before it is prepared.
+    pub fn of_scene(scene: &Scene, settings: &RenderSettings) -> Effects {
+        let visible = scene.particles.iter().filter(|p| p.opacity > 0.0).count();
+        let opaque = scene.particles.iter().filter(|p| p.opacity == 1.0).count();
+        Effects::new(scene.lights.len(), visible, opaque, settings)
+    }
+}
+
+/// `L_scale` of MODEL.md §6: the largest channel value among `I_B`, `C_i`, `E_j`
+/// (particles with `Θ = 0` are left out, as they are at load).
+pub fn l_scale(scene: &Scene) -> f64 {
+    let cols = scene
+        .particles
+        .iter()
+        .filter(|p| p.opacity > 0.0)
+        .map(|p| p.color)
+        .chain(scene.lights.iter().map(|l| l.intensity()))
+        .chain([scene.image.background]);
+    cols.flat_map(|c| c.into_iter()).fold(0.0, f64::max)
+}
+
 impl PreparedScene {
     /// Prepare a validated scene: drop `Θ = 0` particles (they change nothing, MODEL.md
     /// §5), compute `σ`, build the tree.
@@ -123,15 +159,7 @@ impl PreparedScene {
 
     /// What the settings make this scene simulate.
     pub fn effects(&self, settings: &RenderSettings) -> Effects {
-        let extended = !self.lights.is_empty() && settings.front_k.count() > 0 && !self.spheres.is_empty();
-        Effects {
-            model: if extended { "extended" } else { "closed-form" },
-            lights: self.lights.len(),
-            global_shadows: extended,
-            opaque_limit: self.opaque_count > 0,
-            overlapping_possible: self.spheres.len() > 1,
-            quadrature: if extended { settings.quadrature.name() } else { "none" },
-        }
+        Effects::new(self.lights.len(), self.spheres.len(), self.opaque_count, settings)
     }
 
     /// Bytes held by spheres and tree.
