@@ -304,14 +304,39 @@ impl Bvh {
     /// `t ∈ [0, t_max]`, may touch. A superset of the spheres it hits.
     pub fn ray_candidates(&self, origin: DVec3, dir: DVec3, t_max: f64, f: impl FnMut(u32)) {
         let o = origin - self.frame;
-        let inv = DVec3::ONE / dir;
+        // A finite stand-in for 1/0 keeps 0 · (1/d) from being NaN when the ray lies in
+        // a slab's plane, so the plain comparisons below (minsd/maxsd, not the
+        // NaN-aware f64::min) are exact: a ray in the plane counts as inside the slab,
+        // a ray parallel to it outside gets an empty interval, as with ±∞.
+        let inv = (DVec3::ONE / dir).map(|v| if v.is_finite() { v } else { 1e300f64.copysign(v) });
+        #[inline(always)]
+        fn lt_min(a: f64, b: f64) -> f64 {
+            if a < b {
+                a
+            } else {
+                b
+            }
+        }
+        #[inline(always)]
+        fn gt_max(a: f64, b: f64) -> f64 {
+            if a > b {
+                a
+            } else {
+                b
+            }
+        }
         self.traverse(
             |lo, hi| {
                 let a = (lo - o) * inv;
                 let b = (hi - o) * inv;
-                // f64::min / max ignore the NaN of 0 · ∞ (a ray in a slab's plane).
-                let t0 = a.x.min(b.x).max(a.y.min(b.y)).max(a.z.min(b.z)).max(0.0);
-                let t1 = a.x.max(b.x).min(a.y.max(b.y)).min(a.z.max(b.z)).min(t_max);
+                let t0 = gt_max(
+                    gt_max(gt_max(lt_min(a.x, b.x), lt_min(a.y, b.y)), lt_min(a.z, b.z)),
+                    0.0,
+                );
+                let t1 = lt_min(
+                    lt_min(lt_min(gt_max(a.x, b.x), gt_max(a.y, b.y)), gt_max(a.z, b.z)),
+                    t_max,
+                );
                 t0 <= t1
             },
             f,
@@ -437,6 +462,30 @@ mod tests {
                             );
                         }
                     }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn axis_aligned_rays_find_their_spheres() {
+        // Direction components of exactly 0 take the finite stand-in for 1/0; a ray
+        // grazing a box face must still find the sphere inside.
+        let s = spheres(300);
+        for cluster in [1, 8] {
+            let bvh = Bvh::build_clustered(&s, BvhPreset::Fast, cluster);
+            for (i, sp) in s.iter().enumerate() {
+                for (o, d) in [
+                    (DVec3::new(-5.0, sp.center.y, sp.center.z), DVec3::X),
+                    (DVec3::new(sp.center.x, 20.0, sp.center.z), DVec3::NEG_Y),
+                    (DVec3::new(sp.center.x, sp.center.y + 0.999 * sp.radius, -5.0), DVec3::Z),
+                ] {
+                    let mut cand = Vec::new();
+                    bvh.ray_candidates(o, d, f64::INFINITY, |p| cand.push(p));
+                    assert!(
+                        cand.contains(&(i as u32)),
+                        "cluster {cluster}: sphere {i} missed along {d:?}"
+                    );
                 }
             }
         }
