@@ -226,6 +226,17 @@ pub fn apply_rule(
     acc
 }
 
+/// The factor on `|K − G|` that makes it the interval's error estimate.
+///
+/// For smooth integrands `|K − G|` alone overestimates the Kronrod rule's error by
+/// orders of magnitude; where the source has kinks the driver has not been told about
+/// (tangencies of secondary rays in dense scenes, see `render::CANDIDATE_LIMIT`) it can
+/// underestimate it: on the 400-sphere dense scene of `docs/ACCURACY.md` the true
+/// error reached 2.3 times the estimate at tolerance 1e-4 and 3.5 times at 1e-6. A factor
+/// of 10 keeps the reported estimate above the true error there, and so keeps
+/// `reference` within its 1e-6.
+pub const KRONROD_SAFETY: f64 = 10.0;
+
 /// One Gauss–Kronrod interval of the global adaptive rule.
 struct Interval {
     map: usize,
@@ -255,7 +266,7 @@ fn kronrod_interval(
             g[c] += pair.gauss[i] * h * dw * s[c];
         }
     }
-    let err = (0..3).map(|c| (k[c] - g[c]).abs()).fold(0.0, f64::max);
+    let err = KRONROD_SAFETY * (0..3).map(|c| (k[c] - g[c]).abs()).fold(0.0, f64::max);
     Interval {
         map,
         ua,

@@ -671,15 +671,22 @@ fn integrate_run(
         evaluations.set(evaluations.get() + 1);
         src.source(ray.origin + run.t_of_w(w) * ray.dir, cands, scratch)
     };
-    // Sub-intervals between break points, in w; an end at a tangency is smoothed.
+    // Sub-intervals between break points, in w; an end at a tangency is smoothed. The
+    // fixed Gauss rule also stops at every piece end (a kink of S), since it cannot
+    // refine where they lie; the adaptive rule finds them by bisection.
     let lo = breaks.partition_point(|&t| t <= t_start);
     let hi = breaks.partition_point(|&t| t < t_end);
-    let mut edges: Vec<(f64, bool)> = Vec::with_capacity(hi - lo + 2);
+    let mut cuts: Vec<(f64, bool)> = breaks[lo..hi].iter().map(|&t| (t, true)).collect();
+    if rules.method == QuadratureMethod::Gauss {
+        cuts.extend(run.pieces[1..].iter().map(|p| (p.t0, false)));
+        cuts.sort_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)));
+    }
+    let mut edges: Vec<(f64, bool)> = Vec::with_capacity(cuts.len() + 2);
     edges.push((w_start, false));
-    for &t in &breaks[lo..hi] {
+    for &(t, smooth) in &cuts {
         let w = run.w_of_t(t);
         if w > edges.last().map_or(w_start, |e| e.0) && w < w_end {
-            edges.push((w, true));
+            edges.push((w, smooth));
         }
     }
     edges.push((w_end, false));
