@@ -1,0 +1,329 @@
+//! Procedural benchmark scenes, generated from a fixed seed with SplitMix64 (no RNG
+//! crate): the dense scene of the accuracy report (`examples/dense.toml`) and the
+//! uniform clouds of the performance benchmark.
+
+use std::fmt::Write as _;
+
+use kugel_shared::scene::{CameraSpec, ImageSpec, Light, Particle, Projection, RenderSpec, Scene};
+
+/// SplitMix64 (Steele, Lea, Flood 2014): a tiny, well-mixed 64-bit generator.
+pub struct SplitMix64(u64);
+
+impl SplitMix64 {
+    pub fn new(seed: u64) -> SplitMix64 {
+        SplitMix64(seed)
+    }
+
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in `[0, 1)`, 53 bits.
+    pub fn unit(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    /// Uniform in `[lo, hi)`.
+    pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * self.unit()
+    }
+}
+
+/// Round to 4 decimals, so that the scene written as TOML reads back bit-identical.
+fn r4(x: f64) -> f64 {
+    (x * 1e4).round() / 1e4
+}
+
+/// The seed of `examples/dense.toml`.
+pub const DENSE_SEED: u64 = 2015;
+/// Particles in `examples/dense.toml`.
+pub const DENSE_COUNT: usize = 400;
+
+/// The dense scene: `count` overlapping semi-transparent spheres (radius 0.12–0.32,
+/// opacity `Θ` 0.25–0.85, five hues) in a ball of radius 1.4 whose density falls off
+/// towards the rim, lit by two directional lights (a white key light from the upper
+/// left front, a dimmer bluish one from the right) and one warm point light behind and
+/// above the cluster, on a black background: the kind of scene the seed's front-k table
+/// was measured on, where most of a primary ray's particles lie in other particles'
+/// shadows.
+pub fn dense_scene(seed: u64, count: usize, width: u32, height: u32) -> Scene {
+    let mut rng = SplitMix64::new(seed);
+    let palette = [
+        [0.95, 0.55, 0.25],
+        [0.3, 0.6, 0.95],
+        [0.9, 0.9, 0.85],
+        [0.45, 0.85, 0.4],
+        [0.85, 0.35, 0.6],
+    ];
+    let mut particles = Vec::with_capacity(count);
+    while particles.len() < count {
+        // Rejection-sample the unit ball, then map the radius ρ to 1.4·ρ^1.5: a denser core.
+        let p = [
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+        ];
+        let d2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2];
+        if d2 > 1.0 {
+            continue;
+        }
+        let s = 1.4 * d2.powf(0.25);
+        let c = palette[(rng.next_u64() % palette.len() as u64) as usize];
+        let shade = rng.range(0.8, 1.0);
+        particles.push(Particle {
+            center: [r4(p[0] * s), r4(p[1] * s), r4(p[2] * s)],
+            radius: r4(rng.range(0.12, 0.32)),
+            color: [r4(c[0] * shade), r4(c[1] * shade), r4(c[2] * shade)],
+            opacity: r4(rng.range(0.25, 0.85)),
+        });
+    }
+    Scene {
+        image: ImageSpec {
+            width,
+            height,
+            samples_per_axis: 1,
+            background: [0.0, 0.0, 0.0],
+        },
+        camera: CameraSpec {
+            projection: Projection::Perspective,
+            eye: [0.0, 0.6, 6.0],
+            look_at: [0.0, 0.0, 0.0],
+            up: [0.0, 1.0, 0.0],
+            fov_y_deg: 32.0,
+            view_height: None,
+        },
+        lights: vec![
+            Light::Directional {
+                direction: [0.5, -0.6, -0.62],
+                intensity: [1.0, 1.0, 1.0],
+            },
+            Light::Directional {
+                direction: [-0.8, -0.1, -0.3],
+                intensity: [0.35, 0.45, 0.6],
+            },
+            Light::Point {
+                position: [0.4, 2.2, -2.6],
+                intensity: [1.0, 0.75, 0.45],
+            },
+        ],
+        particles,
+        render: RenderSpec::default(),
+    }
+}
+
+/// The scene as a TOML scene file (inline `[[particle]]` tables).
+pub fn scene_to_toml(scene: &Scene, comment: &str) -> String {
+    let v = |a: &[f64; 3]| format!("[{:?}, {:?}, {:?}]", a[0], a[1], a[2]);
+    let mut s = String::new();
+    for line in comment.lines() {
+        let _ = writeln!(s, "# {line}");
+    }
+    let im = &scene.image;
+    let _ = writeln!(
+        s,
+        "\n[image]\nwidth = {}\nheight = {}\nsamples_per_axis = {}\nbackground = {}",
+        im.width,
+        im.height,
+        im.samples_per_axis,
+        v(&im.background)
+    );
+    let c = &scene.camera;
+    let _ = writeln!(
+        s,
+        "\n[camera]\neye = {}\nlook_at = {}\nup = {}\nfov_y_deg = {:?}",
+        v(&c.eye),
+        v(&c.look_at),
+        v(&c.up),
+        c.fov_y_deg
+    );
+    for l in &scene.lights {
+        match l {
+            Light::Directional {
+                direction,
+                intensity,
+            } => {
+                let _ = writeln!(
+                    s,
+                    "\n[[light]]\nkind = \"directional\"\ndirection = {}\nintensity = {}",
+                    v(direction),
+                    v(intensity)
+                );
+            }
+            Light::Point {
+                position,
+                intensity,
+            } => {
+                let _ = writeln!(
+                    s,
+                    "\n[[light]]\nkind = \"point\"\nposition = {}\nintensity = {}",
+                    v(position),
+                    v(intensity)
+                );
+            }
+        }
+    }
+    for p in &scene.particles {
+        let _ = writeln!(
+            s,
+            "\n[[particle]]\ncenter = {}\nradius = {:?}\ncolor = {}\nopacity = {:?}",
+            v(&p.center),
+            p.radius,
+            v(&p.color),
+            p.opacity
+        );
+    }
+    s
+}
+
+/// The text of `examples/dense.toml`.
+pub fn dense_toml() -> String {
+    let scene = dense_scene(DENSE_SEED, DENSE_COUNT, 256, 256);
+    scene_to_toml(
+        &scene,
+        &format!(
+            "The dense scene of docs/ACCURACY.md: {DENSE_COUNT} overlapping semi-transparent spheres,\n\
+             two directional lights and one point light. Generated (seed {DENSE_SEED}) by\n\
+             `kugel bench scene dense > examples/dense.toml`; do not edit by hand."
+        ),
+    )
+}
+
+/// A light rig of `m` lights for the performance scenes: directional lights from
+/// varied directions, every second one replaced by a point light outside the cloud.
+pub fn perf_lights(m: usize) -> Vec<Light> {
+    (0..m)
+        .map(|j| {
+            let a = j as f64 * 2.399_963; // golden angle: spread the lights around
+            let dir = [a.cos() * 0.6, -0.7, a.sin() * 0.6 - 0.3];
+            if j % 2 == 0 {
+                Light::Directional {
+                    direction: dir,
+                    intensity: [1.0, 1.0, 1.0],
+                }
+            } else {
+                Light::Point {
+                    position: [-dir[0] * 3.0, -dir[1] * 3.0, -dir[2] * 3.0],
+                    intensity: [1.0, 0.9, 0.8],
+                }
+            }
+        })
+        .collect()
+}
+
+/// Depth complexity the perf clouds aim at: mean spheres crossed by a ray through the
+/// cube's middle.
+pub const PERF_DEPTH: f64 = 6.0;
+
+/// A uniform cloud of `count` spheres in the cube `[-1, 1]³` (seed fixed), radius
+/// chosen so that a ray along an axis through the cube crosses about [`PERF_DEPTH`]
+/// spheres whatever `count` is (`count · π r² · 2 / 8 = PERF_DEPTH`), opacity 0.2–0.6,
+/// with `lights` lights from [`perf_lights`].
+pub fn perf_scene(count: usize, lights: usize, width: u32, height: u32) -> Scene {
+    let mut rng = SplitMix64::new(0x6b75_6765_6c00 ^ count as u64);
+    let r = (4.0 * PERF_DEPTH / (count.max(1) as f64 * std::f64::consts::PI)).sqrt();
+    let particles = (0..count)
+        .map(|_| Particle {
+            center: [
+                rng.range(-1.0, 1.0),
+                rng.range(-1.0, 1.0),
+                rng.range(-1.0, 1.0),
+            ],
+            radius: r * rng.range(0.7, 1.3),
+            color: [
+                rng.range(0.2, 1.0),
+                rng.range(0.2, 1.0),
+                rng.range(0.2, 1.0),
+            ],
+            opacity: rng.range(0.2, 0.6),
+        })
+        .collect();
+    Scene {
+        image: ImageSpec {
+            width,
+            height,
+            samples_per_axis: 1,
+            background: [0.0, 0.0, 0.0],
+        },
+        camera: CameraSpec {
+            projection: Projection::Perspective,
+            eye: [0.6, 0.5, 4.5],
+            look_at: [0.0, 0.0, 0.0],
+            up: [0.0, 1.0, 0.0],
+            fov_y_deg: 35.0,
+            view_height: None,
+        },
+        lights: perf_lights(lights),
+        particles,
+        render: RenderSpec::default(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    #[test]
+    fn splitmix_is_the_reference_sequence() {
+        // First outputs for seed 0 from the reference implementation (Vigna's splitmix64.c).
+        let mut r = SplitMix64::new(0);
+        assert_eq!(r.next_u64(), 0xE220_A839_7B1D_CDAF);
+        assert_eq!(r.next_u64(), 0x6E78_9E6A_A1B9_65F4);
+    }
+
+    #[test]
+    fn dense_toml_reads_back_as_the_generated_scene() {
+        let text = dense_toml();
+        let parsed = Scene::from_toml_str(&text, Path::new("dense.toml"), Path::new(".")).unwrap();
+        let made = dense_scene(DENSE_SEED, DENSE_COUNT, 256, 256);
+        assert_eq!(parsed.particles, made.particles);
+        assert_eq!(parsed.camera, made.camera);
+        // Loading normalises directional lights, so compare those to rounding.
+        assert_eq!(parsed.lights.len(), made.lights.len());
+        for (a, b) in parsed.lights.iter().zip(&made.lights) {
+            let (pa, pb) = match (a, b) {
+                (
+                    Light::Directional { direction: x, .. },
+                    Light::Directional { direction: y, .. },
+                ) => {
+                    let n = (y[0] * y[0] + y[1] * y[1] + y[2] * y[2]).sqrt();
+                    (*x, [y[0] / n, y[1] / n, y[2] / n])
+                }
+                (Light::Point { position: x, .. }, Light::Point { position: y, .. }) => (*x, *y),
+                _ => panic!("light kinds differ: {a:?} vs {b:?}"),
+            };
+            assert!(
+                (0..3).all(|k| (pa[k] - pb[k]).abs() < 1e-15),
+                "{a:?} vs {b:?}"
+            );
+            assert_eq!(a.intensity(), b.intensity());
+        }
+    }
+
+    #[test]
+    fn the_example_file_is_the_generator_output() {
+        let file = include_str!("../../../examples/dense.toml");
+        assert_eq!(
+            file,
+            dense_toml(),
+            "examples/dense.toml is stale: regenerate with `kugel bench scene dense`"
+        );
+    }
+
+    #[test]
+    fn perf_scene_has_the_asked_size_and_valid_particles() {
+        let s = perf_scene(1000, 8, 16, 9);
+        assert_eq!(s.particles.len(), 1000);
+        assert_eq!(s.lights.len(), 8);
+        for p in &s.particles {
+            kugel_shared::scene::validate_particle(p).unwrap();
+            assert!(p.center.iter().all(|c| c.abs() <= 1.0));
+        }
+        // Same seed, same scene.
+        assert_eq!(perf_scene(1000, 8, 16, 9), s);
+    }
+}
