@@ -142,21 +142,19 @@ impl Image {
         })
     }
 
-    /// Write an 8-bit sRGB PNG preview (RGBA; radiance clamped to `[0, 1]`, then the sRGB
-    /// transfer function), atomically.
+    /// Write an 8-bit sRGB PNG preview, atomically: radiance clamped to `[0, 1]`, then
+    /// the sRGB transfer function. Opaque RGB: the radiance already contains the
+    /// background `I_B`, so compositing it again with alpha would count it twice.
     pub fn write_png(&self, path: &Path) -> Result<(), OutputError> {
         let bytes: Vec<u8> = self
             .pixels
             .iter()
-            .flat_map(|p| {
-                let [r, g, b, a] = p.rgba;
-                [srgb8(r), srgb8(g), srgb8(b), (a.clamp(0.0, 1.0) * 255.0).round() as u8]
-            })
+            .flat_map(|p| [srgb8(p.rgba[0]), srgb8(p.rgba[1]), srgb8(p.rgba[2])])
             .collect();
         write_atomically(path, |tmp| {
             let file = std::fs::File::create(tmp).map_err(|e| e.to_string())?;
             let mut enc = png::Encoder::new(std::io::BufWriter::new(file), self.width, self.height);
-            enc.set_color(png::ColorType::Rgba);
+            enc.set_color(png::ColorType::Rgb);
             enc.set_depth(png::BitDepth::Eight);
             enc.set_source_srgb(png::SrgbRenderingIntent::Perceptual);
             let mut w = enc.write_header().map_err(|e| e.to_string())?;
@@ -169,7 +167,11 @@ impl Image {
 /// The sRGB transfer function (IEC 61966-2-1) of a linear value, to 8 bits.
 pub fn srgb8(linear: f32) -> u8 {
     let v = (linear as f64).clamp(0.0, 1.0);
-    let s = if v <= 0.003_130_8 { 12.92 * v } else { 1.055 * libm::pow(v, 1.0 / 2.4) - 0.055 };
+    let s = if v <= 0.003_130_8 {
+        12.92 * v
+    } else {
+        1.055 * libm::pow(v, 1.0 / 2.4) - 0.055
+    };
     (s * 255.0).round() as u8
 }
 
@@ -215,7 +217,15 @@ mod tests {
         assert_eq!(tiles.len(), 3 * 2);
         let total: usize = tiles.iter().map(|t| t.pixel_count()).sum();
         assert_eq!(total, 70 * 33);
-        assert_eq!(tiles[2], Tile { x0: 64, y0: 0, width: 6, height: 32 });
+        assert_eq!(
+            tiles[2],
+            Tile {
+                x0: 64,
+                y0: 0,
+                width: 6,
+                height: 32
+            }
+        );
     }
 
     #[test]

@@ -1,1 +1,9 @@
-mod placeholder_until_tests_land {}
+//! Kugel's integration tests: one binary, a module per topic.
+
+#![allow(clippy::needless_range_loop)]
+
+mod common;
+mod determinism;
+mod hard_cases;
+mod invariants;
+mod model;

@@ -11,6 +11,7 @@
 //! stores. Wall time covers building the quadrature rules and rendering, not loading
 //! the scene or building the tree (reported separately).
 
+pub mod args;
 pub mod plot;
 pub mod scenes;
 pub mod ssim;
@@ -114,9 +115,7 @@ fn planes(r: &Render) -> ([Plane; 3], Plane) {
         w,
         h,
         (0..w * h)
-            .map(|i| {
-                0.2126 * rgb[0].values[i] + 0.7152 * rgb[1].values[i] + 0.0722 * rgb[2].values[i]
-            })
+            .map(|i| 0.2126 * rgb[0].values[i] + 0.7152 * rgb[1].values[i] + 0.0722 * rgb[2].values[i])
             .collect(),
     );
     (rgb, luma)
@@ -144,8 +143,7 @@ pub struct Comparison {
 pub fn compare(r: &Render, reference: &Render, l_scale: f64) -> Comparison {
     assert_eq!(r.samples.len(), reference.samples.len());
     let scale = if l_scale > 0.0 { l_scale } else { 1.0 };
-    let (mut max_error, mut sq, mut est_max, mut est_sum, mut bounded) =
-        (0.0f64, 0.0, 0.0f64, 0.0, 0usize);
+    let (mut max_error, mut sq, mut est_max, mut est_sum, mut bounded) = (0.0f64, 0.0, 0.0f64, 0.0, 0usize);
     for (s, q) in r.samples.iter().zip(&reference.samples) {
         let mut px = 0.0f64;
         for c in 0..3 {
@@ -223,12 +221,7 @@ impl AccuracyOptions {
         }
     }
 
-    fn settings(
-        quadrature: QuadratureMethod,
-        nodes: u32,
-        tolerance: f64,
-        front_k: FrontK,
-    ) -> RenderSettings {
+    fn settings(quadrature: QuadratureMethod, nodes: u32, tolerance: f64, front_k: FrontK) -> RenderSettings {
         RenderSettings {
             accuracy: Accuracy::Reference,
             front_k,
@@ -240,12 +233,7 @@ impl AccuracyOptions {
 
     /// The reference settings: adaptive at `reference_tolerance`, exact model.
     pub fn reference(&self) -> RenderSettings {
-        Self::settings(
-            QuadratureMethod::Adaptive,
-            16,
-            self.reference_tolerance,
-            FrontK::All,
-        )
+        Self::settings(QuadratureMethod::Adaptive, 16, self.reference_tolerance, FrontK::All)
     }
 
     /// The ladder in order. Riemann and Gauss rungs use the reference tolerance for
@@ -256,24 +244,14 @@ impl AccuracyOptions {
             out.push(Rung {
                 method: "riemann",
                 param: format!("n={n}"),
-                settings: Self::settings(
-                    QuadratureMethod::Riemann,
-                    n,
-                    self.reference_tolerance,
-                    FrontK::All,
-                ),
+                settings: Self::settings(QuadratureMethod::Riemann, n, self.reference_tolerance, FrontK::All),
             });
         }
         for &n in &self.gauss_nodes {
             out.push(Rung {
                 method: "gauss",
                 param: format!("n={n}"),
-                settings: Self::settings(
-                    QuadratureMethod::Gauss,
-                    n,
-                    self.reference_tolerance,
-                    FrontK::All,
-                ),
+                settings: Self::settings(QuadratureMethod::Gauss, n, self.reference_tolerance, FrontK::All),
             });
         }
         for &t in &self.tolerances {
@@ -287,12 +265,7 @@ impl AccuracyOptions {
             out.push(Rung {
                 method: "front-k",
                 param: format!("k={k}"),
-                settings: Self::settings(
-                    QuadratureMethod::Adaptive,
-                    16,
-                    self.front_k_tolerance,
-                    FrontK::First(k),
-                ),
+                settings: Self::settings(QuadratureMethod::Adaptive, 16, self.front_k_tolerance, FrontK::First(k)),
             });
         }
         out
@@ -314,9 +287,7 @@ pub fn time_to_reach(results: &[RungResult], method: &str, target: f64) -> Optio
     let idx: Vec<usize> = (0..results.len())
         .filter(|&i| results[i].rung.method == method)
         .collect();
-    let pos = idx
-        .iter()
-        .position(|&i| results[i].comparison.max_error <= target)?;
+    let pos = idx.iter().position(|&i| results[i].comparison.max_error <= target)?;
     let i = idx[pos];
     let (t1, e1) = (results[i].seconds, results[i].comparison.max_error);
     if pos == 0 || e1 <= 0.0 {
@@ -329,8 +300,7 @@ pub fn time_to_reach(results: &[RungResult], method: &str, target: f64) -> Optio
 }
 
 /// The seed's front-k table (mean SSIM against the exact image), for the report.
-pub const SEED_FRONT_K_SSIM: [(u64, f64); 4] =
-    [(1, 77.1702), (2, 91.8247), (5, 99.9166), (10, 99.9996)];
+pub const SEED_FRONT_K_SSIM: [(u64, f64); 4] = [(1, 77.1702), (2, 91.8247), (5, 99.9166), (10, 99.9996)];
 
 fn sci(v: f64) -> String {
     format!("{v:.3e}")
@@ -339,20 +309,14 @@ fn sci(v: f64) -> String {
 /// `kugel bench accuracy`: render the ladder, write `accuracy.csv`, `accuracy.md`,
 /// `accuracy.svg`, `accuracy.png` and the reference image `reference.png` into `out`.
 pub fn run_accuracy(opts: &AccuracyOptions, log: &mut dyn std::io::Write) -> Result<()> {
-    let mut scene =
-        Scene::load(&opts.scene).with_context(|| format!("loading {}", opts.scene.display()))?;
+    let mut scene = Scene::load(&opts.scene).with_context(|| format!("loading {}", opts.scene.display()))?;
     if let Some((w, h)) = opts.size {
         scene.image.width = w;
         scene.image.height = h;
     }
-    std::fs::create_dir_all(&opts.out)
-        .with_context(|| format!("creating {}", opts.out.display()))?;
+    std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
     let (particles, lights) = (scene.particles.len(), scene.lights.len());
-    let (width, height, spp) = (
-        scene.image.width,
-        scene.image.height,
-        scene.image.samples_per_axis,
-    );
+    let (width, height, spp) = (scene.image.width, scene.image.height, scene.image.samples_per_axis);
     let build = Instant::now();
     let prepared = PreparedScene::new(scene, BvhPreset::Fast);
     let build_s = build.elapsed().as_secs_f64();
@@ -361,19 +325,14 @@ pub fn run_accuracy(opts: &AccuracyOptions, log: &mut dyn std::io::Write) -> Res
 
     let reference_settings = opts.reference();
     let reference = render_samples(&prepared, &reference_settings);
+    let samples_total = (width as u64 * height as u64 * (spp * spp) as u64) as f64;
+    let reference_evals = reference.evaluations() as f64 / samples_total;
+    let reference_estimate = reference.samples.iter().map(|s| s.error).fold(0.0, f64::max) / prepared.l_scale;
     writeln!(
         log,
-        "reference (adaptive tol {:e}): {:.3} s, max estimate {:.3e}",
-        opts.reference_tolerance,
-        reference.seconds,
-        reference
-            .samples
-            .iter()
-            .map(|s| s.error)
-            .fold(0.0, f64::max)
-            / prepared.l_scale
+        "reference (adaptive tol {:e}): {:.3} s, {reference_evals:.1} evaluations per sample, max estimate {reference_estimate:.3e}",
+        opts.reference_tolerance, reference.seconds
     )?;
-    let samples_total = (width as u64 * height as u64 * (spp * spp) as u64) as f64;
 
     let mut results = Vec::new();
     for rung in opts.ladder() {
@@ -449,13 +408,7 @@ pub fn run_accuracy(opts: &AccuracyOptions, log: &mut dyn std::io::Write) -> Res
             .map(|f| f.to_string_lossy().into_owned())
             .unwrap_or_default()
     );
-    let labelled = plot::write_plot(
-        &opts.out,
-        "accuracy",
-        &title,
-        "max |I - I_ref| / L_scale",
-        &curves,
-    )?;
+    let labelled = plot::write_plot(&opts.out, "accuracy", &title, "max |I - I_ref| / L_scale", &curves)?;
     if !labelled {
         writeln!(log, "no TrueType font found: the plot has no text")?;
     }
@@ -482,12 +435,7 @@ pub fn run_accuracy(opts: &AccuracyOptions, log: &mut dyn std::io::Write) -> Res
     writeln!(md, "- Riemann and Gauss rungs use the reference tolerance for the deep-ray cut-off; front-k rungs use adaptive at {:e}\n", opts.front_k_tolerance)?;
     md.push_str(&t.to_markdown());
     writeln!(md, "\n## Time to max error ≤ {:e}\n", opts.target_error)?;
-    let mut reach = Table::new(&[
-        "method",
-        "first rung reaching it",
-        "its wall_s",
-        "interpolated wall_s",
-    ]);
+    let mut reach = Table::new(&["method", "first rung reaching it", "its wall_s", "interpolated wall_s"]);
     for m in ["riemann", "gauss", "adaptive"] {
         match time_to_reach(&results, m, opts.target_error) {
             Some((i, t_interp)) => reach.push(vec![
@@ -504,12 +452,16 @@ pub fn run_accuracy(opts: &AccuracyOptions, log: &mut dyn std::io::Write) -> Res
         time_to_reach(&results, "adaptive", opts.target_error),
         time_to_reach(&results, "riemann", opts.target_error),
     ) {
-        writeln!(md, "\nRiemann / adaptive at that error: {:.1}× (first rungs: {} vs {}), {:.1}× interpolated.", results[rr].seconds / results[ra].seconds, results[rr].rung.param, results[ra].rung.param, tr / ta)?;
+        writeln!(
+            md,
+            "\nRiemann / adaptive at that error: {:.1}× (first rungs: {} vs {}), {:.1}× interpolated.",
+            results[rr].seconds / results[ra].seconds,
+            results[rr].rung.param,
+            results[ra].rung.param,
+            tr / ta
+        )?;
     }
-    writeln!(
-        md,
-        "\n## Front-k against the seed (mean SSIM vs exact, %)\n"
-    )?;
+    writeln!(md, "\n## Front-k against the seed (mean SSIM vs exact, %)\n")?;
     let mut fk = Table::new(&[
         "k",
         "seed",
@@ -547,9 +499,7 @@ pub fn run_accuracy(opts: &AccuracyOptions, log: &mut dyn std::io::Write) -> Res
 }
 
 fn prepared_png(r: &Render, path: &Path) -> Result<()> {
-    r.to_image()
-        .write_png(path)
-        .map_err(|e| anyhow::anyhow!("{e}"))
+    r.to_image().write_png(path).map_err(|e| anyhow::anyhow!("{e}"))
 }
 
 /// What `bench perf` renders.
@@ -631,8 +581,7 @@ fn settings_for(accuracy: Accuracy, simple: bool) -> RenderSettings {
 
 /// `kugel bench perf`: write `perf.csv` and `perf.md` into `out`.
 pub fn run_perf(opts: &PerfOptions, log: &mut dyn std::io::Write) -> Result<()> {
-    std::fs::create_dir_all(&opts.out)
-        .with_context(|| format!("creating {}", opts.out.display()))?;
+    std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
     let mut rows: Vec<PerfRow> = Vec::new();
     let mut t = Table::new(&PERF_COLUMNS);
     let mut emit = |row: PerfRow, t: &mut Table, log: &mut dyn std::io::Write| -> Result<()> {
@@ -791,18 +740,14 @@ mod tests {
         ] {
             assert!(out.join(f).is_file(), "{f} missing");
         }
-        let csv =
-            table::parse_csv(&std::fs::read_to_string(out.join("accuracy.csv")).unwrap()).unwrap();
+        let csv = table::parse_csv(&std::fs::read_to_string(out.join("accuracy.csv")).unwrap()).unwrap();
         assert_eq!(csv.rows.len(), 8);
         let col = |name: &str| csv.columns.iter().position(|c| c == name).unwrap();
         for r in &csv.rows {
             let max: f64 = r[col("max_error")].parse().unwrap();
             let rms: f64 = r[col("rms_error")].parse().unwrap();
             let ssim: f64 = r[col("ssim_luma")].parse().unwrap();
-            assert!(
-                max >= 0.0 && rms <= max + 1e-15 && ssim <= 1.0 + 1e-12,
-                "{r:?}"
-            );
+            assert!(max >= 0.0 && rms <= max + 1e-15 && ssim <= 1.0 + 1e-12, "{r:?}");
         }
         // The tighter adaptive rung is closer to the reference than the loose one.
         let adaptive: Vec<f64> = csv

@@ -111,18 +111,14 @@ where
     mesh.draw().map_err(|e| anyhow!("{e}"))?;
     for (i, c) in curves.iter().enumerate() {
         let color = COLORS[i % COLORS.len()];
-        let pts: Vec<(f64, f64)> = c
-            .points
-            .iter()
-            .map(|&(t, e)| (t, e.max(ERROR_FLOOR)))
-            .collect();
+        let pts: Vec<(f64, f64)> = c.points.iter().map(|&(t, e)| (t, e.max(ERROR_FLOOR))).collect();
         let series = chart
             .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
             .map_err(|e| anyhow!("{e}"))?;
         if labels {
-            series.label(c.name.clone()).legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
-            });
+            series
+                .label(c.name.clone())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
         }
         chart
             .draw_series(pts.iter().map(|&p| Circle::new(p, 4, color.filled())))
@@ -143,13 +139,7 @@ where
 }
 
 /// Write the plot as `stem.svg` and `stem.png` in `dir`. Returns whether text was drawn.
-pub fn write_plot(
-    dir: &Path,
-    stem: &str,
-    title: &str,
-    y_label: &str,
-    curves: &[Curve],
-) -> Result<bool> {
+pub fn write_plot(dir: &Path, stem: &str, title: &str, y_label: &str, curves: &[Curve]) -> Result<bool> {
     let labels = register_system_font();
     let svg = dir.join(format!("{stem}.svg"));
     let png = dir.join(format!("{stem}.png"));

@@ -62,11 +62,7 @@ pub fn dense_scene(seed: u64, count: usize, width: u32, height: u32) -> Scene {
     let mut particles = Vec::with_capacity(count);
     while particles.len() < count {
         // Rejection-sample the unit ball, then map the radius ρ to 1.4·ρ^1.5: a denser core.
-        let p = [
-            rng.range(-1.0, 1.0),
-            rng.range(-1.0, 1.0),
-            rng.range(-1.0, 1.0),
-        ];
+        let p = [rng.range(-1.0, 1.0), rng.range(-1.0, 1.0), rng.range(-1.0, 1.0)];
         let d2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2];
         if d2 > 1.0 {
             continue;
@@ -142,10 +138,7 @@ pub fn scene_to_toml(scene: &Scene, comment: &str) -> String {
     );
     for l in &scene.lights {
         match l {
-            Light::Directional {
-                direction,
-                intensity,
-            } => {
+            Light::Directional { direction, intensity } => {
                 let _ = writeln!(
                     s,
                     "\n[[light]]\nkind = \"directional\"\ndirection = {}\nintensity = {}",
@@ -153,10 +146,7 @@ pub fn scene_to_toml(scene: &Scene, comment: &str) -> String {
                     v(intensity)
                 );
             }
-            Light::Point {
-                position,
-                intensity,
-            } => {
+            Light::Point { position, intensity } => {
                 let _ = writeln!(
                     s,
                     "\n[[light]]\nkind = \"point\"\nposition = {}\nintensity = {}",
@@ -227,17 +217,9 @@ pub fn perf_scene(count: usize, lights: usize, width: u32, height: u32) -> Scene
     let r = (4.0 * PERF_DEPTH / (count.max(1) as f64 * std::f64::consts::PI)).sqrt();
     let particles = (0..count)
         .map(|_| Particle {
-            center: [
-                rng.range(-1.0, 1.0),
-                rng.range(-1.0, 1.0),
-                rng.range(-1.0, 1.0),
-            ],
+            center: [rng.range(-1.0, 1.0), rng.range(-1.0, 1.0), rng.range(-1.0, 1.0)],
             radius: r * rng.range(0.7, 1.3),
-            color: [
-                rng.range(0.2, 1.0),
-                rng.range(0.2, 1.0),
-                rng.range(0.2, 1.0),
-            ],
+            color: [rng.range(0.2, 1.0), rng.range(0.2, 1.0), rng.range(0.2, 1.0)],
             opacity: rng.range(0.2, 0.6),
         })
         .collect();
@@ -286,20 +268,14 @@ mod tests {
         assert_eq!(parsed.lights.len(), made.lights.len());
         for (a, b) in parsed.lights.iter().zip(&made.lights) {
             let (pa, pb) = match (a, b) {
-                (
-                    Light::Directional { direction: x, .. },
-                    Light::Directional { direction: y, .. },
-                ) => {
+                (Light::Directional { direction: x, .. }, Light::Directional { direction: y, .. }) => {
                     let n = (y[0] * y[0] + y[1] * y[1] + y[2] * y[2]).sqrt();
                     (*x, [y[0] / n, y[1] / n, y[2] / n])
                 }
                 (Light::Point { position: x, .. }, Light::Point { position: y, .. }) => (*x, *y),
                 _ => panic!("light kinds differ: {a:?} vs {b:?}"),
             };
-            assert!(
-                (0..3).all(|k| (pa[k] - pb[k]).abs() < 1e-15),
-                "{a:?} vs {b:?}"
-            );
+            assert!((0..3).all(|k| (pa[k] - pb[k]).abs() < 1e-15), "{a:?} vs {b:?}");
             assert_eq!(a.intensity(), b.intensity());
         }
     }

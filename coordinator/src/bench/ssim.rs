@@ -41,11 +41,7 @@ impl Plane {
             "plane of {width}x{height} needs {} values",
             width * height
         );
-        Plane {
-            width,
-            height,
-            values,
-        }
+        Plane { width, height, values }
     }
 
     #[inline]
@@ -70,13 +66,7 @@ pub fn gaussian_taps(n: usize) -> Vec<f64> {
 
 /// 'valid' separable filtering of `f(x, y)` computed on the fly: output is
 /// `(W − wx + 1) × (H − wy + 1)`.
-fn filter_valid(
-    width: usize,
-    height: usize,
-    tx: &[f64],
-    ty: &[f64],
-    f: impl Fn(usize, usize) -> f64,
-) -> Vec<f64> {
+fn filter_valid(width: usize, height: usize, tx: &[f64], ty: &[f64], f: impl Fn(usize, usize) -> f64) -> Vec<f64> {
     let ow = width - tx.len() + 1;
     let oh = height - ty.len() + 1;
     // Filter rows first, keeping every row, then columns.
@@ -89,11 +79,7 @@ fn filter_valid(
     let mut out = vec![0.0; ow * oh];
     for y in 0..oh {
         for x in 0..ow {
-            out[y * ow + x] = ty
-                .iter()
-                .enumerate()
-                .map(|(k, w)| w * rows[(y + k) * ow + x])
-                .sum();
+            out[y * ow + x] = ty.iter().enumerate().map(|(k, w)| w * rows[(y + k) * ow + x]).sum();
         }
     }
     out
@@ -123,8 +109,7 @@ pub fn ssim_map(a: &Plane, b: &Plane) -> Vec<f64> {
             let var_a = aa[i] - ma * ma;
             let var_b = bb[i] - mb * mb;
             let cov = ab[i] - ma * mb;
-            ((2.0 * ma * mb + c1) * (2.0 * cov + c2))
-                / ((ma * ma + mb * mb + c1) * (var_a + var_b + c2))
+            ((2.0 * ma * mb + c1) * (2.0 * cov + c2)) / ((ma * ma + mb * mb + c1) * (var_a + var_b + c2))
         })
         .collect()
 }
@@ -151,9 +136,7 @@ mod tests {
         let mut s = seed;
         let values = (0..w * h)
             .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
                 (s >> 11) as f64 / (1u64 << 53) as f64
             })
             .collect();
@@ -185,8 +168,7 @@ mod tests {
                         cov += w * da * db;
                     }
                 }
-                sum += ((2.0 * ma * mb + c1()) * (2.0 * cov + c2()))
-                    / ((ma * ma + mb * mb + c1()) * (va + vb + c2()));
+                sum += ((2.0 * ma * mb + c1()) * (2.0 * cov + c2())) / ((ma * ma + mb * mb + c1()) * (va + vb + c2()));
                 n += 1;
             }
         }
@@ -272,8 +254,7 @@ mod tests {
                         mu += g[i] * g[j] * a.at(x0 + i, y0 + j);
                     }
                 }
-                sum += (2.0 * mu * (mu + delta) + c1())
-                    / (mu * mu + (mu + delta) * (mu + delta) + c1());
+                sum += (2.0 * mu * (mu + delta) + c1()) / (mu * mu + (mu + delta) * (mu + delta) + c1());
             }
         }
         let expect = sum / 36.0;

@@ -40,11 +40,7 @@ impl Table {
         };
         let mut s = String::new();
         for r in std::iter::once(&self.columns).chain(&self.rows) {
-            let _ = writeln!(
-                s,
-                "{}",
-                r.iter().map(|c| cell(c)).collect::<Vec<_>>().join(",")
-            );
+            let _ = writeln!(s, "{}", r.iter().map(|c| cell(c)).collect::<Vec<_>>().join(","));
         }
         s
     }
@@ -55,27 +51,15 @@ impl Table {
         let _ = writeln!(
             s,
             "| {} |",
-            self.columns
-                .iter()
-                .map(|c| cell(c))
-                .collect::<Vec<_>>()
-                .join(" | ")
+            self.columns.iter().map(|c| cell(c)).collect::<Vec<_>>().join(" | ")
         );
         let _ = writeln!(
             s,
             "|{}|",
-            self.columns
-                .iter()
-                .map(|_| "---")
-                .collect::<Vec<_>>()
-                .join("|")
+            self.columns.iter().map(|_| "---").collect::<Vec<_>>().join("|")
         );
         for r in &self.rows {
-            let _ = writeln!(
-                s,
-                "| {} |",
-                r.iter().map(|c| cell(c)).collect::<Vec<_>>().join(" | ")
-            );
+            let _ = writeln!(s, "| {} |", r.iter().map(|c| cell(c)).collect::<Vec<_>>().join(" | "));
         }
         s
     }
