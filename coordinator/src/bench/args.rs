@@ -77,6 +77,9 @@ pub enum BenchCommand {
         target_count: usize,
         #[arg(long, value_parser = parse_size, default_value = "1920x1080")]
         target_size: (u32, u32),
+        /// The target's extended render covers every N-th pixel per axis (1 = whole image).
+        #[arg(long, default_value_t = 8)]
+        target_stride: u32,
     },
     /// Print a generated scene file (`dense`: the accuracy report's scene).
     Scene { name: String },
@@ -136,6 +139,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             target,
             target_count,
             target_size,
+            target_stride,
         } => {
             let o = PerfOptions {
                 out: out.clone(),
@@ -146,6 +150,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 sweep_sizes: sweep_sizes.clone(),
                 sweep_count: *sweep_count,
                 target: target.then_some((*target_count, *target_size)),
+                target_stride: *target_stride,
                 command,
             };
             run_perf(&o, &mut stderr)

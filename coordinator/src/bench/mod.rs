@@ -63,6 +63,32 @@ pub fn render_samples(scene: &PreparedScene, settings: &RenderSettings) -> Rende
     }
 }
 
+/// Render only every `stride`-th pixel in each axis (the pixel at offset `stride / 2`
+/// of each `stride × stride` block), timed: a uniform sample of a large image's pixels
+/// whose cost, times `stride²`, estimates the full render's.
+pub fn render_strided(scene: &PreparedScene, settings: &RenderSettings, stride: u32) -> Render {
+    let stride = stride.max(1);
+    let xs: Vec<u32> = (stride / 2..scene.width).step_by(stride as usize).collect();
+    let ys: Vec<u32> = (stride / 2..scene.height).step_by(stride as usize).collect();
+    let start = Instant::now();
+    let rules = Rules::new(settings);
+    let rows: Vec<Vec<Sample>> = ys
+        .par_iter()
+        .map_init(Scratch::default, |sc, &j| {
+            xs.iter()
+                .map(|&i| render_pixel(scene, settings, &rules, i, j, sc))
+                .collect()
+        })
+        .collect();
+    let seconds = start.elapsed().as_secs_f64();
+    Render {
+        width: xs.len() as u32,
+        height: ys.len() as u32,
+        samples: rows.into_iter().flatten().collect(),
+        seconds,
+    }
+}
+
 impl Render {
     /// The render as the f32 image a normal render would store.
     pub fn to_image(&self) -> Image {
@@ -516,6 +542,9 @@ pub struct PerfOptions {
     /// The target run: `target_count` particles at `target_size`, one light, default
     /// accuracy, extended and simple model side by side.
     pub target: Option<(usize, (u32, u32))>,
+    /// The target's extended render covers every `target_stride`-th pixel per axis
+    /// (see [`render_strided`]); 1 renders it whole.
+    pub target_stride: u32,
     pub command: String,
 }
 
@@ -533,9 +562,9 @@ struct PerfRow {
 
 impl PerfRow {
     fn cells(&self) -> Vec<String> {
-        let px = (self.size.0 * self.size.1) as f64;
+        let px = self.render.samples.len() as f64;
         let s = self.render.seconds;
-        let primary = self.render.samples.len() as f64; // 1 sample per pixel in these scenes
+        let primary = px; // 1 sample per pixel in these scenes
         let secondary = self.render.evaluations() as f64 * self.lights as f64;
         vec![
             self.case.into(),
@@ -544,6 +573,7 @@ impl PerfRow {
             self.model.into(),
             self.accuracy.name().into(),
             format!("{}x{}", self.size.0, self.size.1),
+            format!("{}", self.render.samples.len()),
             format!("{:.3}", self.build_s),
             format!("{:.3}", s),
             format!("{:.0}", px / s),
@@ -555,13 +585,14 @@ impl PerfRow {
     }
 }
 
-const PERF_COLUMNS: [&str; 13] = [
+const PERF_COLUMNS: [&str; 14] = [
     "case",
     "particles",
     "lights",
     "model",
     "accuracy",
     "size",
+    "pixels_rendered",
     "build_s",
     "render_s",
     "pixels_per_s",
@@ -646,17 +677,41 @@ pub fn run_perf(opts: &PerfOptions, log: &mut dyn std::io::Write) -> Result<()> 
     let mut target_summary = String::new();
     if let Some((count, size)) = opts.target {
         let (p, build_s) = prepare(count, 1, size);
-        let simple = render_samples(&p, &settings_for(Accuracy::Default, true));
-        let extended = render_samples(&p, &settings_for(Accuracy::Default, false));
+        let stride = opts.target_stride.max(1);
+        // Side by side on the same pixels: the simple model whole and on the subset, the
+        // extended model on the subset.
+        let simple_full = render_samples(&p, &settings_for(Accuracy::Default, true));
+        let simple = render_strided(&p, &settings_for(Accuracy::Default, true), stride);
+        let extended = render_strided(&p, &settings_for(Accuracy::Default, false), stride);
         let ratio = extended.seconds / simple.seconds;
+        let scale = (size.0 as f64 * size.1 as f64) / extended.samples.len() as f64;
+        let estimate = extended.seconds * scale;
         writeln!(
             target_summary,
-            "\n## Targets\n\n- {count} particles, {}×{}, one light, `default` accuracy: {:.1} s render + {build_s:.1} s tree build (target: under 60 s)\n- extended / simple model on that scene (simple = `front_k = 0`, same tree, same run): {:.2} s / {:.2} s = {ratio:.1}× (target: ≤ 20×)",
+            "\n## Targets\n\n- {count} particles, {}×{}, one light, `default` accuracy: extended model on {} of {} pixels (every {stride}th per axis) in {:.2} s, so the whole image ≈ {estimate:.0} s (× {scale:.1}) + {build_s:.1} s tree build (target: under 60 s)\n- the simple model on the whole image: {:.2} s\n- extended / simple model on the same {} pixels (simple = `front_k = 0`, same tree, same run): {:.3} s / {:.3} s = {ratio:.0}× (target: ≤ 20×)",
             size.0,
             size.1,
+            extended.samples.len(),
+            size.0 * size.1,
             extended.seconds,
+            simple_full.seconds,
+            simple.samples.len(),
             extended.seconds,
             simple.seconds
+        )?;
+        emit(
+            PerfRow {
+                case: "target",
+                particles: count,
+                lights: 1,
+                model: "simple (k=0)",
+                accuracy: Accuracy::Default,
+                size,
+                build_s,
+                render: simple_full,
+            },
+            &mut t,
+            log,
         )?;
         emit(
             PerfRow {
