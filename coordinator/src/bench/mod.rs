@@ -528,6 +528,94 @@ fn prepared_png(r: &Render, path: &Path) -> Result<()> {
     r.to_image().write_png(path).map_err(|e| anyhow::anyhow!("{e}"))
 }
 
+/// `CANDIDATE_LIMIT` of `shared/src/render.rs` (private there): the most spheres a
+/// light's region query may return before that primary ray's secondary rays fall back to
+/// a tree traversal each.
+pub const RENDER_CANDIDATE_LIMIT: usize = 48;
+
+/// How often the renderer's per-primary-ray candidate lists for secondary rays overflow.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CandidateStats {
+    /// Primary rays sampled that cross at least one sphere.
+    pub rays: usize,
+    /// Share of (ray, light) pairs whose region query exceeded the limit, so every
+    /// secondary ray of that pair traverses the tree.
+    pub fallback: f64,
+    /// Mean list length where the list was kept.
+    pub mean_kept: f64,
+    /// Share of the source evaluations (at `default` accuracy) made by rays with a
+    /// fallback pair: how much of the extended model's work traverses the tree.
+    pub fallback_evaluations: f64,
+}
+
+/// Replay the renderer's candidate query (render.rs `integrate_extended`) for every
+/// `stride`-th pixel per axis: the region from the first chord entry to the last chord
+/// exit of the primary ray towards each light, limit [`RENDER_CANDIDATE_LIMIT`].
+pub fn candidate_stats(scene: &PreparedScene, stride: u32) -> CandidateStats {
+    let src = kugel_shared::model::SourceScene {
+        spheres: &scene.spheres,
+        bvh: &scene.bvh,
+        lights: &scene.lights,
+    };
+    let stride = stride.max(1) as usize;
+    let settings = RenderSettings::default().with_accuracy(Accuracy::Default);
+    let rules = Rules::new(&settings);
+    let mut scratch = Scratch::default();
+    let (mut evals, mut evals_fallback) = (0u64, 0u64);
+    let (mut rays, mut pairs, mut fell_back, mut kept, mut kept_len) = (0usize, 0usize, 0usize, 0usize, 0usize);
+    for j in (0..scene.height).step_by(stride) {
+        for i in (0..scene.width).step_by(stride) {
+            let ray = scene.camera.sample_ray(i, j, 0, 0);
+            let (mut t_s, mut t_e) = (f64::INFINITY, f64::NEG_INFINITY);
+            scene.bvh.ray_candidates(ray.origin, ray.dir, f64::INFINITY, |k| {
+                let s = &scene.spheres[k as usize];
+                if let Some((t_in, t_out)) = kugel_shared::geometry::chord(ray.origin, ray.dir, s.center, s.radius) {
+                    if t_out > 0.0 {
+                        t_s = t_s.min(t_in.max(0.0));
+                        t_e = t_e.max(t_out);
+                    }
+                }
+            });
+            if t_s > t_e {
+                continue;
+            }
+            rays += 1;
+            let (a, b) = (ray.origin + t_s * ray.dir, ray.origin + t_e * ray.dir);
+            let e =
+                kugel_shared::render::render_sample(scene, &settings, &rules, &ray, &mut scratch).evaluations as u64;
+            evals += e;
+            let before = fell_back;
+            for l in 0..scene.lights.len() {
+                pairs += 1;
+                match src.candidates(a, b, l, RENDER_CANDIDATE_LIMIT).ids {
+                    Some(ids) => {
+                        kept += 1;
+                        kept_len += ids.len();
+                    }
+                    None => fell_back += 1,
+                }
+            }
+            if fell_back > before {
+                evals_fallback += e;
+            }
+        }
+    }
+    CandidateStats {
+        rays,
+        fallback: if pairs > 0 {
+            fell_back as f64 / pairs as f64
+        } else {
+            0.0
+        },
+        mean_kept: if kept > 0 { kept_len as f64 / kept as f64 } else { 0.0 },
+        fallback_evaluations: if evals > 0 {
+            evals_fallback as f64 / evals as f64
+        } else {
+            0.0
+        },
+    }
+}
+
 /// What `bench perf` renders.
 #[derive(Clone, Debug, PartialEq)]
 pub struct PerfOptions {
@@ -628,10 +716,29 @@ pub fn run_perf(opts: &PerfOptions, log: &mut dyn std::io::Write) -> Result<()> 
         let p = PreparedScene::new(scene, BvhPreset::Fast);
         (p, start.elapsed().as_secs_f64())
     };
+    let mut cand = Table::new(&[
+        "particles",
+        "lights",
+        "primary rays hitting",
+        "fallback share",
+        "mean kept list",
+    ]);
     writeln!(log, "{}", PERF_COLUMNS.join("  "))?;
     for &count in &opts.counts {
         for &m in &opts.lights {
             let (p, build_s) = prepare(count, m, opts.size);
+            if m > 0 {
+                let c = candidate_stats(&p, 4);
+                writeln!(log, "candidates {count} particles {m} lights: {c:?}")?;
+                cand.push(vec![
+                    count.to_string(),
+                    m.to_string(),
+                    c.rays.to_string(),
+                    format!("{:.3}", c.fallback),
+                    format!("{:.1}", c.mean_kept),
+                    format!("{:.3}", c.fallback_evaluations),
+                ]);
+            }
             for &acc in &opts.accuracies {
                 // Without lights the accuracy changes nothing: the closed form has no quadrature.
                 if m == 0 && acc != opts.accuracies[0] {
@@ -756,6 +863,11 @@ pub fn run_perf(opts: &PerfOptions, log: &mut dyn std::io::Write) -> Result<()> 
     )?;
     md.push_str(&t.to_markdown());
     md.push_str(&target_summary);
+    writeln!(
+        md,
+        "\n## Secondary-ray candidate lists\n\nThe renderer's region query per primary ray and light (limit {RENDER_CANDIDATE_LIMIT}), replayed for every 4th pixel per axis of the matrix scenes (one thread): the share of (ray, light) pairs whose secondary rays each traverse the tree instead.\n"
+    )?;
+    md.push_str(&cand.to_markdown());
     std::fs::write(opts.out.join("perf.md"), md)?;
     writeln!(log, "wrote {}/perf.{{md,csv}}", opts.out.display())?;
     Ok(())
