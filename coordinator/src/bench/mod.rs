@@ -722,6 +722,7 @@ pub fn run_perf(opts: &PerfOptions, log: &mut dyn std::io::Write) -> Result<()> 
         "primary rays hitting",
         "fallback share",
         "mean kept list",
+        "evaluations on fallback rays",
     ]);
     writeln!(log, "{}", PERF_COLUMNS.join("  "))?;
     for &count in &opts.counts {
@@ -966,6 +967,18 @@ mod tests {
         assert!((t - 10.0).abs() < 1e-9, "{t}");
         assert_eq!(time_to_reach(&rs, "b", 1e-4), Some((1, 5.0)));
         assert!(time_to_reach(&rs, "a", 1e-7).is_none());
+    }
+
+    #[test]
+    fn candidate_stats_are_shares() {
+        let p = PreparedScene::new(scenes::perf_scene(1000, 1, 12, 8), BvhPreset::Fast);
+        let c = candidate_stats(&p, 2);
+        assert!(c.rays > 0 && c.rays <= 24, "{c:?}");
+        assert!((0.0..=1.0).contains(&c.fallback) && (0.0..=1.0).contains(&c.fallback_evaluations));
+        assert!(c.mean_kept <= RENDER_CANDIDATE_LIMIT as f64);
+        // No lights: no pairs, nothing falls back.
+        let dark = PreparedScene::new(scenes::perf_scene(1000, 0, 12, 8), BvhPreset::Fast);
+        assert_eq!(candidate_stats(&dark, 2).fallback, 0.0);
     }
 
     #[test]
