@@ -310,17 +310,27 @@ pub struct RungResult {
 /// and the time at which the method's curve crosses `target` by log–log interpolation
 /// between the rung before it and that rung.
 pub fn time_to_reach(results: &[RungResult], method: &str, target: f64) -> Option<(usize, f64)> {
+    time_to_reach_by(results, method, target, |c| c.max_error)
+}
+
+/// [`time_to_reach`] for any error measure of a [`Comparison`].
+pub fn time_to_reach_by(
+    results: &[RungResult],
+    method: &str,
+    target: f64,
+    error: impl Fn(&Comparison) -> f64,
+) -> Option<(usize, f64)> {
     let idx: Vec<usize> = (0..results.len())
         .filter(|&i| results[i].rung.method == method)
         .collect();
-    let pos = idx.iter().position(|&i| results[i].comparison.max_error <= target)?;
+    let pos = idx.iter().position(|&i| error(&results[i].comparison) <= target)?;
     let i = idx[pos];
-    let (t1, e1) = (results[i].seconds, results[i].comparison.max_error);
+    let (t1, e1) = (results[i].seconds, error(&results[i].comparison));
     if pos == 0 || e1 <= 0.0 {
         return Some((i, t1));
     }
     let p = idx[pos - 1];
-    let (t0, e0) = (results[p].seconds, results[p].comparison.max_error);
+    let (t0, e0) = (results[p].seconds, error(&results[p].comparison));
     let f = (target.ln() - e0.ln()) / (e1.ln() - e0.ln());
     Some((i, (t0.ln() + f * (t1.ln() - t0.ln())).exp()))
 }
@@ -460,32 +470,37 @@ pub fn run_accuracy(opts: &AccuracyOptions, log: &mut dyn std::io::Write) -> Res
     writeln!(md, "- SSIM: Wang et al. 2004 (11×11 Gaussian σ = 1.5, K1 = 0.01, K2 = 0.03, L = 1) on the tone-mapped image (clamp to [0, 1], sRGB curve): `ssim_luma` on Rec. 709 luma Y', `ssim_rgb` the mean over R', G', B'")?;
     writeln!(md, "- Riemann and Gauss rungs use the reference tolerance for the deep-ray cut-off; front-k rungs use adaptive at {:e}\n", opts.front_k_tolerance)?;
     md.push_str(&t.to_markdown());
-    writeln!(md, "\n## Time to max error ≤ {:e}\n", opts.target_error)?;
-    let mut reach = Table::new(&["method", "first rung reaching it", "its wall_s", "interpolated wall_s"]);
-    for m in ["riemann", "gauss", "adaptive"] {
-        match time_to_reach(&results, m, opts.target_error) {
-            Some((i, t_interp)) => reach.push(vec![
-                m.into(),
-                results[i].rung.param.clone(),
-                format!("{:.4}", results[i].seconds),
-                format!("{t_interp:.4}"),
-            ]),
-            None => reach.push(vec![m.into(), "not reached".into(), "-".into(), "-".into()]),
+    type Measure = fn(&Comparison) -> f64;
+    let measures: [(&str, Measure); 2] = [("max", |c| c.max_error), ("RMS", |c| c.rms_error)];
+    for (name, measure) in measures {
+        writeln!(md, "\n## Time to {name} error ≤ {:e}\n", opts.target_error)?;
+        let mut reach = Table::new(&["method", "first rung reaching it", "its wall_s", "interpolated wall_s"]);
+        for m in ["riemann", "gauss", "adaptive"] {
+            match time_to_reach_by(&results, m, opts.target_error, measure) {
+                Some((i, t_interp)) => reach.push(vec![
+                    m.into(),
+                    results[i].rung.param.clone(),
+                    format!("{:.4}", results[i].seconds),
+                    format!("{t_interp:.4}"),
+                ]),
+                None => reach.push(vec![m.into(), "not reached".into(), "-".into(), "-".into()]),
+            }
         }
-    }
-    md.push_str(&reach.to_markdown());
-    if let (Some((ra, ta)), Some((rr, tr))) = (
-        time_to_reach(&results, "adaptive", opts.target_error),
-        time_to_reach(&results, "riemann", opts.target_error),
-    ) {
-        writeln!(
-            md,
-            "\nRiemann / adaptive at that error: {:.1}× (first rungs: {} vs {}), {:.1}× interpolated.",
-            results[rr].seconds / results[ra].seconds,
-            results[rr].rung.param,
-            results[ra].rung.param,
-            tr / ta
-        )?;
+        md.push_str(&reach.to_markdown());
+        if let (Some((ra, ta)), Some((rr, tr))) = (
+            time_to_reach_by(&results, "adaptive", opts.target_error, measure),
+            time_to_reach_by(&results, "riemann", opts.target_error, measure),
+        ) {
+            writeln!(
+                md,
+                "\nRiemann / adaptive at {name} error {:e}: {:.1}× (first rungs: {} vs {}), {:.1}× interpolated.",
+                opts.target_error,
+                results[rr].seconds / results[ra].seconds,
+                results[rr].rung.param,
+                results[ra].rung.param,
+                tr / ta
+            )?;
+        }
     }
     writeln!(md, "\n## Front-k against the seed (mean SSIM vs exact, %)\n")?;
     let mut fk = Table::new(&[
