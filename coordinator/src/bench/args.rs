@@ -81,6 +81,13 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 8)]
         target_stride: u32,
     },
+    /// Redraw the plots of an accuracy report from DIR/accuracy.csv.
+    Plot {
+        dir: PathBuf,
+        /// Scene name for the titles.
+        #[arg(long, default_value = "dense.toml")]
+        name: String,
+    },
     /// Print a generated scene file (`dense`: the accuracy report's scene).
     Scene { name: String },
 }
@@ -154,6 +161,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 command,
             };
             run_perf(&o, &mut stderr)
+        }
+        BenchCommand::Plot { dir, name } => {
+            if !super::plots_from_csv(dir, name)? {
+                eprintln!("no TrueType font found: the plots have no text");
+            }
+            Ok(())
         }
         BenchCommand::Scene { name } => match name.as_str() {
             "dense" => {

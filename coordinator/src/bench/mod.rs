@@ -425,28 +425,13 @@ pub fn run_accuracy(opts: &AccuracyOptions, log: &mut dyn std::io::Write) -> Res
     }
     std::fs::write(opts.out.join("accuracy.csv"), t.to_csv())?;
 
-    // Plot: max error against time, one curve per method.
-    let mut curves: Vec<Curve> = Vec::new();
-    for r in &results {
-        let point = (r.seconds, r.comparison.max_error);
-        match curves.iter_mut().find(|c| c.name == r.rung.method) {
-            Some(c) => c.points.push(point),
-            None => curves.push(Curve {
-                name: r.rung.method.into(),
-                points: vec![point],
-            }),
-        }
-    }
-    let title = format!(
-        "{}: max normalised error vs time",
-        opts.scene
-            .file_name()
-            .map(|f| f.to_string_lossy().into_owned())
-            .unwrap_or_default()
-    );
-    let labelled = plot::write_plot(&opts.out, "accuracy", &title, "max |I - I_ref| / L_scale", &curves)?;
-    if !labelled {
-        writeln!(log, "no TrueType font found: the plot has no text")?;
+    let name = opts
+        .scene
+        .file_name()
+        .map(|f| f.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    if !plots_from_csv(&opts.out, &name)? {
+        writeln!(log, "no TrueType font found: the plots have no text")?;
     }
     prepared_png(&reference, &opts.out.join("reference.png"))?;
 
@@ -537,6 +522,62 @@ pub fn run_accuracy(opts: &AccuracyOptions, log: &mut dyn std::io::Write) -> Res
         opts.out.display()
     )?;
     Ok(())
+}
+
+/// Draw the report's plots from `dir/accuracy.csv`: max error against wall time
+/// (`accuracy.{svg,png}`) and against source evaluations per sample, the machine-load-free
+/// cost (`accuracy-evaluations.{svg,png}`), one curve per method. Returns whether text was
+/// drawn (a font was found).
+pub fn plots_from_csv(dir: &Path, name: &str) -> Result<bool> {
+    let path = dir.join("accuracy.csv");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let t = table::parse_csv(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let col = |c: &str| {
+        t.columns
+            .iter()
+            .position(|x| x == c)
+            .with_context(|| format!("{}: no column {c}", path.display()))
+    };
+    let (method, wall, evals, max) = (
+        col("method")?,
+        col("wall_s")?,
+        col("evaluations_per_sample")?,
+        col("max_error")?,
+    );
+    let num = |r: &Vec<String>, i: usize| -> Result<f64> {
+        r[i].parse::<f64>()
+            .with_context(|| format!("{}: {:?} is not a number", path.display(), r[i]))
+    };
+    let mut by_time: Vec<Curve> = Vec::new();
+    let mut by_evals: Vec<Curve> = Vec::new();
+    for r in &t.rows {
+        for (curves, x) in [(&mut by_time, num(r, wall)?), (&mut by_evals, num(r, evals)?)] {
+            let point = (x, num(r, max)?);
+            match curves.iter_mut().find(|c| c.name == r[method]) {
+                Some(c) => c.points.push(point),
+                None => curves.push(Curve {
+                    name: r[method].clone(),
+                    points: vec![point],
+                }),
+            }
+        }
+    }
+    let y = "max |I - I_ref| / L_scale";
+    let a = plot::write_plot(
+        dir,
+        "accuracy",
+        &format!("{name}: max normalised error vs time"),
+        ("wall time [s]", y),
+        &by_time,
+    )?;
+    let b = plot::write_plot(
+        dir,
+        "accuracy-evaluations",
+        &format!("{name}: max normalised error vs cost"),
+        ("source evaluations per sample", y),
+        &by_evals,
+    )?;
+    Ok(a && b)
 }
 
 fn prepared_png(r: &Render, path: &Path) -> Result<()> {

@@ -1,5 +1,5 @@
-//! The accuracy report's plot: error against wall time on log–log axes, one curve per
-//! method, as SVG and PNG (plotters).
+//! The accuracy report's plots: error against wall time (and against source evaluations
+//! per sample) on log–log axes, one curve per method, as SVG and PNG (plotters).
 //!
 //! Text needs a font. plotters is built with `ab_glyph` (pure Rust, no fontconfig or
 //! freetype), which draws only fonts registered from bytes; [`register_system_font`]
@@ -73,6 +73,7 @@ fn log_range(values: impl Iterator<Item = f64>) -> (f64, f64) {
 fn draw<DB: DrawingBackend>(
     root: DrawingArea<DB, Shift>,
     title: &str,
+    x_label: &str,
     y_label: &str,
     curves: &[Curve],
     labels: bool,
@@ -100,7 +101,7 @@ where
         .map_err(|e| anyhow!("{e}"))?;
     let mut mesh = chart.configure_mesh();
     if labels {
-        mesh.x_desc("wall time [s]")
+        mesh.x_desc(x_label)
             .y_desc(y_label)
             .x_label_formatter(&|v| format!("{v:.0e}"))
             .y_label_formatter(&|v| format!("{v:.0e}"))
@@ -111,7 +112,13 @@ where
     mesh.draw().map_err(|e| anyhow!("{e}"))?;
     for (i, c) in curves.iter().enumerate() {
         let color = COLORS[i % COLORS.len()];
-        let pts: Vec<(f64, f64)> = c.points.iter().map(|&(t, e)| (t, e.max(ERROR_FLOOR))).collect();
+        // A log axis has no place for x <= 0 (e.g. a render with no evaluations).
+        let pts: Vec<(f64, f64)> = c
+            .points
+            .iter()
+            .filter(|p| p.0 > 0.0)
+            .map(|&(t, e)| (t, e.max(ERROR_FLOOR)))
+            .collect();
         let series = chart
             .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
             .map_err(|e| anyhow!("{e}"))?;
@@ -139,13 +146,20 @@ where
 }
 
 /// Write the plot as `stem.svg` and `stem.png` in `dir`. Returns whether text was drawn.
-pub fn write_plot(dir: &Path, stem: &str, title: &str, y_label: &str, curves: &[Curve]) -> Result<bool> {
+pub fn write_plot(
+    dir: &Path,
+    stem: &str,
+    title: &str,
+    (x_label, y_label): (&str, &str),
+    curves: &[Curve],
+) -> Result<bool> {
     let labels = register_system_font();
     let svg = dir.join(format!("{stem}.svg"));
     let png = dir.join(format!("{stem}.png"));
     draw(
         SVGBackend::new(&svg, (900, 600)).into_drawing_area(),
         title,
+        x_label,
         y_label,
         curves,
         labels,
@@ -154,6 +168,7 @@ pub fn write_plot(dir: &Path, stem: &str, title: &str, y_label: &str, curves: &[
     draw(
         BitMapBackend::new(&png, (900, 600)).into_drawing_area(),
         title,
+        x_label,
         y_label,
         curves,
         labels,
@@ -187,7 +202,7 @@ mod tests {
                 points: vec![(0.05, 1e-1)],
             },
         ];
-        write_plot(dir.path(), "p", "t", "err", &curves).unwrap();
+        write_plot(dir.path(), "p", "t", ("time", "err"), &curves).unwrap();
         let svg = std::fs::read_to_string(dir.path().join("p.svg")).unwrap();
         assert!(svg.starts_with("<svg") && svg.contains("polyline"));
         let png = std::fs::read(dir.path().join("p.png")).unwrap();
