@@ -10,6 +10,7 @@
 //! the errors are computed from f64 values, not from the f32 image a normal render
 //! stores. Wall time covers building the quadrature rules and rendering, not loading
 //! the scene or building the tree (reported separately).
+
 pub mod accuracy;
 pub mod args;
 pub mod perf;
