@@ -52,6 +52,30 @@ fn renders_exr_and_png_and_probes() {
         "{summary}"
     );
 
+    // The default path (a coordinator and one worker process) and the in-process path
+    // give the same image; the summary line ends with its hash.
+    let image_hash = |r: &std::process::Output| {
+        let e = String::from_utf8_lossy(&r.stderr).to_string();
+        e.rsplit("image ").next().unwrap().trim().to_owned()
+    };
+    let direct = dir.path().join("direct.exr");
+    let d = kugel(&[
+        "render",
+        &scene,
+        "-o",
+        direct.to_str().unwrap(),
+        "--in-process",
+        "--no-png",
+    ]);
+    assert!(d.status.success(), "{}", String::from_utf8_lossy(&d.stderr));
+    assert_eq!(image_hash(&r).len(), 64);
+    assert_eq!(image_hash(&r), image_hash(&d));
+    assert_eq!(
+        std::fs::read(&out).unwrap(),
+        std::fs::read(&direct).unwrap(),
+        "the EXR files are byte-identical"
+    );
+
     let p = kugel(&["probe", &scene, "--pixel", "4", "3", "--accuracy", "reference"]);
     assert!(p.status.success(), "{}", String::from_utf8_lossy(&p.stderr));
     let v: serde_json::Value = serde_json::from_slice(&p.stdout).expect("probe prints JSON");

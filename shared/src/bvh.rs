@@ -13,6 +13,7 @@ use glam::{DVec3, Vec3A};
 use obvhs::aabb::Aabb;
 use obvhs::bvh2::Bvh2;
 use obvhs::{Boundable, BvhBuildParams};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::Sphere;
@@ -58,6 +59,23 @@ impl std::str::FromStr for BvhPreset {
     }
 }
 
+/// Scenes with more spheres than this are built over clusters of 8 (see [`Bvh::build`]).
+pub const CLUSTER_ABOVE: usize = 4_000_000;
+
+/// The 63-bit Morton code of a point in the unit cube (21 bits per axis).
+fn morton(p: DVec3) -> u64 {
+    fn spread(v: f64) -> u64 {
+        let mut x = ((v.clamp(0.0, 1.0) * ((1u64 << 21) - 1) as f64) as u64) & 0x1f_ffff;
+        x = (x | x << 32) & 0x1f_0000_0000_ffff;
+        x = (x | x << 16) & 0x1f_0000_ff00_00ff;
+        x = (x | x << 8) & 0x100f_00f0_0f00_f00f;
+        x = (x | x << 4) & 0x10c3_0c30_c30c_30c3;
+        x = (x | x << 2) & 0x1249_2492_4924_9249;
+        x
+    }
+    spread(p.x) | spread(p.y) << 1 | spread(p.z) << 2
+}
+
 struct PrimBox(Aabb);
 
 impl Boundable for PrimBox {
@@ -90,9 +108,23 @@ fn f32_up(x: f64) -> f32 {
 #[derive(Clone, Copy, Debug)]
 pub struct Triangle(pub DVec3, pub DVec3, pub DVec3);
 
+/// A node of the flattened tree: its box in f64 (local frame, padded), and either two
+/// children at `first` and `first + 1` (`count == 0`) or `count` primitives from
+/// `first` in the primitive list.
+#[derive(Clone, Copy, Debug)]
+struct Node {
+    lo: DVec3,
+    hi: DVec3,
+    first: u32,
+    count: u32,
+}
+
 /// The BVH over a scene's spheres.
 pub struct Bvh {
-    bvh: Bvh2,
+    nodes: Vec<Node>,
+    prims: Vec<u32>,
+    /// Enough stack for a traversal of this tree.
+    stack_depth: usize,
     /// The local frame's origin: the centre of the scene's bounding box.
     frame: DVec3,
     /// Extra padding in world units for the f64 traversal tests.
@@ -103,10 +135,22 @@ pub struct Bvh {
 
 impl Bvh {
     /// Build over `spheres`; the primitive id of sphere `i` is `i`.
+    ///
+    /// Scenes of more than [`CLUSTER_ABOVE`] spheres are built over clusters of 8 (see
+    /// below): obvhs' build needs some 300 bytes per primitive, which 100 million
+    /// spheres could not afford, while clusters cost about a third more traversal work.
     pub fn build(spheres: &[Sphere], preset: BvhPreset) -> Bvh {
+        let cluster = if spheres.len() > CLUSTER_ABOVE { 8 } else { 1 };
+        Bvh::build_clustered(spheres, preset, cluster)
+    }
+
+    /// Build with `cluster` spheres per tree primitive.
+    pub fn build_clustered(spheres: &[Sphere], preset: BvhPreset, cluster: usize) -> Bvh {
         if spheres.is_empty() {
             return Bvh {
-                bvh: Bvh2::default(),
+                nodes: Vec::new(),
+                prims: Vec::new(),
+                stack_depth: 0,
                 frame: DVec3::ZERO,
                 pad: 0.0,
                 bounds: None,
@@ -120,25 +164,82 @@ impl Bvh {
         }
         let frame = (lo + hi) * 0.5;
         let extent = (hi - lo).max_element();
-        let boxes: Vec<PrimBox> = spheres
-            .iter()
-            .map(|s| {
-                let a = s.center - frame - s.radius;
-                let b = s.center - frame + s.radius;
-                PrimBox(Aabb::new(
-                    Vec3A::new(f32_down(a.x), f32_down(a.y), f32_down(a.z)),
-                    Vec3A::new(f32_up(b.x), f32_up(b.y), f32_up(b.z)),
-                ))
+        // Cluster the spheres: sort them along a Morton curve (ties by index) and take
+        // runs of `cluster` as the tree's primitives. The tree is then built over N/8
+        // boxes, which keeps obvhs' build memory to about 40 bytes per sphere, and its
+        // leaves hold one cluster each. With `cluster = 1` the tree is obvhs' own.
+        let cluster = cluster.max(1);
+        let order: Vec<u32> = if cluster > 1 {
+            let scale = if extent > 0.0 { 1.0 / extent } else { 0.0 };
+            let mut keyed: Vec<(u64, u32)> = spheres
+                .par_iter()
+                .enumerate()
+                .map(|(i, s)| (morton((s.center - lo) * scale), i as u32))
+                .collect();
+            keyed.par_sort_unstable();
+            keyed.iter().map(|k| k.1).collect()
+        } else {
+            (0..spheres.len() as u32).collect()
+        };
+        let local_box = |s: &Sphere| {
+            let a = s.center - frame - s.radius;
+            let b = s.center - frame + s.radius;
+            Aabb::new(
+                Vec3A::new(f32_down(a.x), f32_down(a.y), f32_down(a.z)),
+                Vec3A::new(f32_up(b.x), f32_up(b.y), f32_up(b.z)),
+            )
+        };
+        let boxes: Vec<PrimBox> = order
+            .par_chunks(cluster)
+            .map(|c| {
+                let mut bx = local_box(&spheres[c[0] as usize]);
+                for &i in &c[1..] {
+                    bx = bx.union(&local_box(&spheres[i as usize]));
+                }
+                PrimBox(bx)
             })
             .collect();
+        let mut params = preset.params();
+        if cluster > 1 {
+            params.max_prims_per_leaf = 1;
+        }
         let mut build_time = std::time::Duration::ZERO;
-        let bvh = obvhs::bvh2::builder::build_bvh2(&boxes, preset.params(), &mut build_time);
+        let bvh: Bvh2 = obvhs::bvh2::builder::build_bvh2(&boxes, params, &mut build_time);
+        drop(boxes);
+        // The boxes already contain their spheres exactly; the padding covers the
+        // rounding of the f64 slab and distance tests, which is far smaller.
+        let pad = 1e-9 * extent.max(f64::MIN_POSITIVE);
+        // Flatten: each leaf lists its spheres contiguously in `prims`.
+        let mut prims = Vec::with_capacity(spheres.len());
+        let nodes = bvh
+            .nodes
+            .iter()
+            .map(|n| {
+                let (first, count) = if n.prim_count > 0 {
+                    let start = prims.len();
+                    let ids = &bvh.primitive_indices[n.first_index as usize..(n.first_index + n.prim_count) as usize];
+                    for &c in ids {
+                        let c = c as usize * cluster;
+                        prims.extend_from_slice(&order[c..(c + cluster).min(order.len())]);
+                    }
+                    (start as u32, (prims.len() - start) as u32)
+                } else {
+                    (n.first_index, 0)
+                };
+                Node {
+                    lo: DVec3::new(n.aabb.min.x as f64, n.aabb.min.y as f64, n.aabb.min.z as f64) - pad,
+                    hi: DVec3::new(n.aabb.max.x as f64, n.aabb.max.y as f64, n.aabb.max.z as f64) + pad,
+                    first,
+                    count,
+                }
+            })
+            .collect();
         Bvh {
-            bvh,
+            nodes,
+            prims,
+            stack_depth: bvh.max_depth + 2,
             frame,
-            // The boxes already contain their spheres exactly; this covers the rounding
-            // of the f64 slab and distance tests below, which is far smaller.
-            pad: 1e-9 * extent.max(f64::MIN_POSITIVE),
+            pad,
             bounds: Some((lo, hi)),
         }
     }
@@ -150,44 +251,51 @@ impl Bvh {
 
     /// Number of nodes, for memory reports.
     pub fn node_count(&self) -> usize {
-        self.bvh.nodes.len()
+        self.nodes.len()
     }
 
     /// Bytes held by the tree.
     pub fn memory_bytes(&self) -> usize {
-        self.bvh.nodes.capacity() * std::mem::size_of::<obvhs::bvh2::node::Bvh2Node>()
-            + self.bvh.primitive_indices.capacity() * 4
+        self.nodes.capacity() * std::mem::size_of::<Node>() + self.prims.capacity() * 4
     }
 
-    fn node_box(&self, i: usize) -> (DVec3, DVec3) {
-        let n = &self.bvh.nodes[i];
-        let lo = DVec3::new(n.aabb.min.x as f64, n.aabb.min.y as f64, n.aabb.min.z as f64) - self.pad;
-        let hi = DVec3::new(n.aabb.max.x as f64, n.aabb.max.y as f64, n.aabb.max.z as f64) + self.pad;
-        (lo, hi)
-    }
-
-    /// Visit every node the predicate accepts; call `leaf` for each primitive of an
-    /// accepted leaf.
+    /// Visit every node whose box the predicate accepts (children are tested before
+    /// they are pushed); call `leaf` for each primitive of an accepted leaf.
+    #[inline]
     fn traverse(&self, mut accept: impl FnMut(DVec3, DVec3) -> bool, mut leaf: impl FnMut(u32)) {
-        if self.bvh.nodes.is_empty() {
+        let Some(root) = self.nodes.first() else {
+            return;
+        };
+        if !accept(root.lo, root.hi) {
             return;
         }
-        let mut stack: Vec<u32> = Vec::with_capacity(64);
-        stack.push(0);
-        while let Some(i) = stack.pop() {
-            let (lo, hi) = self.node_box(i as usize);
-            if !accept(lo, hi) {
-                continue;
-            }
-            let n = &self.bvh.nodes[i as usize];
-            if n.prim_count > 0 {
-                let first = n.first_index as usize;
-                for &p in &self.bvh.primitive_indices[first..first + n.prim_count as usize] {
+        // A fixed stack for the usual tree depths, a heap one for pathological trees.
+        let mut small = [0u32; 128];
+        let mut big = Vec::new();
+        let stack: &mut [u32] = if self.stack_depth <= small.len() {
+            &mut small
+        } else {
+            big.resize(self.stack_depth, 0);
+            &mut big
+        };
+        let mut len = 1;
+        stack[0] = 0;
+        while len > 0 {
+            len -= 1;
+            let n = &self.nodes[stack[len] as usize];
+            if n.count > 0 {
+                let first = n.first as usize;
+                for &p in &self.prims[first..first + n.count as usize] {
                     leaf(p);
                 }
-            } else {
-                stack.push(n.first_index + 1);
-                stack.push(n.first_index);
+                continue;
+            }
+            for c in [n.first + 1, n.first] {
+                let child = &self.nodes[c as usize];
+                if accept(child.lo, child.hi) {
+                    stack[len] = c;
+                    len += 1;
+                }
             }
         }
     }
@@ -313,8 +421,8 @@ mod tests {
     #[test]
     fn ray_candidates_include_every_hit() {
         let s = spheres(500);
-        for preset in BvhPreset::ALL {
-            let bvh = Bvh::build(&s, preset);
+        for (preset, cluster) in BvhPreset::ALL.into_iter().flat_map(|p| [(p, 1), (p, 8), (p, 3)]) {
+            let bvh = Bvh::build_clustered(&s, preset, cluster);
             for k in 0..200 {
                 let o = DVec3::new(-1.0, (k % 20) as f64 * 0.5, (k / 20) as f64);
                 let d = DVec3::new(1.0, 0.013 * k as f64 % 0.3, 0.02).normalize();
@@ -337,7 +445,7 @@ mod tests {
     #[test]
     fn region_candidates_include_every_meeting_sphere() {
         let s = spheres(500);
-        let bvh = Bvh::build(&s, BvhPreset::Fast);
+        let bvh = Bvh::build_clustered(&s, BvhPreset::Fast, 8);
         let tri = Triangle(
             DVec3::new(0.0, 0.0, 0.0),
             DVec3::new(10.0, 3.0, 5.0),

@@ -4,6 +4,8 @@
 
 mod common;
 mod determinism;
+mod distributed;
+mod formats;
 mod hard_cases;
 mod invariants;
 mod model;
