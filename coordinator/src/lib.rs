@@ -6,6 +6,7 @@
 //! local worker processes), [`dist`] (the `serve`, `resume`, `verify` and `status`
 //! subcommands).
 
+pub mod bench;
 pub mod cli;
 pub mod dist;
 pub mod journal;

@@ -1,7 +1,7 @@
 //! `kugel`: render particle scenes with the exact emission–absorption model.
 
 use clap::{Parser, Subcommand};
-use kugel_coordinator::{cli, dist};
+use kugel_coordinator::{bench, cli, dist};
 
 #[derive(Parser)]
 #[command(
@@ -30,6 +30,8 @@ enum Command {
     Verify(dist::VerifyArgs),
     /// Show a running coordinator's progress: tiles done, workers, tiles/s, ETA.
     Status(dist::StatusArgs),
+    /// Benchmarks: the accuracy report, the performance report, generated scenes.
+    Bench(bench::args::BenchArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -43,6 +45,7 @@ fn main() -> std::process::ExitCode {
         Command::Resume(a) => dist::run_resume(a),
         Command::Verify(a) => dist::run_verify(a).map(|s| print!("{s}")),
         Command::Status(a) => dist::run_status(a).map(|s| print!("{s}")),
+        Command::Bench(a) => bench::args::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
