@@ -200,6 +200,12 @@ pub fn write_atomically(path: &Path, write: impl FnOnce(&Path) -> Result<(), Str
         .tempfile_in(dir)
         .map_err(|e| err(format!("cannot create a temporary file in {}: {e}", dir.display())))?;
     write(tmp.path()).map_err(&err)?;
+    // Temporary files are created private (0600); an image is an ordinary file.
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(tmp.path(), std::fs::Permissions::from_mode(0o644)).map_err(|e| err(e.to_string()))?;
+    }
     std::fs::File::open(tmp.path())
         .and_then(|f| f.sync_all())
         .map_err(|e| err(e.to_string()))?;
@@ -257,6 +263,16 @@ mod tests {
             im.write_exr(&b).unwrap();
             assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
         }
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn written_files_are_readable_by_others() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("x.bin");
+        write_bytes_atomically(&path, b"abc").unwrap();
+        assert_eq!(std::fs::metadata(&path).unwrap().permissions().mode() & 0o777, 0o644);
     }
 
     #[test]
