@@ -629,6 +629,15 @@ fn solve_quadratic(a: f64, b: f64, c: f64, roots: &mut [f64; 2]) {
 mod tests {
     use super::*;
 
+    fn ch(t_in: f64, t_out: f64, index: u32, ext: bool) -> Chord {
+        Chord {
+            t_in,
+            t_out,
+            index,
+            ext,
+        }
+    }
+
     fn sphere(c: [f64; 3], r: f64, sigma: f64, color: [f64; 3]) -> Sphere {
         Sphere {
             center: DVec3::from(c),
@@ -644,20 +653,7 @@ mod tests {
             sphere([0.0; 3], 1.0, 1.0, [1.0, 0.0, 0.0]),
             sphere([0.0; 3], 1.0, 3.0, [0.0, 1.0, 0.0]),
         ];
-        let chords = [
-            Chord {
-                t_in: 0.0,
-                t_out: 2.0,
-                index: 0,
-                ext: true,
-            },
-            Chord {
-                t_in: 1.0,
-                t_out: 3.0,
-                index: 1,
-                ext: true,
-            },
-        ];
+        let chords = [ch(0.0, 2.0, 0, true), ch(1.0, 3.0, 1, true)];
         let mut out = Vec::new();
         Sweep::default().pieces(&chords, &spheres, &mut out);
         assert_eq!(out.len(), 3);
@@ -676,38 +672,15 @@ mod tests {
             sphere([0.0; 3], 1.0, 0.7, [0.1, 0.2, 0.3]),
             sphere([0.0; 3], 1.0, 2.5, [0.9, 0.8, 0.7]),
         ];
-        let sep = [
-            Chord {
-                t_in: 0.0,
-                t_out: 1.0,
-                index: 0,
-                ext: true,
-            },
-            Chord {
-                t_in: 1.5,
-                t_out: 2.0,
-                index: 1,
-                ext: false,
-            },
-        ];
+        let sep = [ch(0.0, 1.0, 0, true), ch(1.5, 2.0, 1, false)];
         let mut fast = Vec::new();
         Sweep::default().pieces(&sep, &spheres, &mut fast);
         // The same chords plus a third that overlaps nothing of theirs but forces the
         // general sweep; its pieces must come out unchanged.
         let spheres3 = [spheres[0], spheres[1], sphere([0.0; 3], 1.0, 1.0, [0.5; 3])];
         let mut all = sep.to_vec();
-        all.push(Chord {
-            t_in: 3.0,
-            t_out: 5.0,
-            index: 2,
-            ext: true,
-        });
-        all.push(Chord {
-            t_in: 4.0,
-            t_out: 6.0,
-            index: 2,
-            ext: true,
-        });
+        all.push(ch(3.0, 5.0, 2, true));
+        all.push(ch(4.0, 6.0, 2, true));
         let mut general = Vec::new();
         Sweep::default().pieces(&all, &spheres3, &mut general);
         assert_eq!(&general[..2], &fast[..]);
@@ -719,20 +692,7 @@ mod tests {
             sphere([0.0; 3], 1.0, 1e300, [1.0; 3]),
             sphere([0.0; 3], 1.0, 1e-3, [0.5; 3]),
         ];
-        let chords = [
-            Chord {
-                t_in: 0.0,
-                t_out: 1.0,
-                index: 0,
-                ext: true,
-            },
-            Chord {
-                t_in: 0.0,
-                t_out: 2.0,
-                index: 1,
-                ext: true,
-            },
-        ];
+        let chords = [ch(0.0, 1.0, 0, true), ch(0.0, 2.0, 1, true)];
         let mut out = Vec::new();
         Sweep::default().pieces(&chords, &spheres, &mut out);
         assert_eq!(out[1].sigma, 1e-3);
