@@ -58,22 +58,27 @@ impl TileImage {
     /// The canonical bytes: the tile rectangle, then for each pixel row by row its R, G,
     /// B, A and error as little-endian f32. Hashes are over exactly these bytes.
     pub fn canonical_bytes(&self) -> Vec<u8> {
-        let mut out = Vec::with_capacity(16 + self.pixels.len() * 20);
-        for v in [self.tile.x0, self.tile.y0, self.tile.width, self.tile.height] {
-            out.extend_from_slice(&v.to_le_bytes());
-        }
-        for p in &self.pixels {
-            for c in p.rgba.iter().chain([&p.error]) {
-                out.extend_from_slice(&c.to_le_bytes());
-            }
-        }
-        out
+        canonical_bytes(&self.tile, &self.pixels)
     }
 
     /// BLAKE3 of [`TileImage::canonical_bytes`].
     pub fn hash(&self) -> blake3::Hash {
         blake3::hash(&self.canonical_bytes())
     }
+}
+
+/// The canonical bytes of `pixels` covering `tile` (see [`TileImage::canonical_bytes`]).
+fn canonical_bytes(tile: &Tile, pixels: &[Pixel]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(16 + pixels.len() * 20);
+    for v in [tile.x0, tile.y0, tile.width, tile.height] {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+    for p in pixels {
+        for c in p.rgba.iter().chain([&p.error]) {
+            out.extend_from_slice(&c.to_le_bytes());
+        }
+    }
+    out
 }
 
 /// A whole image, assembled from tiles.
@@ -111,16 +116,13 @@ impl Image {
 
     /// BLAKE3 over the whole image's canonical bytes (as one tile covering it).
     pub fn hash(&self) -> blake3::Hash {
-        TileImage {
-            tile: Tile {
-                x0: 0,
-                y0: 0,
-                width: self.width,
-                height: self.height,
-            },
-            pixels: self.pixels.clone(),
-        }
-        .hash()
+        let whole = Tile {
+            x0: 0,
+            y0: 0,
+            width: self.width,
+            height: self.height,
+        };
+        blake3::hash(&canonical_bytes(&whole, &self.pixels))
     }
 
     /// Largest per-pixel error bound.

@@ -81,14 +81,24 @@ impl Effects {
 /// `L_scale` of MODEL.md §6: the largest channel value among `I_B`, `C_i`, `E_j`
 /// (particles with `Θ = 0` are left out, as they are at load).
 pub fn l_scale(scene: &Scene) -> f64 {
-    let cols = scene
-        .particles
-        .iter()
-        .filter(|p| p.opacity > 0.0)
-        .map(|p| p.color)
-        .chain(scene.lights.iter().map(|l| l.intensity()))
-        .chain([scene.image.background]);
-    cols.flat_map(|c| c.into_iter()).fold(0.0, f64::max)
+    let colors = scene.particles.iter().filter(|p| p.opacity > 0.0).map(|p| p.color);
+    let (_, hi) = input_bounds(
+        scene.image.background,
+        colors.chain(scene.lights.iter().map(|l| l.intensity())),
+    );
+    hi.iter().fold(0.0f64, |a, &b| a.max(b))
+}
+
+/// Per channel, the smallest and largest value among the background and `colors`.
+fn input_bounds(background: [f64; 3], colors: impl Iterator<Item = [f64; 3]>) -> ([f64; 3], [f64; 3]) {
+    let (mut lo, mut hi) = (background, background);
+    for c in colors {
+        for k in 0..3 {
+            lo[k] = lo[k].min(c[k]);
+            hi[k] = hi[k].max(c[k]);
+        }
+    }
+    (lo, hi)
 }
 
 impl PreparedScene {
@@ -123,21 +133,13 @@ impl PreparedScene {
                 },
             })
             .collect();
-        let background = scene.image.background;
-        let mut lo = background;
-        let mut hi = background;
-        let mut widen = |c: &[f64; 3]| {
-            for k in 0..3 {
-                lo[k] = lo[k].min(c[k]);
-                hi[k] = hi[k].max(c[k]);
-            }
-        };
-        for s in &spheres {
-            widen(&s.color);
-        }
-        for l in &lights {
-            widen(&l.intensity);
-        }
+        let (lo, hi) = input_bounds(
+            scene.image.background,
+            spheres
+                .iter()
+                .map(|s| s.color)
+                .chain(lights.iter().map(|l| l.intensity)),
+        );
         let l_scale = hi.iter().fold(0.0f64, |a, &b| a.max(b));
         let opaque_count = spheres.iter().filter(|s| s.is_opaque()).count();
         let bvh = Bvh::build(&spheres, preset);
@@ -146,7 +148,7 @@ impl PreparedScene {
             bvh,
             camera,
             lights,
-            background,
+            background: scene.image.background,
             width: scene.image.width,
             height: scene.image.height,
             l_scale,
@@ -375,8 +377,7 @@ pub fn render_sample(
             ..Sample::default()
         };
     }
-    let opaque_ext: Vec<bool> = sc.opaque.iter().map(|c| c.ext).collect();
-    integrate_extended(scene, rules, ray, hit.map(|h| h.t), &opaque_ext, sc)
+    integrate_extended(scene, rules, ray, hit.map(|h| h.t), sc)
 }
 
 /// The extended model over the pieces in `sc.pieces`, with the opaque particles of
@@ -386,7 +387,6 @@ fn integrate_extended(
     rules: &Rules,
     ray: &Ray,
     t_opaque: Option<f64>,
-    opaque_ext: &[bool],
     sc: &mut Scratch,
 ) -> Sample {
     let src = scene.source_scene();
@@ -399,7 +399,7 @@ fn integrate_extended(
         t_e = t_e.max(p.t1);
     }
     if let Some(t) = t_opaque {
-        if opaque_ext.iter().any(|&e| e) {
+        if sc.opaque.iter().any(|c| c.ext) {
             t_s = t_s.min(t);
             t_e = t_e.max(t);
         }
@@ -555,7 +555,8 @@ fn integrate_extended(
             let x_e = at(t);
             let mut sum = [0.0; 3];
             let opaque = std::mem::take(&mut sc.opaque);
-            for (o, &ext) in opaque.iter().zip(opaque_ext) {
+            for o in &opaque {
+                let ext = o.ext;
                 let v = if ext && !cut {
                     out.evaluations += 1;
                     src.source_opaque(x_e, ray.dir, o.index, &sc.cands, &mut sc.source)
