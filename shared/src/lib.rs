@@ -29,6 +29,7 @@ pub mod camera;
 pub mod formats;
 pub mod geometry;
 pub mod image;
+pub mod lightgrid;
 pub mod model;
 pub mod protocol;
 pub mod quadrature;

@@ -13,6 +13,7 @@ use glam::DVec3;
 
 use crate::bvh::{Bvh, Triangle};
 use crate::geometry::{chord, Sphere};
+use crate::lightgrid::LightGrid;
 
 /// A chord of sphere `index` along a ray: `t ∈ [t_in, t_out]`.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -365,18 +366,35 @@ pub fn simple_radiance(pieces: &[Piece], background: [f64; 3]) -> ([f64; 3], f64
 }
 
 /// How the spheres that secondary rays from one primary-ray span may cross are found:
-/// a short list from a region query, or the BVH when the list would be long.
+/// a short list from the light's grid or a region query, or the BVH when the list would
+/// be long. The default walks the tree.
 #[derive(Clone, Debug, Default)]
 pub struct LightCandidates {
-    /// `Some(ids)` (sorted, unique) when few; `None`: traverse the BVH.
-    pub ids: Option<Vec<u32>>,
+    ids: Vec<u32>,
+    listed: bool,
 }
 
-/// Everything the source term needs: the scene's spheres, tree and lights.
+impl LightCandidates {
+    /// The candidates (sorted, unique), or `None`: every secondary ray walks the tree.
+    #[inline]
+    pub fn list(&self) -> Option<&[u32]> {
+        self.listed.then_some(&self.ids[..])
+    }
+}
+
+/// The most spheres a list from a light's grid may hold before secondary rays walk the
+/// tree instead (testing every listed sphere would then cost more than the walk).
+pub const GRID_CANDIDATE_LIMIT: usize = 192;
+/// The same for the tree's region query, which costs more the more it finds.
+pub const REGION_CANDIDATE_LIMIT: usize = 48;
+
+/// Everything the source term needs: the scene's spheres, tree, lights and their grids.
 pub struct SourceScene<'a> {
     pub spheres: &'a [Sphere],
     pub bvh: &'a Bvh,
     pub lights: &'a [ModelLight],
+    /// One per light where it could be built (`lightgrid.rs`); may be empty.
+    pub grids: &'a [Option<LightGrid>],
 }
 
 /// Scratch space for source evaluations, reused across samples.
@@ -418,7 +436,7 @@ impl SourceScene<'_> {
                 }
             }
         };
-        match &cands.ids {
+        match cands.list() {
             Some(ids) => ids.iter().for_each(|&i| test(i)),
             None => self.bvh.ray_candidates(x, l, d, test),
         }
@@ -508,19 +526,34 @@ impl SourceScene<'_> {
     }
 
     /// Find the candidates for secondary rays from the primary segment `[a, b]` to
-    /// light `j`: the spheres meeting the triangle `(a, b, P)` for a point light, or the
-    /// strip swept from `[a, b]` towards a directional light (as two triangles long
-    /// enough to leave the scene). More than `limit`: `None`, use the tree.
-    pub fn candidates(&self, a: DVec3, b: DVec3, j: usize, limit: usize) -> LightCandidates {
-        let mut ids = Vec::new();
+    /// light `j`, into `out`: from the light's grid if it has one and the list is short;
+    /// else the spheres meeting the triangle `(a, b, P)` for a point light, or the strip
+    /// swept from `[a, b]` towards a directional light (as two triangles long enough to
+    /// leave the scene), found in the tree; more than [`REGION_CANDIDATE_LIMIT`] of those:
+    /// secondary rays walk the tree.
+    pub fn candidates(&self, a: DVec3, b: DVec3, j: usize, out: &mut LightCandidates) {
+        out.listed = false;
+        if let Some(Some(grid)) = self.grids.get(j) {
+            if grid
+                .segment_candidates(self.spheres, a, b, GRID_CANDIDATE_LIMIT, &mut out.ids)
+                .is_ok()
+            {
+                out.listed = true;
+                return;
+            }
+        }
+        let limit = REGION_CANDIDATE_LIMIT;
+        let ids = &mut out.ids;
+        ids.clear();
         let ok = match self.lights[j].kind {
             LightKind::Point { position } => {
                 self.bvh
-                    .region_candidates(&Triangle(a, b, position), self.spheres, limit, &mut ids)
+                    .region_candidates(&Triangle(a, b, position), self.spheres, limit, ids)
             }
             LightKind::Directional { to_light } => {
                 let Some((lo, hi)) = self.bvh.bounds() else {
-                    return LightCandidates { ids: Some(ids) };
+                    out.listed = true;
+                    return;
                 };
                 // Long enough that a + len·l and b + len·l are beyond the scene.
                 let diag = (hi - lo).length();
@@ -528,19 +561,15 @@ impl SourceScene<'_> {
                 let len = reach(a).max(reach(b)).max(0.0) * (1.0 + 1e-9) + diag * 1e-9;
                 let (a2, b2) = (a + len * to_light, b + len * to_light);
                 self.bvh
-                    .region_candidates(&Triangle(a, b, b2), self.spheres, limit, &mut ids)
+                    .region_candidates(&Triangle(a, b, b2), self.spheres, limit, ids)
                     && self
                         .bvh
-                        .region_candidates(&Triangle(a, b2, a2), self.spheres, limit, &mut ids)
+                        .region_candidates(&Triangle(a, b2, a2), self.spheres, limit, ids)
             }
         };
         ids.sort_unstable();
         ids.dedup();
-        if ok && ids.len() <= limit {
-            LightCandidates { ids: Some(ids) }
-        } else {
-            LightCandidates { ids: None }
-        }
+        out.listed = ok && ids.len() <= limit;
     }
 }
 

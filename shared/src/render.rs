@@ -11,6 +11,7 @@ use crate::bvh::{Bvh, BvhPreset};
 use crate::camera::{Camera, Ray};
 use crate::geometry::{chord, Sphere};
 use crate::image::{Image, Pixel, Tile, TileImage};
+use crate::lightgrid::LightGrid;
 use crate::model::{
     clip_and_cut, mean_color, simple_radiance, tangencies, Chord, LightCandidates, LightKind, ModelLight, Piece,
     SourceScene, SourceScratch, Sweep,
@@ -19,16 +20,15 @@ use crate::quadrature::{adaptive, apply_rule, gauss_legendre, KronrodPair, Rule,
 use crate::scene::{Light, Scene};
 use crate::settings::{QuadratureMethod, RenderSettings};
 
-/// The most spheres a region query may return before secondary rays fall back to the
-/// tree and tangency break points are no longer collected for that light.
-const CANDIDATE_LIMIT: usize = 48;
-
 /// A scene made ready to render: spheres with `σ`, the tree, the camera, the lights.
 pub struct PreparedScene {
     pub spheres: Vec<Sphere>,
     pub bvh: Bvh,
     pub camera: Camera,
     pub lights: Vec<ModelLight>,
+    /// Each light's grid of the spheres its secondary rays may cross (`lightgrid.rs`);
+    /// `None` where a grid would not fit its memory budget.
+    pub grids: Vec<Option<LightGrid>>,
     pub background: [f64; 3],
     pub width: u32,
     pub height: u32,
@@ -143,11 +143,22 @@ impl PreparedScene {
         let l_scale = hi.iter().fold(0.0f64, |a, &b| a.max(b));
         let opaque_count = spheres.iter().filter(|s| s.is_opaque()).count();
         let bvh = Bvh::build(&spheres, preset);
+        let grids = {
+            use rayon::prelude::*;
+            match bvh.bounds() {
+                Some(bounds) => lights
+                    .par_iter()
+                    .map(|l| LightGrid::build(&spheres, bounds, &l.kind))
+                    .collect(),
+                None => Vec::new(),
+            }
+        };
         PreparedScene {
             spheres,
             bvh,
             camera,
             lights,
+            grids,
             background: scene.image.background,
             width: scene.image.width,
             height: scene.image.height,
@@ -166,14 +177,18 @@ impl PreparedScene {
 
     /// Bytes held by spheres and tree.
     pub fn memory_bytes(&self) -> usize {
-        self.spheres.capacity() * std::mem::size_of::<Sphere>() + self.bvh.memory_bytes()
+        self.spheres.capacity() * std::mem::size_of::<Sphere>()
+            + self.bvh.memory_bytes()
+            + self.grids.iter().flatten().map(LightGrid::memory_bytes).sum::<usize>()
     }
 
-    fn source_scene(&self) -> SourceScene<'_> {
+    /// The scene as the source term sees it.
+    pub fn source_scene(&self) -> SourceScene<'_> {
         SourceScene {
             spheres: &self.spheres,
             bvh: &self.bvh,
             lights: &self.lights,
+            grids: &self.grids,
         }
     }
 }
@@ -391,19 +406,6 @@ fn integrate_extended(
 ) -> Sample {
     let src = scene.source_scene();
     let at = |t: f64| ray.origin + t * ray.dir;
-    // The span over which the extended source is needed.
-    let mut t_s = f64::INFINITY;
-    let mut t_e = f64::NEG_INFINITY;
-    for p in sc.pieces.iter().filter(|p| p.sigma_ext > 0.0) {
-        t_s = t_s.min(p.t0);
-        t_e = t_e.max(p.t1);
-    }
-    if let Some(t) = t_opaque {
-        if sc.opaque.iter().any(|c| c.ext) {
-            t_s = t_s.min(t);
-            t_e = t_e.max(t);
-        }
-    }
     let mut out = Sample::default();
     // Optical depth in front of each piece, and the weight of the extended source.
     let mut w_sum = 0.0;
@@ -417,42 +419,6 @@ fn integrate_extended(
             tau += od;
         }
     }
-    // Candidates and break points only where the extended source is needed at all.
-    sc.cands.clear();
-    sc.breaks.clear();
-    if t_s <= t_e {
-        let (a, b) = (at(t_s), at(t_e));
-        for j in 0..scene.lights.len() {
-            let c = src.candidates(a, b, j, CANDIDATE_LIMIT);
-            if let Some(ids) = &c.ids {
-                for &i in ids {
-                    let s = &scene.spheres[i as usize];
-                    tangencies(
-                        ray.origin,
-                        ray.dir,
-                        &scene.lights[j].kind,
-                        s.center,
-                        s.radius,
-                        t_s,
-                        t_e,
-                        &mut sc.breaks,
-                    );
-                }
-            }
-            // Where the primary ray passes closest to a point light, the length of the
-            // secondary ray has a kink (a cusp if the ray passes through the light).
-            if let LightKind::Point { position } = scene.lights[j].kind {
-                let t = (position - ray.origin).dot(ray.dir);
-                if t > t_s && t < t_e {
-                    sc.breaks.push(t);
-                }
-            }
-            sc.cands.push(c);
-        }
-        sc.breaks.sort_unstable_by(f64::total_cmp);
-        sc.breaks.dedup();
-    }
-
     // The error budget E = tol · L_scale (MODEL.md §6). Once the transmittance left is
     // so small that replacing the source by anything within the bounds changes the
     // result by at most a tenth of E, the rest uses the simple source and that bound is
@@ -494,14 +460,17 @@ fn integrate_extended(
         // the integrand is that share times S, smooth between break points, so the
         // quadrature need not stop at the piece ends (the global form of MODEL.md §6's
         // substitution: w = 1 − T(0, t), dw = σ T dt).
+        // A run ends at a gap, too: the source jumps there.
         let frac = p.sigma_ext / p.sigma;
         let mut e = k + 1;
         while e < cut
             && pieces[e].sigma_ext > 0.0
+            && pieces[e].t0 == pieces[e - 1].t1
             && (pieces[e].sigma_ext / pieces[e].sigma).to_bits() == frac.to_bits()
         {
             e += 1;
         }
+        run_candidates(scene, &src, ray, pieces[k].t0, pieces[e - 1].t1, sc);
         for q in k..e {
             let pq = &pieces[q];
             let (trans, theta) = (libm::exp(-taus[q]), -libm::expm1(-pq.sigma * (pq.t1 - pq.t0)));
@@ -554,6 +523,9 @@ fn integrate_extended(
             // T(0, t_e) · S_opaque(x_e), the mean over opaque particles entered together.
             let x_e = at(t);
             let mut sum = [0.0; 3];
+            if !cut && sc.opaque.iter().any(|o| o.ext) {
+                run_candidates(scene, &src, ray, t, t, sc);
+            }
             let opaque = std::mem::take(&mut sc.opaque);
             for o in &opaque {
                 let ext = o.ext;
@@ -582,6 +554,44 @@ fn integrate_extended(
         }
     }
     out
+}
+
+/// The candidates of every light for the secondary rays from the primary segment
+/// `[t0, t1]` (into `sc.cands`), and the break points of the source in `(t0, t1)`, sorted
+/// (into `sc.breaks`): the tangencies of every candidate sphere, where the list is
+/// complete, and the closest approach to each point light.
+fn run_candidates(scene: &PreparedScene, src: &SourceScene<'_>, ray: &Ray, t0: f64, t1: f64, sc: &mut Scratch) {
+    let (a, b) = (ray.origin + t0 * ray.dir, ray.origin + t1 * ray.dir);
+    sc.cands.resize_with(scene.lights.len(), LightCandidates::default);
+    sc.breaks.clear();
+    for j in 0..scene.lights.len() {
+        src.candidates(a, b, j, &mut sc.cands[j]);
+        if let Some(ids) = sc.cands[j].list() {
+            for &i in ids {
+                let s = &scene.spheres[i as usize];
+                tangencies(
+                    ray.origin,
+                    ray.dir,
+                    &scene.lights[j].kind,
+                    s.center,
+                    s.radius,
+                    t0,
+                    t1,
+                    &mut sc.breaks,
+                );
+            }
+        }
+        // Where the primary ray passes closest to a point light, the length of the
+        // secondary ray has a kink (a cusp if the ray passes through the light).
+        if let LightKind::Point { position } = scene.lights[j].kind {
+            let t = (position - ray.origin).dot(ray.dir);
+            if t > t0 && t < t1 {
+                sc.breaks.push(t);
+            }
+        }
+    }
+    sc.breaks.sort_unstable_by(f64::total_cmp);
+    sc.breaks.dedup();
 }
 
 /// The seed's eq. 13 on one piece, in t: `n` equal steps, the integrand
@@ -678,7 +688,7 @@ fn integrate_run(
     let lo = breaks.partition_point(|&t| t <= t_start);
     let hi = breaks.partition_point(|&t| t < t_end);
     let mut cuts: Vec<(f64, bool)> = breaks[lo..hi].iter().map(|&t| (t, true)).collect();
-    if rules.method == QuadratureMethod::Gauss {
+    {
         cuts.extend(run.pieces[1..].iter().map(|p| (p.t0, false)));
         cuts.sort_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)));
     }

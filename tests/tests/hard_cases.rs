@@ -2,7 +2,7 @@
 //! many coincident particles, cameras and lights inside particles, many lights.
 
 use glam::DVec3;
-use kugel_shared::model::{LightCandidates, SourceScene};
+use kugel_shared::model::LightCandidates;
 use kugel_shared::render::render_image;
 use kugel_shared::settings::RenderSettings;
 
@@ -143,11 +143,7 @@ fn point_light_inside_a_particle_and_at_a_sample_point() {
         assert!(err < 1e-6, "pixel ({i}, {j}): {:?} vs {brute:?}", got.rgb);
     }
     // At the light's own position the source is the light's intensity (MODEL.md §3).
-    let src = SourceScene {
-        spheres: &p.spheres,
-        bvh: &p.bvh,
-        lights: &p.lights,
-    };
+    let src = p.source_scene();
     let mut scratch = Default::default();
     let s = src.source(DVec3::ZERO, &[LightCandidates::default()], &mut scratch);
     assert_eq!(s, [1.0, 0.8, 0.6]);

@@ -7,77 +7,82 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use kugel_shared::bvh::BvhPreset;
+use kugel_shared::model::{LightCandidates, GRID_CANDIDATE_LIMIT, REGION_CANDIDATE_LIMIT};
 use kugel_shared::render::{PreparedScene, Rules, Scratch};
 use kugel_shared::settings::{Accuracy, FrontK, RenderSettings};
 
 use super::table::Table;
 use super::{render_samples, render_strided, scenes, Render};
 
-/// `CANDIDATE_LIMIT` of `shared/src/render.rs` (private there): the most spheres a
-/// light's region query may return before that primary ray's secondary rays fall back to
-/// a tree traversal each.
-pub const RENDER_CANDIDATE_LIMIT: usize = 48;
-
-/// How often the renderer's per-primary-ray candidate lists for secondary rays overflow.
+/// How often the renderer's candidate lists for secondary rays fall back to the tree.
 #[derive(Clone, Debug, PartialEq)]
 pub struct CandidateStats {
     /// Primary rays sampled that cross at least one sphere.
     pub rays: usize,
-    /// Share of (ray, light) pairs whose region query exceeded the limit, so every
-    /// secondary ray of that pair traverses the tree.
+    /// Share of (run, light) pairs without a list, so every secondary ray of that pair
+    /// walks the tree.
     pub fallback: f64,
     /// Mean list length where the list was kept.
     pub mean_kept: f64,
     /// Share of the source evaluations (at `default` accuracy) made by rays with a
-    /// fallback pair: how much of the extended model's work traverses the tree.
+    /// fallback pair: how much of the extended model's work walks the tree.
     pub fallback_evaluations: f64,
 }
 
-/// Replay the renderer's candidate query (render.rs `integrate_extended`) for every
-/// `stride`-th pixel per axis: the region from the first chord entry to the last chord
-/// exit of the primary ray towards each light, limit [`RENDER_CANDIDATE_LIMIT`].
+/// Replay the renderer's candidate queries (render.rs `run_candidates`) for every
+/// `stride`-th pixel per axis: one per light and run of touching chords of the primary
+/// ray (first grid, then the tree's region query; see `SourceScene::candidates`).
 pub fn candidate_stats(scene: &PreparedScene, stride: u32) -> CandidateStats {
-    let src = kugel_shared::model::SourceScene {
-        spheres: &scene.spheres,
-        bvh: &scene.bvh,
-        lights: &scene.lights,
-    };
+    let src = scene.source_scene();
     let stride = stride.max(1) as usize;
     let settings = RenderSettings::default().with_accuracy(Accuracy::Default);
     let rules = Rules::new(&settings);
     let mut scratch = Scratch::default();
+    let mut cands = LightCandidates::default();
+    let mut chords: Vec<(f64, f64)> = Vec::new();
     let (mut evals, mut evals_fallback) = (0u64, 0u64);
     let (mut rays, mut pairs, mut fell_back, mut kept, mut kept_len) = (0usize, 0usize, 0usize, 0usize, 0usize);
     for j in (0..scene.height).step_by(stride) {
         for i in (0..scene.width).step_by(stride) {
             let ray = scene.camera.sample_ray(i, j, 0, 0);
-            let (mut t_s, mut t_e) = (f64::INFINITY, f64::NEG_INFINITY);
+            chords.clear();
             scene.bvh.ray_candidates(ray.origin, ray.dir, f64::INFINITY, |k| {
                 let s = &scene.spheres[k as usize];
                 if let Some((t_in, t_out)) = kugel_shared::geometry::chord(ray.origin, ray.dir, s.center, s.radius) {
                     if t_out > 0.0 {
-                        t_s = t_s.min(t_in.max(0.0));
-                        t_e = t_e.max(t_out);
+                        chords.push((t_in.max(0.0), t_out));
                     }
                 }
             });
-            if t_s > t_e {
+            if chords.is_empty() {
                 continue;
             }
             rays += 1;
-            let (a, b) = (ray.origin + t_s * ray.dir, ray.origin + t_e * ray.dir);
+            // Runs: unions of touching or overlapping chords.
+            chords.sort_by(|a, b| a.0.total_cmp(&b.0));
+            let mut runs: Vec<(f64, f64)> = Vec::new();
+            for &(a, b) in &chords {
+                match runs.last_mut() {
+                    Some(r) if a <= r.1 => r.1 = r.1.max(b),
+                    _ => runs.push((a, b)),
+                }
+            }
             let e =
                 kugel_shared::render::render_sample(scene, &settings, &rules, &ray, &mut scratch).evaluations as u64;
             evals += e;
             let before = fell_back;
-            for l in 0..scene.lights.len() {
-                pairs += 1;
-                match src.candidates(a, b, l, RENDER_CANDIDATE_LIMIT).ids {
-                    Some(ids) => {
-                        kept += 1;
-                        kept_len += ids.len();
+            for &(t0, t1) in &runs {
+                let (a, b) = (ray.origin + t0 * ray.dir, ray.origin + t1 * ray.dir);
+                for l in 0..scene.lights.len() {
+                    pairs += 1;
+                    src.candidates(a, b, l, &mut cands);
+                    match cands.list() {
+                        Some(ids) => {
+                            kept += 1;
+                            kept_len += ids.len();
+                        }
+                        None => fell_back += 1,
                     }
-                    None => fell_back += 1,
                 }
             }
             if fell_back > before {
@@ -351,7 +356,7 @@ pub fn run_perf(opts: &PerfOptions, log: &mut dyn std::io::Write) -> Result<()> 
     md.push_str(&target_summary);
     writeln!(
         md,
-        "\n## Secondary-ray candidate lists\n\nThe renderer's region query per primary ray and light (limit {RENDER_CANDIDATE_LIMIT}), replayed for every 4th pixel per axis of the matrix scenes (one thread): the share of (ray, light) pairs whose secondary rays each traverse the tree instead.\n"
+        "\n## Secondary-ray candidate lists\n\nThe renderer's candidate queries per run of touching chords of a primary ray and per light (the light's grid, limit {GRID_CANDIDATE_LIMIT}, then the tree's region query, limit {REGION_CANDIDATE_LIMIT}), replayed for every 4th pixel per axis of the matrix scenes (one thread): the share of (run, light) pairs whose secondary rays each walk the tree instead.\n"
     )?;
     md.push_str(&cand.to_markdown());
     std::fs::write(opts.out.join("perf.md"), md)?;
@@ -369,7 +374,7 @@ mod tests {
         let c = candidate_stats(&p, 2);
         assert!(c.rays > 0 && c.rays <= 24, "{c:?}");
         assert!((0.0..=1.0).contains(&c.fallback) && (0.0..=1.0).contains(&c.fallback_evaluations));
-        assert!(c.mean_kept <= RENDER_CANDIDATE_LIMIT as f64);
+        assert!(c.mean_kept <= GRID_CANDIDATE_LIMIT.max(REGION_CANDIDATE_LIMIT) as f64);
         // No lights: no pairs, nothing falls back.
         let dark = PreparedScene::new(scenes::perf_scene(1000, 0, 12, 8), BvhPreset::Fast);
         assert_eq!(candidate_stats(&dark, 2).fallback, 0.0);

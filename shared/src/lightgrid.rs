@@ -1,0 +1,520 @@
+//! Light-space grids: the spheres that secondary rays towards one light may cross.
+//!
+//! A secondary ray of MODEL.md §3 from `x` towards light `j` is fixed by one point `q(x)`
+//! of the light's *view*:
+//!
+//! - directional light (unit `l` towards it): `q(x)` is `x` projected onto the plane
+//!   perpendicular to `l`. Sphere `i` (centre `M_i`, radius `r_i`) can be crossed only if
+//!   `|q(x) − q(M_i)| < r_i`, and only if it reaches past `x` towards the light:
+//!   `(M_i − x)·l + r_i > 0`.
+//! - point light at `P`: `q(x) = (x − P)/|x − P|`, a point of the unit sphere. The light
+//!   sees sphere `i` within the cone of half-angle `α_i = asin(r_i/d_i)` around
+//!   `q_i = (M_i − P)/d_i`, `d_i = |M_i − P|`: it can be crossed only if
+//!   `|q(x) − q_i| < ρ_i = 2 sin(α_i/2)` (the cone's chordal radius), and only if it
+//!   begins before `x`: `d_i − r_i < |x − P|`. A sphere that contains the light is met
+//!   by every secondary ray and is kept in a list of its own.
+//!
+//! Each ball `(q_i, ρ_i)` goes to the level of cells whose size is at least its diameter
+//! (levels double in size), so it meets at most two cells per axis, and a point of the
+//! view meets one cell per level. A primary-ray segment maps to a short segment (or arc)
+//! of the view, so the candidates of all its secondary rays come from a few cells,
+//! however many spheres lie between it and the light; walking the tree along every
+//! secondary ray was the renderer's hot spot (docs/PERFORMANCE.md).
+//!
+//! Like the tree, a grid only filters, and only conservatively (every test is padded well
+//! beyond its rounding): the exact chord test decides what a ray crosses and chords are
+//! sorted by `(t, index)` (MODEL.md §8), so an image does not depend on whether a grid
+//! was used or how its cells fell.
+
+use glam::DVec3;
+use rayon::prelude::*;
+use rustc_hash::FxHashMap;
+
+use crate::bvh::distance_to_segment;
+use crate::geometry::Sphere;
+use crate::model::LightKind;
+
+/// Bits of each cell index in a key; the level sits above three of them.
+const AXIS_BITS: u32 = 19;
+/// The finest cells are at least the view's extent over this, so indices fit in
+/// [`AXIS_BITS`] with room for rounding.
+const FINEST_DIVISIONS: f64 = (1u64 << 18) as f64;
+/// A region query looks at no more cells than this; a longer region is the tree's job.
+const MAX_QUERY_CELLS: usize = 256;
+/// Memory a grid's build may use, in bytes (16 per entry while sorting): a scene that
+/// needs more keeps walking the tree for that light.
+pub const BUILD_BUDGET_BYTES: usize = 4 << 30;
+/// Relative and absolute padding of the filters, far above their rounding (≈ 1e-15).
+const REL_PAD: f64 = 1e-9;
+
+/// How one light sees the scene.
+#[derive(Clone, Copy, Debug)]
+enum View {
+    /// Coordinates `((x − c)·u, (x − c)·v, 0)` with `u`, `v`, `l` orthonormal; depth
+    /// `(x − c)·l` grows towards the light.
+    Directional { l: DVec3, u: DVec3, v: DVec3, c: DVec3 },
+    /// Unit directions from the light; depth `|x − P|`.
+    Point { p: DVec3 },
+}
+
+impl View {
+    /// `q(x)`, or `None` where `x` is the point light itself.
+    #[inline]
+    fn q(&self, x: DVec3) -> Option<DVec3> {
+        match *self {
+            View::Directional { u, v, c, .. } => {
+                let y = x - c;
+                Some(DVec3::new(y.dot(u), y.dot(v), 0.0))
+            }
+            View::Point { p } => {
+                let y = x - p;
+                let len = y.length();
+                (len > 0.0).then(|| y / len)
+            }
+        }
+    }
+
+    /// The ball `(q_i, ρ_i)` in which sphere `s` can be seen, padded; `None` for a
+    /// sphere that contains the point light (every secondary ray meets it).
+    #[inline]
+    fn ball(&self, s: &Sphere) -> Option<(DVec3, f64)> {
+        match *self {
+            View::Directional { u, v, c, .. } => {
+                let y = s.center - c;
+                Some((DVec3::new(y.dot(u), y.dot(v), 0.0), s.radius * (1.0 + REL_PAD)))
+            }
+            View::Point { p } => {
+                let y = s.center - p;
+                let d = y.length();
+                if !(d > s.radius * (1.0 + REL_PAD)) {
+                    return None;
+                }
+                // ρ = 2 sin(α/2) = √(2(1 − cos α)) with sin α = r/d, written without the
+                // cancellation of 1 − √(1 − sin²α) for small spheres far away.
+                let sa = s.radius / d;
+                let rho = sa * (2.0 / (1.0 + ((1.0 - sa) * (1.0 + sa)).sqrt())).sqrt();
+                Some((y / d, rho * (1.0 + REL_PAD) + 1e-12))
+            }
+        }
+    }
+}
+
+/// One level of cells, `h` on a side.
+#[derive(Clone, Copy, Debug)]
+struct Level {
+    k: u64,
+    inv_h: f64,
+}
+
+/// The grid of one light. See the module documentation.
+pub struct LightGrid {
+    view: View,
+    /// Grid origin in view coordinates (the low corner of all balls) and the padding of
+    /// the depth tests, in world units.
+    origin: DVec3,
+    depth_pad: f64,
+    /// Non-empty levels, finest first.
+    levels: Vec<Level>,
+    /// Cell key → range of `entries`.
+    cells: FxHashMap<u64, (u32, u32)>,
+    entries: Vec<u32>,
+    /// Spheres that contain the point light.
+    always: Vec<u32>,
+}
+
+/// Why a region query gave no list: the caller falls back to the tree.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Overflow;
+
+impl LightGrid {
+    /// Build the grid of `light` over `spheres` (world bounds `bounds`), or `None` if it
+    /// would need more than [`BUILD_BUDGET_BYTES`].
+    pub fn build(spheres: &[Sphere], bounds: (DVec3, DVec3), light: &LightKind) -> Option<LightGrid> {
+        let (lo, hi) = bounds;
+        let scale = (hi - lo)
+            .abs()
+            .max_element()
+            .max(lo.abs().max_element())
+            .max(hi.abs().max_element());
+        let view = match *light {
+            LightKind::Directional { to_light } => {
+                let l = to_light.normalize();
+                let u = l.any_orthonormal_vector();
+                let v = l.cross(u);
+                View::Directional {
+                    l,
+                    u,
+                    v,
+                    c: (lo + hi) * 0.5,
+                }
+            }
+            LightKind::Point { position } => View::Point { p: position },
+        };
+        let dims = match view {
+            View::Directional { .. } => 2usize,
+            View::Point { .. } => 3,
+        };
+        let per_sphere = 1usize << dims;
+        if spheres.len().saturating_mul(per_sphere).saturating_mul(16) > BUILD_BUDGET_BYTES {
+            return None;
+        }
+        // Pass 1: the balls' bounds and the smallest diameter.
+        let (blo, bhi, min_d) = spheres
+            .par_iter()
+            .filter_map(|s| view.ball(s))
+            .fold(
+                || {
+                    (
+                        DVec3::splat(f64::INFINITY),
+                        DVec3::splat(f64::NEG_INFINITY),
+                        f64::INFINITY,
+                    )
+                },
+                |(a, b, m), (q, r)| (a.min(q - r), b.max(q + r), m.min(2.0 * r)),
+            )
+            .reduce(
+                || {
+                    (
+                        DVec3::splat(f64::INFINITY),
+                        DVec3::splat(f64::NEG_INFINITY),
+                        f64::INFINITY,
+                    )
+                },
+                |x, y| (x.0.min(y.0), x.1.max(y.1), x.2.min(y.2)),
+            );
+        let always: Vec<u32> = (0..spheres.len() as u32)
+            .into_par_iter()
+            .filter(|&i| view.ball(&spheres[i as usize]).is_none())
+            .collect();
+        let depth_pad = REL_PAD * scale.max(f64::MIN_POSITIVE);
+        let origin = if blo.x.is_finite() { blo } else { DVec3::ZERO };
+        let extent = (bhi - blo).max_element();
+        let h0 = if extent.is_finite() && extent > 0.0 {
+            min_d.max(extent / FINEST_DIVISIONS)
+        } else {
+            1.0
+        };
+        let level_of = |d: f64| -> u64 {
+            let mut k = 0u64;
+            let mut h = h0;
+            while h < d && k < 40 {
+                h *= 2.0;
+                k += 1;
+            }
+            k
+        };
+        let inv_h = |k: u64| 1.0 / (h0 * (1u64 << k) as f64);
+        let shell = matches!(view, View::Point { .. });
+        // Pass 2: (cell key, sphere) for every cell a ball meets, sorted.
+        let mut keyed: Vec<(u64, u32)> = spheres
+            .par_iter()
+            .enumerate()
+            .filter_map(|(i, s)| view.ball(s).map(|b| (i as u32, b)))
+            .flat_map_iter(|(i, (q, r))| {
+                let k = level_of(2.0 * r);
+                let ih = inv_h(k);
+                let mut out = Cells::default();
+                let range = |x: f64| cell_range(x - r, x + r, ih);
+                let (xs, ys) = (range(q.x - origin.x), range(q.y - origin.y));
+                let zs = if dims == 3 { range(q.z - origin.z) } else { (0, 0) };
+                for ix in xs.0..=xs.1 {
+                    for iy in ys.0..=ys.1 {
+                        for iz in zs.0..=zs.1 {
+                            if shell && !meets_unit_sphere([ix, iy, iz], origin, ih) {
+                                continue;
+                            }
+                            out.push(key(k, ix, iy, iz));
+                        }
+                    }
+                }
+                out.into_iter().map(move |c| (c, i))
+            })
+            .collect();
+        keyed.par_sort_unstable();
+        let mut levels: Vec<Level> = Vec::new();
+        let mut cells = FxHashMap::default();
+        let mut entries = Vec::with_capacity(keyed.len());
+        let mut start = 0;
+        while start < keyed.len() {
+            let c = keyed[start].0;
+            let mut end = start;
+            while end < keyed.len() && keyed[end].0 == c {
+                entries.push(keyed[end].1);
+                end += 1;
+            }
+            cells.insert(c, (start as u32, (end - start) as u32));
+            let k = c >> (3 * AXIS_BITS);
+            if levels.last().is_none_or(|l| l.k != k) {
+                levels.push(Level { k, inv_h: inv_h(k) });
+            }
+            start = end;
+        }
+        drop(keyed);
+        Some(LightGrid {
+            view,
+            origin,
+            depth_pad,
+            levels,
+            cells,
+            entries,
+            always,
+        })
+    }
+
+    /// Bytes held by the grid.
+    pub fn memory_bytes(&self) -> usize {
+        self.entries.capacity() * 4 + self.cells.capacity() * 24 + self.always.capacity() * 4
+    }
+
+    /// Append to `out` (sorted, unique) every sphere that a secondary ray towards the
+    /// light from some point of the segment `[a, b]` may cross, a superset; `Overflow` if
+    /// the region is too large for the grid or the list would pass `limit`.
+    pub fn segment_candidates(
+        &self,
+        spheres: &[Sphere],
+        a: DVec3,
+        b: DVec3,
+        limit: usize,
+        out: &mut Vec<u32>,
+    ) -> Result<(), Overflow> {
+        out.clear();
+        let (Some(qa), Some(qb)) = (self.view.q(a), self.view.q(b)) else {
+            return Err(Overflow);
+        };
+        // The region of the view the segment maps to, a slack for the filter, and the
+        // depth test.
+        let (slack, depth) = match self.view {
+            View::Directional { l, c, .. } => {
+                // A segment maps to a segment; depths along l are linear, the lowest at
+                // an end.
+                let low = (a - c).dot(l).min((b - c).dot(l)) - self.depth_pad;
+                (0.0, Depth::Beyond { l, c, low })
+            }
+            View::Point { p } => {
+                // A segment not through P maps to the minor arc between qa and qb, which
+                // lies within the sagitta 1 − √(1 − c²/4) ≤ c²/4 of the chord.
+                if distance_to_segment(p, a, b) <= REL_PAD * (b - a).length() {
+                    return Err(Overflow);
+                }
+                let c2 = (qa - qb).length_squared();
+                let high = (a - p).length().max((b - p).length()) + self.depth_pad;
+                (c2 * 0.25 * (1.0 + REL_PAD) + 1e-12, Depth::Before { p, high })
+            }
+        };
+        let lo = qa.min(qb) - slack - self.origin;
+        let hi = qa.max(qb) + slack - self.origin;
+        let is3 = matches!(self.view, View::Point { .. });
+        let mut visited = 0usize;
+        for lv in &self.levels {
+            let (xs, ys) = (cell_range(lo.x, hi.x, lv.inv_h), cell_range(lo.y, hi.y, lv.inv_h));
+            let zs = if is3 { cell_range(lo.z, hi.z, lv.inv_h) } else { (0, 0) };
+            visited += ((xs.1 - xs.0 + 1) * (ys.1 - ys.0 + 1) * (zs.1 - zs.0 + 1)) as usize;
+            if visited > MAX_QUERY_CELLS {
+                return Err(Overflow);
+            }
+            for ix in xs.0..=xs.1 {
+                for iy in ys.0..=ys.1 {
+                    for iz in zs.0..=zs.1 {
+                        let Some(&(s0, n)) = self.cells.get(&key(lv.k, ix, iy, iz)) else {
+                            continue;
+                        };
+                        for &i in &self.entries[s0 as usize..(s0 + n) as usize] {
+                            let s = &spheres[i as usize];
+                            let Some((q, rho)) = self.view.ball(s) else {
+                                continue;
+                            };
+                            if distance_to_segment(q, qa, qb) <= rho + slack && depth.keeps(s) {
+                                if out.len() >= 4 * limit {
+                                    return Err(Overflow);
+                                }
+                                out.push(i);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        out.extend_from_slice(&self.always);
+        out.sort_unstable();
+        out.dedup();
+        if out.len() > limit {
+            return Err(Overflow);
+        }
+        Ok(())
+    }
+}
+
+/// The depth half of a region filter.
+enum Depth {
+    /// Directional: the sphere reaches past depth `low` towards the light.
+    Beyond { l: DVec3, c: DVec3, low: f64 },
+    /// Point: the sphere begins before distance `high` from the light.
+    Before { p: DVec3, high: f64 },
+}
+
+impl Depth {
+    #[inline]
+    fn keeps(&self, s: &Sphere) -> bool {
+        match *self {
+            Depth::Beyond { l, c, low } => (s.center - c).dot(l) + s.radius > low,
+            Depth::Before { p, high } => (s.center - p).length() - s.radius < high,
+        }
+    }
+}
+
+/// Cell indices `[floor(lo/h), floor(hi/h)]`, clamped to the key's range.
+#[inline]
+fn cell_range(lo: f64, hi: f64, inv_h: f64) -> (u64, u64) {
+    let max = ((1u64 << AXIS_BITS) - 1) as f64;
+    let a = (lo * inv_h).floor().clamp(0.0, max);
+    let b = (hi * inv_h).floor().clamp(0.0, max);
+    (a as u64, b.max(a) as u64)
+}
+
+#[inline]
+fn key(k: u64, ix: u64, iy: u64, iz: u64) -> u64 {
+    (k << (3 * AXIS_BITS)) | (ix << (2 * AXIS_BITS)) | (iy << AXIS_BITS) | iz
+}
+
+/// Whether the cell `idx` of size `1/inv_h` (origin `origin`) may hold points of the
+/// unit sphere (padded): the nearest point of its box is inside and the farthest outside.
+fn meets_unit_sphere(idx: [u64; 3], origin: DVec3, inv_h: f64) -> bool {
+    let h = 1.0 / inv_h;
+    let lo = origin + DVec3::new(idx[0] as f64, idx[1] as f64, idx[2] as f64) * h;
+    let hi = lo + h;
+    let near = DVec3::ZERO.clamp(lo, hi).length();
+    let far = lo.abs().max(hi.abs()).length();
+    near <= 1.0 + 1e-6 && far >= 1.0 - 1e-6
+}
+
+/// The cells of one ball: at most 3 per axis (2 in exact arithmetic).
+#[derive(Default)]
+struct Cells {
+    keys: [u64; 27],
+    len: usize,
+}
+
+impl Cells {
+    fn push(&mut self, k: u64) {
+        if self.len < self.keys.len() {
+            self.keys[self.len] = k;
+            self.len += 1;
+        }
+    }
+
+    fn into_iter(self) -> impl Iterator<Item = u64> {
+        let n = self.len;
+        self.keys.into_iter().take(n)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::chord;
+
+    /// A deterministic cloud of spheres of mixed sizes.
+    fn cloud(n: usize) -> Vec<Sphere> {
+        let mut x = 0x1234_5678_9abc_def0u64;
+        let mut next = move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 11) as f64 / (1u64 << 53) as f64
+        };
+        (0..n)
+            .map(|i| Sphere {
+                center: DVec3::new(next() * 4.0 - 2.0, next() * 4.0 - 2.0, next() * 4.0 - 2.0),
+                radius: if i % 17 == 0 { 0.5 } else { 0.02 + 0.1 * next() },
+                sigma: 1.0,
+                color: [1.0; 3],
+            })
+            .collect()
+    }
+
+    fn bounds(s: &[Sphere]) -> (DVec3, DVec3) {
+        s.iter().fold(
+            (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
+            |(a, b), s| (a.min(s.center - s.radius), b.max(s.center + s.radius)),
+        )
+    }
+
+    /// Every sphere a secondary ray from a point of `[a, b]` crosses is in the list.
+    fn check(spheres: &[Sphere], light: LightKind, a: DVec3, b: DVec3) {
+        let grid = LightGrid::build(spheres, bounds(spheres), &light).unwrap();
+        let mut ids = Vec::new();
+        grid.segment_candidates(spheres, a, b, usize::MAX / 8, &mut ids)
+            .expect("a short segment fits the grid");
+        for n in 0..=64 {
+            let x = a + (b - a) * (n as f64 / 64.0);
+            let (l, d) = match light {
+                LightKind::Directional { to_light } => (to_light, f64::INFINITY),
+                LightKind::Point { position } => ((position - x).normalize(), (position - x).length()),
+            };
+            for (i, s) in spheres.iter().enumerate() {
+                if let Some((t0, t1)) = chord(x, l, s.center, s.radius) {
+                    if t1 > 0.0 && t0 < d {
+                        assert!(ids.binary_search(&(i as u32)).is_ok(), "missed sphere {i} from {x}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn directional_lists_hold_every_crossed_sphere() {
+        let s = cloud(3000);
+        let light = LightKind::Directional {
+            to_light: DVec3::new(0.3, 0.8, -0.5).normalize(),
+        };
+        for k in 0..20 {
+            let a = DVec3::new(-1.5 + 0.15 * k as f64, 0.1 * k as f64 - 1.0, 0.3);
+            check(&s, light, a, a + DVec3::new(0.05, 0.02, -0.03));
+            check(&s, light, a, a);
+        }
+    }
+
+    #[test]
+    fn point_lists_hold_every_crossed_sphere() {
+        let s = cloud(3000);
+        for p in [DVec3::new(0.0, 5.0, 0.0), DVec3::new(0.1, 0.2, 0.3)] {
+            let light = LightKind::Point { position: p };
+            for k in 0..20 {
+                let a = DVec3::new(-1.5 + 0.15 * k as f64, 0.1 * k as f64 - 1.0, -0.7);
+                check(&s, light, a, a + DVec3::new(0.04, -0.02, 0.05));
+                check(&s, light, a, a);
+            }
+        }
+    }
+
+    #[test]
+    fn a_sphere_around_the_light_is_always_a_candidate() {
+        let mut s = cloud(200);
+        s.push(Sphere {
+            center: DVec3::new(0.0, 0.0, 0.0),
+            radius: 0.3,
+            sigma: 1.0,
+            color: [1.0; 3],
+        });
+        let light = LightKind::Point {
+            position: DVec3::new(0.05, 0.0, 0.0),
+        };
+        let grid = LightGrid::build(&s, bounds(&s), &light).unwrap();
+        let mut ids = Vec::new();
+        grid.segment_candidates(&s, DVec3::splat(1.9), DVec3::splat(1.95), 10_000, &mut ids)
+            .unwrap();
+        assert!(ids.contains(&200));
+    }
+
+    #[test]
+    fn long_regions_overflow() {
+        let s = cloud(3000);
+        let light = LightKind::Directional { to_light: DVec3::Y };
+        let grid = LightGrid::build(&s, bounds(&s), &light).unwrap();
+        let mut ids = Vec::new();
+        assert_eq!(
+            grid.segment_candidates(&s, DVec3::splat(-2.0), DVec3::splat(2.0), 10, &mut ids),
+            Err(Overflow)
+        );
+    }
+}
