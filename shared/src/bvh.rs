@@ -85,7 +85,7 @@ impl Boundable for PrimBox {
 }
 
 /// Round an f64 down (or up) to the nearest f32 that does not lie inside the interval.
-fn f32_down(x: f64) -> f32 {
+pub(crate) fn f32_down(x: f64) -> f32 {
     let y = x as f32;
     if (y as f64) > x {
         y.next_down()
@@ -94,7 +94,7 @@ fn f32_down(x: f64) -> f32 {
     }
 }
 
-fn f32_up(x: f64) -> f32 {
+pub(crate) fn f32_up(x: f64) -> f32 {
     let y = x as f32;
     if (y as f64) < x {
         y.next_up()

@@ -23,14 +23,16 @@
 //!
 //! Like the tree, a grid only filters, and only conservatively (every test is padded well
 //! beyond its rounding): the exact chord test decides what a ray crosses and chords are
-//! sorted by `(t, index)` (MODEL.md §8), so an image does not depend on whether a grid
-//! was used or how its cells fell.
+//! sorted by `(t, index)` (MODEL.md §8). Which spheres a list holds decides only which
+//! tangencies become break points of the quadrature, and a complete list has them all;
+//! whether a list is complete (or a grid built at all) depends on the scene alone, never
+//! on threads, tiles or machine.
 
 use glam::DVec3;
 use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
-use crate::bvh::distance_to_segment;
+use crate::bvh::{distance_to_segment, f32_down, f32_up};
 use crate::geometry::Sphere;
 use crate::model::LightKind;
 
@@ -41,8 +43,10 @@ const AXIS_BITS: u32 = 19;
 const FINEST_DIVISIONS: f64 = (1u64 << 18) as f64;
 /// A region query looks at no more cells than this; a longer region is the tree's job.
 const MAX_QUERY_CELLS: usize = 256;
-/// Memory a grid's build may use, in bytes (16 per entry while sorting): a scene that
-/// needs more keeps walking the tree for that light.
+/// Memory a grid's build may use, in bytes (40 per entry: 16 while sorting, 24 kept), for
+/// at most 4 (directional) or 8 (point) entries per sphere: a scene that needs more
+/// keeps walking the tree for that light (about 20 million spheres for a directional
+/// light, 10 million for a point light).
 pub const BUILD_BUDGET_BYTES: usize = 4 << 30;
 /// Relative and absolute padding of the filters, far above their rounding (≈ 1e-15).
 const REL_PAD: f64 = 1e-9;
@@ -99,6 +103,20 @@ impl View {
     }
 }
 
+/// A sphere in a cell, as the light sees it, in f32 rounded outwards: the filter reads
+/// these alone, not the spheres (64 bytes each, scattered in memory).
+#[derive(Clone, Copy, Debug)]
+struct Entry {
+    /// `q_i` (the third coordinate is 0 for a directional light).
+    q: [f32; 3],
+    /// `ρ_i`, rounded up.
+    rho: f32,
+    /// Directional: `(M_i − c)·l + r_i`, how far towards the light the sphere reaches,
+    /// rounded up. Point: `d_i − r_i`, where it begins, rounded down.
+    depth: f32,
+    index: u32,
+}
+
 /// One level of cells, `h` on a side.
 #[derive(Clone, Copy, Debug)]
 struct Level {
@@ -117,7 +135,9 @@ pub struct LightGrid {
     levels: Vec<Level>,
     /// Cell key → range of `entries`.
     cells: FxHashMap<u64, (u32, u32)>,
-    entries: Vec<u32>,
+    entries: Vec<Entry>,
+    /// Padding of the f32 filter in view units: above the rounding of `Entry`.
+    q_pad: f64,
     /// Spheres that contain the point light.
     always: Vec<u32>,
 }
@@ -155,7 +175,8 @@ impl LightGrid {
             View::Point { .. } => 3,
         };
         let per_sphere = 1usize << dims;
-        if spheres.len().saturating_mul(per_sphere).saturating_mul(16) > BUILD_BUDGET_BYTES {
+        let bytes_per_entry = 16 + std::mem::size_of::<Entry>();
+        if spheres.len().saturating_mul(per_sphere).saturating_mul(bytes_per_entry) > BUILD_BUDGET_BYTES {
             return None;
         }
         // Pass 1: the balls' bounds and the smallest diameter.
@@ -233,13 +254,11 @@ impl LightGrid {
         keyed.par_sort_unstable();
         let mut levels: Vec<Level> = Vec::new();
         let mut cells = FxHashMap::default();
-        let mut entries = Vec::with_capacity(keyed.len());
         let mut start = 0;
         while start < keyed.len() {
             let c = keyed[start].0;
             let mut end = start;
             while end < keyed.len() && keyed[end].0 == c {
-                entries.push(keyed[end].1);
                 end += 1;
             }
             cells.insert(c, (start as u32, (end - start) as u32));
@@ -249,7 +268,26 @@ impl LightGrid {
             }
             start = end;
         }
+        let entries: Vec<Entry> = keyed
+            .par_iter()
+            .map(|&(_, i)| {
+                let s = &spheres[i as usize];
+                let (q, rho) = view.ball(s).expect("only spheres with a ball have cells");
+                let depth = match view {
+                    View::Directional { l, c, .. } => f32_up((s.center - c).dot(l) + s.radius),
+                    View::Point { p } => f32_down((s.center - p).length() - s.radius),
+                };
+                Entry {
+                    q: [q.x as f32, q.y as f32, q.z as f32],
+                    rho: f32_up(rho),
+                    depth,
+                    index: i,
+                }
+            })
+            .collect();
         drop(keyed);
+        // f32 rounding of q (2^-24 relative) and of the distance test, far exceeded.
+        let q_pad = 1e-6 * (blo.abs().max(bhi.abs())).max_element().max(f64::MIN_POSITIVE);
         Some(LightGrid {
             view,
             origin,
@@ -257,26 +295,20 @@ impl LightGrid {
             levels,
             cells,
             entries,
+            q_pad,
             always,
         })
     }
 
     /// Bytes held by the grid.
     pub fn memory_bytes(&self) -> usize {
-        self.entries.capacity() * 4 + self.cells.capacity() * 24 + self.always.capacity() * 4
+        self.entries.capacity() * std::mem::size_of::<Entry>() + self.cells.capacity() * 24 + self.always.capacity() * 4
     }
 
     /// Append to `out` (sorted, unique) every sphere that a secondary ray towards the
     /// light from some point of the segment `[a, b]` may cross, a superset; `Overflow` if
     /// the region is too large for the grid or the list would pass `limit`.
-    pub fn segment_candidates(
-        &self,
-        spheres: &[Sphere],
-        a: DVec3,
-        b: DVec3,
-        limit: usize,
-        out: &mut Vec<u32>,
-    ) -> Result<(), Overflow> {
+    pub fn segment_candidates(&self, a: DVec3, b: DVec3, limit: usize, out: &mut Vec<u32>) -> Result<(), Overflow> {
         out.clear();
         let (Some(qa), Some(qb)) = (self.view.q(a), self.view.q(b)) else {
             return Err(Overflow);
@@ -288,7 +320,7 @@ impl LightGrid {
                 // A segment maps to a segment; depths along l are linear, the lowest at
                 // an end.
                 let low = (a - c).dot(l).min((b - c).dot(l)) - self.depth_pad;
-                (0.0, Depth::Beyond { l, c, low })
+                (0.0, Depth::Beyond { low })
             }
             View::Point { p } => {
                 // A segment not through P maps to the minor arc between qa and qb, which
@@ -298,7 +330,7 @@ impl LightGrid {
                 }
                 let c2 = (qa - qb).length_squared();
                 let high = (a - p).length().max((b - p).length()) + self.depth_pad;
-                (c2 * 0.25 * (1.0 + REL_PAD) + 1e-12, Depth::Before { p, high })
+                (c2 * 0.25 * (1.0 + REL_PAD) + 1e-12, Depth::Before { high })
             }
         };
         let lo = qa.min(qb) - slack - self.origin;
@@ -318,16 +350,15 @@ impl LightGrid {
                         let Some(&(s0, n)) = self.cells.get(&key(lv.k, ix, iy, iz)) else {
                             continue;
                         };
-                        for &i in &self.entries[s0 as usize..(s0 + n) as usize] {
-                            let s = &spheres[i as usize];
-                            let Some((q, rho)) = self.view.ball(s) else {
-                                continue;
-                            };
-                            if distance_to_segment(q, qa, qb) <= rho + slack && depth.keeps(s) {
+                        for e in &self.entries[s0 as usize..(s0 + n) as usize] {
+                            let q = DVec3::new(e.q[0] as f64, e.q[1] as f64, e.q[2] as f64);
+                            if depth.keeps(e.depth as f64)
+                                && distance_to_segment(q, qa, qb) <= e.rho as f64 + slack + self.q_pad
+                            {
                                 if out.len() >= 4 * limit {
                                     return Err(Overflow);
                                 }
-                                out.push(i);
+                                out.push(e.index);
                             }
                         }
                     }
@@ -344,20 +375,20 @@ impl LightGrid {
     }
 }
 
-/// The depth half of a region filter.
+/// The depth half of a region filter, on [`Entry::depth`].
 enum Depth {
     /// Directional: the sphere reaches past depth `low` towards the light.
-    Beyond { l: DVec3, c: DVec3, low: f64 },
+    Beyond { low: f64 },
     /// Point: the sphere begins before distance `high` from the light.
-    Before { p: DVec3, high: f64 },
+    Before { high: f64 },
 }
 
 impl Depth {
     #[inline]
-    fn keeps(&self, s: &Sphere) -> bool {
+    fn keeps(&self, depth: f64) -> bool {
         match *self {
-            Depth::Beyond { l, c, low } => (s.center - c).dot(l) + s.radius > low,
-            Depth::Before { p, high } => (s.center - p).length() - s.radius < high,
+            Depth::Beyond { low } => depth > low,
+            Depth::Before { high } => depth < high,
         }
     }
 }
@@ -443,7 +474,7 @@ mod tests {
     fn check(spheres: &[Sphere], light: LightKind, a: DVec3, b: DVec3) {
         let grid = LightGrid::build(spheres, bounds(spheres), &light).unwrap();
         let mut ids = Vec::new();
-        grid.segment_candidates(spheres, a, b, usize::MAX / 8, &mut ids)
+        grid.segment_candidates(a, b, usize::MAX / 8, &mut ids)
             .expect("a short segment fits the grid");
         for n in 0..=64 {
             let x = a + (b - a) * (n as f64 / 64.0);
@@ -501,7 +532,7 @@ mod tests {
         };
         let grid = LightGrid::build(&s, bounds(&s), &light).unwrap();
         let mut ids = Vec::new();
-        grid.segment_candidates(&s, DVec3::splat(1.9), DVec3::splat(1.95), 10_000, &mut ids)
+        grid.segment_candidates(DVec3::splat(1.9), DVec3::splat(1.95), 10_000, &mut ids)
             .unwrap();
         assert!(ids.contains(&200));
     }
@@ -513,7 +544,7 @@ mod tests {
         let grid = LightGrid::build(&s, bounds(&s), &light).unwrap();
         let mut ids = Vec::new();
         assert_eq!(
-            grid.segment_candidates(&s, DVec3::splat(-2.0), DVec3::splat(2.0), 10, &mut ids),
+            grid.segment_candidates(DVec3::splat(-2.0), DVec3::splat(2.0), 10, &mut ids),
             Err(Overflow)
         );
     }

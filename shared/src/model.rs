@@ -345,24 +345,52 @@ pub fn mean_color(opaque: &[Chord], spheres: &[Sphere]) -> [f64; 3] {
 }
 
 /// The simple model over pieces (MODEL.md §2) with radiance `background` entering at
-/// the far end: `L = B·T(0, D) + Σ_k T(0, t_k) · C_k · (−expm1(−σ_k Δ_k))`.
-/// Returns `L` and the optical depth `τ = Σ σ_k Δ_k`.
+/// the far end: `L = B·T(0, D) + Σ_k T(0, t_k) · C_k · Θ_k`, `Θ_k = −expm1(−σ_k Δ_k)`.
+/// Returns `L` and `T(0, D)`.
+///
+/// The transmittance is carried as the product `T(0, t_k+1) = T(0, t_k) · (1 − Θ_k)`,
+/// one `expm1` per piece; its rounding is absolute (below 1e-16 per piece), which is what
+/// the error of a radiance bounded by `L_scale` needs.
 pub fn simple_radiance(pieces: &[Piece], background: [f64; 3]) -> ([f64; 3], f64) {
-    let mut l = [0.0; 3];
-    let mut tau = 0.0;
+    let mut acc = Radiance::default();
     for p in pieces {
-        let od = p.sigma * (p.t1 - p.t0);
-        let w = libm::exp(-tau) * -libm::expm1(-od);
+        acc.add(p.sigma * (p.t1 - p.t0), p.color);
+    }
+    acc.finish(background)
+}
+
+/// The running sums of [`simple_radiance`], shared with the secondary rays' fast path
+/// so that both give the same bits.
+struct Radiance {
+    l: [f64; 3],
+    t: f64,
+}
+
+impl Default for Radiance {
+    fn default() -> Self {
+        Radiance { l: [0.0; 3], t: 1.0 }
+    }
+}
+
+impl Radiance {
+    /// A piece of optical depth `od` and colour `color`.
+    #[inline]
+    fn add(&mut self, od: f64, color: [f64; 3]) {
+        let theta = -libm::expm1(-od);
+        let w = self.t * theta;
         for c in 0..3 {
-            l[c] += w * p.color[c];
+            self.l[c] += w * color[c];
         }
-        tau += od;
+        self.t *= 1.0 - theta;
     }
-    let t = libm::exp(-tau);
-    for c in 0..3 {
-        l[c] += t * background[c];
+
+    #[inline]
+    fn finish(mut self, background: [f64; 3]) -> ([f64; 3], f64) {
+        for c in 0..3 {
+            self.l[c] += self.t * background[c];
+        }
+        (self.l, self.t)
     }
-    (l, tau)
 }
 
 /// How the spheres that secondary rays from one primary-ray span may cross are found:
@@ -408,7 +436,7 @@ pub struct SourceScratch {
 
 impl SourceScene<'_> {
     /// Collect the chords of the secondary ray `x + s·l`, `s ∈ (0, d)`, from `cands`
-    /// (or the tree), leaving out sphere `skip`.
+    /// (or the tree), leaving out sphere `skip`. Returns whether one of them is opaque.
     fn secondary_chords(
         &self,
         x: DVec3,
@@ -417,9 +445,10 @@ impl SourceScene<'_> {
         cands: &LightCandidates,
         skip: Option<u32>,
         out: &mut Vec<Chord>,
-    ) {
+    ) -> bool {
         out.clear();
         let spheres = self.spheres;
+        let mut opaque = false;
         let mut test = |i: u32| {
             if Some(i) == skip {
                 return;
@@ -427,6 +456,7 @@ impl SourceScene<'_> {
             let s = &spheres[i as usize];
             if let Some((t_in, t_out)) = chord(x, l, s.center, s.radius) {
                 if t_out > 0.0 && t_in < d {
+                    opaque |= s.is_opaque();
                     out.push(Chord {
                         t_in,
                         t_out,
@@ -440,6 +470,7 @@ impl SourceScene<'_> {
             Some(ids) => ids.iter().for_each(|&i| test(i)),
             None => self.bvh.ray_candidates(x, l, d, test),
         }
+        opaque
     }
 
     /// `L_j(x)`: the simple model along the secondary ray from `x` to light `j`, with the
@@ -457,7 +488,28 @@ impl SourceScene<'_> {
         let Some((l, d)) = light.secondary(x) else {
             return light.intensity;
         };
-        self.secondary_chords(x, l, d, cands, skip, &mut s.chords);
+        let opaque = self.secondary_chords(x, l, d, cands, skip, &mut s.chords);
+        if !opaque {
+            // The common case, without building pieces: clip to (0, d) and sort as
+            // clip_and_cut does; chords that do not overlap are the pieces the sweep
+            // would make, and the sums are simple_radiance's, bit for bit.
+            for c in s.chords.iter_mut() {
+                c.t_in = c.t_in.max(0.0);
+                c.t_out = c.t_out.min(d);
+            }
+            s.chords.retain(|c| c.t_in < c.t_out);
+            sort_chords(&mut s.chords);
+            if s.chords.windows(2).all(|w| w[1].t_in >= w[0].t_out) {
+                let mut acc = Radiance::default();
+                for c in &s.chords {
+                    let sp = &self.spheres[c.index as usize];
+                    if sp.sigma > 0.0 {
+                        acc.add(sp.sigma * (c.t_out - c.t_in), sp.color);
+                    }
+                }
+                return acc.finish(light.intensity).0;
+            }
+        }
         let background = match clip_and_cut(&mut s.chords, self.spheres, d, &mut s.opaque) {
             Some(_) => mean_color(&s.opaque, self.spheres),
             None => light.intensity,
@@ -535,7 +587,7 @@ impl SourceScene<'_> {
         out.listed = false;
         if let Some(Some(grid)) = self.grids.get(j) {
             if grid
-                .segment_candidates(self.spheres, a, b, GRID_CANDIDATE_LIMIT, &mut out.ids)
+                .segment_candidates(a, b, GRID_CANDIDATE_LIMIT, &mut out.ids)
                 .is_ok()
             {
                 out.listed = true;

@@ -385,10 +385,10 @@ pub fn render_sample(
             Some(_) => mean_color(&sc.opaque, spheres),
             None => scene.background,
         };
-        let (rgb, tau) = simple_radiance(&sc.pieces, background);
+        let (rgb, trans) = simple_radiance(&sc.pieces, background);
         return Sample {
             rgb,
-            transmittance: if hit.is_some() { 0.0 } else { libm::exp(-tau) },
+            transmittance: if hit.is_some() { 0.0 } else { trans },
             ..Sample::default()
         };
     }
