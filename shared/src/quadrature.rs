@@ -229,12 +229,13 @@ pub fn apply_rule(
 /// The factor on `|K − G|` that makes it the interval's error estimate.
 ///
 /// For smooth integrands `|K − G|` alone overestimates the Kronrod rule's error by
-/// orders of magnitude; where the source has kinks the driver has not been told about
-/// (tangencies of secondary rays in dense scenes, see `render::CANDIDATE_LIMIT`) it can
-/// underestimate it: on the 400-sphere dense scene of `docs/ACCURACY.md` the true
-/// error reached 2.3 times the estimate at tolerance 1e-4 and 3.5 times at 1e-6. A factor
-/// of 10 keeps the reported estimate above the true error there, and so keeps
-/// `reference` within its 1e-6.
+/// orders of magnitude; where the source has kinks the driver has not been told about it
+/// can underestimate it. Such kinks remain: the mild ones where two secondary-ray chords'
+/// end points cross (MODEL.md §6), and the tangencies of lights whose candidate list was
+/// too long to keep (`model::SourceScene::candidates`). Before the lists were complete, on
+/// the 400-sphere dense scene of `docs/ACCURACY.md` the true error reached 2.3 times
+/// `|K − G|` at tolerance 1e-4 and 3.5 times at 1e-6. A factor of 10 keeps the reported
+/// estimate above the true error there, and so keeps `reference` within its 1e-6.
 pub const KRONROD_SAFETY: f64 = 10.0;
 
 /// One Gauss–Kronrod interval of the global adaptive rule.

@@ -444,62 +444,39 @@ fn integrate_extended(
     if cut < n {
         out.error += libm::exp(-taus[cut]) * range;
     }
-    let mut k = 0;
-    while k < n {
+    for k in 0..n {
         let p = &pieces[k];
+        let (trans, theta) = (libm::exp(-taus[k]), -libm::expm1(-p.sigma * (p.t1 - p.t0)));
         if k >= cut || p.sigma_ext == 0.0 {
             // The simple source (all of it, past the cut-off).
-            let (trans, theta) = (libm::exp(-taus[k]), -libm::expm1(-p.sigma * (p.t1 - p.t0)));
             for c in 0..3 {
                 out.rgb[c] += trans * p.color[c] * theta;
             }
-            k += 1;
             continue;
         }
-        // A run of consecutive pieces with the same share of extended source: over it
-        // the integrand is that share times S, smooth between break points, so the
-        // quadrature need not stop at the piece ends (the global form of MODEL.md §6's
-        // substitution: w = 1 − T(0, t), dw = σ T dt).
-        // A run ends at a gap, too: the source jumps there.
-        let frac = p.sigma_ext / p.sigma;
-        let mut e = k + 1;
-        while e < cut
-            && pieces[e].sigma_ext > 0.0
-            && pieces[e].t0 == pieces[e - 1].t1
-            && (pieces[e].sigma_ext / pieces[e].sigma).to_bits() == frac.to_bits()
-        {
-            e += 1;
+        // The simple-source share of the piece in closed form, the extended share
+        // `(σ_ext/σ) · T(0, t_k) ∫_0^{Θ_k} S dw` by quadrature (MODEL.md §4, §6). Each
+        // piece is integrated on its own: S jumps at a gap and kinks where a chord
+        // starts or ends, and a piece's candidates are the fewest (so the list is
+        // complete and every tangency is a break point).
+        for c in 0..3 {
+            out.rgb[c] += trans * p.emit_simple[c] / p.sigma * theta;
         }
-        run_candidates(scene, &src, ray, pieces[k].t0, pieces[e - 1].t1, sc);
-        for q in k..e {
-            let pq = &pieces[q];
-            let (trans, theta) = (libm::exp(-taus[q]), -libm::expm1(-pq.sigma * (pq.t1 - pq.t0)));
-            for c in 0..3 {
-                out.rgb[c] += trans * pq.emit_simple[c] / pq.sigma * theta;
-            }
-        }
+        run_candidates(scene, &src, ray, p.t0, p.t1, sc);
         let (j, err) = if rules.method == QuadratureMethod::Riemann {
-            let mut acc = ([0.0; 3], 0.0);
-            for q in k..e {
-                let pq = &pieces[q];
-                let (trans, theta) = (libm::exp(-taus[q]), -libm::expm1(-pq.sigma * (pq.t1 - pq.t0)));
-                let (jq, eq) = riemann_piece(&src, rules, ray, pq, theta, range, &sc.cands, &mut sc.source, &mut out);
-                for c in 0..3 {
-                    acc.0[c] += trans * jq[c];
-                }
-                acc.1 += trans * eq;
-            }
-            acc
+            let (j, e) = riemann_piece(&src, rules, ray, p, theta, range, &sc.cands, &mut sc.source, &mut out);
+            (j.map(|v| trans * v), trans * e)
         } else {
-            let run = Run {
-                pieces: &pieces[k..e],
-                taus: &taus[k..=e],
+            let map = PieceMap {
+                piece: p,
+                tau0: taus[k],
+                tau1: taus[k + 1],
             };
-            integrate_run(
+            integrate_piece(
                 &src,
                 rules,
                 ray,
-                &run,
+                &map,
                 density,
                 range,
                 &sc.breaks,
@@ -508,11 +485,11 @@ fn integrate_extended(
                 &mut out,
             )
         };
+        let frac = p.sigma_ext / p.sigma;
         for c in 0..3 {
             out.rgb[c] += frac * j[c];
         }
         out.error += frac * err;
-        k = e;
     }
     let cut = cut < n;
     sc.taus = taus;
@@ -634,39 +611,38 @@ fn riemann_piece(
     (total, err)
 }
 
-/// Consecutive pieces integrated together in `w = 1 − T(0, t)`.
-struct Run<'a> {
-    pieces: &'a [Piece],
-    /// Optical depth at each piece's start, and at the run's end (one more entry).
-    taus: &'a [f64],
+/// One piece in the global transmittance variable `w = 1 − T(0, t)`: on it
+/// `dw = σ_k T(0, t) dt`, so `∫ σ_k S T dt = ∫ S dw` over `[w(t_k), w(t_k+1)]`
+/// (MODEL.md §6, with the factor `T(0, t_k)` inside `w`).
+struct PieceMap<'a> {
+    piece: &'a Piece,
+    /// Optical depth at the piece's start and end.
+    tau0: f64,
+    tau1: f64,
 }
 
-impl Run<'_> {
-    /// `t(w)`: invert `τ = −log1p(−w)` piece by piece.
+impl PieceMap<'_> {
+    /// `t(w)`: `τ = −log1p(−w)`, `t = t_k + (τ − τ_k)/σ_k`.
     fn t_of_w(&self, w: f64) -> f64 {
+        let p = self.piece;
         let tau = -libm::log1p(-w);
-        let n = self.pieces.len();
-        let q = self.taus[..n].partition_point(|&x| x <= tau).saturating_sub(1);
-        let p = &self.pieces[q];
-        (p.t0 + (tau - self.taus[q]) / p.sigma).clamp(p.t0, p.t1)
+        (p.t0 + (tau - self.tau0) / p.sigma).clamp(p.t0, p.t1)
     }
 
-    /// `w(t) = −expm1(−τ(t))` for `t` within the run (in a gap: the next piece's start).
+    /// `w(t) = −expm1(−τ(t))` for `t` within the piece.
     fn w_of_t(&self, t: f64) -> f64 {
-        let q = self.pieces.partition_point(|p| p.t0 <= t).saturating_sub(1);
-        let p = &self.pieces[q];
-        let tau = self.taus[q] + p.sigma * (t.clamp(p.t0, p.t1) - p.t0);
-        -libm::expm1(-tau)
+        let p = self.piece;
+        -libm::expm1(-(self.tau0 + p.sigma * (t.clamp(p.t0, p.t1) - p.t0)))
     }
 }
 
-/// `J = ∫ S(x(t(w))) dw` over a run (MODEL.md §6), and a bound on its error (largest
+/// `J = ∫ S(x(t(w))) dw` over a piece (MODEL.md §6), and a bound on its error (largest
 /// channel). `density` is the error allowed per unit `w`.
-fn integrate_run(
+fn integrate_piece(
     src: &SourceScene<'_>,
     rules: &Rules,
     ray: &Ray,
-    run: &Run<'_>,
+    piece: &PieceMap<'_>,
     density: f64,
     range: f64,
     breaks: &[f64],
@@ -674,30 +650,24 @@ fn integrate_run(
     scratch: &mut SourceScratch,
     stats: &mut Sample,
 ) -> ([f64; 3], f64) {
-    let (t_start, t_end) = (run.pieces[0].t0, run.pieces[run.pieces.len() - 1].t1);
-    let w_start = -libm::expm1(-run.taus[0]);
-    let w_end = -libm::expm1(-run.taus[run.taus.len() - 1]);
+    let (t_start, t_end) = (piece.piece.t0, piece.piece.t1);
+    let w_start = -libm::expm1(-piece.tau0);
+    let w_end = -libm::expm1(-piece.tau1);
     let evaluations = std::cell::Cell::new(0u32);
     let mut eval = |w: f64| {
         evaluations.set(evaluations.get() + 1);
-        src.source(ray.origin + run.t_of_w(w) * ray.dir, cands, scratch)
+        src.source(ray.origin + piece.t_of_w(w) * ray.dir, cands, scratch)
     };
-    // Sub-intervals between break points, in w; an end at a tangency is smoothed. The
-    // fixed Gauss rule also stops at every piece end (a kink of S), since it cannot
-    // refine where they lie; the adaptive rule finds them by bisection.
+    // Sub-intervals between the break points, in w; an end at a break point is
+    // smoothed (S behaves like a square root there), the piece's ends are not.
     let lo = breaks.partition_point(|&t| t <= t_start);
     let hi = breaks.partition_point(|&t| t < t_end);
-    let mut cuts: Vec<(f64, bool)> = breaks[lo..hi].iter().map(|&t| (t, true)).collect();
-    {
-        cuts.extend(run.pieces[1..].iter().map(|p| (p.t0, false)));
-        cuts.sort_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)));
-    }
-    let mut edges: Vec<(f64, bool)> = Vec::with_capacity(cuts.len() + 2);
+    let mut edges: Vec<(f64, bool)> = Vec::with_capacity(hi - lo + 2);
     edges.push((w_start, false));
-    for &(t, smooth) in &cuts {
-        let w = run.w_of_t(t);
+    for &t in &breaks[lo..hi] {
+        let w = piece.w_of_t(t);
         if w > edges.last().map_or(w_start, |e| e.0) && w < w_end {
-            edges.push((w, smooth));
+            edges.push((w, true));
         }
     }
     edges.push((w_end, false));

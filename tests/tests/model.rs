@@ -179,9 +179,22 @@ fn general_scene() -> kugel_shared::Scene {
 
 #[test]
 fn reference_agrees_with_brute_force_and_bounds_its_error() {
+    check_general_scene_against_brute_force(prepare(general_scene()));
+}
+
+/// The same without the light grids: every secondary ray walks the tree or uses the
+/// tree's region query (what scenes too large for a grid do, `lightgrid.rs`).
+#[test]
+fn tree_fallback_agrees_with_brute_force_and_bounds_its_error() {
+    let mut p = prepare(general_scene());
+    assert!(p.grids.iter().all(|g| g.is_some()), "the small scene has its grids");
+    p.grids.clear();
+    check_general_scene_against_brute_force(p);
+}
+
+fn check_general_scene_against_brute_force(p: kugel_shared::PreparedScene) {
     let sc = general_scene();
     let (ps, lights, bg) = (sc.particles.clone(), sc.lights.clone(), sc.image.background);
-    let p = prepare(sc);
     let s = reference();
     for (i, j) in [(2, 2), (3, 3), (4, 2), (5, 3), (3, 1), (4, 4), (1, 3)] {
         let ray = p.camera.sample_ray(i, j, 0, 0);

@@ -19,7 +19,7 @@ use super::{render_samples, render_strided, scenes, Render};
 pub struct CandidateStats {
     /// Primary rays sampled that cross at least one sphere.
     pub rays: usize,
-    /// Share of (run, light) pairs without a list, so every secondary ray of that pair
+    /// Share of (piece, light) pairs without a list, so every secondary ray of that pair
     /// walks the tree.
     pub fallback: f64,
     /// Mean list length where the list was kept.
@@ -30,8 +30,8 @@ pub struct CandidateStats {
 }
 
 /// Replay the renderer's candidate queries (render.rs `run_candidates`) for every
-/// `stride`-th pixel per axis: one per light and run of touching chords of the primary
-/// ray (first grid, then the tree's region query; see `SourceScene::candidates`).
+/// `stride`-th pixel per axis: one per light and piece of the primary ray (first the
+/// light's grid, then the tree's region query; see `SourceScene::candidates`).
 pub fn candidate_stats(scene: &PreparedScene, stride: u32) -> CandidateStats {
     let src = scene.source_scene();
     let stride = stride.max(1) as usize;
@@ -58,15 +58,15 @@ pub fn candidate_stats(scene: &PreparedScene, stride: u32) -> CandidateStats {
                 continue;
             }
             rays += 1;
-            // Runs: unions of touching or overlapping chords.
-            chords.sort_by(|a, b| a.0.total_cmp(&b.0));
-            let mut runs: Vec<(f64, f64)> = Vec::new();
-            for &(a, b) in &chords {
-                match runs.last_mut() {
-                    Some(r) if a <= r.1 => r.1 = r.1.max(b),
-                    _ => runs.push((a, b)),
-                }
-            }
+            // Pieces: between consecutive chord end points, where some chord covers.
+            let mut ends: Vec<f64> = chords.iter().flat_map(|&(a, b)| [a, b]).collect();
+            ends.sort_by(f64::total_cmp);
+            ends.dedup();
+            let runs: Vec<(f64, f64)> = ends
+                .windows(2)
+                .map(|w| (w[0], w[1]))
+                .filter(|&(a, b)| chords.iter().any(|&(c0, c1)| c0 <= a && b <= c1))
+                .collect();
             let e =
                 kugel_shared::render::render_sample(scene, &settings, &rules, &ray, &mut scratch).evaluations as u64;
             evals += e;
@@ -356,7 +356,7 @@ pub fn run_perf(opts: &PerfOptions, log: &mut dyn std::io::Write) -> Result<()> 
     md.push_str(&target_summary);
     writeln!(
         md,
-        "\n## Secondary-ray candidate lists\n\nThe renderer's candidate queries per run of touching chords of a primary ray and per light (the light's grid, limit {GRID_CANDIDATE_LIMIT}, then the tree's region query, limit {REGION_CANDIDATE_LIMIT}), replayed for every 4th pixel per axis of the matrix scenes (one thread): the share of (run, light) pairs whose secondary rays each walk the tree instead.\n"
+        "\n## Secondary-ray candidate lists\n\nThe renderer's candidate queries per piece of a primary ray and per light (the light's grid, limit {GRID_CANDIDATE_LIMIT}, then the tree's region query, limit {REGION_CANDIDATE_LIMIT}), replayed for every 4th pixel per axis of the matrix scenes (one thread): the share of (piece, light) pairs whose secondary rays each walk the tree instead.\n"
     )?;
     md.push_str(&cand.to_markdown());
     std::fs::write(opts.out.join("perf.md"), md)?;
@@ -378,5 +378,23 @@ mod tests {
         // No lights: no pairs, nothing falls back.
         let dark = PreparedScene::new(scenes::perf_scene(1000, 0, 12, 8), BvhPreset::Fast);
         assert_eq!(candidate_stats(&dark, 2).fallback, 0.0);
+    }
+}
+
+#[cfg(test)]
+mod dense_tests {
+    use super::*;
+
+    /// The light grids keep every piece's list on the accuracy report's dense scene
+    /// (big, heavily overlapping spheres, two directional lights and a point light):
+    /// every tangency there is a break point (docs/ACCURACY.md relies on it).
+    #[test]
+    fn dense_scene_lists_are_all_kept() {
+        let s = scenes::dense_scene(scenes::DENSE_SEED, scenes::DENSE_COUNT, 48, 48);
+        let p = PreparedScene::new(s, BvhPreset::Fast);
+        let c = candidate_stats(&p, 2);
+        assert!(c.rays > 200, "{c:?}");
+        assert_eq!(c.fallback, 0.0, "{c:?}");
+        assert!(c.mean_kept > 1.0, "{c:?}");
     }
 }
