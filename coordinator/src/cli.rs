@@ -392,12 +392,22 @@ pub fn run_info(args: &InfoArgs) -> Result<String> {
         settings.quadrature_nodes
     );
     let _ = writeln!(out, "L_scale    {}", prepared.l_scale);
+    let grids = prepared.grids.iter().flatten().count();
     let _ = writeln!(
         out,
-        "memory     {:.1} MiB (spheres and BVH, {} nodes); prepared in {:.2} s",
+        "memory     {:.1} MiB (spheres, BVH of {} nodes, light grids for {} of {} lights); prepared in {:.2} s",
         prepared.memory_bytes() as f64 / (1 << 20) as f64,
         prepared.bvh.node_count(),
+        grids,
+        prepared.lights.len(),
         t0.elapsed().as_secs_f64()
     );
+    if grids < prepared.lights.len() {
+        let _ = writeln!(
+            out,
+            "           the other lights' secondary rays walk the BVH: their grids would pass the {} GiB budget",
+            kugel_shared::lightgrid::GRIDS_BUDGET_BYTES >> 30
+        );
+    }
     Ok(out)
 }

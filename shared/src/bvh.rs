@@ -303,6 +303,11 @@ impl Bvh {
     /// Call `f` with the id of every sphere whose box the ray segment `o + t·d`,
     /// `t ∈ [0, t_max]`, may touch. A superset of the spheres it hits.
     pub fn ray_candidates(&self, origin: DVec3, dir: DVec3, t_max: f64, f: impl FnMut(u32)) {
+        self.ray_candidates_between(origin, dir, 0.0, t_max, f);
+    }
+
+    /// The same for `t ∈ [t_min, t_max]`.
+    pub fn ray_candidates_between(&self, origin: DVec3, dir: DVec3, t_min: f64, t_max: f64, f: impl FnMut(u32)) {
         let o = origin - self.frame;
         // A finite stand-in for 1/0 keeps 0 · (1/d) from being NaN when the ray lies in
         // a slab's plane, so the plain comparisons below (minsd/maxsd, not the
@@ -331,7 +336,7 @@ impl Bvh {
                 let b = (hi - o) * inv;
                 let t0 = gt_max(
                     gt_max(gt_max(lt_min(a.x, b.x), lt_min(a.y, b.y)), lt_min(a.z, b.z)),
-                    0.0,
+                    t_min,
                 );
                 let t1 = lt_min(
                     lt_min(lt_min(gt_max(a.x, b.x), gt_max(a.y, b.y)), gt_max(a.z, b.z)),

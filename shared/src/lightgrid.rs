@@ -43,11 +43,12 @@ const AXIS_BITS: u32 = 19;
 const FINEST_DIVISIONS: f64 = (1u64 << 18) as f64;
 /// A region query looks at no more cells than this; a longer region is the tree's job.
 const MAX_QUERY_CELLS: usize = 256;
-/// Memory a grid's build may use, in bytes (40 per entry: 16 while sorting, 24 kept), for
-/// at most 4 (directional) or 8 (point) entries per sphere: a scene that needs more
-/// keeps walking the tree for that light (about 20 million spheres for a directional
-/// light, 10 million for a point light).
-pub const BUILD_BUDGET_BYTES: usize = 4 << 30;
+/// Memory the grids of one scene may take, in bytes. A grid is built, light by light in
+/// order, only if the most it can need (its build's sort and its entries, see
+/// [`LightGrid::max_bytes`]) fits what the grids before it left; the other lights keep
+/// walking the tree. The decision depends on the scene alone. With one light this admits
+/// about 37 million spheres for a directional light and 18 million for a point light.
+pub const GRIDS_BUDGET_BYTES: usize = 6 << 30;
 /// Relative and absolute padding of the filters, far above their rounding (≈ 1e-15).
 const REL_PAD: f64 = 1e-9;
 
@@ -147,9 +148,46 @@ pub struct LightGrid {
 pub struct Overflow;
 
 impl LightGrid {
-    /// Build the grid of `light` over `spheres` (world bounds `bounds`), or `None` if it
-    /// would need more than [`BUILD_BUDGET_BYTES`].
-    pub fn build(spheres: &[Sphere], bounds: (DVec3, DVec3), light: &LightKind) -> Option<LightGrid> {
+    /// The grids of `lights` over `spheres` (world bounds `bounds`), within
+    /// [`GRIDS_BUDGET_BYTES`]: `None` for a light whose grid did not fit.
+    pub fn build_all(spheres: &[Sphere], bounds: (DVec3, DVec3), lights: &[LightKind]) -> Vec<Option<LightGrid>> {
+        LightGrid::build_within(spheres, bounds, lights, GRIDS_BUDGET_BYTES)
+    }
+
+    fn build_within(
+        spheres: &[Sphere],
+        bounds: (DVec3, DVec3),
+        lights: &[LightKind],
+        budget: usize,
+    ) -> Vec<Option<LightGrid>> {
+        let mut left = budget;
+        lights
+            .iter()
+            .map(|light| {
+                if LightGrid::max_bytes(spheres.len(), light) > left {
+                    return None;
+                }
+                let grid = LightGrid::build(spheres, bounds, light);
+                left = left.saturating_sub(grid.memory_bytes());
+                Some(grid)
+            })
+            .collect()
+    }
+
+    /// The most memory building the grid of `light` over `n` spheres can take: 40 bytes
+    /// per entry (16 while sorting, 24 kept), and 4 entries per sphere for a directional
+    /// light (2×2 cells) or 8 for a point light (2×2×2), the most in exact arithmetic.
+    pub fn max_bytes(n: usize, light: &LightKind) -> usize {
+        let per_sphere = match light {
+            LightKind::Directional { .. } => 4,
+            LightKind::Point { .. } => 8,
+        };
+        n.saturating_mul(per_sphere)
+            .saturating_mul(16 + std::mem::size_of::<Entry>())
+    }
+
+    /// Build the grid of `light` over `spheres` (world bounds `bounds`).
+    pub fn build(spheres: &[Sphere], bounds: (DVec3, DVec3), light: &LightKind) -> LightGrid {
         let (lo, hi) = bounds;
         let scale = (hi - lo)
             .abs()
@@ -174,11 +212,6 @@ impl LightGrid {
             View::Directional { .. } => 2usize,
             View::Point { .. } => 3,
         };
-        let per_sphere = 1usize << dims;
-        let bytes_per_entry = 16 + std::mem::size_of::<Entry>();
-        if spheres.len().saturating_mul(per_sphere).saturating_mul(bytes_per_entry) > BUILD_BUDGET_BYTES {
-            return None;
-        }
         // Pass 1: the balls' bounds and the smallest diameter.
         let (blo, bhi, min_d) = spheres
             .par_iter()
@@ -288,7 +321,7 @@ impl LightGrid {
         drop(keyed);
         // f32 rounding of q (2^-24 relative) and of the distance test, far exceeded.
         let q_pad = 1e-6 * (blo.abs().max(bhi.abs())).max_element().max(f64::MIN_POSITIVE);
-        Some(LightGrid {
+        LightGrid {
             view,
             origin,
             depth_pad,
@@ -297,7 +330,7 @@ impl LightGrid {
             entries,
             q_pad,
             always,
-        })
+        }
     }
 
     /// Bytes held by the grid.
@@ -472,7 +505,7 @@ mod tests {
 
     /// Every sphere a secondary ray from a point of `[a, b]` crosses is in the list.
     fn check(spheres: &[Sphere], light: LightKind, a: DVec3, b: DVec3) {
-        let grid = LightGrid::build(spheres, bounds(spheres), &light).unwrap();
+        let grid = LightGrid::build(spheres, bounds(spheres), &light);
         let mut ids = Vec::new();
         grid.segment_candidates(a, b, usize::MAX / 8, &mut ids)
             .expect("a short segment fits the grid");
@@ -530,7 +563,7 @@ mod tests {
         let light = LightKind::Point {
             position: DVec3::new(0.05, 0.0, 0.0),
         };
-        let grid = LightGrid::build(&s, bounds(&s), &light).unwrap();
+        let grid = LightGrid::build(&s, bounds(&s), &light);
         let mut ids = Vec::new();
         grid.segment_candidates(DVec3::splat(1.9), DVec3::splat(1.95), 10_000, &mut ids)
             .unwrap();
@@ -538,10 +571,37 @@ mod tests {
     }
 
     #[test]
+    fn grids_stay_within_their_budget() {
+        let s = cloud(1000);
+        let lights = [
+            LightKind::Directional { to_light: DVec3::Y },
+            LightKind::Point {
+                position: DVec3::new(0.0, 5.0, 0.0),
+            },
+            LightKind::Directional { to_light: DVec3::X },
+        ];
+        let all = LightGrid::build_within(&s, bounds(&s), &lights, usize::MAX);
+        assert!(all.iter().all(|g| g.is_some()));
+        // Room for the first directional grid only: the point light's grid would need
+        // more than is left, and the lights after it are judged on what is left.
+        let first = LightGrid::max_bytes(s.len(), &lights[0]);
+        let some = LightGrid::build_within(&s, bounds(&s), &lights, first);
+        assert!(some[0].is_some() && some[1].is_none());
+        let used = some[0].as_ref().unwrap().memory_bytes();
+        assert_eq!(
+            some[2].is_some(),
+            LightGrid::max_bytes(s.len(), &lights[2]) <= first - used
+        );
+        assert!(LightGrid::build_within(&s, bounds(&s), &lights, 0)
+            .iter()
+            .all(|g| g.is_none()));
+    }
+
+    #[test]
     fn long_regions_overflow() {
         let s = cloud(3000);
         let light = LightKind::Directional { to_light: DVec3::Y };
-        let grid = LightGrid::build(&s, bounds(&s), &light).unwrap();
+        let grid = LightGrid::build(&s, bounds(&s), &light);
         let mut ids = Vec::new();
         assert_eq!(
             grid.segment_candidates(DVec3::splat(-2.0), DVec3::splat(2.0), 10, &mut ids),

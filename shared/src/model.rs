@@ -297,19 +297,31 @@ pub fn clip_and_cut(
     d_max: f64,
     opaque: &mut Vec<Chord>,
 ) -> Option<OpaqueHit> {
+    clip_and_cut_between(chords, spheres, 0.0, d_max, opaque)
+}
+
+/// [`clip_and_cut`] for the part `[d_min, d_max]` of a ray (`inside`: the opaque chord
+/// starts before `d_min`).
+pub fn clip_and_cut_between(
+    chords: &mut Vec<Chord>,
+    spheres: &[Sphere],
+    d_min: f64,
+    d_max: f64,
+    opaque: &mut Vec<Chord>,
+) -> Option<OpaqueHit> {
     opaque.clear();
     let mut t_o = f64::INFINITY;
     let mut inside = false;
     for c in chords.iter_mut() {
         let raw_in = c.t_in;
-        c.t_in = c.t_in.max(0.0);
+        c.t_in = c.t_in.max(d_min);
         c.t_out = c.t_out.min(d_max);
         if spheres[c.index as usize].is_opaque() && c.t_in < c.t_out && c.t_in <= t_o {
             if c.t_in < t_o {
                 inside = false;
             }
             t_o = c.t_in;
-            inside |= raw_in < 0.0;
+            inside |= raw_in < d_min;
         }
     }
     chords.retain(|c| c.t_in < c.t_out);
@@ -423,6 +435,9 @@ pub struct SourceScene<'a> {
     pub lights: &'a [ModelLight],
     /// One per light where it could be built (`lightgrid.rs`); may be empty.
     pub grids: &'a [Option<LightGrid>],
+    /// A secondary ray that walks the tree stops where its transmittance falls to this
+    /// (0: never); see [`SourceScene::walk_radiance`].
+    pub walk_stop: f64,
 }
 
 /// Scratch space for source evaluations, reused across samples.
@@ -488,6 +503,9 @@ impl SourceScene<'_> {
         let Some((l, d)) = light.secondary(x) else {
             return light.intensity;
         };
+        if cands.list().is_none() && self.walk_stop > 0.0 {
+            return self.walk_radiance(x, l, d, light.intensity, skip, s);
+        }
         let opaque = self.secondary_chords(x, l, d, cands, skip, &mut s.chords);
         if !opaque {
             // The common case, without building pieces: clip to (0, d) and sort as
@@ -517,6 +535,68 @@ impl SourceScene<'_> {
         s.pieces.clear();
         s.sweep.pieces(&s.chords, self.spheres, &mut s.pieces);
         simple_radiance(&s.pieces, background).0
+    }
+
+    /// [`Self::light_radiance`] through the tree, front to back in segments that double
+    /// in length, stopping once `T(x, s) ≤ walk_stop`: what lies beyond is then replaced
+    /// by the light's intensity, which changes `L_j` by at most `walk_stop · range`. In a
+    /// dense medium (a liquid drawn at van der Waals radii) a secondary ray crosses
+    /// hundreds of overlapping spheres, of which the first few dozen decide `L_j`.
+    fn walk_radiance(
+        &self,
+        x: DVec3,
+        l: DVec3,
+        d: f64,
+        intensity: [f64; 3],
+        skip: Option<u32>,
+        s: &mut SourceScratch,
+    ) -> [f64; 3] {
+        let Some((lo, hi)) = self.bvh.bounds() else {
+            return intensity;
+        };
+        // Where the ray leaves the scene's box, padded: nothing lies beyond.
+        let diag = (hi - lo).length();
+        let centre = (lo + hi) * 0.5;
+        let end = d.min((centre - x).dot(l) + diag);
+        let spheres = self.spheres;
+        let mut acc = Radiance::default();
+        let (mut s_a, mut len) = (0.0f64, diag / 64.0);
+        while s_a < end {
+            let s_b = if s_a + len >= end { end } else { s_a + len };
+            s.chords.clear();
+            let chords = &mut s.chords;
+            self.bvh.ray_candidates_between(x, l, s_a, s_b, |i| {
+                if Some(i) == skip {
+                    return;
+                }
+                let sp = &spheres[i as usize];
+                if let Some((t_in, t_out)) = chord(x, l, sp.center, sp.radius) {
+                    if t_out > s_a && t_in < s_b && t_out > 0.0 && t_in < d {
+                        chords.push(Chord {
+                            t_in,
+                            t_out,
+                            index: i,
+                            ext: true,
+                        });
+                    }
+                }
+            });
+            let hit = clip_and_cut_between(&mut s.chords, spheres, s_a, s_b, &mut s.opaque);
+            s.pieces.clear();
+            s.sweep.pieces(&s.chords, spheres, &mut s.pieces);
+            for p in &s.pieces {
+                acc.add(p.sigma * (p.t1 - p.t0), p.color);
+            }
+            if hit.is_some() {
+                return acc.finish(mean_color(&s.opaque, spheres)).0;
+            }
+            if acc.t <= self.walk_stop {
+                break;
+            }
+            s_a = s_b;
+            len *= 2.0;
+        }
+        acc.finish(intensity).0
     }
 
     /// `S(x) = (1/m) Σ_j L_j(x)` (MODEL.md §3, seed eq. 14).
@@ -578,21 +658,20 @@ impl SourceScene<'_> {
     }
 
     /// Find the candidates for secondary rays from the primary segment `[a, b]` to
-    /// light `j`, into `out`: from the light's grid if it has one and the list is short;
-    /// else the spheres meeting the triangle `(a, b, P)` for a point light, or the strip
+    /// light `j`, into `out`: from the light's grid if it has one (a list too long for
+    /// it: secondary rays walk the tree); else the spheres meeting the triangle `(a, b, P)` for a point light, or the strip
     /// swept from `[a, b]` towards a directional light (as two triangles long enough to
     /// leave the scene), found in the tree; more than [`REGION_CANDIDATE_LIMIT`] of those:
     /// secondary rays walk the tree.
     pub fn candidates(&self, a: DVec3, b: DVec3, j: usize, out: &mut LightCandidates) {
         out.listed = false;
         if let Some(Some(grid)) = self.grids.get(j) {
-            if grid
+            // Where the grid's list is too long, the tree's region query (a looser
+            // filter with a shorter limit) would be too: walk the tree.
+            out.listed = grid
                 .segment_candidates(a, b, GRID_CANDIDATE_LIMIT, &mut out.ids)
-                .is_ok()
-            {
-                out.listed = true;
-                return;
-            }
+                .is_ok();
+            return;
         }
         let limit = REGION_CANDIDATE_LIMIT;
         let ids = &mut out.ids;

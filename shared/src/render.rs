@@ -143,15 +143,12 @@ impl PreparedScene {
         let l_scale = hi.iter().fold(0.0f64, |a, &b| a.max(b));
         let opaque_count = spheres.iter().filter(|s| s.is_opaque()).count();
         let bvh = Bvh::build(&spheres, preset);
-        let grids = {
-            use rayon::prelude::*;
-            match bvh.bounds() {
-                Some(bounds) => lights
-                    .par_iter()
-                    .map(|l| LightGrid::build(&spheres, bounds, &l.kind))
-                    .collect(),
-                None => Vec::new(),
+        let grids = match bvh.bounds() {
+            Some(bounds) => {
+                let kinds: Vec<LightKind> = lights.iter().map(|l| l.kind).collect();
+                LightGrid::build_all(&spheres, bounds, &kinds)
             }
+            None => Vec::new(),
         };
         PreparedScene {
             spheres,
@@ -189,6 +186,7 @@ impl PreparedScene {
             bvh: &self.bvh,
             lights: &self.lights,
             grids: &self.grids,
+            walk_stop: 0.0,
         }
     }
 }
@@ -404,7 +402,16 @@ fn integrate_extended(
     t_opaque: Option<f64>,
     sc: &mut Scratch,
 ) -> Sample {
-    let src = scene.source_scene();
+    // The error budget E = tol · L_scale (MODEL.md §6), shared out below: a tenth for the
+    // transmittance cut-off, a hundredth for secondary rays that stop early, the rest
+    // for the quadrature.
+    let budget = rules.tolerance * scene.l_scale;
+    let range = (0..3).map(|c| scene.hi[c] - scene.lo[c]).fold(0.0f64, f64::max);
+    let walk_err = 0.01 * budget;
+    let src = SourceScene {
+        walk_stop: if range > 0.0 { walk_err / range } else { 1.0 },
+        ..scene.source_scene()
+    };
     let at = |t: f64| ray.origin + t * ray.dir;
     let mut out = Sample::default();
     // Optical depth in front of each piece, and the weight of the extended source.
@@ -419,14 +426,11 @@ fn integrate_extended(
             tau += od;
         }
     }
-    // The error budget E = tol · L_scale (MODEL.md §6). Once the transmittance left is
-    // so small that replacing the source by anything within the bounds changes the
-    // result by at most a tenth of E, the rest uses the simple source and that bound is
-    // added to the estimate.
-    let budget = rules.tolerance * scene.l_scale;
-    let range = (0..3).map(|c| scene.hi[c] - scene.lo[c]).fold(0.0f64, f64::max);
+    // Once the transmittance left is so small that replacing the source by anything
+    // within the bounds changes the result by at most a tenth of E, the rest uses the
+    // simple source and that bound is added to the estimate.
     let cutoff = 0.1 * budget;
-    let density = if w_sum > 0.0 { 0.9 * budget / w_sum } else { 0.0 };
+    let density = if w_sum > 0.0 { 0.89 * budget / w_sum } else { 0.0 };
     let pieces = std::mem::take(&mut sc.pieces);
     let n = pieces.len();
     // Optical depth τ_k at each piece's start, and at the end (taus[n]).
@@ -463,6 +467,11 @@ fn integrate_extended(
             out.rgb[c] += trans * p.emit_simple[c] / p.sigma * theta;
         }
         run_candidates(scene, &src, ray, p.t0, p.t1, sc);
+        // Secondary rays through the tree stop early, each changing S by at most
+        // walk_err (walk_radiance), over this piece's weight T(0, t_k)·Θ_k.
+        if sc.cands.iter().any(|c| c.list().is_none()) {
+            out.error += p.sigma_ext / p.sigma * trans * theta * walk_err;
+        }
         let (j, err) = if rules.method == QuadratureMethod::Riemann {
             let (j, e) = riemann_piece(&src, rules, ray, p, theta, range, &sc.cands, &mut sc.source, &mut out);
             (j.map(|v| trans * v), trans * e)
@@ -502,6 +511,9 @@ fn integrate_extended(
             let mut sum = [0.0; 3];
             if !cut && sc.opaque.iter().any(|o| o.ext) {
                 run_candidates(scene, &src, ray, t, t, sc);
+                if sc.cands.iter().any(|c| c.list().is_none()) {
+                    out.error += trans * walk_err;
+                }
             }
             let opaque = std::mem::take(&mut sc.opaque);
             for o in &opaque {
