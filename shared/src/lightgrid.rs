@@ -108,7 +108,7 @@ impl View {
 /// these alone, not the spheres (64 bytes each, scattered in memory).
 #[derive(Clone, Copy, Debug)]
 struct Entry {
-    /// `q_i` (the third coordinate is 0 for a directional light).
+    /// `q_i − origin` (the third coordinate is 0 for a directional light).
     q: [f32; 3],
     /// `ρ_i`, rounded up.
     rho: f32,
@@ -311,7 +311,10 @@ impl LightGrid {
                     View::Point { p } => f32_down((s.center - p).length() - s.radius),
                 };
                 Entry {
-                    q: [q.x as f32, q.y as f32, q.z as f32],
+                    q: {
+                        let y = q - origin;
+                        [y.x as f32, y.y as f32, y.z as f32]
+                    },
                     rho: f32_up(rho),
                     depth,
                     index: i,
@@ -320,7 +323,9 @@ impl LightGrid {
             .collect();
         drop(keyed);
         // f32 rounding of q (2^-24 relative) and of the distance test, far exceeded.
-        let q_pad = 1e-6 * (blo.abs().max(bhi.abs())).max_element().max(f64::MIN_POSITIVE);
+        // Entries hold q − origin, so their rounding scales with the grid's extent, not
+        // with |q| (a far point light sees the scene in a tiny cap of directions).
+        let q_pad = 1e-6 * extent.max(0.0) + 1e-15 * (blo.abs().max(bhi.abs())).max_element() + f64::MIN_POSITIVE;
         LightGrid {
             view,
             origin,
@@ -366,8 +371,9 @@ impl LightGrid {
                 (c2 * 0.25 * (1.0 + REL_PAD) + 1e-12, Depth::Before { high })
             }
         };
-        let lo = qa.min(qb) - slack - self.origin;
-        let hi = qa.max(qb) + slack - self.origin;
+        let (qa, qb) = (qa - self.origin, qb - self.origin);
+        let lo = qa.min(qb) - slack;
+        let hi = qa.max(qb) + slack;
         let is3 = matches!(self.view, View::Point { .. });
         let mut visited = 0usize;
         for lv in &self.levels {
@@ -541,7 +547,13 @@ mod tests {
     #[test]
     fn point_lists_hold_every_crossed_sphere() {
         let s = cloud(3000);
-        for p in [DVec3::new(0.0, 5.0, 0.0), DVec3::new(0.1, 0.2, 0.3)] {
+        // Above the cloud, inside it, and so far away that the cloud fills a cap of
+        // directions 4e-5 wide (the entries' f32 must still resolve it).
+        for p in [
+            DVec3::new(0.0, 5.0, 0.0),
+            DVec3::new(0.1, 0.2, 0.3),
+            DVec3::new(3.0, 1e5, -2.0),
+        ] {
             let light = LightKind::Point { position: p };
             for k in 0..20 {
                 let a = DVec3::new(-1.5 + 0.15 * k as f64, 0.1 * k as f64 - 1.0, -0.7);
@@ -549,6 +561,20 @@ mod tests {
                 check(&s, light, a, a);
             }
         }
+        // Small spheres seen by the far light, each within 1e-7 of direction: the
+        // lists stay short and complete.
+        let tiny: Vec<Sphere> = cloud(20_000)
+            .into_iter()
+            .map(|s| Sphere { radius: 0.005, ..s })
+            .collect();
+        let far = LightKind::Point {
+            position: DVec3::new(3.0, 1e5, -2.0),
+        };
+        let grid = LightGrid::build(&tiny, bounds(&tiny), &far);
+        let mut ids = Vec::new();
+        grid.segment_candidates(DVec3::ZERO, DVec3::new(0.01, 0.0, 0.0), 10, &mut ids)
+            .expect("a short list");
+        check(&tiny, far, DVec3::ZERO, DVec3::new(0.01, 0.0, 0.0));
     }
 
     #[test]
