@@ -172,7 +172,7 @@ impl PreparedScene {
         Effects::new(self.lights.len(), self.spheres.len(), self.opaque_count, settings)
     }
 
-    /// Bytes held by spheres and tree.
+    /// Bytes held by spheres, tree and light grids.
     pub fn memory_bytes(&self) -> usize {
         self.spheres.capacity() * std::mem::size_of::<Sphere>()
             + self.bvh.memory_bytes()

@@ -284,14 +284,25 @@ pub fn run_perf(opts: &PerfOptions, log: &mut dyn std::io::Write) -> Result<()> 
         let ratio = extended.seconds / simple.seconds;
         let scale = (size.0 as f64 * size.1 as f64) / extended.samples.len() as f64;
         let estimate = extended.seconds * scale;
+        let extended_line = if stride == 1 {
+            format!(
+                "extended model on the whole image ({} pixels) in {:.2} s + {build_s:.1} s to build the tree and light grid",
+                extended.samples.len(),
+                extended.seconds
+            )
+        } else {
+            format!(
+                "extended model on {} of {} pixels (every {stride}th per axis) in {:.2} s, so the whole image ≈ {estimate:.0} s (× {scale:.1}) + {build_s:.1} s to build the tree and light grid",
+                extended.samples.len(),
+                size.0 * size.1,
+                extended.seconds
+            )
+        };
         writeln!(
             target_summary,
-            "\n## Targets\n\n- {count} particles, {}×{}, one light, `default` accuracy: extended model on {} of {} pixels (every {stride}th per axis) in {:.2} s, so the whole image ≈ {estimate:.0} s (× {scale:.1}) + {build_s:.1} s tree build (target: under 60 s)\n- the simple model on the whole image: {:.2} s\n- extended / simple model on the same {} pixels (simple = `front_k = 0`, same tree, same run): {:.3} s / {:.3} s = {ratio:.0}× (target: ≤ 20×)",
+            "\n## Targets\n\n- {count} particles, {}×{}, one light, `default` accuracy: {extended_line} (target: under 60 s)\n- the simple model on the whole image: {:.2} s\n- extended / simple model on the same {} pixels (simple = `front_k = 0`, same tree, same run): {:.3} s / {:.3} s = {ratio:.1}× (target: ≤ 20×)",
             size.0,
             size.1,
-            extended.samples.len(),
-            size.0 * size.1,
-            extended.seconds,
             simple_full.seconds,
             simple.samples.len(),
             extended.seconds,
@@ -356,7 +367,7 @@ pub fn run_perf(opts: &PerfOptions, log: &mut dyn std::io::Write) -> Result<()> 
     md.push_str(&target_summary);
     writeln!(
         md,
-        "\n## Secondary-ray candidate lists\n\nThe renderer's candidate queries per piece of a primary ray and per light (the light's grid, limit {GRID_CANDIDATE_LIMIT}, then the tree's region query, limit {REGION_CANDIDATE_LIMIT}), replayed for every 4th pixel per axis of the matrix scenes (one thread): the share of (piece, light) pairs whose secondary rays each walk the tree instead.\n"
+        "\n## Secondary-ray candidate lists\n\nThe renderer's candidate queries per piece of a primary ray and per light (the light's grid, limit {GRID_CANDIDATE_LIMIT}; for a light without a grid the tree's region query, limit {REGION_CANDIDATE_LIMIT}), replayed for every 4th pixel per axis of the matrix scenes (one thread): the share of (piece, light) pairs whose secondary rays each walk the tree instead.\n"
     )?;
     md.push_str(&cand.to_markdown());
     std::fs::write(opts.out.join("perf.md"), md)?;
