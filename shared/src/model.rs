@@ -436,7 +436,7 @@ pub struct SourceScene<'a> {
     /// One per light where it could be built (`lightgrid.rs`); may be empty.
     pub grids: &'a [Option<LightGrid>],
     /// A secondary ray that walks the tree stops where its transmittance falls to this
-    /// (0: never); see [`SourceScene::walk_radiance`].
+    /// (0: never); see [`SourceScene::light_radiance`].
     pub walk_stop: f64,
 }
 
@@ -450,28 +450,27 @@ pub struct SourceScratch {
 }
 
 impl SourceScene<'_> {
-    /// Collect the chords of the secondary ray `x + s·l`, `s ∈ (0, d)`, from `cands`
-    /// (or the tree), leaving out sphere `skip`. Returns whether one of them is opaque.
+    /// Collect the chords of the secondary ray `x + s·l` that meet `s ∈ (s_a, s_b)`,
+    /// within its length `(0, d)`, from `cands` (or the tree), leaving out sphere `skip`.
     fn secondary_chords(
         &self,
         x: DVec3,
         l: DVec3,
         d: f64,
+        (s_a, s_b): (f64, f64),
         cands: &LightCandidates,
         skip: Option<u32>,
         out: &mut Vec<Chord>,
-    ) -> bool {
+    ) {
         out.clear();
         let spheres = self.spheres;
-        let mut opaque = false;
         let mut test = |i: u32| {
             if Some(i) == skip {
                 return;
             }
             let s = &spheres[i as usize];
             if let Some((t_in, t_out)) = chord(x, l, s.center, s.radius) {
-                if t_out > 0.0 && t_in < d {
-                    opaque |= s.is_opaque();
+                if t_out > 0.0 && t_in < d && t_out > s_a && t_in < s_b {
                     out.push(Chord {
                         t_in,
                         t_out,
@@ -483,14 +482,20 @@ impl SourceScene<'_> {
         };
         match cands.list() {
             Some(ids) => ids.iter().for_each(|&i| test(i)),
-            None => self.bvh.ray_candidates(x, l, d, test),
+            None => self.bvh.ray_candidates_between(x, l, s_a, s_b, test),
         }
-        opaque
     }
 
     /// `L_j(x)`: the simple model along the secondary ray from `x` to light `j`, with the
     /// light as background (MODEL.md §3). An opaque particle on the way is the
     /// background instead, with its colour (§5).
+    ///
+    /// With a candidate list (or `walk_stop = 0`) the ray is one segment. Without one it
+    /// walks the tree front to back in segments that double in length and stops once
+    /// `T(x, s) ≤ walk_stop`: what lies beyond is then replaced by the light's intensity,
+    /// which changes `L_j` by at most `walk_stop · range`. In a dense medium (a liquid
+    /// drawn at van der Waals radii) a secondary ray crosses hundreds of overlapping
+    /// spheres, of which the first few dozen decide `L_j`.
     pub fn light_radiance(
         &self,
         x: DVec3,
@@ -503,89 +508,39 @@ impl SourceScene<'_> {
         let Some((l, d)) = light.secondary(x) else {
             return light.intensity;
         };
+        // The segments: [0, d] whole, or from 0 in steps of diag/64, 2·diag/64, … up to
+        // where the ray leaves the scene's box (padded: nothing lies beyond).
+        let (mut end, mut len) = (d, f64::INFINITY);
         if cands.list().is_none() && self.walk_stop > 0.0 {
-            return self.walk_radiance(x, l, d, light.intensity, skip, s);
+            let Some((lo, hi)) = self.bvh.bounds() else {
+                return light.intensity;
+            };
+            let diag = (hi - lo).length();
+            end = d.min(((lo + hi) * 0.5 - x).dot(l) + diag);
+            len = diag / 64.0;
         }
-        let opaque = self.secondary_chords(x, l, d, cands, skip, &mut s.chords);
-        if !opaque {
-            // The common case, without building pieces: clip to (0, d) and sort as
-            // clip_and_cut does; chords that do not overlap are the pieces the sweep
-            // would make, and the sums are simple_radiance's, bit for bit.
-            for c in s.chords.iter_mut() {
-                c.t_in = c.t_in.max(0.0);
-                c.t_out = c.t_out.min(d);
-            }
-            s.chords.retain(|c| c.t_in < c.t_out);
-            sort_chords(&mut s.chords);
+        let spheres = self.spheres;
+        let mut acc = Radiance::default();
+        let mut s_a = 0.0f64;
+        while s_a < end {
+            let s_b = if s_a + len >= end { end } else { s_a + len };
+            self.secondary_chords(x, l, d, (s_a, s_b), cands, skip, &mut s.chords);
+            let hit = clip_and_cut_between(&mut s.chords, spheres, s_a, s_b, &mut s.opaque);
             if s.chords.windows(2).all(|w| w[1].t_in >= w[0].t_out) {
-                let mut acc = Radiance::default();
+                // Chords that do not overlap are the pieces the sweep would make: the
+                // same sums, bit for bit, without building them.
                 for c in &s.chords {
-                    let sp = &self.spheres[c.index as usize];
+                    let sp = &spheres[c.index as usize];
                     if sp.sigma > 0.0 {
                         acc.add(sp.sigma * (c.t_out - c.t_in), sp.color);
                     }
                 }
-                return acc.finish(light.intensity).0;
-            }
-        }
-        let background = match clip_and_cut(&mut s.chords, self.spheres, d, &mut s.opaque) {
-            Some(_) => mean_color(&s.opaque, self.spheres),
-            None => light.intensity,
-        };
-        s.pieces.clear();
-        s.sweep.pieces(&s.chords, self.spheres, &mut s.pieces);
-        simple_radiance(&s.pieces, background).0
-    }
-
-    /// [`Self::light_radiance`] through the tree, front to back in segments that double
-    /// in length, stopping once `T(x, s) ≤ walk_stop`: what lies beyond is then replaced
-    /// by the light's intensity, which changes `L_j` by at most `walk_stop · range`. In a
-    /// dense medium (a liquid drawn at van der Waals radii) a secondary ray crosses
-    /// hundreds of overlapping spheres, of which the first few dozen decide `L_j`.
-    fn walk_radiance(
-        &self,
-        x: DVec3,
-        l: DVec3,
-        d: f64,
-        intensity: [f64; 3],
-        skip: Option<u32>,
-        s: &mut SourceScratch,
-    ) -> [f64; 3] {
-        let Some((lo, hi)) = self.bvh.bounds() else {
-            return intensity;
-        };
-        // Where the ray leaves the scene's box, padded: nothing lies beyond.
-        let diag = (hi - lo).length();
-        let centre = (lo + hi) * 0.5;
-        let end = d.min((centre - x).dot(l) + diag);
-        let spheres = self.spheres;
-        let mut acc = Radiance::default();
-        let (mut s_a, mut len) = (0.0f64, diag / 64.0);
-        while s_a < end {
-            let s_b = if s_a + len >= end { end } else { s_a + len };
-            s.chords.clear();
-            let chords = &mut s.chords;
-            self.bvh.ray_candidates_between(x, l, s_a, s_b, |i| {
-                if Some(i) == skip {
-                    return;
+            } else {
+                s.pieces.clear();
+                s.sweep.pieces(&s.chords, spheres, &mut s.pieces);
+                for p in &s.pieces {
+                    acc.add(p.sigma * (p.t1 - p.t0), p.color);
                 }
-                let sp = &spheres[i as usize];
-                if let Some((t_in, t_out)) = chord(x, l, sp.center, sp.radius) {
-                    if t_out > s_a && t_in < s_b && t_out > 0.0 && t_in < d {
-                        chords.push(Chord {
-                            t_in,
-                            t_out,
-                            index: i,
-                            ext: true,
-                        });
-                    }
-                }
-            });
-            let hit = clip_and_cut_between(&mut s.chords, spheres, s_a, s_b, &mut s.opaque);
-            s.pieces.clear();
-            s.sweep.pieces(&s.chords, spheres, &mut s.pieces);
-            for p in &s.pieces {
-                acc.add(p.sigma * (p.t1 - p.t0), p.color);
             }
             if hit.is_some() {
                 return acc.finish(mean_color(&s.opaque, spheres)).0;
@@ -596,7 +551,7 @@ impl SourceScene<'_> {
             s_a = s_b;
             len *= 2.0;
         }
-        acc.finish(intensity).0
+        acc.finish(light.intensity).0
     }
 
     /// `S(x) = (1/m) Σ_j L_j(x)` (MODEL.md §3, seed eq. 14).

@@ -466,9 +466,9 @@ fn integrate_extended(
         for c in 0..3 {
             out.rgb[c] += trans * p.emit_simple[c] / p.sigma * theta;
         }
-        run_candidates(scene, &src, ray, p.t0, p.t1, sc);
+        piece_candidates(scene, &src, ray, p.t0, p.t1, sc);
         // Secondary rays through the tree stop early, each changing S by at most
-        // walk_err (walk_radiance), over this piece's weight T(0, t_k)·Θ_k.
+        // walk_err (SourceScene::light_radiance), over this piece's weight T(0, t_k)·Θ_k.
         if sc.cands.iter().any(|c| c.list().is_none()) {
             out.error += p.sigma_ext / p.sigma * trans * theta * walk_err;
         }
@@ -510,7 +510,7 @@ fn integrate_extended(
             let x_e = at(t);
             let mut sum = [0.0; 3];
             if !cut && sc.opaque.iter().any(|o| o.ext) {
-                run_candidates(scene, &src, ray, t, t, sc);
+                piece_candidates(scene, &src, ray, t, t, sc);
                 if sc.cands.iter().any(|c| c.list().is_none()) {
                     out.error += trans * walk_err;
                 }
@@ -549,7 +549,7 @@ fn integrate_extended(
 /// `[t0, t1]` (into `sc.cands`), and the break points of the source in `(t0, t1)`, sorted
 /// (into `sc.breaks`): the tangencies of every candidate sphere, where the list is
 /// complete, and the closest approach to each point light.
-fn run_candidates(scene: &PreparedScene, src: &SourceScene<'_>, ray: &Ray, t0: f64, t1: f64, sc: &mut Scratch) {
+fn piece_candidates(scene: &PreparedScene, src: &SourceScene<'_>, ray: &Ray, t0: f64, t1: f64, sc: &mut Scratch) {
     let (a, b) = (ray.origin + t0 * ray.dir, ray.origin + t1 * ray.dir);
     sc.cands.resize_with(scene.lights.len(), LightCandidates::default);
     sc.breaks.clear();
@@ -654,7 +654,7 @@ fn integrate_piece(
     src: &SourceScene<'_>,
     rules: &Rules,
     ray: &Ray,
-    piece: &PieceMap<'_>,
+    map: &PieceMap<'_>,
     density: f64,
     range: f64,
     breaks: &[f64],
@@ -662,13 +662,13 @@ fn integrate_piece(
     scratch: &mut SourceScratch,
     stats: &mut Sample,
 ) -> ([f64; 3], f64) {
-    let (t_start, t_end) = (piece.piece.t0, piece.piece.t1);
-    let w_start = -libm::expm1(-piece.tau0);
-    let w_end = -libm::expm1(-piece.tau1);
+    let (t_start, t_end) = (map.piece.t0, map.piece.t1);
+    let w_start = -libm::expm1(-map.tau0);
+    let w_end = -libm::expm1(-map.tau1);
     let evaluations = std::cell::Cell::new(0u32);
     let mut eval = |w: f64| {
         evaluations.set(evaluations.get() + 1);
-        src.source(ray.origin + piece.t_of_w(w) * ray.dir, cands, scratch)
+        src.source(ray.origin + map.t_of_w(w) * ray.dir, cands, scratch)
     };
     // Sub-intervals between the break points, in w; an end at a break point is
     // smoothed (S behaves like a square root there), the piece's ends are not.
@@ -677,7 +677,7 @@ fn integrate_piece(
     let mut edges: Vec<(f64, bool)> = Vec::with_capacity(hi - lo + 2);
     edges.push((w_start, false));
     for &t in &breaks[lo..hi] {
-        let w = piece.w_of_t(t);
+        let w = map.w_of_t(t);
         if w > edges.last().map_or(w_start, |e| e.0) && w < w_end {
             edges.push((w, true));
         }

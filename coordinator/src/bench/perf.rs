@@ -29,7 +29,7 @@ pub struct CandidateStats {
     pub fallback_evaluations: f64,
 }
 
-/// Replay the renderer's candidate queries (render.rs `run_candidates`) for every
+/// Replay the renderer's candidate queries (render.rs `piece_candidates`) for every
 /// `stride`-th pixel per axis: one per light and piece of the primary ray (first the
 /// light's grid, then the tree's region query; see `SourceScene::candidates`).
 pub fn candidate_stats(scene: &PreparedScene, stride: u32) -> CandidateStats {
