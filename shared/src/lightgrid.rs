@@ -343,7 +343,7 @@ impl LightGrid {
         self.entries.capacity() * std::mem::size_of::<Entry>() + self.cells.capacity() * 24 + self.always.capacity() * 4
     }
 
-    /// Append to `out` (sorted, unique) every sphere that a secondary ray towards the
+    /// Fill `out` (sorted, unique) with every sphere that a secondary ray towards the
     /// light from some point of the segment `[a, b]` may cross, a superset; `Overflow` if
     /// the region is too large for the grid or the list would pass `limit`.
     pub fn segment_candidates(&self, a: DVec3, b: DVec3, limit: usize, out: &mut Vec<u32>) -> Result<(), Overflow> {
@@ -457,7 +457,9 @@ fn meets_unit_sphere(idx: [u64; 3], origin: DVec3, inv_h: f64) -> bool {
     near <= 1.0 + 1e-6 && far >= 1.0 - 1e-6
 }
 
-/// The cells of one ball: at most 3 per axis (2 in exact arithmetic).
+/// The cells of one ball. A ball's diameter is at most its level's cell size `h`, so its
+/// extent spans `2r/h ≤ 1` cell widths, plus rounding: at most 3 cells per axis (2 in
+/// exact arithmetic), 27 in all.
 #[derive(Default)]
 struct Cells {
     keys: [u64; 27],
@@ -466,10 +468,8 @@ struct Cells {
 
 impl Cells {
     fn push(&mut self, k: u64) {
-        if self.len < self.keys.len() {
-            self.keys[self.len] = k;
-            self.len += 1;
-        }
+        self.keys[self.len] = k;
+        self.len += 1;
     }
 
     fn into_iter(self) -> impl Iterator<Item = u64> {

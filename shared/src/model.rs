@@ -613,11 +613,11 @@ impl SourceScene<'_> {
     }
 
     /// Find the candidates for secondary rays from the primary segment `[a, b]` to
-    /// light `j`, into `out`: from the light's grid if it has one (a list too long for
-    /// it: secondary rays walk the tree); else the spheres meeting the triangle `(a, b, P)` for a point light, or the strip
-    /// swept from `[a, b]` towards a directional light (as two triangles long enough to
-    /// leave the scene), found in the tree; more than [`REGION_CANDIDATE_LIMIT`] of those:
-    /// secondary rays walk the tree.
+    /// light `j`, into `out`. From the light's grid if it has one (where its list would
+    /// be too long, secondary rays walk the tree). Without a grid: the spheres meeting the
+    /// triangle `(a, b, P)` for a point light, or the strip swept from `[a, b]` towards a
+    /// directional light (two triangles long enough to leave the scene), found in the
+    /// tree; more than [`REGION_CANDIDATE_LIMIT`] of those: secondary rays walk the tree.
     pub fn candidates(&self, a: DVec3, b: DVec3, j: usize, out: &mut LightCandidates) {
         out.listed = false;
         if let Some(Some(grid)) = self.grids.get(j) {
