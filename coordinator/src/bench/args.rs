@@ -88,8 +88,23 @@ pub enum BenchCommand {
         #[arg(long, default_value = "dense.toml")]
         name: String,
     },
-    /// Print a generated scene file (`dense`: the accuracy report's scene).
-    Scene { name: String },
+    /// Print a generated scene file: `dense`, the accuracy report's scene, or `perf`, a
+    /// cloud of `bench perf` (with `--particles FILE` for its particles, as CSV).
+    Scene {
+        name: String,
+        /// `perf`: particle count.
+        #[arg(long, default_value_t = 1_000_000)]
+        count: usize,
+        /// `perf`: light count.
+        #[arg(long, default_value_t = 1)]
+        lights: usize,
+        /// `perf`: image size, WxH.
+        #[arg(long, default_value = "1920x1080", value_parser = parse_size)]
+        size: (u32, u32),
+        /// `perf`: the CSV file to write the particles to; the scene file refers to it.
+        #[arg(long)]
+        particles: Option<PathBuf>,
+    },
 }
 
 /// `WxH` with positive integers.
@@ -168,12 +183,25 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             }
             Ok(())
         }
-        BenchCommand::Scene { name } => match name.as_str() {
+        BenchCommand::Scene {
+            name,
+            count,
+            lights,
+            size,
+            particles,
+        } => match name.as_str() {
             "dense" => {
                 print!("{}", scenes::dense_toml());
                 Ok(())
             }
-            _ => bail!("unknown scene {name:?}: the generated scenes are: dense"),
+            "perf" => {
+                let Some(path) = particles else {
+                    bail!("the perf scene writes its particles to a file: give --particles FILE.csv");
+                };
+                print!("{}", scenes::perf_files(*count, *lights, *size, path)?);
+                Ok(())
+            }
+            _ => bail!("unknown scene {name:?}: the generated scenes are: dense, perf"),
         },
     }
 }
