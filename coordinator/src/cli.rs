@@ -310,7 +310,7 @@ pub fn run_probe(args: &ProbeArgs) -> Result<String> {
         "normalized_error_bound": p.error / prepared.l_scale.max(f64::MIN_POSITIVE),
         "l_scale": prepared.l_scale,
         "quadrature_intervals": p.intervals,
-        "source_evaluations": p.evaluations,
+        "secondary_rays": p.evaluations,
         "effects": prepared.effects(&settings),
         "settings": settings,
         "seconds": seconds,

@@ -200,7 +200,8 @@ pub struct Sample {
     /// A bound on `|rgb − rgb_exact|` (largest channel, radiance units) from the
     /// quadrature and any early cut-off. The closed form has 0.
     pub error: f64,
-    /// Quadrature intervals and source evaluations used, for cost reports.
+    /// Quadrature intervals (summed over the lights, each integrated on its own) and
+    /// light evaluations `L_j(x)` used, one secondary ray each, for cost reports.
     pub intervals: u32,
     pub evaluations: u32,
 }
@@ -214,7 +215,8 @@ pub struct Scratch {
     sweep: Sweep,
     source: SourceScratch,
     cands: Vec<LightCandidates>,
-    breaks: Vec<f64>,
+    /// Per light, the break points of `L_j` in the current piece, sorted.
+    breaks: Vec<Vec<f64>>,
     ranks: Vec<(f64, u32)>,
     taus: Vec<f64>,
 }
@@ -519,7 +521,7 @@ fn integrate_extended(
             for o in &opaque {
                 let ext = o.ext;
                 let v = if ext && !cut {
-                    out.evaluations += 1;
+                    out.evaluations += scene.lights.len() as u32;
                     src.source_opaque(x_e, ray.dir, o.index, &sc.cands, &mut sc.source)
                 } else {
                     scene.spheres[o.index as usize].color
@@ -546,14 +548,17 @@ fn integrate_extended(
 }
 
 /// The candidates of every light for the secondary rays from the primary segment
-/// `[t0, t1]` (into `sc.cands`), and the break points of the source in `(t0, t1)`, sorted
-/// (into `sc.breaks`): the tangencies of every candidate sphere, where the list is
-/// complete, and the closest approach to each point light.
+/// `[t0, t1]` (into `sc.cands`), and per light the break points of `L_j` in `(t0, t1)`,
+/// sorted (into `sc.breaks`): the tangencies of every candidate sphere, where the list
+/// is complete, and the closest approach to a point light.
 fn piece_candidates(scene: &PreparedScene, src: &SourceScene<'_>, ray: &Ray, t0: f64, t1: f64, sc: &mut Scratch) {
     let (a, b) = (ray.origin + t0 * ray.dir, ray.origin + t1 * ray.dir);
-    sc.cands.resize_with(scene.lights.len(), LightCandidates::default);
-    sc.breaks.clear();
-    for j in 0..scene.lights.len() {
+    let m = scene.lights.len();
+    sc.cands.resize_with(m, LightCandidates::default);
+    sc.breaks.resize_with(m, Vec::new);
+    for j in 0..m {
+        let breaks = &mut sc.breaks[j];
+        breaks.clear();
         src.candidates(a, b, j, &mut sc.cands[j]);
         if let Some(ids) = sc.cands[j].list() {
             for &i in ids {
@@ -566,7 +571,7 @@ fn piece_candidates(scene: &PreparedScene, src: &SourceScene<'_>, ray: &Ray, t0:
                     s.radius,
                     t0,
                     t1,
-                    &mut sc.breaks,
+                    breaks,
                 );
             }
         }
@@ -575,12 +580,12 @@ fn piece_candidates(scene: &PreparedScene, src: &SourceScene<'_>, ray: &Ray, t0:
         if let LightKind::Point { position } = scene.lights[j].kind {
             let t = (position - ray.origin).dot(ray.dir);
             if t > t0 && t < t1 {
-                sc.breaks.push(t);
+                breaks.push(t);
             }
         }
+        breaks.sort_unstable_by(f64::total_cmp);
+        breaks.dedup();
     }
-    sc.breaks.sort_unstable_by(f64::total_cmp);
-    sc.breaks.dedup();
 }
 
 /// The seed's eq. 13 on one piece, in t: `n` equal steps, the integrand
@@ -604,7 +609,7 @@ fn riemann_piece(
     let mut half = [0.0; 3];
     for i in 0..n {
         let t = p.t0 + i as f64 * dt;
-        stats.evaluations += 1;
+        stats.evaluations += cands.len() as u32;
         let s = src.source(ray.origin + t * ray.dir, cands, scratch);
         let g = p.sigma * libm::exp(-p.sigma * (t - p.t0)) * dt;
         for c in 0..3 {
@@ -650,6 +655,12 @@ impl PieceMap<'_> {
 
 /// `J = ∫ S(x(t(w))) dw` over a piece (MODEL.md §6), and a bound on its error (largest
 /// channel). `density` is the error allowed per unit `w`.
+///
+/// `S = (1/m) Σ_j L_j`, so `J = (1/m) Σ_j ∫ L_j dw`: each light is integrated on its own,
+/// between its own break points, within the whole allowance (the mean of the errors is
+/// within it too). A light's `L_j` has only its own tangencies, so with several lights
+/// its integral needs far fewer sub-intervals than `S` would, and each evaluation is one
+/// secondary ray instead of `m`.
 fn integrate_piece(
     src: &SourceScene<'_>,
     rules: &Rules,
@@ -657,8 +668,38 @@ fn integrate_piece(
     map: &PieceMap<'_>,
     density: f64,
     range: f64,
-    breaks: &[f64],
+    breaks: &[Vec<f64>],
     cands: &[LightCandidates],
+    scratch: &mut SourceScratch,
+    stats: &mut Sample,
+) -> ([f64; 3], f64) {
+    let m = src.lights.len();
+    let mut total = [0.0; 3];
+    let mut err = 0.0;
+    for j in 0..m {
+        let (v, e) = integrate_light(
+            src, rules, ray, map, density, range, j, &breaks[j], &cands[j], scratch, stats,
+        );
+        for c in 0..3 {
+            total[c] += v[c];
+        }
+        err += e;
+    }
+    let inv = 1.0 / m as f64;
+    (total.map(|v| v * inv), err * inv)
+}
+
+/// `∫ L_j(x(t(w))) dw` over a piece, and a bound on its error (largest channel).
+fn integrate_light(
+    src: &SourceScene<'_>,
+    rules: &Rules,
+    ray: &Ray,
+    map: &PieceMap<'_>,
+    density: f64,
+    range: f64,
+    j: usize,
+    breaks: &[f64],
+    cands: &LightCandidates,
     scratch: &mut SourceScratch,
     stats: &mut Sample,
 ) -> ([f64; 3], f64) {
@@ -668,10 +709,10 @@ fn integrate_piece(
     let evaluations = std::cell::Cell::new(0u32);
     let mut eval = |w: f64| {
         evaluations.set(evaluations.get() + 1);
-        src.source(ray.origin + map.t_of_w(w) * ray.dir, cands, scratch)
+        src.light_radiance(ray.origin + map.t_of_w(w) * ray.dir, j, cands, None, scratch)
     };
     // Sub-intervals between the break points, in w; an end at a break point is
-    // smoothed (S behaves like a square root there), the piece's ends are not.
+    // smoothed (L_j behaves like a square root there), the piece's ends are not.
     let lo = breaks.partition_point(|&t| t <= t_start);
     let hi = breaks.partition_point(|&t| t < t_end);
     let mut edges: Vec<(f64, bool)> = Vec::with_capacity(hi - lo + 2);
@@ -706,17 +747,17 @@ fn integrate_piece(
         if wb <= wa {
             continue;
         }
-        let map = Substitution {
+        let sub = Substitution {
             wa,
             wb,
             left: sa,
             right: sb,
         };
         stats.intervals += 1;
-        let full = apply_rule(&rules.gauss.nodes, &rules.gauss.weights, 0.0, 1.0, &map, &mut eval);
+        let full = apply_rule(&rules.gauss.nodes, &rules.gauss.weights, 0.0, 1.0, &sub, &mut eval);
         let e = match &rules.gauss_half {
             Some(h) => {
-                let coarse = apply_rule(&h.nodes, &h.weights, 0.0, 1.0, &map, &mut eval);
+                let coarse = apply_rule(&h.nodes, &h.weights, 0.0, 1.0, &sub, &mut eval);
                 (0..3).map(|c| (full[c] - coarse[c]).abs()).fold(0.0, f64::max)
             }
             None => (wb - wa) * range,

@@ -24,7 +24,7 @@ pub struct CandidateStats {
     pub fallback: f64,
     /// Mean list length where the list was kept.
     pub mean_kept: f64,
-    /// Share of the source evaluations (at `default` accuracy) made by rays with a
+    /// Share of the light evaluations (at `default` accuracy) made by rays with a
     /// fallback pair: how much of the extended model's work walks the tree.
     pub fallback_evaluations: f64,
 }
@@ -143,7 +143,7 @@ impl PerfRow {
         let px = self.render.samples.len() as f64;
         let s = self.render.seconds;
         let primary = px; // 1 sample per pixel in these scenes
-        let secondary = self.render.evaluations() as f64 * self.lights as f64;
+        let secondary = self.render.evaluations() as f64;
         vec![
             self.case.into(),
             self.particles.to_string(),
@@ -359,7 +359,7 @@ pub fn run_perf(opts: &PerfOptions, log: &mut dyn std::io::Write) -> Result<()> 
     }
     writeln!(
         md,
-        "Scenes: uniform clouds in [-1, 1]³ (SplitMix64, fixed seed), radius scaled so a ray crosses about {} spheres, opacity 0.2–0.6; {} rayon threads. `all_rays` counts primary rays plus one secondary ray per light per source evaluation.\n",
+        "Scenes: uniform clouds in [-1, 1]³ (SplitMix64, fixed seed), radius scaled so a ray crosses about {} spheres, opacity 0.2–0.6; {} rayon threads. `all_rays` counts primary rays plus secondary rays; an evaluation is one light's `L_j(x)`, one secondary ray.\n",
         scenes::PERF_DEPTH,
         rayon::current_num_threads()
     )?;
