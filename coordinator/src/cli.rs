@@ -405,8 +405,8 @@ pub fn run_info(args: &InfoArgs) -> Result<String> {
     if grids < prepared.lights.len() {
         let _ = writeln!(
             out,
-            "           the other lights' secondary rays walk the BVH: their grids would pass the {} GiB budget",
-            kugel_shared::lightgrid::GRIDS_BUDGET_BYTES >> 30
+            "           the other lights' secondary rays walk the BVH: their grids would pass the {:.1} GiB budget",
+            kugel_shared::lightgrid::grids_budget_bytes(prepared.spheres.len()) as f64 / (1u64 << 30) as f64
         );
     }
     Ok(out)

@@ -43,12 +43,21 @@ const AXIS_BITS: u32 = 19;
 const FINEST_DIVISIONS: f64 = (1u64 << 18) as f64;
 /// A region query looks at no more cells than this; a longer region is the tree's job.
 const MAX_QUERY_CELLS: usize = 256;
-/// Memory the grids of one scene may take, in bytes. A grid is built, light by light in
-/// order, only if the most it can need (its build's sort and its entries, see
+/// Memory the grids of one scene may take: four times its spheres' own 64 bytes each,
+/// but at least 1 GiB and at most 6 GiB. A grid is built, light by light in order, only
+/// if the most it can need (its build's sort and its entries, see
 /// [`LightGrid::max_bytes`]) fits what the grids before it left; the other lights keep
-/// walking the tree. The decision depends on the scene alone. With one light this admits
-/// about 37 million spheres for a directional light and 18 million for a point light.
-pub const GRIDS_BUDGET_BYTES: usize = 6 << 30;
+/// walking the tree. The decision depends on the scene alone. A scene of many lights
+/// thus gets grids for the first of them (about 14 directional lights at 1M spheres),
+/// and with one light the budget admits about 37 million spheres for a directional
+/// light and 18 million for a point light.
+pub fn grids_budget_bytes(spheres: usize) -> usize {
+    spheres.saturating_mul(4 * 64).clamp(GRIDS_BUDGET_MIN, GRIDS_BUDGET_MAX)
+}
+
+/// The bounds of [`grids_budget_bytes`].
+pub const GRIDS_BUDGET_MIN: usize = 1 << 30;
+pub const GRIDS_BUDGET_MAX: usize = 6 << 30;
 /// Relative and absolute padding of the filters, far above their rounding (≈ 1e-15).
 const REL_PAD: f64 = 1e-9;
 
@@ -149,9 +158,9 @@ pub struct Overflow;
 
 impl LightGrid {
     /// The grids of `lights` over `spheres` (world bounds `bounds`), within
-    /// [`GRIDS_BUDGET_BYTES`]: `None` for a light whose grid did not fit.
+    /// [`grids_budget_bytes`]: `None` for a light whose grid did not fit.
     pub fn build_all(spheres: &[Sphere], bounds: (DVec3, DVec3), lights: &[LightKind]) -> Vec<Option<LightGrid>> {
-        LightGrid::build_within(spheres, bounds, lights, GRIDS_BUDGET_BYTES)
+        LightGrid::build_within(spheres, bounds, lights, grids_budget_bytes(spheres.len()))
     }
 
     fn build_within(
@@ -621,6 +630,10 @@ mod tests {
         assert!(LightGrid::build_within(&s, bounds(&s), &lights, 0)
             .iter()
             .all(|g| g.is_none()));
+        // The scene's budget: four times its spheres, within [1 GiB, 6 GiB].
+        assert_eq!(grids_budget_bytes(1000), GRIDS_BUDGET_MIN);
+        assert_eq!(grids_budget_bytes(10_000_000), 2_560_000_000);
+        assert_eq!(grids_budget_bytes(100_000_000), GRIDS_BUDGET_MAX);
     }
 
     #[test]
