@@ -517,7 +517,8 @@ impl SourceScene<'_> {
             };
             let diag = (hi - lo).length();
             end = d.min(((lo + hi) * 0.5 - x).dot(l) + diag);
-            len = diag / 64.0;
+            // Never 0 (a scene of subnormal size): the segments must grow to reach the end.
+            len = (diag / 64.0).max(f64::MIN_POSITIVE);
         }
         let spheres = self.spheres;
         let mut acc = Radiance::default();
