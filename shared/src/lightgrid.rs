@@ -217,10 +217,9 @@ impl LightGrid {
             }
             LightKind::Point { position } => View::Point { p: position },
         };
-        let dims = match view {
-            View::Directional { .. } => 2usize,
-            View::Point { .. } => 3,
-        };
+        // A point light's view is the unit sphere, in 3-D cells; a directional light's a
+        // plane, in 2-D ones.
+        let point = matches!(view, View::Point { .. });
         // Pass 1: the balls' bounds and the smallest diameter.
         let (blo, bhi, min_d) = spheres
             .par_iter()
@@ -267,7 +266,6 @@ impl LightGrid {
             k
         };
         let inv_h = |k: u64| 1.0 / (h0 * (1u64 << k) as f64);
-        let shell = matches!(view, View::Point { .. });
         // Pass 2: (cell key, sphere) for every cell a ball meets, sorted.
         let mut keyed: Vec<(u64, u32)> = spheres
             .par_iter()
@@ -279,11 +277,11 @@ impl LightGrid {
                 let mut out = Cells::default();
                 let range = |x: f64| cell_range(x - r, x + r, ih);
                 let (xs, ys) = (range(q.x - origin.x), range(q.y - origin.y));
-                let zs = if dims == 3 { range(q.z - origin.z) } else { (0, 0) };
+                let zs = if point { range(q.z - origin.z) } else { (0, 0) };
                 for ix in xs.0..=xs.1 {
                     for iy in ys.0..=ys.1 {
                         for iz in zs.0..=zs.1 {
-                            if shell && !meets_unit_sphere([ix, iy, iz], origin, ih) {
+                            if point && !meets_unit_sphere([ix, iy, iz], origin, ih) {
                                 continue;
                             }
                             out.push(key(k, ix, iy, iz));

@@ -450,13 +450,13 @@ pub struct SourceScratch {
 }
 
 impl SourceScene<'_> {
-    /// Collect the chords of the secondary ray `x + s·l` that meet `s ∈ (s_a, s_b)`,
-    /// within its length `(0, d)`, from `cands` (or the tree), leaving out sphere `skip`.
+    /// Collect the chords of the secondary ray `x + s·l` that meet `s ∈ (s_a, s_b)`, a
+    /// segment of its length (`0 ≤ s_a < s_b ≤ d`), from `cands` (or the tree), leaving
+    /// out sphere `skip`.
     fn secondary_chords(
         &self,
         x: DVec3,
         l: DVec3,
-        d: f64,
         (s_a, s_b): (f64, f64),
         cands: &LightCandidates,
         skip: Option<u32>,
@@ -470,7 +470,7 @@ impl SourceScene<'_> {
             }
             let s = &spheres[i as usize];
             if let Some((t_in, t_out)) = chord(x, l, s.center, s.radius) {
-                if t_out > 0.0 && t_in < d && t_out > s_a && t_in < s_b {
+                if t_out > s_a && t_in < s_b {
                     out.push(Chord {
                         t_in,
                         t_out,
@@ -525,7 +525,7 @@ impl SourceScene<'_> {
         let mut s_a = 0.0f64;
         while s_a < end {
             let s_b = if s_a + len >= end { end } else { s_a + len };
-            self.secondary_chords(x, l, d, (s_a, s_b), cands, skip, &mut s.chords);
+            self.secondary_chords(x, l, (s_a, s_b), cands, skip, &mut s.chords);
             let hit = clip_and_cut_between(&mut s.chords, spheres, s_a, s_b, &mut s.opaque);
             if s.chords.windows(2).all(|w| w[1].t_in >= w[0].t_out) {
                 // Chords that do not overlap are the pieces the sweep would make: the
