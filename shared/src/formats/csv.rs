@@ -19,8 +19,7 @@ use std::path::Path;
 
 use super::resolve::Resolver;
 use super::text::{parse_rows_into, trim, Layout, Lines, Role};
-use super::{FormatError, Location, ParticleSetSpec, Source};
-use crate::scene::Particle;
+use super::{FormatError, Location, ParticleSetSpec, ParticleSink, Source};
 
 fn is_record(line: &[u8]) -> bool {
     let t = trim(line);
@@ -32,7 +31,7 @@ pub(crate) fn parse(
     src: &Source<'_>,
     path: &Path,
     spec: &ParticleSetSpec,
-    out: &mut Vec<Particle>,
+    out: &mut dyn ParticleSink,
 ) -> Result<(), FormatError> {
     let data = src.bytes();
     let mut lines = Lines::new(data);

@@ -25,8 +25,7 @@ use std::path::Path;
 
 use super::resolve::Resolver;
 use super::text::{fields, parse_f64, parse_rows_into, show, trim, Layout, Lines, Role};
-use super::{FormatError, Location, ParticleSetSpec, Source};
-use crate::scene::Particle;
+use super::{FormatError, Location, ParticleSetSpec, ParticleSink, Source};
 
 /// The simulation box: origin and the three edge vectors' components (LAMMPS' restricted
 /// triclinic form: `a = (lx, 0, 0)`, `b = (xy, ly, 0)`, `c = (xz, yz, lz)`).
@@ -56,7 +55,7 @@ pub(crate) fn parse(
     path: &Path,
     spec: &ParticleSetSpec,
     frame: usize,
-    out: &mut Vec<Particle>,
+    out: &mut dyn ParticleSink,
 ) -> Result<(), FormatError> {
     let data = src.bytes();
     let mut lines = Lines::new(data);

@@ -31,8 +31,7 @@
 use std::path::Path;
 
 use super::resolve::{FileValues, Resolver, TypeDefaults};
-use super::{parse_fixed_into, FormatError, Location, ParticleSetSpec, Source};
-use crate::scene::Particle;
+use super::{parse_fixed_into, FormatError, Location, ParticleSetSpec, ParticleSink, Source};
 
 const HEADER: usize = 60;
 
@@ -187,7 +186,7 @@ pub(crate) fn parse(
     path: &Path,
     spec: &ParticleSetSpec,
     frame: usize,
-    out: &mut Vec<Particle>,
+    out: &mut dyn ParticleSink,
 ) -> Result<(), FormatError> {
     let data = src.bytes();
     let mut c = Cursor { data, at: 0, path };
@@ -263,7 +262,7 @@ pub(crate) fn parse(
         }
     };
     let total: u64 = lists.iter().filter(|l| l.vertex_type != 0).map(|l| l.count).sum();
-    out.reserve_exact(usize::try_from(total).unwrap_or(usize::MAX));
+    out.reserve(usize::try_from(total).unwrap_or(usize::MAX));
     let resolver = Resolver::new(path, spec, false);
     for (li, list) in lists.iter().enumerate() {
         if list.vertex_type == 0 {
@@ -285,7 +284,7 @@ fn parse_list(
     l: &ListHeader,
     resolver: &Resolver<'_>,
     d: &TypeDefaults,
-    out: &mut Vec<Particle>,
+    out: &mut dyn ParticleSink,
 ) -> Result<(), FormatError> {
     let data = src.bytes();
     let count = l.count as usize;
@@ -405,7 +404,7 @@ mod tests {
         vec![(2, 2, 0.0, [0; 4], a, 2), (4, 0, 0.75, [0, 0, 255, 255], b, 1)]
     }
 
-    fn expected() -> Vec<Particle> {
+    fn expected() -> Vec<crate::scene::Particle> {
         vec![
             p([1.0, 2.0, 3.0], 0.5, [1.0, 0.0, 0.0], 0.2),
             p([4.0, 5.0, 6.0], 0.25, [0.0, 1.0, 0.0], 1.0),

@@ -17,9 +17,12 @@
 //! the parallel line parser the text formats share. `docs/FORMATS.md` is the user's
 //! reference.
 //!
-//! Files are memory-mapped and parsed straight into the caller's `Vec<Particle>`, in
-//! file order (the order is the renderer's tie-breaker, MODEL.md §8); text formats parse
-//! line chunks on all cores. On any error nothing is appended.
+//! Files are memory-mapped and parsed into a [`ParticleSink`] in file order (the order is
+//! the renderer's tie-breaker, MODEL.md §8), window by window; text formats parse line
+//! chunks on all cores. A `Vec<Particle>` sink gets the particles straight into its
+//! spare capacity (no intermediate copy; [`load_set_into`] appends nothing on error); a
+//! bounded [`BatchSink`] sees them in batches of constant size, for validating and
+//! hashing a scene of any size without holding it.
 
 pub mod csv;
 pub mod elements;
@@ -28,6 +31,7 @@ pub mod mmpld;
 pub mod pdb;
 pub mod ply;
 mod resolve;
+pub mod sink;
 mod text;
 pub mod xyz;
 
@@ -40,6 +44,7 @@ use serde::{Deserialize, Serialize};
 use crate::scene::Particle;
 
 pub use resolve::{DEFAULT_COLOR, DEFAULT_OPACITY};
+pub use sink::{BatchSink, ParticleSink};
 
 /// A `[[particles]]` table: one particle set read from a file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -382,7 +387,9 @@ pub fn load_set_into(spec: &ParticleSetSpec, base_dir: &Path, out: &mut Vec<Part
     result
 }
 
-fn load_path_into(spec: &ParticleSetSpec, path: &Path, out: &mut Vec<Particle>) -> Result<(), FormatError> {
+/// Read one particle set from `path` (the set's `file`, already resolved) into any sink,
+/// in file order. On error, particles of earlier windows may have reached the sink.
+pub fn load_path_into(spec: &ParticleSetSpec, path: &Path, out: &mut dyn ParticleSink) -> Result<(), FormatError> {
     resolve::validate_spec(spec, path)?;
     let input = Input::open(path)?;
     let src = input.source();
@@ -414,16 +421,17 @@ fn load_path_into(spec: &ParticleSetSpec, path: &Path, out: &mut Vec<Particle>) 
 }
 
 /// Parse `count` fixed-size binary records of `stride` bytes starting at `data[0]` (file
-/// offset `base`) in parallel, appending one particle per record to `out` in order, one
-/// window at a time. `data` must hold `count * stride` bytes. On error nothing is
-/// appended; the earliest failing record's error is returned.
+/// offset `base`) in parallel, passing one particle per record to `out` in order, one
+/// window (at most [`WINDOW`] bytes and [`ParticleSink::batch_limit`] records) at a
+/// time. `data` must hold `count * stride` bytes. On error the earliest failing record's
+/// error is returned, and the failing window is not committed.
 pub(crate) fn parse_fixed_into<F>(
     src: &Source<'_>,
     data: &[u8],
     base: u64,
     stride: usize,
     count: usize,
-    out: &mut Vec<Particle>,
+    out: &mut dyn ParticleSink,
     parse: F,
 ) -> Result<(), FormatError>
 where
@@ -432,14 +440,17 @@ where
     use rayon::prelude::*;
     const CHUNK: usize = 16 << 10;
     debug_assert!(data.len() >= count * stride);
-    let before = out.len();
-    out.reserve_exact(count);
-    let per_window = WINDOW.checked_div(stride).map_or(count, |n| n.max(1)).max(1);
+    out.reserve(count);
+    let per_window = WINDOW
+        .checked_div(stride)
+        .map_or(count, |n| n.max(1))
+        .min(out.batch_limit())
+        .max(1);
     let mut first = 0;
     while first < count {
         let n = per_window.min(count - first);
-        let spare = &mut out.spare_capacity_mut()[..n];
-        let results: Vec<Result<(), FormatError>> = spare
+        let slots = out.batch(n);
+        let results: Vec<Result<(), FormatError>> = slots
             .par_chunks_mut(CHUNK)
             .enumerate()
             .map(|(c, slots)| {
@@ -452,12 +463,10 @@ where
             })
             .collect();
         if let Some(e) = results.into_iter().find_map(Result::err) {
-            out.truncate(before);
             return Err(e);
         }
-        // SAFETY: every one of the `n` slots after the current length was written above
-        // (all chunks succeeded), and `Particle` is `Copy`, so error paths leak nothing.
-        unsafe { out.set_len(out.len() + n) };
+        // Every one of the `n` slots was written above (all chunks succeeded).
+        out.commit(n);
         src.release(&data[first * stride..(first + n) * stride]);
         first += n;
     }
@@ -573,7 +582,7 @@ mod tests {
         parse_fixed_into(&Source::in_memory(&data), &data, 100, 8, n, &mut out, parse).unwrap();
         assert_eq!(out.len(), n + 1);
         assert!(out[1..].iter().enumerate().all(|(i, q)| q.center[0] == i as f64));
-        // An error in the third window leaves the output as it was.
+        // An error in the second window: the first reached the sink, the second did not.
         let mut data = data;
         data[15_000 * 8..15_001 * 8].copy_from_slice(&15_000.5f64.to_le_bytes());
         let mut out = vec![p([-1.0; 3], 1.0, [1.0; 3], 1.0)];
@@ -582,7 +591,52 @@ mod tests {
             matches!(e, FormatError::Syntax { at: Location::Byte(b), .. } if b == 100 + 15_000 * 8),
             "{e}"
         );
-        assert_eq!(out.len(), 1);
+        assert_eq!(out.len(), 1 + WINDOW / 8);
+    }
+
+    #[test]
+    fn a_bounded_sink_gets_the_same_particles_in_small_batches() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut csv = String::from("x,y,z,radius\n");
+        let mut ply = format!(
+            "ply\nformat binary_little_endian 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty float radius\nend_header\n",
+            20_000
+        )
+        .into_bytes();
+        for i in 0..20_000 {
+            csv.push_str(&format!("{i},0,{},0.5\n", i % 7));
+            for v in [i as f32, 1.0, 2.0, 0.25] {
+                ply.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        std::fs::write(dir.path().join("a.csv"), &csv).unwrap();
+        std::fs::write(dir.path().join("a.ply"), &ply).unwrap();
+        for name in ["a.csv", "a.ply"] {
+            let whole = load_set(&spec(Path::new(name)), dir.path()).unwrap();
+            let (mut got, mut batches, mut largest) = (Vec::new(), 0, 0);
+            let mut sink = BatchSink::new(7, |b: &[Particle]| {
+                got.extend_from_slice(b);
+                batches += 1;
+                largest = largest.max(b.len());
+            });
+            load_path_into(&spec(Path::new(name)), &dir.path().join(name), &mut sink).unwrap();
+            drop(sink);
+            assert_eq!(got, whole, "{name}");
+            assert!(
+                largest <= 7 && batches >= 20_000 / 7,
+                "{name}: {batches} batches, largest {largest}"
+            );
+        }
+        // Lines shorter than any valid record (here invalid ones) still fit the batches:
+        // the window is split, and the error names the first bad line.
+        std::fs::write(
+            dir.path().join("b.csv"),
+            format!("x,y,z,radius\n{}", "1\n".repeat(1000)),
+        )
+        .unwrap();
+        let mut sink = BatchSink::new(3, |_: &[Particle]| {});
+        let e = load_path_into(&spec(Path::new("b.csv")), &dir.path().join("b.csv"), &mut sink).unwrap_err();
+        assert!(e.to_string().contains("line 2"), "{e}");
     }
 
     #[test]

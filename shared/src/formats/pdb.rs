@@ -15,8 +15,7 @@ use std::path::Path;
 
 use super::resolve::{FileValues, Resolver, TypeCache};
 use super::text::{parse_f64, parse_lines_into, show, trim, Lines};
-use super::{FormatError, ParticleSetSpec, Source};
-use crate::scene::Particle;
+use super::{FormatError, ParticleSetSpec, ParticleSink, Source};
 
 fn is_atom(line: &[u8]) -> bool {
     line.starts_with(b"ATOM  ") || line.starts_with(b"HETATM") || line == b"ATOM" || line == b"HETATM"
@@ -62,7 +61,7 @@ pub(crate) fn parse(
     path: &Path,
     spec: &ParticleSetSpec,
     frame: usize,
-    out: &mut Vec<Particle>,
+    out: &mut dyn ParticleSink,
 ) -> Result<(), FormatError> {
     let data = src.bytes();
     // Find the frame's byte range and first line: a cheap sequential scan of line starts.

@@ -18,8 +18,7 @@ use std::path::Path;
 
 use super::resolve::{FileValues, Resolver};
 use super::text::{fields, parse_rows_into, show, trim, Layout, Lines, Role};
-use super::{parse_fixed_into, FormatError, Location, ParticleSetSpec, Source};
-use crate::scene::Particle;
+use super::{parse_fixed_into, FormatError, Location, ParticleSetSpec, ParticleSink, Source};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Encoding {
@@ -223,7 +222,7 @@ pub(crate) fn parse(
     src: &Source<'_>,
     path: &Path,
     spec: &ParticleSetSpec,
-    out: &mut Vec<Particle>,
+    out: &mut dyn ParticleSink,
 ) -> Result<(), FormatError> {
     let data = src.bytes();
     let h = read_header(data, path)?;

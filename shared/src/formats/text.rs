@@ -3,7 +3,7 @@
 //!
 //! The parallel parser makes two passes over a byte range. Pass one splits it into
 //! chunks at line ends and counts each chunk's lines and records (cheap, all cores);
-//! pass two hands every chunk its own slice of the output's spare capacity, so the
+//! pass two hands every chunk its own slice of the sink's batch, so the
 //! chunks parse concurrently and their particles land exactly in file order with no
 //! intermediate buffers. Errors carry the line number; the earliest one in the file wins,
 //! so the error is deterministic too.
@@ -13,7 +13,8 @@ use std::mem::MaybeUninit;
 use rayon::prelude::*;
 
 use super::resolve::{FileValues, Resolver, TypeCache};
-use super::{FormatError, Location, Source, WINDOW};
+use super::sink::MIN_RECORD_BYTES;
+use super::{FormatError, Location, ParticleSink, Source, WINDOW};
 use crate::scene::Particle;
 
 /// Strip ASCII whitespace (including a Windows `\r`) from both ends.
@@ -123,16 +124,17 @@ impl<'a> Lines<'a> {
     }
 }
 
-/// Parse every record line of `data` (a sub-slice of `src`) in parallel and append one
-/// particle per record to `out`, in file order, one window of [`WINDOW`] bytes at a time
-/// (each window's pages are released once parsed). `first_line` is the number of
+/// Parse every record line of `data` (a sub-slice of `src`) in parallel and pass one
+/// particle per record to `out`, in file order, one window at a time (each window's
+/// pages are released once parsed). A window is at most [`WINDOW`] bytes, and small
+/// enough that its records fit one batch of the sink. `first_line` is the number of
 /// `data`'s first line; lines for which `is_record` is false (comments, blank lines) are
-/// skipped. Returns the count appended. On error, nothing is appended.
+/// skipped. Returns the count passed on. On error, the failing window is not committed.
 pub(crate) fn parse_lines_into<S, R, F>(
     src: &Source<'_>,
     data: &[u8],
     first_line: u64,
-    out: &mut Vec<Particle>,
+    out: &mut dyn ParticleSink,
     is_record: R,
     parse: F,
 ) -> Result<usize, FormatError>
@@ -141,22 +143,21 @@ where
     R: Fn(&[u8]) -> bool + Sync,
     F: Fn(&[u8], Location, &mut S) -> Result<Particle, FormatError> + Sync,
 {
-    let before = out.len();
+    // A window of `b` bytes holds at most `b / MIN_RECORD_BYTES + 1` valid records (a
+    // window that holds more is split, see `parse_window`).
+    let window = WINDOW.min(out.batch_limit().saturating_mul(MIN_RECORD_BYTES)).max(1);
+    let mut count = 0;
     let mut start = 0;
     let mut line = first_line;
     while start < data.len() {
-        let end = line_end_after(data, start + WINDOW);
-        match parse_window(&data[start..end], line, out, &is_record, &parse) {
-            Ok(lines) => line += lines,
-            Err(e) => {
-                out.truncate(before);
-                return Err(e);
-            }
-        }
+        let end = line_end_after(data, start + window);
+        let (lines, records) = parse_window(&data[start..end], line, out, &is_record, &parse)?;
+        line += lines;
+        count += records;
         src.release(&data[start..end]);
         start = end;
     }
-    Ok(out.len() - before)
+    Ok(count)
 }
 
 /// The index just past the first line end at or after `at` (or the end of `data`).
@@ -170,14 +171,15 @@ fn line_end_after(data: &[u8], at: usize) -> usize {
     }
 }
 
-/// One window of [`parse_lines_into`]: the two passes. Returns the window's line count.
+/// One window of [`parse_lines_into`]: the two passes. Returns the window's line and
+/// record counts.
 fn parse_window<S, R, F>(
     data: &[u8],
     first_line: u64,
-    out: &mut Vec<Particle>,
+    out: &mut dyn ParticleSink,
     is_record: &R,
     parse: &F,
-) -> Result<u64, FormatError>
+) -> Result<(u64, usize), FormatError>
 where
     S: Default,
     R: Fn(&[u8]) -> bool + Sync,
@@ -200,10 +202,20 @@ where
         })
         .collect();
     let total: usize = counts.iter().map(|c| c.1).sum();
-    out.reserve_exact(total);
-    // Hand each chunk its slice of the spare capacity.
+    if total > out.batch_limit() {
+        // More records than one batch holds (short, invalid lines): split at a line end
+        // and take the halves in turn. A single line is one record, so this ends.
+        let mut mid = line_end_after(data, data.len() / 2);
+        if mid == data.len() {
+            mid = line_end_after(data, 0);
+        }
+        let (l1, r1) = parse_window(&data[..mid], first_line, out, is_record, parse)?;
+        let (l2, r2) = parse_window(&data[mid..], first_line + l1, out, is_record, parse)?;
+        return Ok((l1 + l2, r1 + r2));
+    }
+    // Hand each chunk its slice of the sink's batch.
     let mut slices: Vec<&mut [MaybeUninit<Particle>]> = Vec::with_capacity(chunks.len());
-    let mut rest = &mut out.spare_capacity_mut()[..total];
+    let mut rest = out.batch(total);
     let mut starts = Vec::with_capacity(chunks.len());
     let mut line = first_line;
     for &(lines, records) in &counts {
@@ -236,11 +248,10 @@ where
     for r in results {
         r?;
     }
-    // SAFETY: pass two wrote every one of the `total` slots after the old length (each
-    // chunk wrote exactly as many records as pass one counted with the same predicate),
-    // and `Particle` is `Copy`, so there is nothing to drop on the error paths above.
-    unsafe { out.set_len(out.len() + total) };
-    Ok(line - first_line)
+    // Pass two wrote every one of the `total` slots (each chunk wrote exactly as many
+    // records as pass one counted with the same predicate).
+    out.commit(total);
+    Ok((line - first_line, total))
 }
 
 /// Split `data` into chunks that end at line ends, a few per thread.
@@ -389,7 +400,7 @@ pub(crate) fn parse_rows_into<R>(
     src: &Source<'_>,
     data: &[u8],
     first_line: u64,
-    out: &mut Vec<Particle>,
+    out: &mut dyn ParticleSink,
     layout: &Layout,
     resolver: &Resolver<'_>,
     comma: bool,
@@ -499,7 +510,9 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.to_string().contains("line 70001"), "{e}");
-        assert!(out.is_empty());
+        // Windows before the failing one reached the sink; the failing one did not
+        // (`load_set_into` rolls back the rest).
+        assert!(out.len() < 70_000, "{} particles committed", out.len());
     }
 
     #[test]

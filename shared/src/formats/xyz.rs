@@ -22,8 +22,7 @@ use std::path::Path;
 
 use super::resolve::Resolver;
 use super::text::{parse_rows_into, show, trim, Layout, Lines, Role};
-use super::{FormatError, Location, ParticleSetSpec, Source};
-use crate::scene::Particle;
+use super::{FormatError, Location, ParticleSetSpec, ParticleSink, Source};
 
 /// Parse frame `frame` of an XYZ file into `out`.
 pub(crate) fn parse(
@@ -31,7 +30,7 @@ pub(crate) fn parse(
     path: &Path,
     spec: &ParticleSetSpec,
     frame: usize,
-    out: &mut Vec<Particle>,
+    out: &mut dyn ParticleSink,
 ) -> Result<(), FormatError> {
     let data = src.bytes();
     let mut lines = Lines::new(data);
