@@ -15,8 +15,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Result};
 use kugel_coordinator::serve::{self, Job, JobSpec, Timing};
+use kugel_protocol::{client_handshake, expect_frame, AuthKey, Bytes, CoordMsg, Role, TileResult, WorkerMsg};
 use kugel_shared::image::{Pixel, Tile, TileImage};
-use kugel_shared::protocol::{client_handshake, expect_frame, AuthKey, Bytes, CoordMsg, Role, TileResult, WorkerMsg};
 use kugel_shared::settings::RenderSettings;
 use kugel_shared::Scene;
 use tokio::net::{TcpListener, TcpStream};
@@ -140,7 +140,7 @@ fn main() -> Result<()> {
         journal: args.journal.then(|| journal_dir.path().join("journal")),
         timing: Timing::default(),
     })?;
-    let token = kugel_shared::protocol::random_token();
+    let token = kugel_protocol::random_token();
     let key = AuthKey::from_token(&token).map_err(|e| anyhow!(e))?;
     let coord_rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

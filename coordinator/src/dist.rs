@@ -5,9 +5,9 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use anyhow::{anyhow, bail, Context, Result};
+use kugel_protocol::{client_handshake, hex, AuthKey, CoordMsg, Role, WorkerMsg};
 use kugel_shared::bvh::BvhPreset;
 use kugel_shared::image::Tile;
-use kugel_shared::protocol::{client_handshake, hex, AuthKey, CoordMsg, Role, WorkerMsg};
 use kugel_shared::settings::{Accuracy, RenderSettings};
 use kugel_shared::{render_tile, PreparedScene, Scene};
 use tokio::net::TcpListener;
@@ -331,7 +331,7 @@ pub fn run_verify(args: &VerifyArgs) -> Result<String> {
     let grid = Tile::grid(m.width, m.height, m.tile_size);
     let mut hashes = Vec::with_capacity(m.tiles.len());
     for (i, (t, e)) in grid.iter().zip(&m.tiles).enumerate() {
-        let h = kugel_shared::protocol::parse_hex::<32>(&e.hash)
+        let h = kugel_protocol::parse_hex::<32>(&e.hash)
             .with_context(|| format!("manifest tile {i}: bad hash {:?}", e.hash))?;
         if e.index as usize != i || (e.x0, e.y0, e.width, e.height) != (t.x0, t.y0, t.width, t.height) {
             bail!(
@@ -351,7 +351,7 @@ pub fn run_verify(args: &VerifyArgs) -> Result<String> {
     }
     let seed = args
         .seed
-        .unwrap_or_else(|| u64::from_le_bytes(kugel_shared::protocol::random_bytes::<8>()));
+        .unwrap_or_else(|| u64::from_le_bytes(kugel_protocol::random_bytes::<8>()));
     eprintln!("verify seed: {seed} (repeat this check with --seed {seed})");
     let picks = sample_tiles(seed, grid.len(), args.sample);
     let pool = rayon::ThreadPoolBuilder::new()
@@ -414,13 +414,10 @@ pub fn run_status(args: &StatusArgs) -> Result<String> {
             .with_context(|| format!("cannot connect to {}", args.addr))?;
         let mut conn = client_handshake(stream, &key, Role::Status, "kugel status", 0).await?;
         conn.send(&WorkerMsg::StatusQuery).await?;
-        match kugel_shared::protocol::expect_frame::<_, CoordMsg>(&mut conn, "Status", Duration::from_secs(10)).await? {
+        match kugel_protocol::expect_frame::<_, CoordMsg>(&mut conn, "Status", Duration::from_secs(10)).await? {
             CoordMsg::Status(r) => Ok(r),
             CoordMsg::Refused { reason } => Err(anyhow!("the coordinator refused: {reason}")),
-            other => Err(anyhow!(
-                "unexpected answer {}",
-                kugel_shared::protocol::coord_msg_name(&other)
-            )),
+            other => Err(anyhow!("unexpected answer {}", kugel_protocol::coord_msg_name(&other))),
         }
     })?;
     if args.json {

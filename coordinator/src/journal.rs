@@ -18,7 +18,7 @@ use std::fs::{File, OpenOptions};
 use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
-use kugel_shared::protocol::{hex, Bytes, JobId};
+use kugel_protocol::{hex, Bytes, JobId};
 use kugel_shared::settings::RenderSettings;
 use kugel_shared::Scene;
 use serde::{Deserialize, Serialize};
@@ -190,7 +190,7 @@ impl Journal {
         std::fs::create_dir_all(dir).map_err(io_err(dir))?;
         if !path.exists() {
             let scene_path = dir.join(SCENE_FILE);
-            let bytes = kugel_shared::protocol::encode_scene(scene);
+            let bytes = kugel_protocol::encode_scene(scene);
             kugel_shared::image::write_bytes_atomically(&scene_path, &bytes).map_err(|e| JournalError::Decode {
                 path: scene_path.clone(),
                 message: e.to_string(),
@@ -283,7 +283,7 @@ impl Journal {
         let replay = Journal::replay(&dir.join(JOURNAL_FILE))?;
         let scene_path = dir.join(SCENE_FILE);
         let bytes = std::fs::read(&scene_path).map_err(io_err(&scene_path))?;
-        let scene = kugel_shared::protocol::decode_scene(&bytes).map_err(|e| JournalError::Decode {
+        let scene = kugel_protocol::decode_scene(&bytes).map_err(|e| JournalError::Decode {
             path: scene_path.clone(),
             message: format!("cannot decode the stored scene: {e}"),
         })?;

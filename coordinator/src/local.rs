@@ -7,9 +7,9 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
+use kugel_protocol::{random_token, AuthKey, TOKEN_ENV};
 use kugel_shared::bvh::BvhPreset;
 use kugel_shared::image::Image;
-use kugel_shared::protocol::{random_token, AuthKey, TOKEN_ENV};
 use kugel_shared::settings::RenderSettings;
 use kugel_shared::Scene;
 use tokio::net::TcpListener;

@@ -4,8 +4,8 @@
 
 use std::path::{Path, PathBuf};
 
+use kugel_protocol::hex;
 use kugel_shared::image::Tile;
-use kugel_shared::protocol::hex;
 use kugel_shared::settings::RenderSettings;
 use serde::{Deserialize, Serialize};
 

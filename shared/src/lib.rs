@@ -31,7 +31,6 @@ pub mod geometry;
 pub mod image;
 pub mod lightgrid;
 pub mod model;
-pub mod protocol;
 pub mod quadrature;
 pub mod render;
 pub mod scene;

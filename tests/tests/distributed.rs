@@ -13,8 +13,8 @@ use std::time::{Duration, Instant};
 
 use kugel_coordinator::local::{render_distributed, LocalOptions};
 use kugel_coordinator::manifest::Manifest;
+use kugel_protocol::{AuthKey, CoordMsg, Role, WorkerMsg, MAGIC, PROTOCOL_VERSION};
 use kugel_shared::bvh::BvhPreset;
-use kugel_shared::protocol::{AuthKey, CoordMsg, Role, WorkerMsg, MAGIC, PROTOCOL_VERSION};
 use kugel_shared::render::render_image;
 use kugel_shared::settings::RenderSettings;
 use kugel_shared::{PreparedScene, Scene};
@@ -630,11 +630,11 @@ fn wrong_tokens_and_hostile_peers_are_dropped_and_the_coordinator_carries_on() {
         pixels: vec![Default::default(); 256],
     };
     let result = |job_id, index, hash: Option<[u8; 32]>| {
-        WorkerMsg::Result(kugel_shared::protocol::TileResult {
+        WorkerMsg::Result(kugel_protocol::TileResult {
             job_id,
             index,
             hash: hash.unwrap_or(*image.hash().as_bytes()),
-            canonical: kugel_shared::protocol::Bytes(image.canonical_bytes()),
+            canonical: kugel_protocol::Bytes(image.canonical_bytes()),
         })
     };
     for (msg, why) in [

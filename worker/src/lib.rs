@@ -9,11 +9,11 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{anyhow, bail, Context, Result};
-use kugel_shared::image::TileImage;
-use kugel_shared::protocol::{
+use kugel_protocol::{
     client_handshake, coord_msg_name, decode_scene, expect_frame, hex, AuthKey, Bytes, Connection, CoordMsg, JobInfo,
     ProtocolError, Role, TileResult, WorkerMsg,
 };
+use kugel_shared::image::TileImage;
 use kugel_shared::{render_tile, PreparedScene, Scene};
 use tokio::net::TcpStream;
 use tokio::sync::mpsc;

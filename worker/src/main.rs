@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use anyhow::{anyhow, Result};
 use clap::Parser;
-use kugel_shared::protocol::AuthKey;
+use kugel_protocol::AuthKey;
 
 #[derive(Parser)]
 #[command(
