@@ -1,0 +1,440 @@
+//! The medium along one ray (MODEL.md §1, §2, §5): chords, the sweep that turns them
+//! into pieces of constant `σ`, the opaque clipping, and the closed form of §2.
+//!
+//! A ray crosses spheres in chords; the medium is piecewise constant between the sorted
+//! chord end points (§1). [`Sweep`] turns chords into those pieces, [`clip_and_cut`]
+//! stops a ray at the first opaque particle (§5), and [`simple_radiance`] evaluates the
+//! closed form of §2 over the pieces.
+
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
+
+use crate::geometry::Sphere;
+
+/// A chord of sphere `index` along a ray: `t ∈ [t_in, t_out]`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Chord {
+    pub t_in: f64,
+    pub t_out: f64,
+    pub index: u32,
+    /// Uses the extended source (front-k, MODEL.md §4). Always true on secondary rays.
+    pub ext: bool,
+}
+
+/// Sort chords by `(t_in, index)` (MODEL.md §8).
+pub fn sort_chords(chords: &mut [Chord]) {
+    chords.sort_unstable_by(|a, b| a.t_in.total_cmp(&b.t_in).then(a.index.cmp(&b.index)));
+}
+
+/// One piece of constant medium on `[t0, t1]` (MODEL.md §1).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Piece {
+    pub t0: f64,
+    pub t1: f64,
+    /// `σ_k`: total extinction.
+    pub sigma: f64,
+    /// The part of `σ_k` from particles that use the extended source.
+    pub sigma_ext: f64,
+    /// `Σ σ_i C_i` over the particles that use the simple source.
+    pub emit_simple: [f64; 3],
+    /// `ε_k / σ_k` over all particles: the colour of the simple model on this piece.
+    pub color: [f64; 3],
+}
+
+/// Running sums over the chords that cover the current point of a sweep.
+///
+/// Entering adds, leaving subtracts; subtraction can cancel digits (a huge `σ` leaving
+/// next to a small one), so an error bound is kept and the sums are recomputed from the
+/// members whenever it exceeds `1e-10` of the total. The decision depends only on the
+/// computed values, so the result is deterministic.
+#[derive(Default)]
+struct ActiveSums {
+    members: Vec<usize>,
+    alive: Vec<bool>,
+    alive_count: usize,
+    sigma: f64,
+    sigma_ext: f64,
+    emit_simple: [f64; 3],
+    emit_all: [f64; 3],
+    err: f64,
+}
+
+impl ActiveSums {
+    fn reset(&mut self, n: usize) {
+        self.members.clear();
+        self.alive.clear();
+        self.alive.resize(n, false);
+        self.alive_count = 0;
+        self.sigma = 0.0;
+        self.sigma_ext = 0.0;
+        self.emit_simple = [0.0; 3];
+        self.emit_all = [0.0; 3];
+        self.err = 0.0;
+    }
+
+    fn apply(&mut self, s: &Sphere, ext: bool, sign: f64) {
+        let before = self.sigma;
+        self.sigma += sign * s.sigma;
+        if ext {
+            self.sigma_ext += sign * s.sigma;
+        }
+        for c in 0..3 {
+            let e = sign * s.sigma * s.color[c];
+            self.emit_all[c] += e;
+            if !ext {
+                self.emit_simple[c] += e;
+            }
+        }
+        self.err += f64::EPSILON * before.max(self.sigma);
+    }
+
+    fn enter(&mut self, pos: usize, s: &Sphere, ext: bool) {
+        self.members.push(pos);
+        self.alive[pos] = true;
+        self.alive_count += 1;
+        self.apply(s, ext, 1.0);
+    }
+
+    fn leave(&mut self, pos: usize, s: &Sphere, ext: bool) {
+        self.alive[pos] = false;
+        self.alive_count -= 1;
+        self.apply(s, ext, -1.0);
+        if self.members.len() > 2 * self.alive_count + 8 {
+            let alive = &self.alive;
+            self.members.retain(|&m| alive[m]);
+        }
+    }
+
+    /// The piece values, recomputing the sums if rounding may have built up.
+    fn piece(&mut self, t0: f64, t1: f64, chords: &[Chord], spheres: &[Sphere]) -> Piece {
+        if self.err > 1e-10 * self.sigma || self.alive_count == 1 {
+            let alive = &self.alive;
+            self.members.retain(|&m| alive[m]);
+            self.sigma = 0.0;
+            self.sigma_ext = 0.0;
+            self.emit_simple = [0.0; 3];
+            self.emit_all = [0.0; 3];
+            for &m in &self.members {
+                let s = &spheres[chords[m].index as usize];
+                self.sigma += s.sigma;
+                if chords[m].ext {
+                    self.sigma_ext += s.sigma;
+                }
+                for c in 0..3 {
+                    self.emit_all[c] += s.sigma * s.color[c];
+                    if !chords[m].ext {
+                        self.emit_simple[c] += s.sigma * s.color[c];
+                    }
+                }
+            }
+            self.err = 0.0;
+        }
+        let color = if self.alive_count == 1 {
+            // One particle: its colour exactly, not (σC)/σ.
+            spheres[chords[self.members[0]].index as usize].color
+        } else {
+            let inv = 1.0 / self.sigma;
+            [self.emit_all[0] * inv, self.emit_all[1] * inv, self.emit_all[2] * inv]
+        };
+        Piece {
+            t0,
+            t1,
+            sigma: self.sigma,
+            sigma_ext: self.sigma_ext,
+            emit_simple: self.emit_simple,
+            color,
+        }
+    }
+}
+
+/// Turns chords (sorted by `(t_in, index)`, clipped to the ray's interval, none
+/// opaque) into pieces of constant medium. Reusable scratch space.
+#[derive(Default)]
+pub struct Sweep {
+    sums: ActiveSums,
+    exits: BinaryHeap<Reverse<(OrdF64, u32, usize)>>,
+}
+
+#[derive(Clone, Copy, PartialEq)]
+struct OrdF64(f64);
+impl Eq for OrdF64 {}
+impl PartialOrd for OrdF64 {
+    fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for OrdF64 {
+    fn cmp(&self, o: &Self) -> std::cmp::Ordering {
+        self.0.total_cmp(&o.0)
+    }
+}
+
+impl Sweep {
+    /// Append the pieces of positive length and non-zero `σ` to `out`, in order.
+    pub fn pieces(&mut self, chords: &[Chord], spheres: &[Sphere], out: &mut Vec<Piece>) {
+        // Chords that do not overlap are their own pieces: the common case, without the
+        // event queue. The values are the ones the general sweep computes for a single
+        // particle, bit for bit.
+        if chords.windows(2).all(|w| w[1].t_in >= w[0].t_out) {
+            for c in chords {
+                let s = &spheres[c.index as usize];
+                if s.sigma > 0.0 {
+                    out.push(Piece {
+                        t0: c.t_in,
+                        t1: c.t_out,
+                        sigma: s.sigma,
+                        sigma_ext: if c.ext { s.sigma } else { 0.0 },
+                        emit_simple: if c.ext { [0.0; 3] } else { s.color.map(|x| s.sigma * x) },
+                        color: s.color,
+                    });
+                }
+            }
+            return;
+        }
+        self.sums.reset(chords.len());
+        self.exits.clear();
+        let mut next = 0;
+        let mut t_cur = match chords.first() {
+            Some(c) => c.t_in,
+            None => return,
+        };
+        loop {
+            let t_entry = chords.get(next).map(|c| c.t_in);
+            let t_exit = self.exits.peek().map(|e| e.0 .0 .0);
+            let t_next = match (t_entry, t_exit) {
+                (None, None) => break,
+                (Some(a), None) => a,
+                (None, Some(b)) => b,
+                (Some(a), Some(b)) => a.min(b),
+            };
+            if t_next > t_cur && self.sums.alive_count > 0 {
+                let p = self.sums.piece(t_cur, t_next, chords, spheres);
+                if p.sigma > 0.0 {
+                    out.push(p);
+                }
+            }
+            t_cur = t_next;
+            while let Some(Reverse((OrdF64(t), _, pos))) = self.exits.peek().copied() {
+                if t > t_cur {
+                    break;
+                }
+                self.exits.pop();
+                let c = &chords[pos];
+                self.sums.leave(pos, &spheres[c.index as usize], c.ext);
+            }
+            while let Some(c) = chords.get(next) {
+                if c.t_in > t_cur {
+                    break;
+                }
+                self.sums.enter(next, &spheres[c.index as usize], c.ext);
+                self.exits.push(Reverse((OrdF64(c.t_out), c.index, next)));
+                next += 1;
+            }
+        }
+    }
+}
+
+/// Where a ray's chords meet an opaque particle (MODEL.md §5).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct OpaqueHit {
+    /// Entry parameter, clipped to the ray's start.
+    pub t: f64,
+    /// The ray starts inside it (`t_in < 0`).
+    pub inside: bool,
+}
+
+/// Clip chords to `[0, d_max]`, find the first opaque entry, drop everything behind it
+/// and clip what straddles it. Opaque chords that start at that entry (ties) are moved
+/// to `opaque`, sorted by index; the rest stay in `chords`, sorted by `(t_in, index)`.
+///
+/// A chord that starts before the ray's origin is clipped to 0; one that starts inside
+/// an opaque particle is an opaque hit at 0 with `inside` set.
+pub fn clip_and_cut(
+    chords: &mut Vec<Chord>,
+    spheres: &[Sphere],
+    d_max: f64,
+    opaque: &mut Vec<Chord>,
+) -> Option<OpaqueHit> {
+    clip_and_cut_between(chords, spheres, 0.0, d_max, opaque)
+}
+
+/// [`clip_and_cut`] for the part `[d_min, d_max]` of a ray (`inside`: the opaque chord
+/// starts before `d_min`).
+pub fn clip_and_cut_between(
+    chords: &mut Vec<Chord>,
+    spheres: &[Sphere],
+    d_min: f64,
+    d_max: f64,
+    opaque: &mut Vec<Chord>,
+) -> Option<OpaqueHit> {
+    opaque.clear();
+    let mut t_o = f64::INFINITY;
+    let mut inside = false;
+    for c in chords.iter_mut() {
+        let raw_in = c.t_in;
+        c.t_in = c.t_in.max(d_min);
+        c.t_out = c.t_out.min(d_max);
+        if spheres[c.index as usize].is_opaque() && c.t_in < c.t_out && c.t_in <= t_o {
+            if c.t_in < t_o {
+                inside = false;
+            }
+            t_o = c.t_in;
+            inside |= raw_in < d_min;
+        }
+    }
+    chords.retain(|c| c.t_in < c.t_out);
+    if t_o == f64::INFINITY {
+        sort_chords(chords);
+        return None;
+    }
+    for c in chords.iter() {
+        if c.t_in == t_o && spheres[c.index as usize].is_opaque() {
+            opaque.push(*c);
+        }
+    }
+    opaque.sort_unstable_by_key(|c| c.index);
+    chords.retain(|c| c.t_in < t_o && !spheres[c.index as usize].is_opaque());
+    for c in chords.iter_mut() {
+        c.t_out = c.t_out.min(t_o);
+    }
+    sort_chords(chords);
+    Some(OpaqueHit { t: t_o, inside })
+}
+
+/// The mean colour of the opaque particles entered at one `t`.
+pub fn mean_color(opaque: &[Chord], spheres: &[Sphere]) -> [f64; 3] {
+    let mut c = [0.0; 3];
+    for o in opaque {
+        let s = &spheres[o.index as usize];
+        for k in 0..3 {
+            c[k] += s.color[k];
+        }
+    }
+    let n = opaque.len() as f64;
+    [c[0] / n, c[1] / n, c[2] / n]
+}
+
+/// The simple model over pieces (MODEL.md §2) with radiance `background` entering at
+/// the far end: `L = B·T(0, D) + Σ_k T(0, t_k) · C_k · Θ_k`, `Θ_k = −expm1(−σ_k Δ_k)`.
+/// Returns `L` and `T(0, D)`.
+///
+/// The transmittance is carried as the product `T(0, t_k+1) = T(0, t_k) · (1 − Θ_k)`,
+/// one `expm1` per piece; its rounding is absolute (below 1e-16 per piece), which is what
+/// the error of a radiance bounded by `L_scale` needs.
+pub fn simple_radiance(pieces: &[Piece], background: [f64; 3]) -> ([f64; 3], f64) {
+    let mut acc = Radiance::default();
+    for p in pieces {
+        acc.add(p.sigma * (p.t1 - p.t0), p.color);
+    }
+    acc.finish(background)
+}
+
+/// The running sums of [`simple_radiance`], shared with the secondary rays' fast path
+/// so that both give the same bits.
+pub(crate) struct Radiance {
+    pub(crate) l: [f64; 3],
+    pub(crate) t: f64,
+}
+
+impl Default for Radiance {
+    fn default() -> Self {
+        Radiance { l: [0.0; 3], t: 1.0 }
+    }
+}
+
+impl Radiance {
+    /// A piece of optical depth `od` and colour `color`.
+    #[inline]
+    pub(crate) fn add(&mut self, od: f64, color: [f64; 3]) {
+        let theta = -libm::expm1(-od);
+        let w = self.t * theta;
+        for c in 0..3 {
+            self.l[c] += w * color[c];
+        }
+        self.t *= 1.0 - theta;
+    }
+
+    #[inline]
+    pub(crate) fn finish(mut self, background: [f64; 3]) -> ([f64; 3], f64) {
+        for c in 0..3 {
+            self.l[c] += self.t * background[c];
+        }
+        (self.l, self.t)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::DVec3;
+
+    fn ch(t_in: f64, t_out: f64, index: u32, ext: bool) -> Chord {
+        Chord {
+            t_in,
+            t_out,
+            index,
+            ext,
+        }
+    }
+
+    fn sphere(c: [f64; 3], r: f64, sigma: f64, color: [f64; 3]) -> Sphere {
+        Sphere {
+            center: DVec3::from(c),
+            radius: r,
+            sigma,
+            color,
+        }
+    }
+
+    #[test]
+    fn overlapping_chords_split_into_pieces() {
+        let spheres = [
+            sphere([0.0; 3], 1.0, 1.0, [1.0, 0.0, 0.0]),
+            sphere([0.0; 3], 1.0, 3.0, [0.0, 1.0, 0.0]),
+        ];
+        let chords = [ch(0.0, 2.0, 0, true), ch(1.0, 3.0, 1, true)];
+        let mut out = Vec::new();
+        Sweep::default().pieces(&chords, &spheres, &mut out);
+        assert_eq!(out.len(), 3);
+        assert_eq!((out[0].t0, out[0].t1, out[0].sigma), (0.0, 1.0, 1.0));
+        assert_eq!((out[1].t0, out[1].t1, out[1].sigma), (1.0, 2.0, 4.0));
+        assert_eq!(out[1].color, [0.25, 0.75, 0.0]);
+        assert_eq!(
+            (out[2].t0, out[2].t1, out[2].sigma, out[2].color),
+            (2.0, 3.0, 3.0, [0.0, 1.0, 0.0])
+        );
+    }
+
+    #[test]
+    fn separate_chords_give_the_same_pieces_as_the_general_sweep() {
+        let spheres = [
+            sphere([0.0; 3], 1.0, 0.7, [0.1, 0.2, 0.3]),
+            sphere([0.0; 3], 1.0, 2.5, [0.9, 0.8, 0.7]),
+        ];
+        let sep = [ch(0.0, 1.0, 0, true), ch(1.5, 2.0, 1, false)];
+        let mut fast = Vec::new();
+        Sweep::default().pieces(&sep, &spheres, &mut fast);
+        // The same chords plus a third that overlaps nothing of theirs but forces the
+        // general sweep; its pieces must come out unchanged.
+        let spheres3 = [spheres[0], spheres[1], sphere([0.0; 3], 1.0, 1.0, [0.5; 3])];
+        let mut all = sep.to_vec();
+        all.push(ch(3.0, 5.0, 2, true));
+        all.push(ch(4.0, 6.0, 2, true));
+        let mut general = Vec::new();
+        Sweep::default().pieces(&all, &spheres3, &mut general);
+        assert_eq!(&general[..2], &fast[..]);
+    }
+
+    #[test]
+    fn huge_sigma_leaving_does_not_leave_garbage() {
+        let spheres = [
+            sphere([0.0; 3], 1.0, 1e300, [1.0; 3]),
+            sphere([0.0; 3], 1.0, 1e-3, [0.5; 3]),
+        ];
+        let chords = [ch(0.0, 1.0, 0, true), ch(0.0, 2.0, 1, true)];
+        let mut out = Vec::new();
+        Sweep::default().pieces(&chords, &spheres, &mut out);
+        assert_eq!(out[1].sigma, 1e-3);
+        assert_eq!(out[1].color, [0.5; 3]);
+    }
+}

@@ -1,0 +1,385 @@
+//! The extended model's primary integral (MODEL.md §3, §4, §6): per piece, the simple
+//! share in closed form and the extended share by quadrature in the transmittance
+//! variable `w`, between the break points of each light's `L_j`, with the error bound.
+
+use super::{PreparedScene, Rules, Sample, Scratch};
+use crate::camera::Ray;
+use crate::model::{tangencies, LightCandidates, LightKind, Piece, SourceScene, SourceScratch};
+use crate::quadrature::{adaptive, apply_rule, Substitution};
+use crate::settings::QuadratureMethod;
+
+/// The extended model over the pieces in `sc.pieces`, with the opaque particles of
+/// `sc.opaque` (entered at `t_opaque`) at the end.
+pub(super) fn integrate_extended(
+    scene: &PreparedScene,
+    rules: &Rules,
+    ray: &Ray,
+    t_opaque: Option<f64>,
+    sc: &mut Scratch,
+) -> Sample {
+    // The error budget E = tol · L_scale (MODEL.md §6), shared out below: a tenth for the
+    // transmittance cut-off, a hundredth for secondary rays that stop early, the rest
+    // for the quadrature.
+    let budget = rules.tolerance * scene.l_scale;
+    let range = (0..3).map(|c| scene.hi[c] - scene.lo[c]).fold(0.0f64, f64::max);
+    let walk_err = 0.01 * budget;
+    let src = SourceScene {
+        walk_stop: if range > 0.0 { walk_err / range } else { 1.0 },
+        ..scene.source_scene()
+    };
+    let at = |t: f64| ray.origin + t * ray.dir;
+    let mut out = Sample::default();
+    // Optical depth in front of each piece, and the weight of the extended source.
+    let mut w_sum = 0.0;
+    {
+        let mut tau = 0.0;
+        for p in &sc.pieces {
+            let od = p.sigma * (p.t1 - p.t0);
+            if p.sigma_ext > 0.0 {
+                w_sum += libm::exp(-tau) * (p.sigma_ext / p.sigma) * -libm::expm1(-od);
+            }
+            tau += od;
+        }
+    }
+    // Once the transmittance left is so small that replacing the source by anything
+    // within the bounds changes the result by at most a tenth of E, the rest uses the
+    // simple source and that bound is added to the estimate.
+    let cutoff = 0.1 * budget;
+    let density = if w_sum > 0.0 { 0.89 * budget / w_sum } else { 0.0 };
+    let pieces = std::mem::take(&mut sc.pieces);
+    let n = pieces.len();
+    // Optical depth τ_k at each piece's start, and at the end (taus[n]).
+    sc.taus.clear();
+    let mut tau = 0.0;
+    for p in &pieces {
+        sc.taus.push(tau);
+        tau += p.sigma * (p.t1 - p.t0);
+    }
+    sc.taus.push(tau);
+    let taus = std::mem::take(&mut sc.taus);
+    let cut = (0..n)
+        .find(|&k| pieces[k].sigma_ext > 0.0 && libm::exp(-taus[k]) * range <= cutoff)
+        .unwrap_or(n);
+    if cut < n {
+        out.error += libm::exp(-taus[cut]) * range;
+    }
+    for k in 0..n {
+        let p = &pieces[k];
+        let (trans, theta) = (libm::exp(-taus[k]), -libm::expm1(-p.sigma * (p.t1 - p.t0)));
+        if k >= cut || p.sigma_ext == 0.0 {
+            // The simple source (all of it, past the cut-off).
+            for c in 0..3 {
+                out.rgb[c] += trans * p.color[c] * theta;
+            }
+            continue;
+        }
+        // The simple-source share of the piece in closed form, the extended share
+        // `(σ_ext/σ) · T(0, t_k) ∫_0^{Θ_k} S dw` by quadrature (MODEL.md §4, §6). Each
+        // piece is integrated on its own: S jumps at a gap and kinks where a chord
+        // starts or ends, and a piece's candidates are the fewest (so the list is
+        // complete and every tangency is a break point).
+        for c in 0..3 {
+            out.rgb[c] += trans * p.emit_simple[c] / p.sigma * theta;
+        }
+        piece_candidates(scene, &src, ray, p.t0, p.t1, sc);
+        // Secondary rays through the tree stop early, each changing S by at most
+        // walk_err (SourceScene::light_radiance), over this piece's weight T(0, t_k)·Θ_k.
+        if sc.cands.iter().any(|c| c.list().is_none()) {
+            out.error += p.sigma_ext / p.sigma * trans * theta * walk_err;
+        }
+        let (j, err) = if rules.method == QuadratureMethod::Riemann {
+            let (j, e) = riemann_piece(&src, rules, ray, p, theta, range, &sc.cands, &mut sc.source, &mut out);
+            (j.map(|v| trans * v), trans * e)
+        } else {
+            let map = PieceMap {
+                piece: p,
+                tau0: taus[k],
+                tau1: taus[k + 1],
+            };
+            integrate_piece(
+                &src,
+                rules,
+                ray,
+                &map,
+                density,
+                range,
+                &sc.breaks,
+                &sc.cands,
+                &mut sc.source,
+                &mut out,
+            )
+        };
+        let frac = p.sigma_ext / p.sigma;
+        for c in 0..3 {
+            out.rgb[c] += frac * j[c];
+        }
+        out.error += frac * err;
+    }
+    let cut = cut < n;
+    sc.taus = taus;
+    sc.pieces = pieces;
+    let trans = libm::exp(-tau);
+    match t_opaque {
+        Some(t) => {
+            // T(0, t_e) · S_opaque(x_e), the mean over opaque particles entered together.
+            let x_e = at(t);
+            let mut sum = [0.0; 3];
+            if !cut && sc.opaque.iter().any(|o| o.ext) {
+                piece_candidates(scene, &src, ray, t, t, sc);
+                if sc.cands.iter().any(|c| c.list().is_none()) {
+                    out.error += trans * walk_err;
+                }
+            }
+            let opaque = std::mem::take(&mut sc.opaque);
+            for o in &opaque {
+                let ext = o.ext;
+                let v = if ext && !cut {
+                    out.evaluations += scene.lights.len() as u32;
+                    src.source_opaque(x_e, ray.dir, o.index, &sc.cands, &mut sc.source)
+                } else {
+                    scene.spheres[o.index as usize].color
+                };
+                for c in 0..3 {
+                    sum[c] += v[c];
+                }
+            }
+            let n = opaque.len() as f64;
+            sc.opaque = opaque;
+            for c in 0..3 {
+                out.rgb[c] += trans * sum[c] / n;
+            }
+            out.transmittance = 0.0;
+        }
+        None => {
+            for c in 0..3 {
+                out.rgb[c] += trans * scene.background[c];
+            }
+            out.transmittance = trans;
+        }
+    }
+    out
+}
+
+/// The candidates of every light for the secondary rays from the primary segment
+/// `[t0, t1]` (into `sc.cands`), and per light the break points of `L_j` in `(t0, t1)`,
+/// sorted (into `sc.breaks`): the tangencies of every candidate sphere, where the list
+/// is complete, and the closest approach to a point light.
+fn piece_candidates(scene: &PreparedScene, src: &SourceScene<'_>, ray: &Ray, t0: f64, t1: f64, sc: &mut Scratch) {
+    let (a, b) = (ray.origin + t0 * ray.dir, ray.origin + t1 * ray.dir);
+    let m = scene.lights.len();
+    sc.cands.resize_with(m, LightCandidates::default);
+    sc.breaks.resize_with(m, Vec::new);
+    for j in 0..m {
+        let breaks = &mut sc.breaks[j];
+        breaks.clear();
+        src.candidates(a, b, j, &mut sc.cands[j]);
+        if let Some(ids) = sc.cands[j].list() {
+            for &i in ids {
+                let s = &scene.spheres[i as usize];
+                tangencies(
+                    ray.origin,
+                    ray.dir,
+                    &scene.lights[j].kind,
+                    s.center,
+                    s.radius,
+                    t0,
+                    t1,
+                    breaks,
+                );
+            }
+        }
+        // Where the primary ray passes closest to a point light, the length of the
+        // secondary ray has a kink (a cusp if the ray passes through the light).
+        if let LightKind::Point { position } = scene.lights[j].kind {
+            let t = (position - ray.origin).dot(ray.dir);
+            if t > t0 && t < t1 {
+                breaks.push(t);
+            }
+        }
+        breaks.sort_unstable_by(f64::total_cmp);
+        breaks.dedup();
+    }
+}
+
+/// The seed's eq. 13 on one piece, in t: `n` equal steps, the integrand
+/// `σ S(x(t)) e^{−σ(t − t_k)}` at each step's start. Returns `J_k` (without the
+/// transmittance in front of the piece) and an estimate from the `n/2`-step sum on every
+/// other node (`Θ_k` times the range of the source for `n = 1`).
+fn riemann_piece(
+    src: &SourceScene<'_>,
+    rules: &Rules,
+    ray: &Ray,
+    p: &Piece,
+    theta: f64,
+    range: f64,
+    cands: &[LightCandidates],
+    scratch: &mut SourceScratch,
+    stats: &mut Sample,
+) -> ([f64; 3], f64) {
+    let n = rules.riemann_n;
+    let dt = (p.t1 - p.t0) / n as f64;
+    let mut total = [0.0; 3];
+    let mut half = [0.0; 3];
+    for i in 0..n {
+        let t = p.t0 + i as f64 * dt;
+        stats.evaluations += cands.len() as u32;
+        let s = src.source(ray.origin + t * ray.dir, cands, scratch);
+        let g = p.sigma * libm::exp(-p.sigma * (t - p.t0)) * dt;
+        for c in 0..3 {
+            total[c] += g * s[c];
+            if i % 2 == 0 {
+                half[c] += 2.0 * g * s[c];
+            }
+        }
+    }
+    stats.intervals += 1;
+    let err = if n >= 2 {
+        (0..3).map(|c| (total[c] - half[c]).abs()).fold(0.0, f64::max)
+    } else {
+        theta * range
+    };
+    (total, err)
+}
+
+/// One piece in the global transmittance variable `w = 1 − T(0, t)`: on it
+/// `dw = σ_k T(0, t) dt`, so `∫ σ_k S T dt = ∫ S dw` over `[w(t_k), w(t_k+1)]`
+/// (MODEL.md §6, with the factor `T(0, t_k)` inside `w`).
+struct PieceMap<'a> {
+    piece: &'a Piece,
+    /// Optical depth at the piece's start and end.
+    tau0: f64,
+    tau1: f64,
+}
+
+impl PieceMap<'_> {
+    /// `t(w)`: `τ = −log1p(−w)`, `t = t_k + (τ − τ_k)/σ_k`.
+    fn t_of_w(&self, w: f64) -> f64 {
+        let p = self.piece;
+        let tau = -libm::log1p(-w);
+        (p.t0 + (tau - self.tau0) / p.sigma).clamp(p.t0, p.t1)
+    }
+
+    /// `w(t) = −expm1(−τ(t))` for `t` within the piece.
+    fn w_of_t(&self, t: f64) -> f64 {
+        let p = self.piece;
+        -libm::expm1(-(self.tau0 + p.sigma * (t.clamp(p.t0, p.t1) - p.t0)))
+    }
+}
+
+/// `J = ∫ S(x(t(w))) dw` over a piece (MODEL.md §6), and a bound on its error (largest
+/// channel). `density` is the error allowed per unit `w`.
+///
+/// `S = (1/m) Σ_j L_j`, so `J = (1/m) Σ_j ∫ L_j dw`: each light is integrated on its own,
+/// between its own break points, within the whole allowance (the mean of the errors is
+/// within it too). A light's `L_j` has only its own tangencies, so with several lights
+/// its integral needs far fewer sub-intervals than `S` would, and each evaluation is one
+/// secondary ray instead of `m`.
+fn integrate_piece(
+    src: &SourceScene<'_>,
+    rules: &Rules,
+    ray: &Ray,
+    map: &PieceMap<'_>,
+    density: f64,
+    range: f64,
+    breaks: &[Vec<f64>],
+    cands: &[LightCandidates],
+    scratch: &mut SourceScratch,
+    stats: &mut Sample,
+) -> ([f64; 3], f64) {
+    let m = src.lights.len();
+    let mut total = [0.0; 3];
+    let mut err = 0.0;
+    for j in 0..m {
+        let (v, e) = integrate_light(
+            src, rules, ray, map, density, range, j, &breaks[j], &cands[j], scratch, stats,
+        );
+        for c in 0..3 {
+            total[c] += v[c];
+        }
+        err += e;
+    }
+    let inv = 1.0 / m as f64;
+    (total.map(|v| v * inv), err * inv)
+}
+
+/// `∫ L_j(x(t(w))) dw` over a piece, and a bound on its error (largest channel).
+fn integrate_light(
+    src: &SourceScene<'_>,
+    rules: &Rules,
+    ray: &Ray,
+    map: &PieceMap<'_>,
+    density: f64,
+    range: f64,
+    j: usize,
+    breaks: &[f64],
+    cands: &LightCandidates,
+    scratch: &mut SourceScratch,
+    stats: &mut Sample,
+) -> ([f64; 3], f64) {
+    let (t_start, t_end) = (map.piece.t0, map.piece.t1);
+    let w_start = -libm::expm1(-map.tau0);
+    let w_end = -libm::expm1(-map.tau1);
+    let evaluations = std::cell::Cell::new(0u32);
+    let mut eval = |w: f64| {
+        evaluations.set(evaluations.get() + 1);
+        src.light_radiance(ray.origin + map.t_of_w(w) * ray.dir, j, cands, None, scratch)
+    };
+    // Sub-intervals between the break points, in w; an end at a break point is
+    // smoothed (L_j behaves like a square root there), the piece's ends are not.
+    let lo = breaks.partition_point(|&t| t <= t_start);
+    let hi = breaks.partition_point(|&t| t < t_end);
+    let mut edges: Vec<(f64, bool)> = Vec::with_capacity(hi - lo + 2);
+    edges.push((w_start, false));
+    for &t in &breaks[lo..hi] {
+        let w = map.w_of_t(t);
+        if w > edges.last().map_or(w_start, |e| e.0) && w < w_end {
+            edges.push((w, true));
+        }
+    }
+    edges.push((w_end, false));
+    let mut total = [0.0; 3];
+    let mut err = 0.0;
+    if rules.method != QuadratureMethod::Gauss {
+        let maps: Vec<Substitution> = edges
+            .windows(2)
+            .filter(|p| p[1].0 > p[0].0)
+            .map(|p| Substitution {
+                wa: p[0].0,
+                wb: p[1].0,
+                left: p[0].1,
+                right: p[1].1,
+            })
+            .collect();
+        let allowed = density * (w_end - w_start);
+        let (v, e) = adaptive(&rules.kronrod, &maps, allowed, &mut eval, &mut stats.intervals);
+        stats.evaluations += evaluations.get();
+        return (v, e);
+    }
+    for pair in edges.windows(2) {
+        let ((wa, sa), (wb, sb)) = (pair[0], pair[1]);
+        if wb <= wa {
+            continue;
+        }
+        let sub = Substitution {
+            wa,
+            wb,
+            left: sa,
+            right: sb,
+        };
+        stats.intervals += 1;
+        let full = apply_rule(&rules.gauss.nodes, &rules.gauss.weights, 0.0, 1.0, &sub, &mut eval);
+        let e = match &rules.gauss_half {
+            Some(h) => {
+                let coarse = apply_rule(&h.nodes, &h.weights, 0.0, 1.0, &sub, &mut eval);
+                (0..3).map(|c| (full[c] - coarse[c]).abs()).fold(0.0, f64::max)
+            }
+            None => (wb - wa) * range,
+        };
+        for c in 0..3 {
+            total[c] += full[c];
+        }
+        err += e;
+    }
+    stats.evaluations += evaluations.get();
+    (total, err)
+}

@@ -1,0 +1,228 @@
+//! Rendering: the primary integral of MODEL.md §3 per sample, pixels, tiles.
+//!
+//! `render_tile(&PreparedScene, &RenderSettings, Tile) -> TileImage` is pure and
+//! synchronous: no I/O, no clock, no shared mutable state. Parallelism is the caller's
+//! ([`render_tiles`] uses rayon over tiles); a pixel never depends on it (MODEL.md §8).
+//!
+//! - [`prepare`]: the scene made ready to render.
+//! - [`integrate`]: the extended model's quadrature over one primary ray.
+//! - here: the drivers (tiles, pixels, samples) and the primary ray's chords.
+
+mod integrate;
+pub mod prepare;
+
+use serde::Serialize;
+
+use crate::camera::Ray;
+use crate::geometry::chord;
+use crate::image::{Image, Pixel, Tile, TileImage};
+use crate::model::{clip_and_cut, mean_color, simple_radiance, Chord, LightCandidates, Piece, SourceScratch, Sweep};
+use crate::quadrature::{gauss_legendre, KronrodPair, Rule};
+use crate::settings::{QuadratureMethod, RenderSettings};
+
+use integrate::integrate_extended;
+pub use prepare::{l_scale, Effects, PreparedScene};
+
+/// One sample's result, in f64.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct Sample {
+    pub rgb: [f64; 3],
+    /// `T(0, ∞)` along the primary ray.
+    pub transmittance: f64,
+    /// A bound on `|rgb − rgb_exact|` (largest channel, radiance units) from the
+    /// quadrature and any early cut-off. The closed form has 0.
+    pub error: f64,
+    /// Quadrature intervals (summed over the lights, each integrated on its own) and
+    /// light evaluations `L_j(x)` used, one secondary ray each, for cost reports.
+    pub intervals: u32,
+    pub evaluations: u32,
+}
+
+/// Per-thread scratch space.
+#[derive(Default)]
+pub struct Scratch {
+    pub(crate) chords: Vec<Chord>,
+    pub(crate) opaque: Vec<Chord>,
+    pub(crate) pieces: Vec<Piece>,
+    pub(crate) sweep: Sweep,
+    pub(crate) source: SourceScratch,
+    pub(crate) cands: Vec<LightCandidates>,
+    /// Per light, the break points of `L_j` in the current piece, sorted.
+    pub(crate) breaks: Vec<Vec<f64>>,
+    pub(crate) ranks: Vec<(f64, u32)>,
+    pub(crate) taus: Vec<f64>,
+}
+
+/// Quadrature rules, computed once per render.
+pub struct Rules {
+    pub(crate) method: QuadratureMethod,
+    pub(crate) tolerance: f64,
+    pub(crate) gauss: Rule,
+    pub(crate) gauss_half: Option<Rule>,
+    pub(crate) kronrod: KronrodPair,
+    pub(crate) riemann_n: usize,
+}
+
+impl Rules {
+    pub fn new(settings: &RenderSettings) -> Rules {
+        let n = settings.quadrature_nodes.max(1) as usize;
+        let tolerance = settings.effective_tolerance();
+        Rules {
+            method: settings.quadrature,
+            tolerance,
+            gauss: gauss_legendre(n),
+            gauss_half: (n >= 2).then(|| gauss_legendre(n / 2)),
+            kronrod: if tolerance >= 1e-2 {
+                KronrodPair::gk7()
+            } else {
+                KronrodPair::gk15()
+            },
+            riemann_n: n,
+        }
+    }
+}
+
+/// Render one tile. Pure: the same inputs give the same bits.
+pub fn render_tile(scene: &PreparedScene, settings: &RenderSettings, tile: Tile) -> TileImage {
+    let rules = Rules::new(settings);
+    let mut scratch = Scratch::default();
+    let mut pixels = Vec::with_capacity(tile.pixel_count());
+    for j in tile.y0..tile.y0 + tile.height {
+        for i in tile.x0..tile.x0 + tile.width {
+            let p = render_pixel(scene, settings, &rules, i, j, &mut scratch);
+            pixels.push(Pixel {
+                rgba: [
+                    p.rgb[0] as f32,
+                    p.rgb[1] as f32,
+                    p.rgb[2] as f32,
+                    (1.0 - p.transmittance) as f32,
+                ],
+                error: p.error as f32,
+            });
+        }
+    }
+    TileImage { tile, pixels }
+}
+
+/// Render tiles in parallel on the current rayon pool; results in input order.
+pub fn render_tiles(scene: &PreparedScene, settings: &RenderSettings, tiles: &[Tile]) -> Vec<TileImage> {
+    use rayon::prelude::*;
+    tiles.par_iter().map(|&t| render_tile(scene, settings, t)).collect()
+}
+
+/// Render the whole image in-process (tiles of `tile_size`, in parallel).
+pub fn render_image(scene: &PreparedScene, settings: &RenderSettings, tile_size: u32) -> Image {
+    let tiles = Tile::grid(scene.width, scene.height, tile_size);
+    let mut image = Image::new(scene.width, scene.height);
+    for t in render_tiles(scene, settings, &tiles) {
+        image.insert(&t);
+    }
+    image
+}
+
+/// A pixel: the mean of its `s²` samples (MODEL.md §7), in f64. The error bound of a
+/// mean is the mean of the bounds.
+pub fn render_pixel(
+    scene: &PreparedScene,
+    settings: &RenderSettings,
+    rules: &Rules,
+    i: u32,
+    j: u32,
+    scratch: &mut Scratch,
+) -> Sample {
+    let s = scene.camera.samples_per_axis();
+    let mut acc = Sample::default();
+    for b in 0..s {
+        for a in 0..s {
+            let ray = scene.camera.sample_ray(i, j, a, b);
+            let r = render_sample(scene, settings, rules, &ray, scratch);
+            for c in 0..3 {
+                acc.rgb[c] += r.rgb[c];
+            }
+            acc.transmittance += r.transmittance;
+            acc.error += r.error;
+            acc.intervals += r.intervals;
+            acc.evaluations += r.evaluations;
+        }
+    }
+    let n = (s * s) as f64;
+    for c in 0..3 {
+        acc.rgb[c] /= n;
+    }
+    acc.transmittance /= n;
+    acc.error /= n;
+    acc
+}
+
+/// One primary ray: `I = I_B·T(0,∞) + ∫ σ(x)·source(x)·T(0,t) dt` (MODEL.md §3, §4).
+pub fn render_sample(
+    scene: &PreparedScene,
+    settings: &RenderSettings,
+    rules: &Rules,
+    ray: &Ray,
+    sc: &mut Scratch,
+) -> Sample {
+    let spheres = &scene.spheres;
+    // Collect every chord in front of the camera, exactly.
+    sc.chords.clear();
+    scene.bvh.ray_candidates(ray.origin, ray.dir, f64::INFINITY, |i| {
+        let s = &spheres[i as usize];
+        if let Some((t_in, t_out)) = chord(ray.origin, ray.dir, s.center, s.radius) {
+            if t_out > 0.0 {
+                sc.chords.push(Chord {
+                    t_in,
+                    t_out,
+                    index: i,
+                    ext: true,
+                });
+            }
+        }
+    });
+    let k = settings.front_k.count();
+    let extended = !scene.lights.is_empty() && k > 0;
+    // Front-k: rank by chord entry, ties by index (MODEL.md §4). With k at least the
+    // number of chords every chord is extended: the same path as the exact model.
+    if extended && k < sc.chords.len() {
+        sc.ranks.clear();
+        sc.ranks.extend(sc.chords.iter().map(|c| (c.t_in, c.index)));
+        sc.ranks
+            .sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        sc.ranks.truncate(k);
+        sc.ranks.sort_unstable_by_key(|r| r.1);
+        for c in sc.chords.iter_mut() {
+            c.ext = sc.ranks.binary_search_by_key(&c.index, |r| r.1).is_ok();
+        }
+    } else if !extended {
+        for c in sc.chords.iter_mut() {
+            c.ext = false;
+        }
+    }
+    let hit = clip_and_cut(&mut sc.chords, spheres, f64::INFINITY, &mut sc.opaque);
+    // A camera inside an opaque particle sees its colour (MODEL.md §5).
+    if let Some(h) = hit {
+        if h.inside {
+            return Sample {
+                rgb: mean_color(&sc.opaque, spheres),
+                transmittance: 0.0,
+                ..Sample::default()
+            };
+        }
+    }
+    sc.pieces.clear();
+    sc.sweep.pieces(&sc.chords, spheres, &mut sc.pieces);
+
+    if !extended {
+        // The closed form of MODEL.md §2: no quadrature at all.
+        let background = match hit {
+            Some(_) => mean_color(&sc.opaque, spheres),
+            None => scene.background,
+        };
+        let (rgb, trans) = simple_radiance(&sc.pieces, background);
+        return Sample {
+            rgb,
+            transmittance: if hit.is_some() { 0.0 } else { trans },
+            ..Sample::default()
+        };
+    }
+    integrate_extended(scene, rules, ray, hit.map(|h| h.t), sc)
+}

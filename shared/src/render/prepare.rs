@@ -1,0 +1,184 @@
+//! Scene preparation (MODEL.md §1, §5, §6): spheres with `σ`, `Θ = 0` particles
+//! dropped, the tree, the light grids, the camera, `L_scale` and the input bounds.
+
+use glam::DVec3;
+use serde::Serialize;
+
+use crate::bvh::{Bvh, BvhPreset};
+use crate::camera::Camera;
+use crate::geometry::Sphere;
+use crate::lightgrid::LightGrid;
+use crate::model::{LightKind, ModelLight, SourceScene};
+use crate::scene::{Light, Scene};
+use crate::settings::RenderSettings;
+
+/// A scene made ready to render: spheres with `σ`, the tree, the camera, the lights.
+pub struct PreparedScene {
+    pub spheres: Vec<Sphere>,
+    pub bvh: Bvh,
+    pub camera: Camera,
+    pub lights: Vec<ModelLight>,
+    /// Each light's grid of the spheres its secondary rays may cross (`lightgrid.rs`);
+    /// `None` where a grid would not fit its memory budget.
+    pub grids: Vec<Option<LightGrid>>,
+    pub background: [f64; 3],
+    pub width: u32,
+    pub height: u32,
+    /// `L_scale`: the largest channel value among `I_B`, `C_i`, `E_j` (MODEL.md §6).
+    pub l_scale: f64,
+    /// Per channel, the smallest and largest values among `I_B`, `C_i`, `E_j`: every
+    /// output lies between them (MODEL.md §5).
+    pub lo: [f64; 3],
+    pub hi: [f64; 3],
+    /// How many particles were dropped at load for `Θ = 0`, and how many are opaque.
+    pub dropped_transparent: usize,
+    pub opaque_count: usize,
+}
+
+/// What a render will simulate, for `info`, `probe` and the summary line.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+pub struct Effects {
+    /// `"closed-form"` (no lights, or `front_k = 0`) or `"extended"`.
+    pub model: &'static str,
+    pub lights: usize,
+    pub global_shadows: bool,
+    pub opaque_limit: bool,
+    pub overlapping_possible: bool,
+    pub quadrature: &'static str,
+}
+
+impl Effects {
+    /// The effects for `lights` lights and `visible` particles (`Θ > 0`) of which
+    /// `opaque` have `Θ = 1`.
+    pub fn new(lights: usize, visible: usize, opaque: usize, settings: &RenderSettings) -> Effects {
+        let extended = lights > 0 && settings.front_k.count() > 0 && visible > 0;
+        Effects {
+            model: if extended { "extended" } else { "closed-form" },
+            lights,
+            global_shadows: extended,
+            opaque_limit: opaque > 0,
+            overlapping_possible: visible > 1,
+            quadrature: if extended { settings.quadrature.name() } else { "none" },
+        }
+    }
+
+    /// The effects of a scene before it is prepared.
+    pub fn of_scene(scene: &Scene, settings: &RenderSettings) -> Effects {
+        let visible = scene.particles.iter().filter(|p| p.opacity > 0.0).count();
+        let opaque = scene.particles.iter().filter(|p| p.opacity == 1.0).count();
+        Effects::new(scene.lights.len(), visible, opaque, settings)
+    }
+}
+
+/// `L_scale` of MODEL.md §6: the largest channel value among `I_B`, `C_i`, `E_j`
+/// (particles with `Θ = 0` are left out, as they are at load).
+pub fn l_scale(scene: &Scene) -> f64 {
+    let colors = scene.particles.iter().filter(|p| p.opacity > 0.0).map(|p| p.color);
+    let (_, hi) = input_bounds(
+        scene.image.background,
+        colors.chain(scene.lights.iter().map(|l| l.intensity())),
+    );
+    hi.iter().fold(0.0f64, |a, &b| a.max(b))
+}
+
+/// Per channel, the smallest and largest value among the background and `colors`.
+fn input_bounds(background: [f64; 3], colors: impl Iterator<Item = [f64; 3]>) -> ([f64; 3], [f64; 3]) {
+    let (mut lo, mut hi) = (background, background);
+    for c in colors {
+        for k in 0..3 {
+            lo[k] = lo[k].min(c[k]);
+            hi[k] = hi[k].max(c[k]);
+        }
+    }
+    (lo, hi)
+}
+
+impl PreparedScene {
+    /// Prepare a validated scene: drop `Θ = 0` particles (they change nothing, MODEL.md
+    /// §5), compute `σ`, build the tree.
+    pub fn new(scene: Scene, preset: BvhPreset) -> PreparedScene {
+        let camera = Camera::new(&scene.camera, &scene.image);
+        let total = scene.particles.len();
+        // Convert in place where the allocation allows: Particle and Sphere are the same size.
+        let spheres: Vec<Sphere> = scene
+            .particles
+            .into_iter()
+            .filter(|p| p.opacity > 0.0)
+            .map(|p| Sphere::from_particle(&p))
+            .collect();
+        let dropped_transparent = total - spheres.len();
+        let lights: Vec<ModelLight> = scene
+            .lights
+            .iter()
+            .map(|l| match *l {
+                Light::Directional { direction, intensity } => ModelLight {
+                    kind: LightKind::Directional {
+                        to_light: -DVec3::from(direction).normalize(),
+                    },
+                    intensity,
+                },
+                Light::Point { position, intensity } => ModelLight {
+                    kind: LightKind::Point {
+                        position: DVec3::from(position),
+                    },
+                    intensity,
+                },
+            })
+            .collect();
+        let (lo, hi) = input_bounds(
+            scene.image.background,
+            spheres
+                .iter()
+                .map(|s| s.color)
+                .chain(lights.iter().map(|l| l.intensity)),
+        );
+        let l_scale = hi.iter().fold(0.0f64, |a, &b| a.max(b));
+        let opaque_count = spheres.iter().filter(|s| s.is_opaque()).count();
+        let bvh = Bvh::build(&spheres, preset);
+        let grids = match bvh.bounds() {
+            Some(bounds) => {
+                let kinds: Vec<LightKind> = lights.iter().map(|l| l.kind).collect();
+                LightGrid::build_all(&spheres, bounds, &kinds)
+            }
+            None => Vec::new(),
+        };
+        PreparedScene {
+            spheres,
+            bvh,
+            camera,
+            lights,
+            grids,
+            background: scene.image.background,
+            width: scene.image.width,
+            height: scene.image.height,
+            l_scale,
+            lo,
+            hi,
+            dropped_transparent,
+            opaque_count,
+        }
+    }
+
+    /// What the settings make this scene simulate.
+    pub fn effects(&self, settings: &RenderSettings) -> Effects {
+        Effects::new(self.lights.len(), self.spheres.len(), self.opaque_count, settings)
+    }
+
+    /// Bytes held by spheres, tree and light grids.
+    pub fn memory_bytes(&self) -> usize {
+        self.spheres.capacity() * std::mem::size_of::<Sphere>()
+            + self.bvh.memory_bytes()
+            + self.grids.iter().flatten().map(LightGrid::memory_bytes).sum::<usize>()
+    }
+
+    /// The scene as the source term sees it.
+    pub fn source_scene(&self) -> SourceScene<'_> {
+        SourceScene {
+            spheres: &self.spheres,
+            bvh: &self.bvh,
+            lights: &self.lights,
+            grids: &self.grids,
+            walk_stop: 0.0,
+        }
+    }
+}
