@@ -14,6 +14,8 @@
 //! - [`render`]: `render_tile`, pure and synchronous.
 //! - [`image`]: tiles, images, EXR and PNG output written atomically.
 //! - [`settings`]: accuracy presets and render settings.
+//! - [`content`]: BLAKE3 file digests with verifiable chunks; [`scene_source`]: a scene
+//!   as its content-addressed files, and the coordinator's streaming scan of them.
 
 // Channel loops `for c in 0..3` index several arrays at once; iterators would hide the
 // symmetry of the formulas. Shading functions take the symbols of MODEL.md as arguments.
@@ -26,6 +28,7 @@
 
 pub mod bvh;
 pub mod camera;
+pub mod content;
 pub mod formats;
 pub mod geometry;
 pub mod image;
@@ -34,6 +37,7 @@ pub mod model;
 pub mod quadrature;
 pub mod render;
 pub mod scene;
+pub mod scene_source;
 pub mod scheduler;
 pub mod settings;
 

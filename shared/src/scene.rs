@@ -235,6 +235,59 @@ impl Scene {
     /// Parse and validate scene text. `origin` names the text in errors; `base_dir` is
     /// where relative particle-file paths start.
     pub fn from_toml_str(text: &str, origin: &Path, base_dir: &Path) -> Result<Scene, SceneError> {
+        let head = SceneHead::parse(text, origin)?;
+        let paths: Vec<PathBuf> = head.sets.iter().map(|s| base_dir.join(&s.file)).collect();
+        Scene::from_head(head, origin, &paths)
+    }
+
+    /// The scene of a parsed head, with `[[particles]]` set `k` read from `paths[k]`
+    /// (resolved by the caller: next to the scene file, or a worker's verified copy).
+    pub fn from_head(head: SceneHead, origin: &Path, paths: &[PathBuf]) -> Result<Scene, SceneError> {
+        assert_eq!(paths.len(), head.sets.len(), "one path per [[particles]] set");
+        let mut particles = head.inline;
+        for (set, path) in head.sets.iter().zip(paths) {
+            // Appends in place: no second copy of a large set.
+            formats::load_path_into(set, path, &mut particles).map_err(|source| SceneError::Format {
+                path: origin.to_owned(),
+                source,
+            })?;
+        }
+        Ok(Scene {
+            image: head.image,
+            camera: head.camera,
+            lights: head.lights,
+            particles,
+            render: head.render,
+        })
+    }
+
+    /// BLAKE3 over the scene's canonical encoding: every field that can change a pixel,
+    /// in a fixed order, with particles streamed (no copy of the particle array is made).
+    /// Two scenes with equal hashes render to identical images. See [`ContentHasher`].
+    pub fn content_hash(&self) -> blake3::Hash {
+        let mut h = ContentHasher::new(&self.image, &self.camera, &self.lights);
+        h.update(&self.particles);
+        h.finalize()
+    }
+}
+
+/// A scene file parsed and validated, before its particle files are read: everything
+/// but the `[[particles]]` sets' particles.
+#[derive(Clone, Debug)]
+pub struct SceneHead {
+    pub image: ImageSpec,
+    pub camera: CameraSpec,
+    pub lights: Vec<Light>,
+    pub render: RenderSpec,
+    /// The inline `[[particle]]` tables, validated.
+    pub inline: Vec<Particle>,
+    /// The `[[particles]]` tables, in order; their files are not read yet.
+    pub sets: Vec<formats::ParticleSetSpec>,
+}
+
+impl SceneHead {
+    /// Parse and validate scene text (`origin` names it in errors).
+    pub fn parse(text: &str, origin: &Path) -> Result<SceneHead, SceneError> {
         let file: SceneFile = toml::from_str(text).map_err(|e| SceneError::Parse {
             path: origin.to_owned(),
             message: e.to_string().trim_end().to_owned(),
@@ -254,8 +307,7 @@ impl Scene {
             })
             .collect::<Result<Vec<_>, _>>()?;
         validate_render(&file.render).map_err(invalid)?;
-
-        let mut particles = Vec::with_capacity(file.particle.len());
+        let mut inline = Vec::with_capacity(file.particle.len());
         for (i, p) in file.particle.iter().enumerate() {
             let particle = Particle {
                 center: p.center,
@@ -265,42 +317,74 @@ impl Scene {
             };
             validate_particle(&particle)
                 .map_err(|m| invalid(format!("particle {i} (the {}. [[particle]] table): {m}", i + 1)))?;
-            particles.push(particle);
+            inline.push(particle);
         }
-        for set in &file.particles {
-            // Appends in place: no second copy of a large set.
-            formats::load_set_into(set, base_dir, &mut particles).map_err(|source| SceneError::Format {
-                path: origin.to_owned(),
-                source,
-            })?;
-        }
-        Ok(Scene {
+        Ok(SceneHead {
             image: file.image,
             camera: file.camera,
             lights,
-            particles,
             render: file.render,
+            inline,
+            sets: file.particles,
         })
     }
+}
 
-    /// BLAKE3 over the scene's canonical encoding: every field that can change a pixel,
-    /// in a fixed order, with particles streamed (no copy of the particle array is made).
-    /// Two scenes with equal hashes render to identical images.
-    pub fn content_hash(&self) -> blake3::Hash {
-        let mut h = blake3::Hasher::new();
-        h.update(b"kugel-scene-v1\0");
+/// The scene's content hash, fed with particles batch by batch, so that a scene can be
+/// hashed while it streams past (the coordinator never holds the particles):
+///
+/// `BLAKE3("kugel-scene-v2\0" ‖ len(H) ‖ H ‖ P_0 ‖ … ‖ P_{n−1} ‖ n)`, where `H` is the
+/// postcard encoding of `(image, camera, lights)`, each `P_i` is the particle's seven
+/// f64 (centre, radius, colour, opacity) little-endian, and lengths are u64
+/// little-endian. The count comes last because a stream knows it only at its end.
+pub struct ContentHasher {
+    hasher: blake3::Hasher,
+    staged: Vec<u8>,
+    count: u64,
+}
+
+/// Bytes of the staging buffer: big updates keep BLAKE3 on its SIMD path.
+const STAGE: usize = 64 << 10;
+
+impl ContentHasher {
+    pub fn new(image: &ImageSpec, camera: &CameraSpec, lights: &[Light]) -> ContentHasher {
+        let mut hasher = blake3::Hasher::new();
+        hasher.update(b"kugel-scene-v2\0");
         // `[render]` is not part of the scene's identity: settings are recorded on their own.
-        let header = postcard::to_stdvec(&(&self.image, &self.camera, &self.lights))
+        let header = postcard::to_stdvec(&(image, camera, lights))
             .expect("postcard encodes plain structs into a Vec without failing");
-        h.update(&(header.len() as u64).to_le_bytes());
-        h.update(&header);
-        h.update(&(self.particles.len() as u64).to_le_bytes());
-        for p in &self.particles {
+        hasher.update(&(header.len() as u64).to_le_bytes());
+        hasher.update(&header);
+        ContentHasher {
+            hasher,
+            staged: Vec::with_capacity(STAGE),
+            count: 0,
+        }
+    }
+
+    /// Add the next particles, in scene order.
+    pub fn update(&mut self, particles: &[Particle]) {
+        for p in particles {
             for v in p.center.iter().chain([&p.radius]).chain(&p.color).chain([&p.opacity]) {
-                h.update(&v.to_le_bytes());
+                self.staged.extend_from_slice(&v.to_le_bytes());
+            }
+            if self.staged.len() + 56 > STAGE {
+                self.hasher.update(&self.staged);
+                self.staged.clear();
             }
         }
-        h.finalize()
+        self.count += particles.len() as u64;
+    }
+
+    /// Particles hashed so far.
+    pub fn count(&self) -> u64 {
+        self.count
+    }
+
+    pub fn finalize(mut self) -> blake3::Hash {
+        self.hasher.update(&self.staged);
+        self.hasher.update(&self.count.to_le_bytes());
+        self.hasher.finalize()
     }
 }
 
