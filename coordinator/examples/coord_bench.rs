@@ -9,16 +9,16 @@
 //!     cargo run --release -p kugel-coordinator --example coord_bench -- \
 //!         [--width 2048] [--height 1024] [--tile-size 8] [--workers 4] [--journal] [--verify-fraction F]
 
-use std::path::Path;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Result};
-use kugel_coordinator::serve::{self, Job, JobSpec, Timing};
+use kugel_coordinator::serve::{self, Job, JobSpec};
 use kugel_protocol::{client_handshake, expect_frame, AuthKey, Bytes, CoordMsg, Role, TileResult, WorkerMsg};
+use kugel_shared::content::CHUNK_SIZE;
 use kugel_shared::image::{Pixel, Tile, TileImage};
+use kugel_shared::scene_source::scan;
 use kugel_shared::settings::RenderSettings;
-use kugel_shared::Scene;
 use tokio::net::{TcpListener, TcpStream};
 
 struct Args {
@@ -104,7 +104,10 @@ fn main() -> Result<()> {
         "[image]\nwidth = {}\nheight = {}\n[camera]\neye = [0.0, 0.0, 5.0]\nlook_at = [0.0, 0.0, 0.0]\n",
         args.width, args.height
     );
-    let scene = Scene::from_toml_str(&text, Path::new("bench.toml"), Path::new("."))?;
+    let scene_dir = tempfile::tempdir()?;
+    let scene_path = scene_dir.path().join("bench.toml");
+    std::fs::write(&scene_path, &text)?;
+    let scene = scan(&scene_path, CHUNK_SIZE)?;
     let grid = Tile::grid(args.width, args.height, args.tile_size);
     // Precompute each tile's pixels (distinct per tile) and hash.
     let tiles: Arc<Vec<(Bytes, [u8; 32])>> = Arc::new(
@@ -129,16 +132,12 @@ fn main() -> Result<()> {
     );
     let journal_dir = tempfile::tempdir()?;
     let job = Job::open(JobSpec {
-        scene,
-        scene_path: None,
         output: "bench.exr".into(),
-        settings: RenderSettings::default(),
-        bvh: Default::default(),
         tile_size: args.tile_size,
         verify_fraction: args.verify_fraction,
         verify_seed: Some(1),
         journal: args.journal.then(|| journal_dir.path().join("journal")),
-        timing: Timing::default(),
+        ..JobSpec::new(scene, RenderSettings::default())
     })?;
     let token = kugel_protocol::random_token();
     let key = AuthKey::from_token(&token).map_err(|e| anyhow!(e))?;

@@ -42,10 +42,15 @@ pub struct SettingsArgs {
 impl SettingsArgs {
     /// The scene's `[render]` settings with these overrides applied.
     pub fn settings(&self, scene: &Scene) -> Result<RenderSettings> {
-        let mut s = RenderSettings::from_spec(&scene.render);
+        self.settings_for(&scene.render)
+    }
+
+    /// [`SettingsArgs::settings`] from the `[render]` table alone.
+    pub fn settings_for(&self, render: &kugel_shared::scene::RenderSpec) -> Result<RenderSettings> {
+        let mut s = RenderSettings::from_spec(render);
         if let Some(a) = self.accuracy {
             s.accuracy = a;
-            if scene.render.tolerance.is_none() {
+            if render.tolerance.is_none() {
                 s.tolerance = a.tolerance();
             }
         }
@@ -106,6 +111,9 @@ pub struct RenderArgs {
     /// Tile size in pixels (changes scheduling, never pixels).
     #[arg(long, default_value_t = 32)]
     pub tile_size: u32,
+    /// Show the coordinator's and workers' log (info level); by default only warnings and errors.
+    #[arg(short, long)]
+    pub verbose: bool,
     #[command(flatten)]
     pub settings: SettingsArgs,
 }
@@ -118,35 +126,59 @@ pub fn run_render(args: &RenderArgs) -> Result<()> {
     if !(0.0..=1.0).contains(&args.verify_fraction) {
         bail!("--verify-fraction must be in [0, 1], got {}", args.verify_fraction);
     }
-    let spinner = stage("loading the scene and its particle files");
-    let scene = load_scene(&args.scene);
-    spinner.finish_and_clear();
-    let scene = scene?;
-    let settings = args.settings.settings(&scene)?;
-    let effects = Effects::of_scene(&scene, &settings);
-    let l_scale = l_scale(&scene);
-    let t_load = t0.elapsed();
-    let (image, how) = if args.in_process {
+    let (image, how, effects, l_scale, t_load, settings) = if args.in_process {
+        let spinner = stage("loading the scene and its particle files");
+        let scene = load_scene(&args.scene);
+        spinner.finish_and_clear();
+        let scene = scene?;
+        let settings = args.settings.settings(&scene)?;
+        let effects = Effects::of_scene(&scene, &settings);
+        let l_scale = l_scale(&scene);
+        let t_load = t0.elapsed();
         let pool = thread_pool(args.threads)?;
         let spinner = stage(&format!("building the BVH over {} particles", scene.particles.len()));
         let prepared = pool.install(|| PreparedScene::new(scene, args.settings.bvh));
         spinner.finish_and_clear();
         print_scene_line(&prepared);
         let image = pool.install(|| render_with_progress(&prepared, &settings, args.tile_size.max(1)));
-        (image, "in process".to_owned())
+        (image, "in process".to_owned(), effects, l_scale, t_load, settings)
     } else {
-        let spinner = stage(&format!("rendering with {} local worker process(es)", args.workers));
+        // The coordinator scans the scene (validates and hashes it without holding its
+        // particles); the workers read the files themselves.
+        let spinner = stage("checking the scene and hashing its particle files");
+        let scene = kugel_shared::scene_source::scan(&args.scene, kugel_shared::content::CHUNK_SIZE)
+            .map_err(|e| anyhow::anyhow!("{e}"));
+        spinner.finish_and_clear();
+        let scene = scene?;
+        let settings = args.settings.settings_for(&scene.render)?;
+        let effects = Effects::new(
+            scene.lights.len(),
+            scene.visible as usize,
+            scene.opaque as usize,
+            &settings,
+        );
+        let l_scale = scene.l_scale();
+        let t_load = t0.elapsed();
+        eprintln!(
+            "{} particles in {} file(s) ({:.1} MB), rendering with {} local worker process(es)",
+            scene.particles,
+            scene.files.files.len() - 1,
+            scene.files.total_bytes() as f64 / 1e6,
+            args.workers
+        );
         let opts = LocalOptions {
             workers: args.workers,
             threads_per_worker: args.threads,
             tile_size: args.tile_size.max(1),
             bvh: args.settings.bvh,
             verify_fraction: args.verify_fraction,
-            journal: None,
+            progress: true,
+            verbose: args.verbose,
+            ..LocalOptions::default()
         };
-        let image = render_scene_distributed(scene, &args.scene, &settings, &opts);
-        spinner.finish_and_clear();
-        (image?.image, format!("{} worker process(es)", args.workers))
+        let image = render_scene_distributed(scene, &args.scene, &settings, &opts)?.image;
+        let how = format!("{} worker process(es)", args.workers);
+        (image, how, effects, l_scale, t_load, settings)
     };
     let t_render = t0.elapsed() - t_load;
     image.write_exr(&args.output)?;

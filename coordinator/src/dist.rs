@@ -5,9 +5,11 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use anyhow::{anyhow, bail, Context, Result};
-use kugel_protocol::{client_handshake, hex, AuthKey, CoordMsg, Role, WorkerMsg};
+use kugel_protocol::{client_handshake, hex, AuthKey, CoordMsg, Role, WorkerMsg, MAX_FRAME};
 use kugel_shared::bvh::BvhPreset;
+use kugel_shared::content::CHUNK_SIZE;
 use kugel_shared::image::Tile;
+use kugel_shared::scene_source::scan;
 use kugel_shared::settings::{Accuracy, RenderSettings};
 use kugel_shared::{render_tile, PreparedScene, Scene};
 use tokio::net::TcpListener;
@@ -18,8 +20,14 @@ use crate::serve::{self, Job, JobSpec, Timing};
 
 /// Set up logging to stderr (`RUST_LOG` overrides the level, default `info`).
 pub fn init_logging() {
+    init_logging_at("info");
+}
+
+/// Set up logging to stderr at `level` unless `RUST_LOG` says otherwise (`kugel render`
+/// logs warnings and errors only, unless `-v`: its progress bar says the rest).
+pub fn init_logging_at(level: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
@@ -133,7 +141,16 @@ pub fn run_serve(args: &ServeArgs) -> Result<()> {
     }
     let scene_path = args.scene.as_ref().context("a scene file is required")?;
     let output = args.output.clone().context("-o OUT.exr is required")?;
-    let scene = Scene::load(scene_path).map_err(|e| anyhow!("{e}"))?;
+    // Validated and hashed streaming: the coordinator never holds the particles.
+    let scene = scan(scene_path, CHUNK_SIZE).map_err(|e| anyhow!("{e}"))?;
+    eprintln!(
+        "scene {}: {} particles in {} file(s), {:.1} MB, content hash {}",
+        scene_path.display(),
+        scene.particles,
+        scene.files.files.len() - 1,
+        scene.files.total_bytes() as f64 / 1e6,
+        scene.content_hash.to_hex()
+    );
     let mut settings = RenderSettings::from_spec(&scene.render);
     if let Some(a) = args.accuracy {
         settings.accuracy = a;
@@ -153,13 +170,30 @@ pub fn run_serve(args: &ServeArgs) -> Result<()> {
         verify_seed: args.verify_seed,
         journal: args.journal.clone(),
         timing: args.net.timing()?,
+        max_frame: MAX_FRAME,
     };
     serve_and_write(spec, &args.net)
 }
 
 /// Continue a journalled job.
 pub fn run_resume(args: &ResumeArgs) -> Result<()> {
-    let (header, scene) = Journal::load_job(&args.dir)?;
+    let header = Journal::load_job(&args.dir)?;
+    // The journal names the scene file; scan it again, and refuse to go on if it (or a
+    // particle file it names) no longer hashes to the journal's scene.
+    let scene_path = header
+        .scene_path
+        .clone()
+        .with_context(|| format!("the journal in {} names no scene file", args.dir.display()))?;
+    let scene = scan(&scene_path, CHUNK_SIZE).map_err(|e| anyhow!("resuming {}: {e}", args.dir.display()))?;
+    if scene.content_hash.as_bytes() != &header.scene_hash {
+        bail!(
+            "{} (or a particle file it names) changed since the journal in {} was started: its content hash is {}, the journal's {}; restore the files, or start a new job with a new --journal directory",
+            scene_path.display(),
+            args.dir.display(),
+            scene.content_hash.to_hex(),
+            hex(&header.scene_hash)
+        );
+    }
     let spec = JobSpec {
         scene,
         scene_path: header.scene_path.clone(),
@@ -171,6 +205,7 @@ pub fn run_resume(args: &ResumeArgs) -> Result<()> {
         verify_seed: Some(header.verify_seed),
         journal: Some(args.dir.clone()),
         timing: args.net.timing()?,
+        max_frame: MAX_FRAME,
     };
     check_output_dir(&spec.output)?;
     serve_and_write(spec, &args.net)
@@ -193,7 +228,10 @@ fn check_output_dir(output: &Path) -> Result<()> {
 fn serve_and_write(spec: JobSpec, net: &NetArgs) -> Result<()> {
     let key = AuthKey::load(net.token_file.as_deref()).map_err(|e| anyhow!(e))?;
     let output = spec.output.clone();
-    let job = Job::open(spec)?;
+    // The farm's progress on stderr: a bar on a terminal, a line every 5 s in a log.
+    let progress: std::sync::Arc<dyn crate::progress::ProgressSink> =
+        std::sync::Arc::new(crate::progress::Reporter::stderr(Duration::from_secs(5)));
+    let job = Job::open(spec)?.with_progress(progress);
     let total = job.tile_count();
     if job.resumed > 0 {
         eprintln!(
@@ -221,12 +259,13 @@ fn serve_and_write(spec: JobSpec, net: &NetArgs) -> Result<()> {
     let mpath = manifest_path(&output);
     rendered.manifest.write(&mpath)?;
     eprintln!(
-        "wrote {} and {}: {} tiles ({} rendered in this run, {} from the journal), image hash {}",
+        "wrote {} and {}: {} tiles ({} rendered in this run, {} from the journal), scene files sent {:.1} MB, image hash {}",
         output.display(),
         mpath.display(),
         total,
         rendered.committed,
         rendered.resumed,
+        rendered.scene_bytes_sent as f64 / 1e6,
         rendered.manifest.image_hash
     );
     for f in &rendered.manifest.faults {
@@ -431,6 +470,7 @@ pub fn run_status(args: &StatusArgs) -> Result<String> {
             "workers": report.workers.iter().map(|w| serde_json::json!({
                 "id": w.id, "name": w.name, "address": w.address, "threads": w.threads,
                 "connected": w.connected, "tiles_submitted": w.tiles_submitted, "excluded": w.excluded,
+                "scene_bytes_fetched": w.scene_bytes_fetched,
             })).collect::<Vec<_>>(),
         }))? + "\n");
     }

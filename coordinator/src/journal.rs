@@ -10,8 +10,10 @@
 //! has the same pixels both times, and a `Revoke` (a tile decided by a worker later found
 //! faulty) reopens it.
 //!
-//! `DIR/scene.postcard` holds the job's scene (`protocol::encode_scene`), so that `kugel resume DIR` needs nothing
-//! but the directory.
+//! The journal does not copy the scene: its header names the scene file and its content
+//! hash, and `kugel resume DIR` scans that file (and the particle files it names) again
+//! and refuses to go on if the hash differs. A journal's size is the tiles' records:
+//! about 20 bytes a pixel ([`journal_bytes`]).
 
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
@@ -20,15 +22,21 @@ use std::path::{Path, PathBuf};
 
 use kugel_protocol::{hex, Bytes, JobId};
 use kugel_shared::settings::RenderSettings;
-use kugel_shared::Scene;
 use serde::{Deserialize, Serialize};
 
 /// The journal file's name inside the journal directory.
 pub const JOURNAL_FILE: &str = "journal.kgj";
-/// The job's scene (postcard) inside the journal directory.
-pub const SCENE_FILE: &str = "scene.postcard";
-/// Version of the record format.
-pub const JOURNAL_FORMAT: u32 = 1;
+/// Version of the record format (2: no stored scene, scene hash v2).
+pub const JOURNAL_FORMAT: u32 = 2;
+
+/// An upper bound of the bytes a journal of these tiles needs on disk: every tile once,
+/// a fraction `verify_fraction` of them twice (a revoked and re-rendered tile), with
+/// each record's framing, plus the header.
+pub fn journal_bytes(tiles: &[kugel_shared::image::Tile], verify_fraction: f64) -> u64 {
+    let per_tile = |t: &kugel_shared::image::Tile| 4 + 8 + 32 + 8 + 16 + 20 * t.pixel_count() as u64 + 32;
+    let once: u64 = tiles.iter().map(per_tile).sum();
+    once + (once as f64 * verify_fraction.clamp(0.0, 1.0)).ceil() as u64 + 64 * 1024
+}
 
 /// Everything that identifies a job: a journal is only resumed by the same job.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -115,8 +123,6 @@ pub enum JournalError {
     },
     #[error("journal {path} has no valid header record (not a Kugel journal, or from an incompatible version); use a new --journal directory")]
     NoHeader { path: PathBuf },
-    #[error("{path}: the stored scene does not match the journal's scene hash; the journal directory is damaged")]
-    SceneMismatch { path: PathBuf },
     #[error("{path}: {message}")]
     Decode { path: PathBuf, message: String },
 }
@@ -182,19 +188,13 @@ fn parse_records(bytes: &[u8]) -> (Vec<Record>, usize) {
 }
 
 impl Journal {
-    /// Open the journal in `dir` for the job `want`, creating it (and storing `scene`)
-    /// if there is none, or replaying it if there is. A journal of another job is refused.
-    /// On resume, the journal's job id is kept; `want.job_id` is ignored.
-    pub fn open(dir: &Path, want: &JobHeader, scene: &Scene) -> Result<(Journal, Replay), JournalError> {
+    /// Open the journal in `dir` for the job `want`, creating it if there is none, or
+    /// replaying it if there is. A journal of another job is refused. On resume, the
+    /// journal's job id is kept; `want.job_id` is ignored.
+    pub fn open(dir: &Path, want: &JobHeader) -> Result<(Journal, Replay), JournalError> {
         let path = dir.join(JOURNAL_FILE);
         std::fs::create_dir_all(dir).map_err(io_err(dir))?;
         if !path.exists() {
-            let scene_path = dir.join(SCENE_FILE);
-            let bytes = kugel_protocol::encode_scene(scene);
-            kugel_shared::image::write_bytes_atomically(&scene_path, &bytes).map_err(|e| JournalError::Decode {
-                path: scene_path.clone(),
-                message: e.to_string(),
-            })?;
             let file = OpenOptions::new()
                 .create_new(true)
                 .append(true)
@@ -277,20 +277,9 @@ impl Journal {
         })
     }
 
-    /// The header of the journal in `dir` and its stored scene (checked against the
-    /// header's scene hash), for `kugel resume DIR`.
-    pub fn load_job(dir: &Path) -> Result<(JobHeader, Scene), JournalError> {
-        let replay = Journal::replay(&dir.join(JOURNAL_FILE))?;
-        let scene_path = dir.join(SCENE_FILE);
-        let bytes = std::fs::read(&scene_path).map_err(io_err(&scene_path))?;
-        let scene = kugel_protocol::decode_scene(&bytes).map_err(|e| JournalError::Decode {
-            path: scene_path.clone(),
-            message: format!("cannot decode the stored scene: {e}"),
-        })?;
-        if scene.content_hash().as_bytes() != &replay.header.scene_hash {
-            return Err(JournalError::SceneMismatch { path: scene_path });
-        }
-        Ok((replay.header, scene))
+    /// The header of the journal in `dir`, for `kugel resume DIR`.
+    pub fn load_job(dir: &Path) -> Result<JobHeader, JournalError> {
+        Ok(Journal::replay(&dir.join(JOURNAL_FILE))?.header)
     }
 
     /// Append records and fsync: when this returns `Ok`, they survive a crash.
@@ -312,6 +301,7 @@ impl Journal {
 mod tests {
     use super::*;
     use kugel_shared::image::{Pixel, Tile, TileImage};
+    use kugel_shared::Scene;
 
     fn scene() -> Scene {
         let text = r#"
@@ -372,7 +362,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let s = scene();
         let h = header(&s);
-        let (mut j, r) = Journal::open(dir.path(), &h, &s).unwrap();
+        let (mut j, r) = Journal::open(dir.path(), &h).unwrap();
         assert!(r.created);
         j.append(&[tile_record(0, 0.5)]).unwrap();
         j.append(&[tile_record(1, 0.25)]).unwrap();
@@ -383,7 +373,7 @@ mod tests {
         let f = OpenOptions::new().write(true).open(&path).unwrap();
         f.set_len(len - 40).unwrap();
         drop(f);
-        let (mut j, r) = Journal::open(dir.path(), &h, &s).unwrap();
+        let (mut j, r) = Journal::open(dir.path(), &h).unwrap();
         assert!(!r.created);
         assert_eq!(r.tiles.keys().copied().collect::<Vec<_>>(), vec![0]);
         assert!(r.discarded_bytes > 0);
@@ -395,16 +385,14 @@ mod tests {
             assert_eq!(r.discarded_bytes, 0);
             assert_eq!(r.tiles.keys().copied().collect::<Vec<_>>(), vec![1]);
         }
-        let (hdr, sc) = Journal::load_job(dir.path()).unwrap();
-        assert_eq!(hdr, h);
-        assert_eq!(sc.content_hash(), s.content_hash());
+        assert_eq!(Journal::load_job(dir.path()).unwrap(), h);
     }
 
     #[test]
     fn a_flipped_bit_ends_replay_at_that_record() {
         let dir = tempfile::tempdir().unwrap();
         let s = scene();
-        let (mut j, _) = Journal::open(dir.path(), &header(&s), &s).unwrap();
+        let (mut j, _) = Journal::open(dir.path(), &header(&s)).unwrap();
         j.append(&[tile_record(0, 0.5), tile_record(1, 0.5)]).unwrap();
         drop(j);
         let path = dir.path().join(JOURNAL_FILE);
@@ -421,19 +409,19 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let s = scene();
         let h = header(&s);
-        Journal::open(dir.path(), &h, &s).unwrap();
+        Journal::open(dir.path(), &h).unwrap();
         let mut other = h.clone();
         other.tile_size = 8;
-        let err = Journal::open(dir.path(), &other, &s).err().unwrap().to_string();
+        let err = Journal::open(dir.path(), &other).err().unwrap().to_string();
         assert!(err.contains("tile size is 4, this render's is 8"), "{err}");
         let mut other = h.clone();
         other.scene_hash = [9; 32];
-        let err = Journal::open(dir.path(), &other, &s).err().unwrap().to_string();
+        let err = Journal::open(dir.path(), &other).err().unwrap().to_string();
         assert!(err.contains("scene hash"), "{err}");
         // A different job id alone is a resume, not a mismatch.
         let mut same = h.clone();
         same.job_id = [2; 16];
-        let (_, r) = Journal::open(dir.path(), &same, &s).unwrap();
+        let (_, r) = Journal::open(dir.path(), &same).unwrap();
         assert_eq!(r.header.job_id, [1; 16]);
     }
 }

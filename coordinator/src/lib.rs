@@ -10,6 +10,8 @@ pub mod bench;
 pub mod cli;
 pub mod dist;
 pub mod journal;
+pub mod limits;
 pub mod local;
 pub mod manifest;
+pub mod progress;
 pub mod serve;

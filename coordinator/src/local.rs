@@ -9,12 +9,14 @@ use std::time::Duration;
 use anyhow::{bail, Context, Result};
 use kugel_protocol::{random_token, AuthKey, TOKEN_ENV};
 use kugel_shared::bvh::BvhPreset;
+use kugel_shared::content::CHUNK_SIZE;
 use kugel_shared::image::Image;
+use kugel_shared::scene_source::{self, SceneScan};
 use kugel_shared::settings::RenderSettings;
-use kugel_shared::Scene;
 use tokio::net::TcpListener;
 
-use crate::serve::{self, Job, JobSpec, Rendered, Timing};
+use crate::progress::{ProgressSink, Reporter};
+use crate::serve::{self, Job, JobSpec, Rendered};
 
 /// Overrides the path of the worker binary.
 pub const WORKER_BIN_ENV: &str = "KUGEL_WORKER_BIN";
@@ -32,6 +34,14 @@ pub struct LocalOptions {
     pub verify_fraction: f64,
     /// Journal directory, to make the render resumable.
     pub journal: Option<PathBuf>,
+    /// Show progress on stderr (a bar on a terminal, else a line every few seconds).
+    pub progress: bool,
+    /// Workers log at info level (else warnings and errors only, unless `RUST_LOG` says).
+    pub verbose: bool,
+    /// Extra arguments for every `kugel-worker` (tests: `--no-shared-paths`).
+    pub worker_args: Vec<String>,
+    /// The frame limit (tests make it small; see `JobSpec::max_frame`).
+    pub max_frame: u32,
 }
 
 impl Default for LocalOptions {
@@ -43,6 +53,10 @@ impl Default for LocalOptions {
             bvh: BvhPreset::default(),
             verify_fraction: 0.0,
             journal: None,
+            progress: false,
+            verbose: false,
+            worker_args: Vec::new(),
+            max_frame: kugel_protocol::MAX_FRAME,
         }
     }
 }
@@ -79,13 +93,16 @@ pub fn render_distributed(scene_path: &Path, settings: &RenderSettings, opts: &L
 
 /// As [`render_distributed`], with the manifest and counts.
 pub fn render_distributed_full(scene_path: &Path, settings: &RenderSettings, opts: &LocalOptions) -> Result<Rendered> {
-    let scene = Scene::load(scene_path).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let chunk = kugel_shared::content::chunk_size_within(opts.max_frame as u64 / 2).min(CHUNK_SIZE);
+    let scene = scene_source::scan(scene_path, chunk).map_err(|e| anyhow::anyhow!("{e}"))?;
     render_scene_distributed(scene, scene_path, settings, opts)
 }
 
-/// [`render_distributed_full`] for a scene already loaded from `scene_path`.
+/// [`render_distributed_full`] for a scene already scanned from `scene_path`
+/// (`scene_source::scan`): the coordinator never loads the particles, the workers
+/// read the files.
 pub fn render_scene_distributed(
-    scene: Scene,
+    scene: SceneScan,
     scene_path: &Path,
     settings: &RenderSettings,
     opts: &LocalOptions,
@@ -99,18 +116,19 @@ pub fn render_scene_distributed(
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let threads = opts.threads_per_worker.unwrap_or((cores / opts.workers).max(1));
     let worker_bin = worker_binary()?;
-    let job = Job::open(JobSpec {
-        scene,
+    let mut job = Job::open(JobSpec {
         scene_path: std::fs::canonicalize(scene_path).ok(),
-        output: PathBuf::new(),
-        settings: *settings,
         bvh: opts.bvh,
         tile_size: opts.tile_size,
         verify_fraction: opts.verify_fraction,
-        verify_seed: None,
         journal: opts.journal.clone(),
-        timing: Timing::default(),
+        max_frame: opts.max_frame,
+        ..JobSpec::new(scene, *settings)
     })?;
+    if opts.progress {
+        let sink: Arc<dyn ProgressSink> = Arc::new(Reporter::stderr(Duration::from_secs(5)));
+        job = job.with_progress(sink);
+    }
     let token = random_token();
     let key = AuthKey::from_token(&token).map_err(|e| anyhow::anyhow!(e))?;
     // The coordinator needs little: two runtime threads leave the cores to the workers.
@@ -125,8 +143,12 @@ pub fn render_scene_distributed(
         for i in 0..opts.workers {
             let mut cmd = tokio::process::Command::new(&worker_bin);
             cmd.args(["--connect", &addr, "--threads", &threads.to_string(), "--name", &format!("local-{i}")])
+                .args(&opts.worker_args)
                 .env(TOKEN_ENV, &token)
-                .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()))
+                .env(
+                    "RUST_LOG",
+                    std::env::var("RUST_LOG").unwrap_or_else(|_| if opts.verbose { "info" } else { "warn" }.into()),
+                )
                 .stdin(std::process::Stdio::null())
                 .kill_on_drop(true);
             children.push(cmd.spawn().with_context(|| format!("starting {}", worker_bin.display()))?);

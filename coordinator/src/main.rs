@@ -36,7 +36,10 @@ enum Command {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    dist::init_logging();
+    match &cli.command {
+        Command::Render(a) => dist::init_logging_at(if a.verbose { "info" } else { "warn" }),
+        _ => dist::init_logging(),
+    }
     let result = match &cli.command {
         Command::Render(a) => cli::run_render(a),
         Command::Probe(a) => cli::run_probe(a).map(|s| println!("{s}")),

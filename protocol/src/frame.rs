@@ -324,8 +324,8 @@ mod tests {
 
             let (mut a, b) = tokio::io::duplex(64);
             let mut rx = Connection::new(b);
-            // Heartbeat is variant 6, one byte; a second byte is trailing garbage.
-            a.write_all(&[2, 0, 0, 0, 6, 0]).await.unwrap();
+            // Heartbeat is variant 5, one byte; a second byte is trailing garbage.
+            a.write_all(&[2, 0, 0, 0, 5, 0]).await.unwrap();
             assert!(matches!(
                 rx.read_frame::<WorkerMsg>().await,
                 Err(ProtocolError::Trailing(1))

@@ -1,6 +1,6 @@
 //! Kugel's coordinator–worker wire protocol: messages ([`message`]), length-prefixed
 //! framing ([`frame`]), the handshake and its challenge–response authentication
-//! ([`handshake`]), the scene's wire format ([`scene`]).
+//! ([`handshake`]), the scene's transfer in verified chunks ([`transfer`]).
 //!
 //! The renderer library `kugel-shared` knows nothing of networks; this crate is the only
 //! one of the two that depends on tokio.
@@ -9,8 +9,9 @@
 //! encoded with postcard 1.x. The length is checked against the connection's limit
 //! before a single byte of the payload is allocated, so a peer cannot make us allocate
 //! by lying about a length. Before authentication the limit is
-//! [`MAX_HANDSHAKE_FRAME`]; after it, [`MAX_FRAME`] (the scene, which can be large,
-//! travels in one frame).
+//! [`MAX_HANDSHAKE_FRAME`]; after it, [`MAX_FRAME`] for what the coordinator sends and
+//! one tile's result for what a worker sends. The scene never travels in one frame: its
+//! files go in chunks of at most 4 MiB.
 //!
 //! The conversation (`W` worker, `C` coordinator):
 //!
@@ -19,7 +20,8 @@
 //! C: Challenge { magic, version, nonce_c, proof_c = H_k("coordinator" ‖ nonce_w ‖ nonce_c) }
 //! W: Auth { proof_w = H_k("worker" ‖ nonce_c ‖ nonce_w) }          (W checks proof_c first)
 //! C: Welcome(JobInfo)                                               (C checks proof_w first)
-//! W: NeedScene            C: Scene { bytes }                        (unless W has it cached)
+//! W: Fetch { file, chunk } …   C: Chunk { file, chunk, bytes } …    (what W has neither
+//!                                                                   cached nor on a shared path)
 //! W: Ready { scene_hash } (C refuses a hash other than the job's)
 //! W: Request { max }      C: Lease { tiles } | Wait { retry_ms } | Done
 //! W: Result(TileResult) … Heartbeat …
@@ -37,7 +39,7 @@ pub mod frame;
 pub mod handshake;
 pub mod hex;
 pub mod message;
-pub mod scene;
+pub mod transfer;
 
 pub use canonical::tile_from_canonical;
 pub use frame::{expect_frame, Connection, ProtocolError, MAX_FRAME, MAX_HANDSHAKE_FRAME};
@@ -47,4 +49,4 @@ pub use message::{
     coord_msg_name, worker_msg_name, Bytes, CoordMsg, JobId, JobInfo, LeasedTile, Role, StatusReport, TileResult,
     WorkerMsg, WorkerStatus, MAGIC, PROTOCOL_VERSION,
 };
-pub use scene::{decode_scene, encode_scene};
+pub use transfer::{ChunkData, FetchChunk};

@@ -8,13 +8,16 @@ use std::fmt;
 
 use kugel_shared::bvh::BvhPreset;
 use kugel_shared::image::Tile;
+use kugel_shared::scene_source::SceneFiles;
 use kugel_shared::settings::RenderSettings;
 use serde::{Deserialize, Serialize};
+
+use crate::transfer::{ChunkData, FetchChunk};
 
 /// The first bytes of every `Hello` and `Challenge`: "this is Kugel's protocol".
 pub const MAGIC: [u8; 8] = *b"KUGEL\x00D\x01";
 /// Bumped on any change to the messages below; peers of other versions are refused.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// A render job's identity: random per `kugel serve` run, kept across a resume.
 pub type JobId = [u8; 16];
@@ -45,8 +48,6 @@ pub enum WorkerMsg {
     Auth {
         proof: [u8; 32],
     },
-    /// The worker does not have the job's scene cached: send it.
-    NeedScene,
     /// The worker has loaded the scene whose `Scene::content_hash` is `scene_hash`.
     Ready {
         scene_hash: [u8; 32],
@@ -60,6 +61,9 @@ pub enum WorkerMsg {
     Heartbeat,
     /// A status client's question (role `Status` only).
     StatusQuery,
+    /// Before `Ready`: send chunk `chunk` of file `file` of [`JobInfo::files`]
+    /// (see [`crate::transfer`]).
+    Fetch(FetchChunk),
 }
 
 /// A rendered tile: its canonical bytes (`TileImage::canonical_bytes`, which start with
@@ -118,8 +122,10 @@ pub struct JobInfo {
     pub job_id: JobId,
     /// `Scene::content_hash` of the job's scene.
     pub scene_hash: [u8; 32],
-    /// Size of the encoded scene ([`encode_scene`]) the coordinator would send.
-    pub scene_bytes: u64,
+    /// The scene as files: the scene file and each particle file, by BLAKE3 hash with
+    /// their chunks' hashes. The worker loads them from its cache, from the paths listed
+    /// (a shared file system) or fetches them chunk by chunk ([`crate::transfer`]).
+    pub files: SceneFiles,
     pub settings: RenderSettings,
     /// The tree the worker should build (changes speed, never pixels).
     pub bvh: BvhPreset,
@@ -145,10 +151,6 @@ pub enum CoordMsg {
         proof: [u8; 32],
     },
     Welcome(JobInfo),
-    /// The validated scene, as [`encode_scene`] writes it.
-    Scene {
-        bytes: Bytes,
-    },
     Lease {
         job_id: JobId,
         tiles: Vec<LeasedTile>,
@@ -169,6 +171,8 @@ pub enum CoordMsg {
         reason: String,
     },
     Status(StatusReport),
+    /// A chunk a worker asked for with `Fetch`.
+    Chunk(ChunkData),
 }
 
 /// Progress of a job, for `kugel status`.
@@ -195,6 +199,9 @@ pub struct WorkerStatus {
     pub threads: u32,
     pub connected: bool,
     pub tiles_submitted: u64,
+    /// Bytes of the scene's files this worker fetched from the coordinator (0 for one
+    /// that found them in its cache or on a shared file system).
+    pub scene_bytes_fetched: u64,
     /// Set when the worker's result lost a verification vote.
     pub excluded: bool,
 }
@@ -204,12 +211,12 @@ pub fn worker_msg_name(m: &WorkerMsg) -> &'static str {
     match m {
         WorkerMsg::Hello { .. } => "Hello",
         WorkerMsg::Auth { .. } => "Auth",
-        WorkerMsg::NeedScene => "NeedScene",
         WorkerMsg::Ready { .. } => "Ready",
         WorkerMsg::Request { .. } => "Request",
         WorkerMsg::Result(_) => "Result",
         WorkerMsg::Heartbeat => "Heartbeat",
         WorkerMsg::StatusQuery => "StatusQuery",
+        WorkerMsg::Fetch(_) => "Fetch",
     }
 }
 
@@ -218,12 +225,12 @@ pub fn coord_msg_name(m: &CoordMsg) -> &'static str {
     match m {
         CoordMsg::Challenge { .. } => "Challenge",
         CoordMsg::Welcome(_) => "Welcome",
-        CoordMsg::Scene { .. } => "Scene",
         CoordMsg::Lease { .. } => "Lease",
         CoordMsg::Wait { .. } => "Wait",
         CoordMsg::Rejected { .. } => "Rejected",
         CoordMsg::Done => "Done",
         CoordMsg::Refused { .. } => "Refused",
         CoordMsg::Status(_) => "Status",
+        CoordMsg::Chunk(_) => "Chunk",
     }
 }

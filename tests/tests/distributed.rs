@@ -23,14 +23,14 @@ const TOKEN: &str = "integration-test-token-0123456789";
 const LIMIT: Duration = Duration::from_secs(60);
 
 /// `target/<profile>/`, from this test binary's path (`target/<profile>/deps/…`).
-fn profile_dir() -> PathBuf {
+pub(crate) fn profile_dir() -> PathBuf {
     let exe = std::env::current_exe().unwrap();
     exe.parent().and_then(Path::parent).unwrap().to_owned()
 }
 
 /// Paths of `kugel` and `kugel-worker`, built (once per test run) with this test's
 /// profile, so the tests never run stale binaries.
-fn bins() -> &'static (PathBuf, PathBuf) {
+pub(crate) fn bins() -> &'static (PathBuf, PathBuf) {
     static BINS: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
     BINS.get_or_init(|| {
         let dir = profile_dir();
@@ -65,7 +65,7 @@ fn bins() -> &'static (PathBuf, PathBuf) {
 }
 
 /// A 64×48 scene with three particles and one light: renders in milliseconds.
-fn tiny_scene(dir: &Path, shift: f64) -> PathBuf {
+pub(crate) fn tiny_scene(dir: &Path, shift: f64) -> PathBuf {
     let path = dir.join(format!("tiny-{shift}.toml"));
     let text = format!(
         r#"
@@ -109,7 +109,7 @@ opacity = 1.0
 }
 
 /// The in-process render's image hash (hex).
-fn reference_hash(scene: &Path) -> String {
+pub(crate) fn reference_hash(scene: &Path) -> String {
     let s = Scene::load(scene).unwrap();
     let settings = RenderSettings::from_spec(&s.render);
     let prepared = PreparedScene::new(s, BvhPreset::default());
@@ -118,7 +118,7 @@ fn reference_hash(scene: &Path) -> String {
 
 /// Lines a child process writes, collected by a thread, waited on with a deadline.
 #[derive(Clone, Default)]
-struct Log(Arc<(Mutex<Vec<String>>, Condvar)>);
+pub(crate) struct Log(Arc<(Mutex<Vec<String>>, Condvar)>);
 
 impl Log {
     fn collect(pipe: impl Read + Send + 'static) -> Log {
@@ -140,7 +140,7 @@ impl Log {
     }
 
     /// The first line containing `needle`; panics (with the log) after `LIMIT` or at EOF.
-    fn wait_for(&self, needle: &str) -> String {
+    pub(crate) fn wait_for(&self, needle: &str) -> String {
         let (m, c) = &*self.0;
         let deadline = Instant::now() + LIMIT;
         let mut lines = m.lock().unwrap();
@@ -156,15 +156,15 @@ impl Log {
         }
     }
 
-    fn text(&self) -> String {
+    pub(crate) fn text(&self) -> String {
         self.0 .0.lock().unwrap().join("\n")
     }
 }
 
 /// A child process killed when dropped.
-struct Proc {
-    child: Child,
-    stderr: Log,
+pub(crate) struct Proc {
+    pub(crate) child: Child,
+    pub(crate) stderr: Log,
 }
 
 impl Drop for Proc {
@@ -176,7 +176,7 @@ impl Drop for Proc {
 
 impl Proc {
     /// Wait for the process to exit; its success.
-    fn wait(&mut self) -> bool {
+    pub(crate) fn wait(&mut self) -> bool {
         let deadline = Instant::now() + LIMIT;
         loop {
             if let Some(s) = self.child.try_wait().unwrap() {
@@ -198,12 +198,12 @@ impl Proc {
 }
 
 /// A coordinator process and the address it listens on.
-struct Coord {
-    proc: Proc,
-    addr: String,
+pub(crate) struct Coord {
+    pub(crate) proc: Proc,
+    pub(crate) addr: String,
 }
 
-fn serve(args: &[&str]) -> Coord {
+pub(crate) fn serve(args: &[&str]) -> Coord {
     let mut child = Command::new(&bins().0)
         .args(args)
         .args(["--listen", "127.0.0.1:0"])
@@ -221,11 +221,11 @@ fn serve(args: &[&str]) -> Coord {
     Coord { proc, addr }
 }
 
-fn worker(addr: &str, name: &str, env: &[(&str, &str)]) -> Proc {
+pub(crate) fn worker(addr: &str, name: &str, env: &[(&str, &str)]) -> Proc {
     worker_with(addr, name, env, &[])
 }
 
-fn worker_with(addr: &str, name: &str, env: &[(&str, &str)], args: &[&str]) -> Proc {
+pub(crate) fn worker_with(addr: &str, name: &str, env: &[(&str, &str)], args: &[&str]) -> Proc {
     let mut cmd = Command::new(&bins().1);
     cmd.args(["--connect", addr, "--threads", "2", "--name", name])
         .args(args)
@@ -242,7 +242,7 @@ fn worker_with(addr: &str, name: &str, env: &[(&str, &str)], args: &[&str]) -> P
     Proc { child, stderr }
 }
 
-fn status(addr: &str) -> serde_json::Value {
+pub(crate) fn status(addr: &str) -> serde_json::Value {
     let out = Command::new(&bins().0)
         .args(["status", addr, "--json"])
         .env("KUGEL_TOKEN", TOKEN)
@@ -269,7 +269,7 @@ fn wait_tiles_done(addr: &str, n: u64) -> serde_json::Value {
     }
 }
 
-fn manifest_of(out: &Path) -> Manifest {
+pub(crate) fn manifest_of(out: &Path) -> Manifest {
     Manifest::read(&out.with_extension("manifest.json")).unwrap()
 }
 
@@ -722,21 +722,4 @@ fn a_faulty_worker_is_outvoted_reported_and_excluded() {
     assert_eq!(m.faults.len(), 1, "{:?}", m.faults);
     assert_eq!((m.faults[0].worker.as_str(), m.faults[0].tile), ("faulty", 5));
     c.proc.stderr.wait_for("FAULTY WORKER");
-}
-
-#[test]
-fn a_worker_with_a_scene_cache_downloads_a_scene_once() {
-    let dir = tempfile::tempdir().unwrap();
-    let scene = tiny_scene(dir.path(), 0.0);
-    let cache = dir.path().join("cache");
-    for run in 0..2 {
-        let out = dir.path().join(format!("out{run}.exr"));
-        let mut c = serve(&["serve", scene.to_str().unwrap(), "-o", out.to_str().unwrap()]);
-        let mut w = worker_with(&c.addr, "cached", &[], &["--cache-dir", cache.to_str().unwrap()]);
-        assert!(c.proc.wait() && w.wait());
-        assert_eq!(manifest_of(&out).image_hash, reference_hash(&scene));
-        let log = w.stderr.text();
-        // The first job downloads and caches the scene; the second finds it by hash.
-        assert_eq!(log.contains("scene from the cache"), run == 1, "run {run}: {log}");
-    }
 }

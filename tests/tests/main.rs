@@ -9,3 +9,4 @@ mod formats;
 mod hard_cases;
 mod invariants;
 mod model;
+mod transfer;

@@ -4,17 +4,19 @@
 //! The async runtime only talks to the coordinator; tiles render on a dedicated rayon
 //! pool and come back over a channel, so a long tile never delays a heartbeat.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{anyhow, bail, Context, Result};
 use kugel_protocol::{
-    client_handshake, coord_msg_name, decode_scene, expect_frame, hex, AuthKey, Bytes, Connection, CoordMsg, JobInfo,
-    ProtocolError, Role, TileResult, WorkerMsg,
+    client_handshake, coord_msg_name, expect_frame, hex, AuthKey, Bytes, Connection, CoordMsg, JobInfo, ProtocolError,
+    Role, TileResult, WorkerMsg,
 };
 use kugel_shared::image::TileImage;
-use kugel_shared::{render_tile, PreparedScene, Scene};
+use kugel_shared::{render_tile, PreparedScene};
+
+pub mod fetch;
 use tokio::net::TcpStream;
 use tokio::sync::mpsc;
 use tracing::{info, warn};
@@ -22,7 +24,9 @@ use tracing::{info, warn};
 /// The environment variable that makes a worker misbehave on purpose, for testing the
 /// coordinator: `flip-bit:N` flips one bit of tile `N`'s first pixel; `exit-after:N`
 /// quits (as a crash would: the socket closes) after sending `N` results; `hang-after:N`
-/// goes silent after `N` results, holding its leases and its connection.
+/// goes silent after `N` results, holding its leases and its connection;
+/// `corrupt-chunk:N` flips a bit of the `N`-th scene chunk received (0-based), as a
+/// corrupting link would.
 pub const FAULT_ENV: &str = "KUGEL_WORKER_FAULT";
 
 /// A deliberate fault (tests only).
@@ -35,14 +39,17 @@ pub enum Fault {
     ExitAfter(u64),
     /// Stop all work and all messages after sending this many results, but stay connected.
     HangAfter(u64),
+    /// Corrupt the `n`-th chunk of the scene's files received (0-based).
+    CorruptChunk(u64),
 }
 
 impl std::str::FromStr for Fault {
     type Err = String;
     fn from_str(s: &str) -> Result<Fault, String> {
         let (kind, n) = s.split_once(':').unwrap_or((s, ""));
-        let bad =
-            || format!("{FAULT_ENV} must be flip-bit:N, exit-after:N or hang-after:N with N an integer, got {s:?}");
+        let bad = || {
+            format!("{FAULT_ENV} must be flip-bit:N, exit-after:N, hang-after:N or corrupt-chunk:N with N an integer, got {s:?}")
+        };
         let n: u64 = n.parse().map_err(|_| bad())?;
         match kind {
             "flip-bit" => Ok(Fault::FlipBit {
@@ -50,6 +57,7 @@ impl std::str::FromStr for Fault {
             }),
             "exit-after" => Ok(Fault::ExitAfter(n)),
             "hang-after" => Ok(Fault::HangAfter(n)),
+            "corrupt-chunk" => Ok(Fault::CorruptChunk(n)),
             _ => Err(bad()),
         }
     }
@@ -62,8 +70,11 @@ pub struct WorkerOptions {
     pub threads: usize,
     /// Name for the coordinator's logs and `kugel status`.
     pub name: String,
-    /// Directory of scenes by hash; a scene found here is not downloaded again.
+    /// Directory of the scene's files by hash; a file found here is not fetched again.
     pub cache_dir: Option<PathBuf>,
+    /// Read the scene's files where the coordinator reads them, if this machine sees
+    /// them and they hash right (default); else always fetch them.
+    pub shared_paths: bool,
     pub fault: Option<Fault>,
 }
 
@@ -81,6 +92,7 @@ impl WorkerOptions {
             threads: threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)),
             name: format!("{host}:{}", std::process::id()),
             cache_dir: None,
+            shared_paths: true,
             fault,
         })
     }
@@ -90,6 +102,10 @@ impl WorkerOptions {
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct WorkerReport {
     pub tiles_rendered: u64,
+    /// Bytes of the scene's files fetched from the coordinator.
+    pub scene_bytes_fetched: u64,
+    /// Chunks that failed their hash on arrival and were fetched again.
+    pub chunks_refetched: u64,
 }
 
 /// Connect to `addr`, retrying until `timeout` (the coordinator may still be starting).
@@ -134,15 +150,51 @@ pub async fn run(stream: TcpStream, key: &AuthKey, opts: &WorkerOptions) -> Resu
         }
     };
     info!(job = %hex(&info.job_id), scene = %hex(&info.scene_hash), "joined");
-    let scene = obtain_scene(&mut conn, &info, opts.cache_dir.as_deref()).await?;
-    let scene_hash = *scene.content_hash().as_bytes();
-    let prepared = on_pool(&pool, {
-        let bvh = info.bvh;
-        move || PreparedScene::new(scene, bvh)
-    })
-    .await?;
-    conn.send(&WorkerMsg::Ready { scene_hash }).await?;
-    render_loop(conn, pool, Arc::new(prepared), &info, opts).await
+    let heartbeat = Duration::from_millis(info.heartbeat_ms.max(10));
+    let fetch_opts = fetch::FetchOptions {
+        cache_dir: opts.cache_dir.clone(),
+        shared_paths: opts.shared_paths,
+        corrupt_chunk: match opts.fault {
+            Some(Fault::CorruptChunk(n)) => Some(n),
+            _ => None,
+        },
+    };
+    let files = fetch::obtain(&mut conn, &info.files, &fetch_opts, heartbeat).await?;
+    // Load and prepare on the render pool, heartbeating meanwhile (a big scene takes
+    // minutes). The particles are parsed straight into the scene's array and converted
+    // in place; the files' pages are released window by window.
+    let (job_files, want, bvh) = (info.files.clone(), info.scene_hash, info.bvh);
+    let local = files.local.clone();
+    let prepare = on_pool(&pool, move || -> Result<PreparedScene> {
+        let scene = job_files.load(&local).map_err(|e| anyhow!("{e}"))?;
+        let got = scene.content_hash();
+        if got.as_bytes() != &want {
+            bail!(
+                "the scene loaded from its files hashes to {}, the job's to {}: this worker's build reads the files differently (use the coordinator's version, renderer {})",
+                got.to_hex(),
+                hex(&want),
+                kugel_shared::RENDERER_VERSION
+            );
+        }
+        Ok(PreparedScene::new(scene, bvh))
+    });
+    let prepared = {
+        tokio::pin!(prepare);
+        let mut beat = tokio::time::interval(heartbeat);
+        beat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tokio::select! {
+                r = &mut prepare => break r??,
+                _ = beat.tick() => conn.send(&WorkerMsg::Heartbeat).await?,
+            }
+        }
+    };
+    drop(files._temp);
+    conn.send(&WorkerMsg::Ready { scene_hash: want }).await?;
+    let mut report = render_loop(conn, pool, Arc::new(prepared), &info, opts).await?;
+    report.scene_bytes_fetched = files.fetched;
+    report.chunks_refetched = files.refetched;
+    Ok(report)
 }
 
 /// Run `f` on the render pool and await its result without blocking the runtime.
@@ -152,60 +204,6 @@ async fn on_pool<T: Send + 'static>(pool: &rayon::ThreadPool, f: impl FnOnce() -
         let _ = tx.send(f());
     });
     rx.await.map_err(|_| anyhow!("a render thread panicked"))
-}
-
-/// The job's scene: from the cache if it holds one with the right hash, else from the
-/// coordinator (then cached).
-async fn obtain_scene(conn: &mut Connection<TcpStream>, info: &JobInfo, cache: Option<&Path>) -> Result<Scene> {
-    let cached = cache.map(|d| d.join(format!("{}.scene", hex(&info.scene_hash))));
-    if let Some(path) = &cached {
-        if let Ok(bytes) = std::fs::read(path) {
-            match decode_checked(bytes, info.scene_hash).await {
-                Ok(s) => {
-                    info!(path = %path.display(), "scene from the cache");
-                    return Ok(s);
-                }
-                Err(e) => warn!(path = %path.display(), "ignoring cached scene: {e}"),
-            }
-        }
-    }
-    conn.send(&WorkerMsg::NeedScene).await?;
-    let bytes = match expect_frame::<_, CoordMsg>(conn, "Scene", Duration::from_secs(600)).await? {
-        CoordMsg::Scene { bytes } => bytes.0,
-        CoordMsg::Refused { reason } => bail!("the coordinator refused us: {reason}"),
-        other => {
-            return Err(ProtocolError::Unexpected {
-                got: coord_msg_name(&other).into(),
-                expected: "Scene",
-            }
-            .into())
-        }
-    };
-    let to_cache = cached.as_ref().map(|_| bytes.clone());
-    let scene = decode_checked(bytes, info.scene_hash).await?;
-    if let (Some(path), Some(bytes)) = (&cached, to_cache) {
-        if let Some(dir) = path.parent() {
-            let _ = std::fs::create_dir_all(dir);
-        }
-        if let Err(e) = kugel_shared::image::write_bytes_atomically(path, &bytes) {
-            warn!("cannot cache the scene: {e}");
-        }
-    }
-    Ok(scene)
-}
-
-/// Decode a postcard scene and check it against the job's hash (off the runtime: a big
-/// scene takes a while).
-async fn decode_checked(bytes: Vec<u8>, want: [u8; 32]) -> Result<Scene> {
-    tokio::task::spawn_blocking(move || {
-        let scene = decode_scene(&bytes).map_err(|e| anyhow!("undecodable scene from the coordinator: {e}"))?;
-        let got = scene.content_hash();
-        if got.as_bytes() != &want {
-            bail!("scene hash {} differs from the job's {}", got.to_hex(), hex(&want));
-        }
-        Ok(scene)
-    })
-    .await?
 }
 
 /// Render one tile and hash its canonical bytes (on a pool thread).

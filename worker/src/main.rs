@@ -26,9 +26,14 @@ struct Args {
     /// Name shown in the coordinator's logs and `kugel status`; default: HOST:PID.
     #[arg(long)]
     name: Option<String>,
-    /// Keep scenes here by hash, so a later job with the same scene skips the download.
+    /// Keep the scene's files here by BLAKE3 hash, so a later job or a reconnect fetches
+    /// nothing it has (an interrupted download resumes).
     #[arg(long)]
     cache_dir: Option<PathBuf>,
+    /// Always fetch the scene's files from the coordinator, even where this machine sees
+    /// them at the coordinator's paths (a shared file system).
+    #[arg(long)]
+    no_shared_paths: bool,
     /// Seconds to keep trying to reach the coordinator.
     #[arg(long, default_value_t = 60)]
     connect_timeout: u64,
@@ -59,6 +64,7 @@ fn run(args: Args) -> Result<()> {
         opts.name = n;
     }
     opts.cache_dir = args.cache_dir;
+    opts.shared_paths = !args.no_shared_paths;
     // One runtime thread is plenty: it only moves messages; tiles render on rayon.
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     rt.block_on(async {

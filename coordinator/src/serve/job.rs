@@ -2,25 +2,26 @@
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::Arc;
 
 use anyhow::{bail, Result};
-use kugel_protocol::{random_bytes, tile_from_canonical, JobId};
+use kugel_protocol::{random_bytes, tile_from_canonical, JobId, MAX_FRAME};
 use kugel_shared::bvh::BvhPreset;
 use kugel_shared::image::{Image, Tile};
+use kugel_shared::scene_source::SceneScan;
 use kugel_shared::scheduler::{LeasePolicy, Scheduler};
 use kugel_shared::settings::RenderSettings;
-use kugel_shared::Scene;
 use tracing::warn;
 
 use crate::journal::{JobHeader, Journal, JOURNAL_FORMAT};
+use crate::limits;
 
 use super::Timing;
 
 /// What to render and how to distribute it.
 #[derive(Clone, Debug)]
 pub struct JobSpec {
-    pub scene: Scene,
+    /// The scene as the coordinator knows it: scanned, not loaded (`scene_source::scan`).
+    pub scene: SceneScan,
     pub scene_path: Option<PathBuf>,
     /// The image path recorded in the journal (for `kugel resume DIR`).
     pub output: PathBuf,
@@ -34,6 +35,28 @@ pub struct JobSpec {
     /// Journal directory; without one, nothing survives a crash.
     pub journal: Option<PathBuf>,
     pub timing: Timing,
+    /// The largest frame the coordinator sends or accepts ([`MAX_FRAME`]; tests make it
+    /// small): the scene's chunks and every tile's result must fit.
+    pub max_frame: u32,
+}
+
+impl JobSpec {
+    /// A spec with the defaults `kugel serve` uses for what it does not set.
+    pub fn new(scene: SceneScan, settings: RenderSettings) -> JobSpec {
+        JobSpec {
+            scene,
+            scene_path: None,
+            output: PathBuf::new(),
+            settings,
+            bvh: BvhPreset::default(),
+            tile_size: 32,
+            verify_fraction: 0.0,
+            verify_seed: None,
+            journal: None,
+            timing: Timing::default(),
+            max_frame: MAX_FRAME,
+        }
+    }
 }
 
 /// A job ready to serve: journal replayed, scheduler and image seeded with its tiles.
@@ -42,10 +65,12 @@ pub struct Job {
     pub(super) bvh: BvhPreset,
     pub(super) timing: Timing,
     pub(super) tiles: Vec<Tile>,
-    pub(super) scene_bytes: Arc<Vec<u8>>,
+    pub(super) scene: SceneScan,
+    pub(super) max_frame: u32,
     pub(super) sched: Scheduler,
     pub(super) image: Image,
     pub(super) journal: Option<Journal>,
+    pub(super) progress: Option<std::sync::Arc<dyn crate::progress::ProgressSink>>,
     /// Tiles restored from the journal.
     pub resumed: usize,
     /// Bytes of a torn journal tail discarded on replay.
@@ -76,14 +101,31 @@ impl Job {
             bail!("--tile-size must be at least 1");
         }
         let (w, h) = (spec.scene.image.width, spec.scene.image.height);
+        // Limits, before any work: each error names the value and what to change.
+        limits::check_image_memory(w, h)?;
+        limits::check_tile_frame(spec.tile_size, spec.max_frame)?;
         let tiles = Tile::grid(w, h, spec.tile_size);
         if tiles.len() > u32::MAX as usize {
             bail!("{} tiles is too many; use a larger --tile-size", tiles.len());
         }
+        if let Some(dir) = &spec.journal {
+            limits::check_journal_space(dir, &tiles, spec.verify_fraction)?;
+        }
+        for f in &spec.scene.files.files {
+            let chunk = f.digest.chunk_size as u64 + limits::TILE_FRAME_OVERHEAD;
+            if chunk > spec.max_frame as u64 {
+                bail!(
+                    "{} was hashed in chunks of {} bytes, more than the frame limit of {} bytes",
+                    f.name,
+                    f.digest.chunk_size,
+                    spec.max_frame
+                );
+            }
+        }
         let want = JobHeader {
             format: JOURNAL_FORMAT,
             job_id: random_bytes::<16>(),
-            scene_hash: *spec.scene.content_hash().as_bytes(),
+            scene_hash: *spec.scene.content_hash.as_bytes(),
             settings: spec.settings,
             width: w,
             height: h,
@@ -100,7 +142,7 @@ impl Job {
         let (header, journal, restored, discarded_bytes) = match &spec.journal {
             None => (want, None, BTreeMap::new(), 0),
             Some(dir) => {
-                let (j, replay) = Journal::open(dir, &want, &spec.scene)?;
+                let (j, replay) = Journal::open(dir, &want)?;
                 if !replay.created
                     && (replay.header.verify_fraction != want.verify_fraction
                         || spec.verify_seed.is_some_and(|s| s != replay.header.verify_seed))
@@ -135,19 +177,26 @@ impl Job {
         if discarded_bytes > 0 {
             warn!("discarded a torn journal record ({discarded_bytes} bytes) at the end of the journal");
         }
-        let scene_bytes = Arc::new(kugel_protocol::encode_scene(&spec.scene));
         Ok(Job {
             header,
             bvh: spec.bvh,
             timing: spec.timing,
             tiles,
-            scene_bytes,
+            scene: spec.scene,
+            max_frame: spec.max_frame,
+            progress: None,
             sched,
             image,
             journal,
             resumed,
             discarded_bytes,
         })
+    }
+
+    /// Report progress to `sink` while the job runs (every 200 ms, and once at the end).
+    pub fn with_progress(mut self, sink: std::sync::Arc<dyn crate::progress::ProgressSink>) -> Job {
+        self.progress = Some(sink);
+        self
     }
 
     pub fn job_id(&self) -> JobId {

@@ -10,6 +10,7 @@
 
 use std::collections::BTreeMap;
 use std::future::Future;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{mpsc as std_mpsc, Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
@@ -22,7 +23,9 @@ use tokio::sync::{mpsc, Notify};
 use tracing::{info, warn};
 
 use crate::manifest::{self, FaultReport, Manifest, MANIFEST_FORMAT};
+use crate::progress::{Progress, ProgressSink};
 
+mod chunks;
 mod job;
 mod journal_writer;
 mod session;
@@ -66,6 +69,8 @@ pub struct Rendered {
     pub resumed: usize,
     /// Tiles verified and committed in this run.
     pub committed: usize,
+    /// Bytes of the scene's files sent to workers (none for workers that had them).
+    pub scene_bytes_sent: u64,
 }
 
 /// A worker as the coordinator sees it.
@@ -76,6 +81,8 @@ struct Peer {
     connected: bool,
     submitted: u64,
     excluded: bool,
+    /// Bytes of the scene's files it fetched from us.
+    fetched: u64,
     tx: mpsc::UnboundedSender<CoordMsg>,
 }
 
@@ -102,7 +109,12 @@ struct Shared {
     key: AuthKey,
     info: JobInfo,
     tiles: Vec<Tile>,
-    scene_bytes: Arc<Vec<u8>>,
+    /// The scene's files, open for serving chunks.
+    files: Vec<chunks::ServedFile>,
+    scene_bytes_sent: AtomicU64,
+    /// The largest frame we send or accept.
+    max_frame: u32,
+    progress: Option<Arc<dyn ProgressSink>>,
     timing: Timing,
     epoch: Instant,
     started: Instant,
@@ -135,17 +147,20 @@ pub async fn run(
         bvh,
         timing,
         tiles,
-        scene_bytes,
+        scene,
+        max_frame,
         sched,
         image,
         journal,
         resumed,
+        progress,
         ..
     } = job;
+    let files = chunks::open_files(&scene.files)?;
     let info = JobInfo {
         job_id: header.job_id,
         scene_hash: header.scene_hash,
-        scene_bytes: scene_bytes.len() as u64,
+        files: scene.files,
         settings: header.settings,
         bvh,
         heartbeat_ms: timing.heartbeat.as_millis() as u64,
@@ -169,7 +184,10 @@ pub async fn run(
         key,
         info,
         tiles,
-        scene_bytes,
+        files,
+        scene_bytes_sent: AtomicU64::new(0),
+        max_frame,
+        progress,
         timing,
         epoch: Instant::now(),
         started: Instant::now(),
@@ -235,7 +253,10 @@ pub async fn run(
         };
         bail!("{e}{hint}");
     }
-    let st = shared.lock();
+    if let Some(p) = &shared.progress {
+        p.finish(&progress_of(&shared));
+    }
+    let mut st = shared.lock();
     let hashes = st.sched.hashes().context("the job ended with tiles missing")?;
     let manifest = Manifest {
         format: MANIFEST_FORMAT.to_owned(),
@@ -256,11 +277,32 @@ pub async fn run(
         faults: st.faults.clone(),
     };
     Ok(Rendered {
-        image: st.image.clone(),
+        // Moved, not copied: the coordinator's memory is one image.
+        image: std::mem::replace(&mut st.image, Image::new(0, 0)),
         manifest,
         resumed: shared.resumed,
         committed: st.committed,
+        scene_bytes_sent: shared.scene_bytes_sent.load(Ordering::Relaxed),
     })
+}
+
+/// A snapshot of the job's progress (one short hold of the lock).
+fn progress_of(shared: &Shared) -> Progress {
+    let st = shared.lock();
+    let pixels_done = (0..shared.tiles.len() as u32)
+        .filter(|&i| st.sched.is_done(i))
+        .map(|i| shared.tiles[i as usize].pixel_count() as u64)
+        .sum();
+    Progress {
+        tiles_total: shared.tiles.len() as u64,
+        tiles_done: st.sched.done_count() as u64,
+        pixels_total: shared.tiles.iter().map(|t| t.pixel_count() as u64).sum(),
+        pixels_done,
+        resumed_tiles: shared.resumed as u64,
+        workers_connected: st.peers.values().filter(|p| p.connected).count() as u64,
+        scene_bytes_sent: shared.scene_bytes_sent.load(Ordering::Relaxed),
+        elapsed: shared.started.elapsed(),
+    }
 }
 
 async fn serve_until_done(
@@ -272,6 +314,8 @@ async fn serve_until_done(
     let tick = (shared.timing.lease_timeout / 4).clamp(Duration::from_millis(10), Duration::from_millis(500));
     let mut ticker = tokio::time::interval(tick);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut progress_tick = tokio::time::interval(Duration::from_millis(200));
+    progress_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut next_id: WorkerId = 1;
     loop {
         {
@@ -292,6 +336,11 @@ async fn serve_until_done(
                 bail!("interrupted");
             }
             _ = shared.changed.notified() => {}
+            _ = progress_tick.tick(), if shared.progress.is_some() => {
+                if let Some(p) = &shared.progress {
+                    p.update(&progress_of(shared));
+                }
+            }
             _ = ticker.tick() => {
                 let now = shared.now();
                 let released = shared.lock().sched.expire(now);

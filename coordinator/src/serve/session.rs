@@ -5,15 +5,17 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 
 use anyhow::{bail, Result};
+use kugel_protocol::transfer::MAX_FETCHES_IN_FLIGHT;
 use kugel_protocol::{
-    expect_frame, hex, random_bytes, worker_msg_name, Bytes, Connection, CoordMsg, LeasedTile, ProtocolError, Role,
-    WorkerMsg, MAGIC, MAX_FRAME, PROTOCOL_VERSION,
+    expect_frame, hex, random_bytes, worker_msg_name, Connection, CoordMsg, LeasedTile, ProtocolError, Role, WorkerMsg,
+    MAGIC, PROTOCOL_VERSION,
 };
 use kugel_shared::scheduler::WorkerId;
 use tokio::net::TcpStream;
 use tokio::sync::mpsc;
 use tracing::{debug, info, warn};
 
+use super::chunks::serve_fetch;
 use super::status::status_session;
 use super::verdict::on_result;
 use super::{Peer, Shared};
@@ -98,7 +100,7 @@ pub(super) async fn session(shared: &Arc<Shared>, stream: TcpStream, addr: Socke
     // Authenticated. Nothing a worker sends is bigger than one tile's result, so an
     // authenticated peer cannot make us allocate more than that either.
     let largest = shared.tiles.iter().map(|t| t.pixel_count()).max().unwrap_or(0);
-    let limit = (16 + 20 * largest as u64 + 4096).min(MAX_FRAME as u64) as u32;
+    let limit = (16 + 20 * largest as u64 + 4096).min(shared.max_frame as u64) as u32;
     conn.set_max_frame(limit);
     match role {
         Role::Status => status_session(shared, &mut conn).await,
@@ -121,54 +123,11 @@ pub(super) async fn worker_session(
 ) -> Result<()> {
     let (tx, mut rx) = mpsc::unbounded_channel();
     conn.send(&CoordMsg::Welcome(shared.info.clone())).await?;
-    // The worker has the scene cached, or asks for it.
-    let hs = shared.timing.handshake;
-    let mut msg: WorkerMsg = expect_frame(conn, "NeedScene or Ready", hs).await?;
-    if msg == WorkerMsg::NeedScene {
-        conn.send(&CoordMsg::Scene {
-            bytes: Bytes(shared.scene_bytes.to_vec()),
-        })
-        .await?;
-        // Loading and preparing a big scene takes a while: allow a lease timeout for it.
-        msg = expect_frame(conn, "Ready", shared.timing.lease_timeout.max(hs)).await?;
-    }
-    match msg {
-        WorkerMsg::Ready { scene_hash } if scene_hash == shared.info.scene_hash => {}
-        WorkerMsg::Ready { scene_hash } => {
-            return refuse(
-                conn,
-                format!(
-                    "worker has scene {}, the job's is {}",
-                    hex(&scene_hash),
-                    hex(&shared.info.scene_hash)
-                ),
-            )
-            .await
-        }
-        other => {
-            return Err(ProtocolError::Unexpected {
-                got: worker_msg_name(&other).into(),
-                expected: "Ready",
-            }
-            .into())
-        }
-    }
-    {
-        let mut st = shared.lock();
-        st.peers.insert(
-            id,
-            Peer {
-                name,
-                address: addr.to_string(),
-                threads,
-                connected: true,
-                submitted: 0,
-                excluded: false,
-                tx,
-            },
-        );
-        st.sched.connect(id);
-    }
+    // Until `Ready` the worker fetches what it lacks of the scene's files and loads them
+    // (heartbeats keep it from looking silent); then it leases tiles.
+    let mut ready = false;
+    let mut in_flight = 0usize;
+    let mut fetched = 0u64;
     let silence = shared.timing.lease_timeout;
     loop {
         enum Event {
@@ -184,7 +143,46 @@ pub(super) async fn worker_session(
         };
         match event {
             Event::Frame(None) => return Ok(()),
-            Event::Frame(Some(m)) => {
+            Event::Frame(Some(WorkerMsg::Fetch(f))) if !ready => {
+                in_flight += 1;
+                if in_flight > MAX_FETCHES_IN_FLIGHT {
+                    bail!("more than {MAX_FETCHES_IN_FLIGHT} chunk requests in flight");
+                }
+                if let Err(reason) = serve_fetch(shared, f, &tx) {
+                    return refuse(conn, reason).await;
+                }
+            }
+            Event::Frame(Some(WorkerMsg::Heartbeat)) if !ready => {}
+            Event::Frame(Some(WorkerMsg::Ready { scene_hash })) if !ready => {
+                if scene_hash != shared.info.scene_hash {
+                    let reason = format!(
+                        "worker has scene {}, the job's is {}",
+                        hex(&scene_hash),
+                        hex(&shared.info.scene_hash)
+                    );
+                    return refuse(conn, reason).await;
+                }
+                ready = true;
+                if fetched > 0 {
+                    info!(peer = %addr, worker = %name, bytes = fetched, "worker fetched the scene's files");
+                }
+                let mut st = shared.lock();
+                st.peers.insert(
+                    id,
+                    Peer {
+                        name: name.clone(),
+                        address: addr.to_string(),
+                        threads,
+                        connected: true,
+                        submitted: 0,
+                        excluded: false,
+                        fetched,
+                        tx: tx.clone(),
+                    },
+                );
+                st.sched.connect(id);
+            }
+            Event::Frame(Some(m)) if ready => {
                 if let Some(reply) = on_worker_msg(shared, id, m)? {
                     let last = matches!(reply, CoordMsg::Done | CoordMsg::Refused { .. });
                     conn.write_frame(&reply)?;
@@ -194,7 +192,18 @@ pub(super) async fn worker_session(
                     }
                 }
             }
+            Event::Frame(Some(other)) => {
+                return Err(ProtocolError::Unexpected {
+                    got: worker_msg_name(&other).into(),
+                    expected: "Fetch, Heartbeat or Ready",
+                }
+                .into())
+            }
             Event::Out(m) => {
+                if let CoordMsg::Chunk(c) = &m {
+                    in_flight = in_flight.saturating_sub(1);
+                    fetched += c.bytes.0.len() as u64;
+                }
                 let last = matches!(m, CoordMsg::Done | CoordMsg::Refused { .. });
                 conn.write_frame(&m)?;
                 if last {

@@ -47,6 +47,7 @@ pub(super) fn status_report(shared: &Shared) -> StatusReport {
                 threads: p.threads,
                 connected: p.connected,
                 tiles_submitted: p.submitted,
+                scene_bytes_fetched: p.fetched,
                 excluded: p.excluded,
             })
             .collect(),
