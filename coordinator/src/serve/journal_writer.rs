@@ -70,6 +70,9 @@ pub(super) fn mark_committed(st: &mut State, index: u32, tile: &TileImage) {
     if st.sched.committed(index) {
         st.image.insert(tile);
         st.committed += 1;
+        if st.committed == 1 {
+            tracing::info!("first tile committed (tile {index})");
+        }
     }
 }
 
