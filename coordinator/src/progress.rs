@@ -17,15 +17,23 @@ pub struct Progress {
     /// Tiles restored from a journal (done before this run started).
     pub resumed_tiles: u64,
     pub workers_connected: u64,
+    /// Workers that joined and are still fetching or preparing the scene.
+    pub workers_loading: u64,
     pub scene_bytes_sent: u64,
     /// Since the coordinator started.
     pub elapsed: Duration,
+    /// Since the first worker was ready to render (the rate is measured over this).
+    pub rendering: Option<Duration>,
 }
 
 impl Progress {
-    /// Pixels per second rendered in this run, and the seconds left at that rate.
+    /// Pixels per second rendered in this run since the first worker was ready, and the
+    /// seconds left at that rate.
     pub fn rate_and_eta(&self, pixels_resumed: u64) -> (f64, Option<f64>) {
-        let secs = self.elapsed.as_secs_f64().max(1e-3);
+        let Some(rendering) = self.rendering else {
+            return (0.0, None);
+        };
+        let secs = rendering.as_secs_f64().max(1e-3);
         let rate = self.pixels_done.saturating_sub(pixels_resumed) as f64 / secs;
         let left = self.pixels_total.saturating_sub(self.pixels_done) as f64;
         (rate, (rate > 0.0).then(|| left / rate))
@@ -36,11 +44,12 @@ impl Progress {
         let (rate, eta) = self.rate_and_eta(0);
         let pct = 100.0 * self.pixels_done as f64 / self.pixels_total.max(1) as f64;
         format!(
-            "tiles {}/{} ({pct:.1}% of pixels), {rate:.0} pixels/s, ETA {}, {} worker(s) connected, scene files sent {:.1} MB",
+            "tiles {}/{} ({pct:.1}% of pixels), {rate:.1} pixels/s, ETA {}, {} worker(s) rendering, {} loading the scene, scene files sent {:.1} MB",
             self.tiles_done,
             self.tiles_total,
             eta.map(|s| format!("{s:.0} s")).unwrap_or_else(|| "unknown".into()),
             self.workers_connected,
+            self.workers_loading,
             self.scene_bytes_sent as f64 / 1e6
         )
     }
@@ -105,8 +114,8 @@ impl ProgressSink for Reporter {
                 b.set_length(p.pixels_total);
                 b.set_position(p.pixels_done);
                 b.set_message(format!(
-                    "tiles {}/{}, {} worker(s)",
-                    p.tiles_done, p.tiles_total, p.workers_connected
+                    "tiles {}/{}, {} worker(s) rendering, {} loading",
+                    p.tiles_done, p.tiles_total, p.workers_connected, p.workers_loading
                 ));
             }
             None => {
@@ -140,18 +149,23 @@ mod tests {
             pixels_done: 1000,
             resumed_tiles: 0,
             workers_connected: 2,
+            workers_loading: 1,
             scene_bytes_sent: 2_000_000,
-            elapsed: Duration::from_secs(10),
+            elapsed: Duration::from_secs(30),
+            rendering: Some(Duration::from_secs(10)),
         };
         let l = p.line();
         assert!(
-            l.contains("tiles 10/40") && l.contains("25.0%") && l.contains("100 pixels/s"),
+            l.contains("tiles 10/40") && l.contains("25.0%") && l.contains("100.0 pixels/s"),
             "{l}"
         );
         assert!(
-            l.contains("ETA 30 s") && l.contains("2 worker(s)") && l.contains("2.0 MB"),
+            l.contains("ETA 30 s") && l.contains("2 worker(s) rendering, 1 loading"),
             "{l}"
         );
+        assert!(l.contains("2.0 MB"), "{l}");
         assert_eq!(p.rate_and_eta(1000), (0.0, None));
+        let before = Progress { rendering: None, ..p };
+        assert_eq!(before.rate_and_eta(0), (0.0, None));
     }
 }

@@ -4,23 +4,23 @@
 //! BLAKE3 hash and the hashes of its chunks (`kugel_shared::content`). A worker that
 //! lacks a file asks for its chunks one `Fetch` at a time, keeping up to
 //! [`FETCH_WINDOW`] requests in flight so the link stays busy; the coordinator answers
-//! each with a `Chunk`, which the worker checks against the chunk's hash before it
+//! them in order, one at a time (so a worker costs it one chunk of memory), each with a
+//! `Chunk`, which the worker checks against the chunk's hash before it
 //! writes it. A chunk that fails the check (corrupted on the way) is asked for again, up
 //! to [`FETCH_RETRIES`] times. Chunks are written in place into a partial file, so an
 //! interrupted download resumes: the chunks already there are checked, not fetched.
 //!
-//! Before sending a chunk, the coordinator checks it against the same hash: a file that
-//! changed on the coordinator's disk since the job started is refused with its name,
-//! never served as the job's.
+//! Before sending a chunk, the coordinator checks that the file's size and modification
+//! time are those it had when the job started: a file changed on the coordinator's disk
+//! is refused with its name. Whatever the coordinator sends, the worker's hash check
+//! decides.
 
 use serde::{Deserialize, Serialize};
 
 use crate::message::Bytes;
 
 /// Requests a worker keeps in flight.
-pub const FETCH_WINDOW: usize = 4;
-/// The most `Fetch` requests the coordinator accepts in flight from one worker.
-pub const MAX_FETCHES_IN_FLIGHT: usize = 16;
+pub const FETCH_WINDOW: usize = 8;
 /// Times a worker asks for a chunk that keeps failing its hash before it gives up.
 pub const FETCH_RETRIES: u32 = 3;
 

@@ -232,6 +232,9 @@ impl Download {
     /// fetched again after failing their hash).
     async fn run(&mut self, conn: &mut Connection<TcpStream>, heartbeat: Duration) -> Result<(u64, u64)> {
         let total: u64 = self.queue.iter().map(|&(p, c)| self.range_len(p, c)).sum();
+        if self.queue.is_empty() {
+            return Ok((0, 0));
+        }
         info!(
             bytes = total,
             chunks = self.queue.len(),

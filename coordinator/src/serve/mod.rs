@@ -112,6 +112,10 @@ struct Shared {
     /// The scene's files, open for serving chunks.
     files: Vec<chunks::ServedFile>,
     scene_bytes_sent: AtomicU64,
+    /// Workers between `Welcome` and `Ready` (fetching or preparing the scene).
+    loading: AtomicU64,
+    /// When the first worker became ready.
+    first_ready: std::sync::OnceLock<Instant>,
     /// The largest frame we send or accept.
     max_frame: u32,
     progress: Option<Arc<dyn ProgressSink>>,
@@ -186,6 +190,8 @@ pub async fn run(
         tiles,
         files,
         scene_bytes_sent: AtomicU64::new(0),
+        loading: AtomicU64::new(0),
+        first_ready: std::sync::OnceLock::new(),
         max_frame,
         progress,
         timing,
@@ -300,8 +306,10 @@ fn progress_of(shared: &Shared) -> Progress {
         pixels_done,
         resumed_tiles: shared.resumed as u64,
         workers_connected: st.peers.values().filter(|p| p.connected).count() as u64,
+        workers_loading: shared.loading.load(Ordering::Relaxed),
         scene_bytes_sent: shared.scene_bytes_sent.load(Ordering::Relaxed),
         elapsed: shared.started.elapsed(),
+        rendering: shared.first_ready.get().map(|t| t.elapsed()),
     }
 }
 

@@ -2,10 +2,10 @@
 //! heartbeats) or a status query.
 
 use std::net::SocketAddr;
+use std::sync::atomic::Ordering;
 use std::sync::Arc;
 
 use anyhow::{bail, Result};
-use kugel_protocol::transfer::MAX_FETCHES_IN_FLIGHT;
 use kugel_protocol::{
     expect_frame, hex, random_bytes, worker_msg_name, Connection, CoordMsg, LeasedTile, ProtocolError, Role, WorkerMsg,
     MAGIC, PROTOCOL_VERSION,
@@ -15,7 +15,7 @@ use tokio::net::TcpStream;
 use tokio::sync::mpsc;
 use tracing::{debug, info, warn};
 
-use super::chunks::serve_fetch;
+use super::chunks::fetch_chunk;
 use super::status::status_session;
 use super::verdict::on_result;
 use super::{Peer, Shared};
@@ -106,7 +106,12 @@ pub(super) async fn session(shared: &Arc<Shared>, stream: TcpStream, addr: Socke
         Role::Status => status_session(shared, &mut conn).await,
         Role::Worker => {
             info!(peer = %addr, worker = %name, threads, "worker joined");
-            let r = worker_session(shared, &mut conn, addr, id, name.clone(), threads).await;
+            let mut ready = false;
+            shared.loading.fetch_add(1, Ordering::Relaxed);
+            let r = worker_session(shared, &mut conn, addr, id, name.clone(), threads, &mut ready).await;
+            if !ready {
+                shared.loading.fetch_sub(1, Ordering::Relaxed);
+            }
             info!(peer = %addr, worker = %name, "worker left");
             r
         }
@@ -120,13 +125,12 @@ pub(super) async fn worker_session(
     id: WorkerId,
     name: String,
     threads: u32,
+    ready: &mut bool,
 ) -> Result<()> {
     let (tx, mut rx) = mpsc::unbounded_channel();
     conn.send(&CoordMsg::Welcome(shared.info.clone())).await?;
     // Until `Ready` the worker fetches what it lacks of the scene's files and loads them
     // (heartbeats keep it from looking silent); then it leases tiles.
-    let mut ready = false;
-    let mut in_flight = 0usize;
     let mut fetched = 0u64;
     let silence = shared.timing.lease_timeout;
     loop {
@@ -143,17 +147,22 @@ pub(super) async fn worker_session(
         };
         match event {
             Event::Frame(None) => return Ok(()),
-            Event::Frame(Some(WorkerMsg::Fetch(f))) if !ready => {
-                in_flight += 1;
-                if in_flight > MAX_FETCHES_IN_FLIGHT {
-                    bail!("more than {MAX_FETCHES_IN_FLIGHT} chunk requests in flight");
+            Event::Frame(Some(WorkerMsg::Fetch(f))) if !*ready => match fetch_chunk(shared, f).await {
+                Ok(reply) => {
+                    let last = matches!(reply, CoordMsg::Refused { .. });
+                    if let CoordMsg::Chunk(c) = &reply {
+                        fetched += c.bytes.0.len() as u64;
+                    }
+                    conn.write_frame(&reply)?;
+                    if last {
+                        conn.flush().await?;
+                        return Ok(());
+                    }
                 }
-                if let Err(reason) = serve_fetch(shared, f, &tx) {
-                    return refuse(conn, reason).await;
-                }
-            }
-            Event::Frame(Some(WorkerMsg::Heartbeat)) if !ready => {}
-            Event::Frame(Some(WorkerMsg::Ready { scene_hash })) if !ready => {
+                Err(reason) => return refuse(conn, reason).await,
+            },
+            Event::Frame(Some(WorkerMsg::Heartbeat)) if !*ready => {}
+            Event::Frame(Some(WorkerMsg::Ready { scene_hash })) if !*ready => {
                 if scene_hash != shared.info.scene_hash {
                     let reason = format!(
                         "worker has scene {}, the job's is {}",
@@ -162,7 +171,9 @@ pub(super) async fn worker_session(
                     );
                     return refuse(conn, reason).await;
                 }
-                ready = true;
+                *ready = true;
+                shared.loading.fetch_sub(1, Ordering::Relaxed);
+                let _ = shared.first_ready.set(std::time::Instant::now());
                 if fetched > 0 {
                     info!(peer = %addr, worker = %name, bytes = fetched, "worker fetched the scene's files");
                 }
@@ -182,7 +193,7 @@ pub(super) async fn worker_session(
                 );
                 st.sched.connect(id);
             }
-            Event::Frame(Some(m)) if ready => {
+            Event::Frame(Some(m)) if *ready => {
                 if let Some(reply) = on_worker_msg(shared, id, m)? {
                     let last = matches!(reply, CoordMsg::Done | CoordMsg::Refused { .. });
                     conn.write_frame(&reply)?;
@@ -200,10 +211,6 @@ pub(super) async fn worker_session(
                 .into())
             }
             Event::Out(m) => {
-                if let CoordMsg::Chunk(c) = &m {
-                    in_flight = in_flight.saturating_sub(1);
-                    fetched += c.bytes.0.len() as u64;
-                }
                 let last = matches!(m, CoordMsg::Done | CoordMsg::Refused { .. });
                 conn.write_frame(&m)?;
                 if last {
