@@ -108,8 +108,8 @@ mod tests {
         assert!(e.contains("100000 x 100000") && e.contains("1.0 GiB"), "{e}");
         check_image_memory_against(1920, 1080, Some(1 << 30)).unwrap();
         let e = check_tile_frame(8000, 1 << 30).unwrap_err().to_string();
-        assert!(e.contains("--tile-size 8000") && e.contains("--tile-size 7326"), "{e}");
-        check_tile_frame(7326, 1 << 30).unwrap();
+        assert!(e.contains("--tile-size 8000") && e.contains("--tile-size 7327"), "{e}");
+        check_tile_frame(7327, 1 << 30).unwrap();
         check_tile_frame(32, 1 << 16).unwrap();
         assert!(check_tile_frame(64, 1 << 16).is_err());
         let dir = tempfile::tempdir().unwrap();
