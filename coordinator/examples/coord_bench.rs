@@ -1,10 +1,12 @@
 //! Coordinator throughput: how many verified tile results per second `serve::run`
 //! accepts from simulated workers over loopback TCP.
 //!
-//! The simulated workers do the real protocol (handshake, token proof, leases, results
-//! with hashes) but send precomputed tiles, so the coordinator is the bottleneck: every
-//! result is decoded, re-hashed, checked against its lease and grid, voted on and
-//! (with `--journal`) written and fsynced in group commits.
+//! The simulated workers do the real protocol (Noise handshake, encrypted frames, leases,
+//! results with hashes) but send precomputed tiles, so the coordinator is the
+//! bottleneck: every result is decrypted, decoded, re-hashed, checked against its lease
+//! and grid, confirmed (with `--verify-fraction`, by a worker on another loopback
+//! address: worker `i` connects from 127.0.0.`i+2`) and (with `--journal`) written and
+//! fsynced in group commits.
 //!
 //!     cargo run --release -p kugel-coordinator --example coord_bench -- \
 //!         [--width 2048] [--height 1024] [--tile-size 8] [--workers 4] [--journal] [--verify-fraction F]
@@ -57,9 +59,13 @@ fn parse_args() -> Result<Args> {
 
 /// A simulated worker: real protocol, precomputed tiles.
 async fn sim_worker(addr: String, key: AuthKey, tiles: Arc<Vec<(Bytes, [u8; 32])>>, id: usize) -> Result<u64> {
-    let stream = TcpStream::connect(&addr).await?;
+    // Each simulated worker is its own "host" (votes count per address).
+    let socket = tokio::net::TcpSocket::new_v4()?;
+    socket.bind(std::net::SocketAddr::from(([127, 0, 0, 2 + id as u8], 0)))?;
+    let stream: TcpStream = socket.connect(addr.parse()?).await?;
     stream.set_nodelay(true)?;
-    let mut conn = client_handshake(stream, &key, Role::Worker, &format!("sim-{id}"), 1).await?;
+    // Declares 128 threads, as a big node would: its lease cap grows to 384 tiles.
+    let mut conn = client_handshake(stream, &key, Role::Worker, &format!("sim-{id}"), 128).await?;
     let info = match expect_frame::<_, CoordMsg>(&mut conn, "Welcome", Duration::from_secs(10)).await? {
         CoordMsg::Welcome(i) => i,
         other => bail!("expected Welcome, got {other:?}"),
@@ -128,6 +134,8 @@ fn main() -> Result<()> {
             .collect(),
     );
     let journal_dir = tempfile::tempdir()?;
+    let token = kugel_protocol::random_token();
+    let key = AuthKey::from_token(&token).map_err(|e| anyhow!(e))?;
     let job = Job::open(JobSpec {
         scene,
         scene_path: None,
@@ -136,12 +144,12 @@ fn main() -> Result<()> {
         bvh: Default::default(),
         tile_size: args.tile_size,
         verify_fraction: args.verify_fraction,
+        verify_local: 0.0,
         verify_seed: Some(1),
         journal: args.journal.then(|| journal_dir.path().join("journal")),
+        journal_key: key.journal_key(),
         timing: Timing::default(),
     })?;
-    let token = kugel_protocol::random_token();
-    let key = AuthKey::from_token(&token).map_err(|e| anyhow!(e))?;
     let coord_rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -166,7 +174,13 @@ fn main() -> Result<()> {
         })
     };
     let t0 = Instant::now();
-    let rendered = coord_rt.block_on(serve::run(listener, key, job, std::future::pending()))?;
+    let rendered = coord_rt.block_on(serve::run(
+        listener,
+        key,
+        job,
+        serve::Limits::default(),
+        std::future::pending(),
+    ))?;
     let secs = t0.elapsed().as_secs_f64();
     let sent = workers.join().map_err(|_| anyhow!("worker thread panicked"))??;
     let n = grid.len();

@@ -7,7 +7,7 @@ use std::time::Duration;
 use anyhow::{anyhow, bail, Context, Result};
 use kugel_protocol::{client_handshake, hex, AuthKey, CoordMsg, Role, WorkerMsg};
 use kugel_shared::bvh::BvhPreset;
-use kugel_shared::image::Tile;
+use kugel_shared::image::{Image, Tile};
 use kugel_shared::settings::{Accuracy, RenderSettings};
 use kugel_shared::{render_tile, PreparedScene, Scene};
 use tokio::net::TcpListener;
@@ -48,6 +48,9 @@ pub struct NetArgs {
     /// Do not write the PNG preview beside the EXR.
     #[arg(long)]
     pub no_png: bool,
+    /// Most connections from one address (authenticated or not).
+    #[arg(long, default_value_t = 64)]
+    pub max_conns_per_addr: usize,
 }
 
 impl NetArgs {
@@ -85,19 +88,31 @@ pub struct ServeArgs {
     /// Output image: RGBA f32 linear OpenEXR; the PNG preview and OUT.manifest.json go beside it.
     #[arg(short, long, required_unless_present = "resume")]
     pub output: Option<PathBuf>,
-    /// Journal directory: verified tiles are kept here, so the render can be resumed.
+    /// Journal directory: verified tiles are kept here, so the render can be resumed
+    /// (default: OUT.journal beside the image).
     #[arg(long)]
     pub journal: Option<PathBuf>,
+    /// Keep no journal: a crash loses every tile.
+    #[arg(long, conflicts_with = "journal")]
+    pub no_journal: bool,
     /// Continue the job journalled in DIR (scene, settings and output come from it).
     #[arg(long, value_name = "DIR", conflicts_with_all = ["scene", "output", "journal"])]
     pub resume: Option<PathBuf>,
     /// Tile size in pixels.
     #[arg(long, default_value_t = 32)]
     pub tile_size: u32,
-    /// Fraction of tiles rendered twice on different workers and compared.
+    /// Fraction of tiles confirmed by a second worker on another host (chosen by the
+    /// coordinator); a disagreement is settled by the coordinator's own render.
     #[arg(long, default_value_t = 0.0)]
     pub verify_fraction: f64,
-    /// Seed of the verification sample (default: random, recorded in the manifest).
+    /// Fraction of tiles the coordinator renders itself and compares: the check that a
+    /// colluding set of token holders cannot pass (see docs/DISTRIBUTED.md).
+    #[arg(long, default_value_t = 0.0)]
+    pub verify_local: f64,
+    /// Threads the coordinator renders its checks with.
+    #[arg(long, default_value_t = 1)]
+    pub verify_threads: usize,
+    /// Seed of the verification samples (default: random, recorded in the manifest).
     #[arg(long)]
     pub verify_seed: Option<u64>,
     /// Accuracy preset, overriding the scene's [render] table.
@@ -142,6 +157,12 @@ pub fn run_serve(args: &ServeArgs) -> Result<()> {
         }
     }
     check_output_dir(&output)?;
+    let key = AuthKey::load(args.net.token_file.as_deref()).map_err(|e| anyhow!(e))?;
+    let journal = match (&args.journal, args.no_journal) {
+        (_, true) => None,
+        (Some(j), false) => Some(j.clone()),
+        (None, false) => Some(output.with_extension("journal")),
+    };
     let spec = JobSpec {
         scene,
         scene_path: Some(std::fs::canonicalize(scene_path).unwrap_or_else(|_| scene_path.clone())),
@@ -150,16 +171,19 @@ pub fn run_serve(args: &ServeArgs) -> Result<()> {
         bvh: args.bvh,
         tile_size: args.tile_size,
         verify_fraction: args.verify_fraction,
+        verify_local: args.verify_local,
         verify_seed: args.verify_seed,
-        journal: args.journal.clone(),
+        journal,
+        journal_key: key.journal_key(),
         timing: args.net.timing()?,
     };
-    serve_and_write(spec, &args.net)
+    serve_and_write(spec, key, &args.net, args.verify_threads)
 }
 
 /// Continue a journalled job.
 pub fn run_resume(args: &ResumeArgs) -> Result<()> {
-    let (header, scene) = Journal::load_job(&args.dir)?;
+    let key = AuthKey::load(args.net.token_file.as_deref()).map_err(|e| anyhow!(e))?;
+    let (header, scene) = Journal::load_job(&args.dir, &key.journal_key())?;
     let spec = JobSpec {
         scene,
         scene_path: header.scene_path.clone(),
@@ -168,12 +192,14 @@ pub fn run_resume(args: &ResumeArgs) -> Result<()> {
         bvh: args.bvh,
         tile_size: header.tile_size,
         verify_fraction: header.verify_fraction,
+        verify_local: header.verify_local,
         verify_seed: Some(header.verify_seed),
         journal: Some(args.dir.clone()),
+        journal_key: key.journal_key(),
         timing: args.net.timing()?,
     };
     check_output_dir(&spec.output)?;
-    serve_and_write(spec, &args.net)
+    serve_and_write(spec, key, &args.net, 1)
 }
 
 fn check_output_dir(output: &Path) -> Result<()> {
@@ -187,12 +213,33 @@ fn check_output_dir(output: &Path) -> Result<()> {
             dir.display()
         );
     }
+    // Probe now, not after the render: a file that can be created, written and removed.
+    let probe = tempfile::Builder::new()
+        .prefix(".kugel-write-probe")
+        .tempfile_in(dir)
+        .and_then(|mut f| {
+            use std::io::Write;
+            f.write_all(b"probe")?;
+            f.as_file().sync_all()?;
+            Ok(f)
+        });
+    match probe {
+        Ok(f) => drop(f),
+        Err(e) => bail!(
+            "cannot write to the output folder {}: {e}; fix its permissions or choose another -o path",
+            dir.display()
+        ),
+    }
     Ok(())
 }
 
-fn serve_and_write(spec: JobSpec, net: &NetArgs) -> Result<()> {
-    let key = AuthKey::load(net.token_file.as_deref()).map_err(|e| anyhow!(e))?;
+fn serve_and_write(spec: JobSpec, key: AuthKey, net: &NetArgs, verify_threads: usize) -> Result<()> {
     let output = spec.output.clone();
+    let limits = serve::Limits {
+        conns_per_addr: net.max_conns_per_addr.max(1),
+        verify_threads: verify_threads.max(1),
+        ..serve::Limits::default()
+    };
     let job = Job::open(spec)?;
     let total = job.tile_count();
     if job.resumed > 0 {
@@ -212,7 +259,7 @@ fn serve_and_write(spec: JobSpec, net: &NetArgs) -> Result<()> {
         println!("listening on {}", listener.local_addr()?);
         use std::io::Write;
         std::io::stdout().flush()?;
-        serve::run(listener, key, job, shutdown_signal()).await
+        serve::run(listener, key, job, limits, shutdown_signal()).await
     })?;
     rendered.image.write_exr(&output)?;
     if !net.no_png {
@@ -231,8 +278,14 @@ fn serve_and_write(spec: JobSpec, net: &NetArgs) -> Result<()> {
     );
     for f in &rendered.manifest.faults {
         eprintln!(
-            "faulty worker {} ({}): tile {} hashed {} where the majority has {}; it was excluded",
-            f.worker, f.address, f.tile, f.its_hash, f.majority_hash
+            "faulty worker {} ({}): tile {} hashed {} where the coordinator's own render has {}; its host was excluded",
+            f.worker, f.address, f.tile, f.its_hash, f.accepted_hash
+        );
+    }
+    for i in &rendered.manifest.incidents {
+        eprintln!(
+            "protocol violation {} x{} from {} {}: {}",
+            i.kind, i.count, i.address, i.worker, i.detail
         );
     }
     Ok(())
@@ -266,7 +319,10 @@ async fn shutdown_signal() {
 pub struct VerifyArgs {
     /// The manifest written beside the image (OUT.manifest.json).
     pub manifest: PathBuf,
-    /// How many tiles to re-render.
+    /// The image (default: OUT.exr beside the manifest).
+    #[arg(long)]
+    pub image: Option<PathBuf>,
+    /// How many tiles to re-render (at least 1).
     #[arg(long, default_value_t = 8)]
     pub sample: usize,
     /// Seed of the sample (default: random; printed so the check can be repeated).
@@ -306,6 +362,9 @@ pub fn sample_tiles(seed: u64, total: usize, n: usize) -> Vec<u32> {
 /// Re-render a seeded sample of tiles and compare with the manifest. Returns the report
 /// text; an error if any tile differs or the manifest is inconsistent.
 pub fn run_verify(args: &VerifyArgs) -> Result<String> {
+    if args.sample == 0 {
+        bail!("--sample 0 would re-render nothing and prove nothing; use --sample 1 or more");
+    }
     let m = Manifest::read(&args.manifest)?;
     let scene_path = args
         .scene
@@ -349,6 +408,56 @@ pub fn run_verify(args: &VerifyArgs) -> Result<String> {
     if tiles_root(&hashes).to_hex().as_str() != m.tiles_root {
         bail!("the manifest's tiles_root does not match its tile hashes: the manifest was edited or damaged");
     }
+    // The image file itself: every tile's canonical bytes and the whole image's hash.
+    let image_path = match &args.image {
+        Some(p) => p.clone(),
+        None => image_beside(&args.manifest)?,
+    };
+    if !image_path.is_file() {
+        bail!(
+            "image {} is missing: the manifest describes an image that is not there (pass --image PATH if it moved)",
+            image_path.display()
+        );
+    }
+    let image = Image::read_exr(&image_path).map_err(|e| anyhow!(e))?;
+    if (image.width, image.height) != (m.width, m.height) {
+        bail!(
+            "{} is {}x{}, the manifest's image is {}x{}",
+            image_path.display(),
+            image.width,
+            image.height,
+            m.width,
+            m.height
+        );
+    }
+    let changed: Vec<u32> = grid
+        .iter()
+        .enumerate()
+        .filter(|(i, t)| image.tile(t).hash().as_bytes() != &hashes[*i])
+        .map(|(i, _)| i as u32)
+        .collect();
+    if !changed.is_empty() {
+        bail!(
+            "{}: {} tile(s) differ from the manifest's hashes: {:?}{}; the image was changed after the render",
+            image_path.display(),
+            changed.len(),
+            &changed[..changed.len().min(16)],
+            if changed.len() > 16 { " ..." } else { "" }
+        );
+    }
+    if image.hash().to_hex().as_str() != m.image_hash {
+        bail!(
+            "{}: image hash {} differs from the manifest's image_hash {}: the manifest was edited",
+            image_path.display(),
+            image.hash().to_hex(),
+            m.image_hash
+        );
+    }
+    eprintln!(
+        "{}: all {} tiles and the image hash match the manifest",
+        image_path.display(),
+        grid.len()
+    );
     let seed = args
         .seed
         .unwrap_or_else(|| u64::from_le_bytes(kugel_protocol::random_bytes::<8>()));
@@ -383,11 +492,63 @@ pub fn run_verify(args: &VerifyArgs) -> Result<String> {
         );
     }
     report.push_str(&format!(
-        "{} of {} tiles re-rendered, all match the manifest (seed {seed})\n",
+        "{} of {} tiles re-rendered, all match the manifest and the image file (seed {seed})\n",
         results.len(),
         grid.len()
     ));
     Ok(report)
+}
+
+/// `kugel token` arguments.
+#[derive(Clone, Debug, clap::Args)]
+pub struct TokenArgs {
+    /// Write the token to this file (created with permissions 0600; refused if it
+    /// exists) instead of printing it.
+    #[arg(short, long)]
+    pub output: Option<PathBuf>,
+}
+
+/// Make a new shared token: 256 bits from the operating system's random generator.
+pub fn run_token(args: &TokenArgs) -> Result<String> {
+    let token = kugel_protocol::random_token();
+    match &args.output {
+        None => Ok(format!("{token}\n")),
+        Some(path) => {
+            use std::io::Write;
+            let mut opts = std::fs::OpenOptions::new();
+            opts.write(true).create_new(true);
+            #[cfg(unix)]
+            {
+                use std::os::unix::fs::OpenOptionsExt;
+                opts.mode(0o600);
+            }
+            let mut f = opts
+                .open(path)
+                .with_context(|| format!("cannot create token file {} (it must not exist yet)", path.display()))?;
+            f.write_all(format!("{token}\n").as_bytes())
+                .and_then(|_| f.sync_all())
+                .with_context(|| format!("cannot write token file {}", path.display()))?;
+            Ok(format!(
+                "wrote a new token to {}; give it to the coordinator and every worker with --token-file\n",
+                path.display()
+            ))
+        }
+    }
+}
+
+/// The image a manifest describes: `OUT.manifest.json` → `OUT.exr`.
+fn image_beside(manifest: &Path) -> Result<PathBuf> {
+    let name = manifest
+        .file_name()
+        .and_then(|n| n.to_str())
+        .and_then(|n| n.strip_suffix(".manifest.json"))
+        .with_context(|| {
+            format!(
+                "{} is not named OUT.manifest.json; pass the image with --image PATH",
+                manifest.display()
+            )
+        })?;
+    Ok(manifest.with_file_name(format!("{name}.exr")))
 }
 
 /// `kugel status` arguments.
@@ -456,8 +617,8 @@ pub fn run_status(args: &StatusArgs) -> Result<String> {
         out.push_str(&format!(
             "  {:>4} {:<24} {:<21} {:>3} threads {:>8} tiles{}{}\n",
             w.id,
-            w.name,
-            w.address,
+            kugel_protocol::escape(&w.name),
+            kugel_protocol::escape(&w.address),
             w.threads,
             w.tiles_submitted,
             if w.connected { "" } else { " (left)" },

@@ -1,17 +1,30 @@
 //! The render journal: an append-only file of verified tiles, so that a coordinator that
 //! dies (or a Slurm job that is requeued) resumes where it stopped.
 //!
-//! `DIR/journal.kgj` is a sequence of records, each `u32` length (little-endian), a
-//! postcard [`Record`], and BLAKE3 of that payload. The first record is the job's
-//! [`JobHeader`]. A tile counts as done only once its record is written and the file is
-//! fsynced. Replay reads records until the first that is incomplete or fails its hash (a
-//! torn write at the moment of a crash), discards the rest and truncates the file there,
-//! so appending carries on from a clean end. Replay is idempotent: a tile recorded twice
-//! has the same pixels both times, and a `Revoke` (a tile decided by a worker later found
-//! faulty) reopens it.
+//! `DIR/journal.kgj` is a sequence of records, each framed as
 //!
-//! `DIR/scene.postcard` holds the job's scene (`protocol::encode_scene`), so that `kugel resume DIR` needs nothing
-//! but the directory.
+//! ```text
+//! SYNC (8 bytes) ‖ u32 LE length ‖ postcard Record ‖ MAC (32 bytes)
+//! MAC = BLAKE3-keyed(journal_key, u32 length ‖ payload)
+//! ```
+//!
+//! where `journal_key` is derived from the shared token, so a writer without the token
+//! (anyone else with access to a shared file system) cannot forge or alter a record.
+//! The first record is the job's [`JobHeader`]. A tile counts as done only once its
+//! record is written and the file is fsynced.
+//!
+//! Replay keeps every record whose MAC checks. After a bad record (a flipped byte, a
+//! torn write, a forged record), it searches forward for the next `SYNC` and carries on
+//! from there, so one damaged record costs that record only. If anything was damaged, a
+//! copy of the file as found is kept (`journal.kgj.damaged-HASH`) before the journal is
+//! used; the file is then never truncated except for a damaged tail after the last good
+//! record (a torn final write), so good records are never destroyed. Replay is
+//! idempotent: a tile recorded twice has the same pixels both times, and a `Revoke` (a
+//! tile accepted on a host later excluded) reopens it.
+//!
+//! `DIR/scene.postcard` holds the job's scene (`kugel_protocol::encode_scene`), checked
+//! against the header's scene hash, so that `kugel resume DIR` needs nothing but the
+//! directory and the token.
 
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
@@ -19,6 +32,8 @@ use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 use kugel_protocol::{hex, Bytes, JobId};
+
+use crate::manifest::Provenance;
 use kugel_shared::settings::RenderSettings;
 use kugel_shared::Scene;
 use serde::{Deserialize, Serialize};
@@ -28,7 +43,11 @@ pub const JOURNAL_FILE: &str = "journal.kgj";
 /// The job's scene (postcard) inside the journal directory.
 pub const SCENE_FILE: &str = "scene.postcard";
 /// Version of the record format.
-pub const JOURNAL_FORMAT: u32 = 1;
+pub const JOURNAL_FORMAT: u32 = 2;
+/// The marker that starts every record, for resynchronisation after a damaged one.
+pub const SYNC: [u8; 8] = *b"\xffKGJrec\x02";
+/// No record is larger than this (a tile of 2^26 pixels); a larger length is damage.
+pub const MAX_RECORD: usize = 16 + 20 * (1 << 26) + 4096;
 
 /// Everything that identifies a job: a journal is only resumed by the same job.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -41,6 +60,8 @@ pub struct JobHeader {
     pub height: u32,
     pub tile_size: u32,
     pub verify_fraction: f64,
+    /// Fraction of tiles the coordinator renders itself to check them.
+    pub verify_local: f64,
     pub verify_seed: u64,
     pub renderer_version: String,
     /// Where the image goes (for `kugel resume DIR`).
@@ -85,11 +106,13 @@ impl JobHeader {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum Record {
     Header(JobHeader),
-    /// A verified tile: its index in the grid, its hash and its canonical bytes.
+    /// A verified tile: its index in the grid, its hash, its canonical bytes and who
+    /// made and checked it.
     Tile {
         index: u32,
         hash: [u8; 32],
         canonical: Bytes,
+        provenance: Provenance,
     },
     /// The tile's earlier record is void (decided by a worker later excluded as faulty).
     Revoke {
@@ -113,7 +136,7 @@ pub enum JournalError {
         theirs: String,
         ours: String,
     },
-    #[error("journal {path} has no valid header record (not a Kugel journal, or from an incompatible version); use a new --journal directory")]
+    #[error("journal {path} has no valid header record (not a Kugel journal, from an incompatible version, or written with another token); use the job's token or a new --journal directory")]
     NoHeader { path: PathBuf },
     #[error("{path}: the stored scene does not match the journal's scene hash; the journal directory is damaged")]
     SceneMismatch { path: PathBuf },
@@ -121,20 +144,31 @@ pub enum JournalError {
     Decode { path: PathBuf, message: String },
 }
 
+/// A journal's record key (from the shared token: `AuthKey::journal_key`).
+pub type JournalKey = [u8; 32];
+
 /// A journal open for appending.
 pub struct Journal {
     file: File,
     path: PathBuf,
+    key: JournalKey,
     buf: Vec<u8>,
 }
 
 /// What replay found.
 pub struct Replay {
     pub header: JobHeader,
-    /// The latest valid record of each tile not revoked since: hash, canonical bytes.
-    pub tiles: BTreeMap<u32, ([u8; 32], Bytes)>,
-    /// Bytes discarded at the end (a torn last record).
+    /// The latest valid record of each tile not revoked since: hash, canonical bytes,
+    /// provenance.
+    pub tiles: BTreeMap<u32, ([u8; 32], Bytes, Provenance)>,
+    /// Bytes skipped because they were not valid records (anywhere in the file).
     pub discarded_bytes: u64,
+    /// Damaged stretches, as (offset, length).
+    pub damaged: Vec<(u64, u64)>,
+    /// Bytes after the last valid record that are not a record (a torn final write).
+    pub bad_tail: u64,
+    /// Where a copy of the damaged file was kept.
+    pub damaged_copy: Option<PathBuf>,
     /// True if the journal was created by this call.
     pub created: bool,
 }
@@ -146,46 +180,96 @@ fn io_err(path: &Path) -> impl Fn(std::io::Error) -> JournalError + '_ {
     }
 }
 
-/// Append one record's frame to `out`.
-fn encode_record(record: &Record, out: &mut Vec<u8>) {
+fn mac(key: &JournalKey, len: &[u8], payload: &[u8]) -> blake3::Hash {
+    let mut h = blake3::Hasher::new_keyed(key);
+    h.update(len).update(payload);
+    h.finalize()
+}
+
+/// Append one record's frame to `out` (public for tests that forge journals).
+pub fn encode_record(key: &JournalKey, record: &Record, out: &mut Vec<u8>) {
     let at = out.len();
+    out.extend_from_slice(&SYNC);
     out.extend_from_slice(&[0; 4]);
     let mut v = postcard::to_extend(record, std::mem::take(out)).expect("postcard encodes journal records into a Vec");
-    let len = (v.len() - at - 4) as u32;
-    v[at..at + 4].copy_from_slice(&len.to_le_bytes());
-    let hash = blake3::hash(&v[at + 4..]);
-    v.extend_from_slice(hash.as_bytes());
+    let len = (v.len() - at - 12) as u32;
+    v[at + 8..at + 12].copy_from_slice(&len.to_le_bytes());
+    let m = mac(key, &v[at + 8..at + 12], &v[at + 12..]);
+    v.extend_from_slice(m.as_bytes());
     *out = v;
 }
 
-/// Parse records from `bytes`; returns them and the length of the valid prefix.
-fn parse_records(bytes: &[u8]) -> (Vec<Record>, usize) {
+/// The record at `at`, and where the next one starts; `None` if there is no valid
+/// record there. Every size is checked before it is used.
+fn record_at(key: &JournalKey, bytes: &[u8], at: usize) -> Option<(Record, usize)> {
+    let head = bytes.get(at..at.checked_add(12)?)?;
+    if head[..8] != SYNC {
+        return None;
+    }
+    let len = u32::from_le_bytes(head[8..12].try_into().expect("4 bytes")) as usize;
+    if len > MAX_RECORD {
+        return None;
+    }
+    let body = at + 12;
+    let end = body.checked_add(len)?.checked_add(32)?;
+    let payload = bytes.get(body..body + len)?;
+    let tag = bytes.get(body + len..end)?;
+    // blake3::Hash compares in constant time.
+    if mac(key, &head[8..12], payload) != blake3::Hash::from(<[u8; 32]>::try_from(tag).ok()?) {
+        return None;
+    }
+    let record = postcard::from_bytes::<Record>(payload).ok()?;
+    Some((record, end))
+}
+
+/// Every valid record in `bytes`, resynchronising after damage; and the damaged
+/// stretches as (offset, length).
+fn parse_records(key: &JournalKey, bytes: &[u8]) -> (Vec<Record>, Vec<(u64, u64)>) {
     let mut records = Vec::new();
+    let mut damaged = Vec::new();
     let mut at = 0;
-    while bytes.len() - at >= 4 {
-        let len = u32::from_le_bytes(bytes[at..at + 4].try_into().expect("4 bytes")) as usize;
-        let end = at + 4 + len + 32;
-        if end > bytes.len() {
-            break;
+    while at < bytes.len() {
+        if let Some((r, next)) = record_at(key, bytes, at) {
+            records.push(r);
+            at = next;
+            continue;
         }
-        let payload = &bytes[at + 4..at + 4 + len];
-        if blake3::hash(payload).as_bytes() != &bytes[at + 4 + len..end] {
-            break;
-        }
-        match postcard::from_bytes::<Record>(payload) {
-            Ok(r) => records.push(r),
-            Err(_) => break,
-        }
+        // Search for the next marker that starts a valid record.
+        let start = at;
+        let mut probe = at + 1;
+        let resumed = loop {
+            match bytes.get(probe..).and_then(|rest| find(rest, &SYNC)) {
+                None => break None,
+                Some(off) => {
+                    let cand = probe + off;
+                    if record_at(key, bytes, cand).is_some() {
+                        break Some(cand);
+                    }
+                    probe = cand + 1;
+                }
+            }
+        };
+        let end = resumed.unwrap_or(bytes.len());
+        damaged.push((start as u64, (end - start) as u64));
         at = end;
     }
-    (records, at)
+    (records, damaged)
+}
+
+fn find(hay: &[u8], needle: &[u8]) -> Option<usize> {
+    hay.windows(needle.len()).position(|w| w == needle)
 }
 
 impl Journal {
     /// Open the journal in `dir` for the job `want`, creating it (and storing `scene`)
     /// if there is none, or replaying it if there is. A journal of another job is refused.
     /// On resume, the journal's job id is kept; `want.job_id` is ignored.
-    pub fn open(dir: &Path, want: &JobHeader, scene: &Scene) -> Result<(Journal, Replay), JournalError> {
+    pub fn open(
+        dir: &Path,
+        key: &JournalKey,
+        want: &JobHeader,
+        scene: &Scene,
+    ) -> Result<(Journal, Replay), JournalError> {
         let path = dir.join(JOURNAL_FILE);
         std::fs::create_dir_all(dir).map_err(io_err(dir))?;
         if !path.exists() {
@@ -203,6 +287,7 @@ impl Journal {
             let mut j = Journal {
                 file,
                 path: path.clone(),
+                key: *key,
                 buf: Vec::new(),
             };
             j.append(&[Record::Header(want.clone())]).map_err(io_err(&path))?;
@@ -212,11 +297,14 @@ impl Journal {
                 header: want.clone(),
                 tiles: BTreeMap::new(),
                 discarded_bytes: 0,
+                damaged: Vec::new(),
+                bad_tail: 0,
+                damaged_copy: None,
                 created: true,
             };
             return Ok((j, replay));
         }
-        let replay = Journal::replay(&path)?;
+        let mut replay = Journal::replay(&path, key)?;
         if let Some((field, theirs, ours)) = replay.header.mismatch(want) {
             return Err(JournalError::Mismatch {
                 path,
@@ -232,7 +320,25 @@ impl Journal {
             .map_err(io_err(&path))?;
         let len = file.metadata().map_err(io_err(&path))?.len();
         if replay.discarded_bytes > 0 {
-            file.set_len(len - replay.discarded_bytes).map_err(io_err(&path))?;
+            // Keep the file as found before changing anything.
+            let mut bytes = Vec::new();
+            file.read_to_end(&mut bytes).map_err(io_err(&path))?;
+            let copy = dir.join(format!(
+                "{JOURNAL_FILE}.damaged-{}",
+                &blake3::hash(&bytes).to_hex()[..16]
+            ));
+            if !copy.exists() {
+                kugel_shared::image::write_bytes_atomically(&copy, &bytes).map_err(|e| JournalError::Decode {
+                    path: copy.clone(),
+                    message: format!("cannot keep a copy of the damaged journal: {e}"),
+                })?;
+            }
+            replay.damaged_copy = Some(copy);
+        }
+        if replay.bad_tail > 0 {
+            // Only bytes after the last good record: no valid record is lost.
+            let keep = len.checked_sub(replay.bad_tail).expect("the tail lies inside the file");
+            file.set_len(keep).map_err(io_err(&path))?;
             file.sync_all().map_err(io_err(&path))?;
         }
         file.seek(SeekFrom::End(0)).map_err(io_err(&path))?;
@@ -240,6 +346,7 @@ impl Journal {
             Journal {
                 file,
                 path,
+                key: *key,
                 buf: Vec::new(),
             },
             replay,
@@ -247,12 +354,16 @@ impl Journal {
     }
 
     /// Read a journal without opening it for writing.
-    pub fn replay(path: &Path) -> Result<Replay, JournalError> {
+    pub fn replay(path: &Path, key: &JournalKey) -> Result<Replay, JournalError> {
         let mut bytes = Vec::new();
         File::open(path)
             .and_then(|mut f| f.read_to_end(&mut bytes))
             .map_err(io_err(path))?;
-        let (records, valid) = parse_records(&bytes);
+        let (records, damaged) = parse_records(key, &bytes);
+        let bad_tail = damaged
+            .last()
+            .filter(|(at, len)| at + len == bytes.len() as u64)
+            .map_or(0, |d| d.1);
         let mut it = records.into_iter();
         let Some(Record::Header(header)) = it.next() else {
             return Err(JournalError::NoHeader { path: path.to_owned() });
@@ -260,8 +371,13 @@ impl Journal {
         let mut tiles = BTreeMap::new();
         for r in it {
             match r {
-                Record::Tile { index, hash, canonical } => {
-                    tiles.insert(index, (hash, canonical));
+                Record::Tile {
+                    index,
+                    hash,
+                    canonical,
+                    provenance,
+                } => {
+                    tiles.insert(index, (hash, canonical, provenance));
                 }
                 Record::Revoke { index } => {
                     tiles.remove(&index);
@@ -272,15 +388,18 @@ impl Journal {
         Ok(Replay {
             header,
             tiles,
-            discarded_bytes: (bytes.len() - valid) as u64,
+            discarded_bytes: damaged.iter().map(|d| d.1).sum(),
+            damaged,
+            bad_tail,
+            damaged_copy: None,
             created: false,
         })
     }
 
     /// The header of the journal in `dir` and its stored scene (checked against the
     /// header's scene hash), for `kugel resume DIR`.
-    pub fn load_job(dir: &Path) -> Result<(JobHeader, Scene), JournalError> {
-        let replay = Journal::replay(&dir.join(JOURNAL_FILE))?;
+    pub fn load_job(dir: &Path, key: &JournalKey) -> Result<(JobHeader, Scene), JournalError> {
+        let replay = Journal::replay(&dir.join(JOURNAL_FILE), key)?;
         let scene_path = dir.join(SCENE_FILE);
         let bytes = std::fs::read(&scene_path).map_err(io_err(&scene_path))?;
         let scene = kugel_protocol::decode_scene(&bytes).map_err(|e| JournalError::Decode {
@@ -297,7 +416,7 @@ impl Journal {
     pub fn append(&mut self, records: &[Record]) -> std::io::Result<()> {
         self.buf.clear();
         for r in records {
-            encode_record(r, &mut self.buf);
+            encode_record(&self.key, r, &mut self.buf);
         }
         self.file.write_all(&self.buf)?;
         self.file.sync_data()
@@ -312,6 +431,8 @@ impl Journal {
 mod tests {
     use super::*;
     use kugel_shared::image::{Pixel, Tile, TileImage};
+
+    const KEY: JournalKey = [3; 32];
 
     fn scene() -> Scene {
         let text = r#"
@@ -337,6 +458,7 @@ mod tests {
             height: 4,
             tile_size: 4,
             verify_fraction: 0.0,
+            verify_local: 0.0,
             verify_seed: 0,
             renderer_version: "test".into(),
             output: "out.exr".into(),
@@ -364,6 +486,7 @@ mod tests {
             index,
             hash: *t.hash().as_bytes(),
             canonical: Bytes(t.canonical_bytes()),
+            provenance: Provenance::default(),
         }
     }
 
@@ -372,7 +495,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let s = scene();
         let h = header(&s);
-        let (mut j, r) = Journal::open(dir.path(), &h, &s).unwrap();
+        let (mut j, r) = Journal::open(dir.path(), &KEY, &h, &s).unwrap();
         assert!(r.created);
         j.append(&[tile_record(0, 0.5)]).unwrap();
         j.append(&[tile_record(1, 0.25)]).unwrap();
@@ -383,37 +506,105 @@ mod tests {
         let f = OpenOptions::new().write(true).open(&path).unwrap();
         f.set_len(len - 40).unwrap();
         drop(f);
-        let (mut j, r) = Journal::open(dir.path(), &h, &s).unwrap();
+        let (mut j, r) = Journal::open(dir.path(), &KEY, &h, &s).unwrap();
         assert!(!r.created);
         assert_eq!(r.tiles.keys().copied().collect::<Vec<_>>(), vec![0]);
-        assert!(r.discarded_bytes > 0);
+        assert!(r.discarded_bytes > 0 && r.bad_tail == r.discarded_bytes);
         // Appending after the truncation yields a clean journal again; replay twice agrees.
         j.append(&[tile_record(1, 0.25), Record::Revoke { index: 0 }]).unwrap();
         drop(j);
         for _ in 0..2 {
-            let r = Journal::replay(&path).unwrap();
+            let r = Journal::replay(&path, &KEY).unwrap();
             assert_eq!(r.discarded_bytes, 0);
             assert_eq!(r.tiles.keys().copied().collect::<Vec<_>>(), vec![1]);
         }
-        let (hdr, sc) = Journal::load_job(dir.path()).unwrap();
+        let (hdr, sc) = Journal::load_job(dir.path(), &KEY).unwrap();
         assert_eq!(hdr, h);
         assert_eq!(sc.content_hash(), s.content_hash());
     }
 
     #[test]
-    fn a_flipped_bit_ends_replay_at_that_record() {
+    fn a_flipped_byte_mid_journal_costs_that_record_only_and_a_copy_is_kept() {
         let dir = tempfile::tempdir().unwrap();
         let s = scene();
-        let (mut j, _) = Journal::open(dir.path(), &header(&s), &s).unwrap();
-        j.append(&[tile_record(0, 0.5), tile_record(1, 0.5)]).unwrap();
+        let h = header(&s);
+        let (mut j, _) = Journal::open(dir.path(), &KEY, &h, &s).unwrap();
+        for i in 0..5 {
+            j.append(&[tile_record(i, 0.5)]).unwrap();
+        }
         drop(j);
         let path = dir.path().join(JOURNAL_FILE);
         let mut bytes = std::fs::read(&path).unwrap();
         let n = bytes.len();
-        bytes[n - 50] ^= 1;
+        // A byte in the middle of the third tile record (of five, after the header).
+        let rec = (n - header_len(&h)) / 5;
+        bytes[header_len(&h) + 2 * rec + rec / 2] ^= 0x10;
         std::fs::write(&path, &bytes).unwrap();
-        let r = Journal::replay(&path).unwrap();
-        assert_eq!(r.tiles.len(), 1);
+        let (mut j, r) = Journal::open(dir.path(), &KEY, &h, &s).unwrap();
+        assert_eq!(r.tiles.keys().copied().collect::<Vec<_>>(), vec![0, 1, 3, 4]);
+        assert_eq!(r.damaged.len(), 1);
+        assert_eq!(r.bad_tail, 0);
+        let copy = r.damaged_copy.clone().unwrap();
+        assert_eq!(
+            std::fs::read(&copy).unwrap(),
+            bytes,
+            "the damaged file is kept as found"
+        );
+        assert_eq!(std::fs::metadata(&path).unwrap().len(), n as u64, "nothing truncated");
+        j.append(&[tile_record(2, 0.5)]).unwrap();
+        drop(j);
+        let r = Journal::replay(&path, &KEY).unwrap();
+        assert_eq!(r.tiles.len(), 5);
+    }
+
+    fn header_len(h: &JobHeader) -> usize {
+        let mut v = Vec::new();
+        encode_record(&KEY, &Record::Header(h.clone()), &mut v);
+        v.len()
+    }
+
+    #[test]
+    fn records_without_the_key_and_absurd_sizes_are_not_accepted() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = scene();
+        let h = header(&s);
+        let (mut j, _) = Journal::open(dir.path(), &KEY, &h, &s).unwrap();
+        j.append(&[tile_record(0, 0.5)]).unwrap();
+        drop(j);
+        let path = dir.path().join(JOURNAL_FILE);
+        // A forger without the token writes a well-framed record under another key.
+        let mut forged = Vec::new();
+        encode_record(&[7; 32], &tile_record(1, 9.0), &mut forged);
+        // And a record claiming 2^31 x 2^31 pixels, framed with the right key.
+        let huge = Record::Tile {
+            index: 1,
+            hash: [0; 32],
+            canonical: Bytes(
+                [0u32, 0, 1 << 31, 1 << 31]
+                    .iter()
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect(),
+            ),
+            provenance: Provenance::default(),
+        };
+        encode_record(&KEY, &huge, &mut forged);
+        let mut f = OpenOptions::new().append(true).open(&path).unwrap();
+        f.write_all(&forged).unwrap();
+        drop(f);
+        let r = Journal::replay(&path, &KEY).unwrap();
+        assert_eq!(
+            r.tiles.len(),
+            2,
+            "the forged record is skipped, the huge one is framed correctly"
+        );
+        assert!(
+            kugel_protocol::tile_from_canonical(&r.tiles[&1].1 .0).is_none(),
+            "and rejected on decoding"
+        );
+        assert!(
+            Journal::replay(&path, &[8; 32]).is_err(),
+            "another token cannot read the header"
+        );
     }
 
     #[test]
@@ -421,19 +612,19 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let s = scene();
         let h = header(&s);
-        Journal::open(dir.path(), &h, &s).unwrap();
+        Journal::open(dir.path(), &KEY, &h, &s).unwrap();
         let mut other = h.clone();
         other.tile_size = 8;
-        let err = Journal::open(dir.path(), &other, &s).err().unwrap().to_string();
+        let err = Journal::open(dir.path(), &KEY, &other, &s).err().unwrap().to_string();
         assert!(err.contains("tile size is 4, this render's is 8"), "{err}");
         let mut other = h.clone();
         other.scene_hash = [9; 32];
-        let err = Journal::open(dir.path(), &other, &s).err().unwrap().to_string();
+        let err = Journal::open(dir.path(), &KEY, &other, &s).err().unwrap().to_string();
         assert!(err.contains("scene hash"), "{err}");
         // A different job id alone is a resume, not a mismatch.
         let mut same = h.clone();
         same.job_id = [2; 16];
-        let (_, r) = Journal::open(dir.path(), &same, &s).unwrap();
+        let (_, r) = Journal::open(dir.path(), &KEY, &same, &s).unwrap();
         assert_eq!(r.header.job_id, [1; 16]);
     }
 }

@@ -99,6 +99,8 @@ pub fn render_scene_distributed(
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let threads = opts.threads_per_worker.unwrap_or((cores / opts.workers).max(1));
     let worker_bin = worker_binary()?;
+    let token = random_token();
+    let key = AuthKey::from_token(&token).map_err(|e| anyhow::anyhow!(e))?;
     let job = Job::open(JobSpec {
         scene,
         scene_path: std::fs::canonicalize(scene_path).ok(),
@@ -107,12 +109,12 @@ pub fn render_scene_distributed(
         bvh: opts.bvh,
         tile_size: opts.tile_size,
         verify_fraction: opts.verify_fraction,
+        verify_local: 0.0,
         verify_seed: None,
         journal: opts.journal.clone(),
+        journal_key: key.journal_key(),
         timing: Timing::default(),
     })?;
-    let token = random_token();
-    let key = AuthKey::from_token(&token).map_err(|e| anyhow::anyhow!(e))?;
     // The coordinator needs little: two runtime threads leave the cores to the workers.
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -124,7 +126,12 @@ pub fn render_scene_distributed(
         let mut children = Vec::new();
         for i in 0..opts.workers {
             let mut cmd = tokio::process::Command::new(&worker_bin);
+            // Each local worker connects from its own loopback address (127.0.0.2, ...), so
+            // that the coordinator, which counts votes per host, lets them confirm each
+            // other's tiles (--verify-fraction).
+            let source = std::net::Ipv4Addr::from(u32::from(std::net::Ipv4Addr::new(127, 0, 0, 2)) + i as u32);
             cmd.args(["--connect", &addr, "--threads", &threads.to_string(), "--name", &format!("local-{i}")])
+                .args(["--source-addr", &source.to_string()])
                 .env(TOKEN_ENV, &token)
                 .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()))
                 .stdin(std::process::Stdio::null())
@@ -152,7 +159,7 @@ pub fn render_scene_distributed(
             let _ = done_tx.send(());
             r
         });
-        let result = serve::run(listener, key, job, async {
+        let result = serve::run(listener, key, job, serve::Limits::default(), async {
             let _ = done_rx.await;
         })
         .await;

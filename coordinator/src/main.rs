@@ -26,8 +26,10 @@ enum Command {
     Serve(dist::ServeArgs),
     /// Continue a journalled render (`kugel serve --resume DIR`).
     Resume(dist::ResumeArgs),
-    /// Re-render a seeded sample of tiles and check them against a manifest.
+    /// Check an image against its manifest (every tile hash), then re-render a seeded sample.
     Verify(dist::VerifyArgs),
+    /// Make a new shared token for coordinator and workers (256 random bits).
+    Token(dist::TokenArgs),
     /// Show a running coordinator's progress: tiles done, workers, tiles/s, ETA.
     Status(dist::StatusArgs),
     /// Benchmarks: the accuracy report, the performance report, generated scenes.
@@ -45,6 +47,7 @@ fn main() -> std::process::ExitCode {
         Command::Resume(a) => dist::run_resume(a),
         Command::Verify(a) => dist::run_verify(a).map(|s| print!("{s}")),
         Command::Status(a) => dist::run_status(a).map(|s| print!("{s}")),
+        Command::Token(a) => dist::run_token(a).map(|s| print!("{s}")),
         Command::Bench(a) => bench::args::run(a),
     };
     match result {

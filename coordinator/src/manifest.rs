@@ -1,6 +1,7 @@
 //! The manifest written beside a distributed render's image (`OUT.manifest.json`): what
 //! made the image (scene hash, settings, renderer version, tiling) and every tile's hash,
-//! so that `kugel verify` can re-render a sample and compare.
+//! with who rendered and who confirmed it, so that `kugel verify` can check the image
+//! file against it and re-render a sample.
 
 use std::path::{Path, PathBuf};
 
@@ -10,7 +11,19 @@ use kugel_shared::settings::RenderSettings;
 use serde::{Deserialize, Serialize};
 
 /// Identifies the manifest format.
-pub const MANIFEST_FORMAT: &str = "kugel-manifest-1";
+pub const MANIFEST_FORMAT: &str = "kugel-manifest-2";
+
+/// Who made and who checked one tile.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Provenance {
+    /// The check the tile was due: "none" (one worker's render), "peer" (confirmed by a
+    /// worker on another host) or "local" (compared with the coordinator's own render).
+    pub check: String,
+    /// The worker whose render was accepted first: `name@address`, or "coordinator".
+    pub rendered_by: String,
+    /// Renders that matched it: workers on other hosts, or "coordinator".
+    pub confirmed_by: Vec<String>,
+}
 
 /// One tile's entry.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -22,16 +35,32 @@ pub struct ManifestTile {
     pub height: u32,
     /// BLAKE3 of the tile's canonical bytes (hex).
     pub hash: String,
+    pub provenance: Provenance,
 }
 
-/// A worker whose result lost a verification vote.
+/// A worker whose render differed from the coordinator's own render of a tile: its
+/// host was excluded for the rest of the job.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FaultReport {
     pub worker: String,
     pub address: String,
     pub tile: u32,
     pub its_hash: String,
-    pub majority_hash: String,
+    /// The hash of the coordinator's render, which was accepted.
+    pub accepted_hash: String,
+}
+
+/// Something a peer did that the protocol does not allow (a result without a lease, a
+/// failed handshake, a lapsed lease...), counted per kind, host and worker.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Incident {
+    pub kind: String,
+    pub address: String,
+    pub worker: String,
+    pub count: u64,
+    /// The first occurrence's tile, if any, and what was wrong with it.
+    pub first_tile: Option<u32>,
+    pub detail: String,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -54,8 +83,14 @@ pub struct Manifest {
     pub tiles_root: String,
     /// `Image::hash()`: BLAKE3 over the whole image's canonical bytes.
     pub image_hash: String,
-    /// Workers reported faulty during this render.
+    /// Fraction of tiles the coordinator rendered itself to check them.
+    pub verify_local: f64,
+    /// Hosts excluded during this run.
+    pub excluded_hosts: Vec<String>,
+    /// Workers reported faulty during this run.
     pub faults: Vec<FaultReport>,
+    /// Protocol violations seen during this run.
+    pub incidents: Vec<Incident>,
 }
 
 /// The root hash over tile hashes, in order.
@@ -68,19 +103,21 @@ pub fn tiles_root(hashes: &[[u8; 32]]) -> blake3::Hash {
     h.finalize()
 }
 
-/// Manifest entries for a grid and its hashes.
-pub fn tile_entries(tiles: &[Tile], hashes: &[[u8; 32]]) -> Vec<ManifestTile> {
+/// Manifest entries for a grid, its hashes and provenance.
+pub fn tile_entries(tiles: &[Tile], hashes: &[[u8; 32]], provenance: &[Provenance]) -> Vec<ManifestTile> {
     tiles
         .iter()
         .zip(hashes)
+        .zip(provenance)
         .enumerate()
-        .map(|(i, (t, h))| ManifestTile {
+        .map(|(i, ((t, h), p))| ManifestTile {
             index: i as u32,
             x0: t.x0,
             y0: t.y0,
             width: t.width,
             height: t.height,
             hash: hex(h),
+            provenance: p.clone(),
         })
         .collect()
 }

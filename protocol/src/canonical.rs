@@ -17,7 +17,9 @@ pub fn tile_from_canonical(bytes: &[u8]) -> Option<TileImage> {
         height: u(3),
     };
     let n = (tile.width as u64).checked_mul(tile.height as u64)?;
-    if bytes.len() as u64 != 16 + 20 * n {
+    // Checked: a record claiming 2^31 x 2^31 pixels must not wrap to a small length.
+    let want = n.checked_mul(20).and_then(|b| b.checked_add(16))?;
+    if bytes.len() as u64 != want {
         return None;
     }
     let pixels = (0..n as usize)
@@ -30,4 +32,24 @@ pub fn tile_from_canonical(bytes: &[u8]) -> Option<TileImage> {
         })
         .collect();
     Some(TileImage { tile, pixels })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn absurd_sizes_do_not_wrap() {
+        let mut b: Vec<u8> = [0u32, 0, 1 << 31, 1 << 31]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        assert_eq!(tile_from_canonical(&b), None);
+        // 2^62 pixels * 20 wraps to 16 + 0 in u64 without the checks.
+        b = [0u32, 0, u32::MAX, u32::MAX]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        assert_eq!(tile_from_canonical(&b), None);
+    }
 }

@@ -11,10 +11,10 @@ use kugel_shared::image::Tile;
 use kugel_shared::settings::RenderSettings;
 use serde::{Deserialize, Serialize};
 
-/// The first bytes of every `Hello` and `Challenge`: "this is Kugel's protocol".
+/// The first bytes of every connection (the preamble): "this is Kugel's protocol".
 pub const MAGIC: [u8; 8] = *b"KUGEL\x00D\x01";
 /// Bumped on any change to the messages below; peers of other versions are refused.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// A render job's identity: random per `kugel serve` run, kept across a resume.
 pub type JobId = [u8; 16];
@@ -31,19 +31,13 @@ pub enum Role {
 /// Messages to the coordinator.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum WorkerMsg {
-    /// Must stay variant 0 with `magic` and `version` first, in every protocol version, so
-    /// that any version can recognise and refuse any other.
+    /// The first message after the handshake: who the peer is.
     Hello {
-        magic: [u8; 8],
-        version: u32,
         role: Role,
-        /// A human-readable name for logs and `kugel status` (host name and process id).
+        /// A human-readable name for logs and `kugel status` (host name and process id);
+        /// the coordinator escapes it before it shows it anywhere.
         name: String,
         threads: u32,
-        nonce: [u8; 32],
-    },
-    Auth {
-        proof: [u8; 32],
     },
     /// The worker does not have the job's scene cached: send it.
     NeedScene,
@@ -137,13 +131,6 @@ pub struct LeasedTile {
 /// Messages to a worker (or a status client).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum CoordMsg {
-    /// Must stay variant 0, like `WorkerMsg::Hello`.
-    Challenge {
-        magic: [u8; 8],
-        version: u32,
-        nonce: [u8; 32],
-        proof: [u8; 32],
-    },
     Welcome(JobInfo),
     /// The validated scene, as [`encode_scene`] writes it.
     Scene {
@@ -179,7 +166,7 @@ pub struct StatusReport {
     /// Tiles verified and journalled.
     pub tiles_done: u32,
     pub tiles_leased: u32,
-    /// Verified tiles per second since this coordinator started.
+    /// Tiles committed per second in this run, since its first committed tile.
     pub tiles_per_second: f64,
     /// Seconds until all tiles are done at the current rate (`None` before the first tile).
     pub eta_seconds: Option<f64>,
@@ -203,7 +190,6 @@ pub struct WorkerStatus {
 pub fn worker_msg_name(m: &WorkerMsg) -> &'static str {
     match m {
         WorkerMsg::Hello { .. } => "Hello",
-        WorkerMsg::Auth { .. } => "Auth",
         WorkerMsg::NeedScene => "NeedScene",
         WorkerMsg::Ready { .. } => "Ready",
         WorkerMsg::Request { .. } => "Request",
@@ -216,7 +202,6 @@ pub fn worker_msg_name(m: &WorkerMsg) -> &'static str {
 /// See [`worker_msg_name`].
 pub fn coord_msg_name(m: &CoordMsg) -> &'static str {
     match m {
-        CoordMsg::Challenge { .. } => "Challenge",
         CoordMsg::Welcome(_) => "Welcome",
         CoordMsg::Scene { .. } => "Scene",
         CoordMsg::Lease { .. } => "Lease",

@@ -130,17 +130,25 @@ impl Image {
         self.pixels.iter().map(|p| p.error).fold(0.0, f32::max)
     }
 
-    /// Write RGBA f32 linear OpenEXR, atomically: a temporary file beside `path`, then a
-    /// rename, so an interrupted run never leaves a half-written image. The file's bytes
-    /// are a function of the pixels alone.
+    /// Write RGBA f32 linear OpenEXR with a fifth channel `error` (the per-pixel error
+    /// bound), atomically: a temporary file beside `path`, then a rename, so an
+    /// interrupted run never leaves a half-written image. The file's bytes are a
+    /// function of the pixels alone, and it holds everything in the canonical bytes, so
+    /// `kugel verify` can recompute every tile hash from the file ([`Image::read_exr`]).
     pub fn write_exr(&self, path: &Path) -> Result<(), OutputError> {
         use exr::prelude::*;
         let w = self.width as usize;
         write_atomically(path, |tmp| {
-            let channels = SpecificChannels::rgba(|Vec2(x, y): Vec2<usize>| {
-                let p = self.pixels[y * w + x].rgba;
-                (p[0], p[1], p[2], p[3])
-            });
+            let channels = SpecificChannels::build()
+                .with_channel("R")
+                .with_channel("G")
+                .with_channel("B")
+                .with_channel("A")
+                .with_channel("error")
+                .with_pixel_fn(|Vec2(x, y): Vec2<usize>| {
+                    let p = &self.pixels[y * w + x];
+                    (p.rgba[0], p.rgba[1], p.rgba[2], p.rgba[3], p.error)
+                });
             // Compress and write block by block in order: parallel compression writes
             // blocks as they finish, so the file's bytes would vary from run to run
             // although its pixels do not. The same image gives the same file.
@@ -150,6 +158,64 @@ impl Image {
                 .to_file(tmp)
                 .map_err(|e| e.to_string())
         })
+    }
+
+    /// Read an image written by [`Image::write_exr`]: f32 channels R, G, B, A and
+    /// `error`, exactly as written.
+    pub fn read_exr(path: &Path) -> std::result::Result<Image, String> {
+        use exr::prelude::*;
+        let name = path.display();
+        let img = read()
+            .no_deep_data()
+            .largest_resolution_level()
+            .all_channels()
+            .first_valid_layer()
+            .all_attributes()
+            .from_file(path)
+            .map_err(|e| format!("{name}: cannot read the image: {e}"))?;
+        let size = img.layer_data.size;
+        let (width, height) = (
+            u32::try_from(size.0).map_err(|_| format!("{name}: image too wide"))?,
+            u32::try_from(size.1).map_err(|_| format!("{name}: image too tall"))?,
+        );
+        let n = size.0.checked_mul(size.1).ok_or(format!("{name}: image too large"))?;
+        let channel = |want: &str| -> std::result::Result<&Vec<f32>, String> {
+            let c = img
+                .layer_data
+                .channel_data
+                .list
+                .iter()
+                .find(|c| c.name.to_string() == want)
+                .ok_or(format!("{name}: no channel {want:?} (not written by kugel)"))?;
+            match &c.sample_data {
+                FlatSamples::F32(v) if v.len() == n => Ok(v),
+                _ => Err(format!("{name}: channel {want:?} is not {n} f32 samples")),
+            }
+        };
+        let (r, g, b, a, e) = (
+            channel("R")?,
+            channel("G")?,
+            channel("B")?,
+            channel("A")?,
+            channel("error")?,
+        );
+        let pixels = (0..n)
+            .map(|i| Pixel {
+                rgba: [r[i], g[i], b[i], a[i]],
+                error: e[i],
+            })
+            .collect();
+        Ok(self::Image { width, height, pixels })
+    }
+
+    /// The pixels of `tile` as a tile image.
+    pub fn tile(&self, tile: &Tile) -> TileImage {
+        let mut pixels = Vec::with_capacity(tile.pixel_count());
+        for row in 0..tile.height {
+            let at = (tile.y0 + row) as usize * self.width as usize + tile.x0 as usize;
+            pixels.extend_from_slice(&self.pixels[at..at + tile.width as usize]);
+        }
+        TileImage { tile: *tile, pixels }
     }
 
     /// Write an 8-bit sRGB PNG preview, atomically: radiance clamped to `[0, 1]`, then

@@ -1,15 +1,28 @@
-//! The tile scheduler: a pure state machine over tiles (pending, leased until a
-//! deadline, voted, committed) and workers. Time comes in as an argument (milliseconds
-//! on any monotonic clock), so it is tested without sockets or sleeps.
+//! The tile scheduler: a pure state machine over tiles (open, leased until a deadline,
+//! awaiting a check, committing, done) and workers. Time comes in as an argument
+//! (milliseconds on any monotonic clock), so it is tested without sockets or sleeps.
 //!
-//! A tile needs one result, or two from different workers if it is in the verification
-//! sample. Two results that disagree call for a third render on a third worker; the
-//! hash with two votes wins and the workers that voted otherwise are reported as faulty
-//! (the caller excludes them). A tile the scheduler accepts is `Committing` until the
-//! caller has made it durable (journalled) and calls [`Scheduler::committed`]; only then
-//! does it count as done.
+//! The threat model (docs/DISTRIBUTED.md) shapes every rule here:
+//!
+//! - **Leases are the only way in.** A result counts only if the worker holds a lease on
+//!   that tile at that moment; anything else is [`Verdict::NotLeased`].
+//! - **No hoarding.** A worker holds at most its cap of leases; the cap starts small and
+//!   grows by two with every result delivered (slow start), up to a few tiles per declared
+//!   thread. A lease that lapsed goes to a worker on another host first.
+//! - **Verification by a render the coordinator trusts more than the submitter.** Workers
+//!   share one token, so two connections may be one attacker: votes count per *host*,
+//!   never per connection. A tile of the peer sample ([`Check::Peer`]) is confirmed by a
+//!   second render that the scheduler leases to a worker on a different host; a tile of
+//!   the local sample ([`Check::Local`]) is rendered by the coordinator itself. Any
+//!   disagreement is settled by the coordinator's own render ([`Verdict::NeedLocal`]);
+//!   the hosts that lost are excluded for the rest of the job, and the job never stops
+//!   for it.
+//!
+//! A tile the scheduler accepts is `Committing` until the caller has made it durable
+//! (journalled) and calls [`Scheduler::committed`]; only then does it count as done.
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::net::IpAddr;
 
 /// A connection's identity, assigned by the caller.
 pub type WorkerId = u64;
@@ -17,14 +30,32 @@ pub type WorkerId = u64;
 pub type Millis = u64;
 /// A tile's BLAKE3 hash.
 pub type Hash = [u8; 32];
+/// Where a worker connects from: votes and exclusions are per host.
+pub type Host = IpAddr;
 
-/// More renders than this for one tile without two agreeing means something other than
-/// one faulty worker is wrong; the job stops.
-pub const MAX_RENDERS_PER_TILE: usize = 6;
+/// Leases a new worker may hold before it has delivered anything.
+pub const START_CAP: usize = 4;
+/// Leases per declared thread, at most.
+pub const LEASES_PER_THREAD: usize = 3;
+/// Declared threads beyond this are not believed.
+pub const MAX_THREADS: u32 = 1024;
+
+/// How a tile is checked before it is accepted.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Check {
+    /// One worker's result is accepted as it is (unverified).
+    None,
+    /// A second worker on another host must render the same bytes.
+    Peer,
+    /// The coordinator renders the tile itself and compares.
+    Local,
+}
 
 #[derive(Clone, Debug, PartialEq, Eq)]
 enum Phase {
     Open,
+    /// Waiting for the coordinator's own render.
+    Local,
     Committing(Hash),
     Done(Hash),
 }
@@ -34,34 +65,65 @@ struct Lease {
     worker: WorkerId,
     deadline: Millis,
     /// A lease is never renewed past this, so a worker that heartbeats but never
-    /// finishes (a hung render thread) loses the tile.
+    /// finishes (a hung render, a hoarder) loses the tile.
     hard_deadline: Millis,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Vote {
+    worker: WorkerId,
+    host: Host,
+    hash: Hash,
 }
 
 #[derive(Clone, Debug)]
 struct Slot {
     phase: Phase,
-    needed: usize,
-    votes: Vec<(WorkerId, Hash)>,
-    leases: Vec<Lease>,
-    /// The workers whose votes decided the tile (for revocation on exclusion).
+    check: Check,
+    /// Results received, first the primary render, then confirmations.
+    votes: Vec<Vote>,
+    lease: Option<Lease>,
+    /// Hosts whose lease on this tile lapsed: other hosts get it first.
+    lapsed: Vec<Host>,
+    /// The workers whose renders the accepted hash rests on (for revocation).
     deciders: Vec<WorkerId>,
+    /// Whether the coordinator's own render confirmed the accepted hash.
+    local_confirmed: bool,
+    /// When the primary render arrived (a peer-sample tile then waits for confirmation).
+    since: Millis,
 }
 
 impl Slot {
     fn wants_lease(&self) -> bool {
-        self.phase == Phase::Open && self.votes.len() + self.leases.len() < self.needed
+        if self.phase != Phase::Open || self.lease.is_some() {
+            return false;
+        }
+        match self.check {
+            Check::None | Check::Local => self.votes.is_empty(),
+            Check::Peer => self.votes.len() < 2,
+        }
     }
-    fn involves(&self, w: WorkerId) -> bool {
-        self.votes.iter().any(|v| v.0 == w) || self.leases.iter().any(|l| l.worker == w)
+
+    fn voted_host(&self, h: Host) -> bool {
+        self.votes.iter().any(|v| v.host == h)
     }
 }
 
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug)]
 struct WorkerState {
+    host: Host,
     leased: BTreeSet<u32>,
-    excluded: bool,
+    /// The most leases this worker may ever hold (from its declared threads).
+    max_cap: usize,
+    /// Results it delivered on a lease (grows its cap).
+    delivered: usize,
     connected: bool,
+}
+
+impl WorkerState {
+    fn cap(&self) -> usize {
+        (START_CAP + 2 * self.delivered).min(self.max_cap)
+    }
 }
 
 /// Lease and expiry policy.
@@ -76,77 +138,80 @@ pub struct LeasePolicy {
 /// The outcome of a submitted result.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum Verdict {
-    /// The tile is decided: make it durable, then call `committed`. `faulty` lists
-    /// workers whose results disagreed with the majority.
-    Accept { hash: Hash, faulty: Vec<WorkerId> },
-    /// The vote was recorded; the tile needs more results before it is decided.
-    Recorded,
-    /// Two results disagree: a further render was requested.
-    Dispute,
-    /// The tile was already decided; `matches` says whether this result agrees.
-    Duplicate { matches: bool },
-    /// The worker has already voted on this tile: ignored.
-    Repeat,
+    /// The tile is decided: make it durable, then call `committed`.
+    Accept { hash: Hash },
+    /// Recorded; the tile awaits a confirmation by a worker on another host.
+    AwaitConfirmation,
+    /// Recorded; the coordinator must render the tile itself and call
+    /// [`Scheduler::local_result`] (local sample, or two renders disagree).
+    NeedLocal,
+    /// The worker holds no lease on this tile now: the result does not count.
+    NotLeased,
     /// No such tile.
     UnknownTile,
-    /// The worker is excluded (or unknown): its results no longer count.
+    /// The worker (or its host) is excluded, or unknown: its results no longer count.
     Excluded,
-    /// `MAX_RENDERS_PER_TILE` results and no two agree: the job cannot finish correctly.
-    Unresolvable,
 }
 
-/// What exclusion undid.
+/// The coordinator's own render settled a tile.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Settlement {
+    /// Workers whose results differed from the coordinator's render, with their hash.
+    pub losers: Vec<(WorkerId, Host, Hash)>,
+    /// Workers whose results matched.
+    pub winners: Vec<WorkerId>,
+}
+
+/// What a host's exclusion undid.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct Exclusion {
-    /// Tiles that had been decided on this worker's vote alone and must be rendered
+    /// Workers (connections) of the host, now excluded.
+    pub workers: Vec<WorkerId>,
+    /// Tiles that had been accepted on this host's render alone and must be rendered
     /// again (their journal records should be revoked).
     pub revoked: Vec<u32>,
 }
 
-/// Queue one entry per lease the tile still wants, in front (released tiles go first,
-/// since they are the oldest work). Surplus entries are harmless: `lease` skips them.
-fn requeue(queue: &mut VecDeque<u32>, slot: &Slot, t: u32) {
-    if slot.wants_lease() {
-        for _ in 0..slot.needed - slot.votes.len() - slot.leases.len() {
-            queue.push_front(t);
-        }
-    }
+/// Who made and who confirmed an accepted tile.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Provenance {
+    pub rendered_by: Option<WorkerId>,
+    pub confirmed_by: Vec<WorkerId>,
+    pub local: bool,
 }
 
 /// The scheduler. See the module documentation.
 #[derive(Clone, Debug)]
 pub struct Scheduler {
     slots: Vec<Slot>,
-    /// Tiles that may want another lease; stale entries are skipped when popped.
+    /// Tiles that may want a lease; stale entries are skipped when popped.
     queue: VecDeque<u32>,
     workers: BTreeMap<WorkerId, WorkerState>,
+    excluded_hosts: BTreeSet<Host>,
     policy: LeasePolicy,
     done: usize,
 }
 
 impl Scheduler {
-    /// A scheduler over `tiles` tiles; `verify(i)` says whether tile `i` is in the
-    /// verification sample (rendered by two different workers).
-    pub fn new(tiles: usize, verify: impl Fn(u32) -> bool, policy: LeasePolicy) -> Scheduler {
+    /// A scheduler over `tiles` tiles; `check(i)` says how tile `i` is verified.
+    pub fn new(tiles: usize, check: impl Fn(u32) -> Check, policy: LeasePolicy) -> Scheduler {
         let slots = (0..tiles as u32)
             .map(|i| Slot {
                 phase: Phase::Open,
-                needed: if verify(i) { 2 } else { 1 },
+                check: check(i),
                 votes: Vec::new(),
-                leases: Vec::new(),
+                lease: None,
+                lapsed: Vec::new(),
                 deciders: Vec::new(),
+                local_confirmed: false,
+                since: 0,
             })
             .collect::<Vec<_>>();
-        let mut queue = VecDeque::with_capacity(tiles * 2);
-        for (i, s) in slots.iter().enumerate() {
-            for _ in 0..s.needed {
-                queue.push_back(i as u32);
-            }
-        }
         Scheduler {
             slots,
-            queue,
+            queue: (0..tiles as u32).collect(),
             workers: BTreeMap::new(),
+            excluded_hosts: BTreeSet::new(),
             policy,
             done: 0,
         }
@@ -169,9 +234,14 @@ impl Scheduler {
         matches!(self.slots.get(tile as usize).map(|s| &s.phase), Some(Phase::Done(_)))
     }
 
+    /// How tile `tile` is checked.
+    pub fn check(&self, tile: u32) -> Option<Check> {
+        self.slots.get(tile as usize).map(|s| s.check)
+    }
+
     /// Tiles currently leased (to any worker).
     pub fn leased_count(&self) -> usize {
-        self.workers.values().map(|w| w.leased.len()).sum()
+        self.slots.iter().filter(|s| s.lease.is_some()).count()
     }
 
     /// Mark a tile done from an earlier run's journal, without a vote.
@@ -184,25 +254,72 @@ impl Scheduler {
         }
     }
 
-    pub fn connect(&mut self, w: WorkerId) {
-        self.workers.entry(w).or_default().connected = true;
+    /// A worker joined from `host`, declaring `threads` rendering threads. False (and
+    /// nothing recorded) if the host is excluded.
+    pub fn connect(&mut self, w: WorkerId, host: Host, threads: u32) -> bool {
+        if self.excluded_hosts.contains(&host) {
+            return false;
+        }
+        let max_cap = LEASES_PER_THREAD * threads.clamp(1, MAX_THREADS) as usize;
+        self.workers.insert(
+            w,
+            WorkerState {
+                host,
+                leased: BTreeSet::new(),
+                max_cap: max_cap.max(START_CAP),
+                delivered: 0,
+                connected: true,
+            },
+        );
+        true
     }
 
     pub fn is_excluded(&self, w: WorkerId) -> bool {
-        self.workers.get(&w).is_some_and(|s| s.excluded)
+        self.workers
+            .get(&w)
+            .is_none_or(|s| self.excluded_hosts.contains(&s.host))
     }
 
-    /// Lease up to `max` tiles to worker `w`: tiles it has no lease on or vote for.
+    pub fn is_host_excluded(&self, host: Host) -> bool {
+        self.excluded_hosts.contains(&host)
+    }
+
+    /// Hosts excluded so far.
+    pub fn excluded_hosts(&self) -> impl Iterator<Item = &Host> {
+        self.excluded_hosts.iter()
+    }
+
+    /// How many more leases worker `w` may hold now.
+    pub fn lease_room(&self, w: WorkerId) -> usize {
+        self.workers
+            .get(&w)
+            .map(|ws| ws.cap().saturating_sub(ws.leased.len()))
+            .unwrap_or(0)
+    }
+
+    /// Lease up to `max` tiles to worker `w` (within its cap): tiles whose votes so far
+    /// come from other hosts, preferring tiles whose lease did not lapse on its host.
     pub fn lease(&mut self, w: WorkerId, now: Millis, max: usize) -> Vec<u32> {
+        if self.is_excluded(w) {
+            return Vec::new();
+        }
         let Some(ws) = self.workers.get(&w) else {
             return Vec::new();
         };
-        if ws.excluded || !ws.connected {
+        if !ws.connected {
             return Vec::new();
         }
+        let host = ws.host;
+        let max = max.min(self.lease_room(w));
+        // Hosts that could take a tile this worker's host let lapse.
+        let live_hosts: BTreeSet<Host> = self
+            .workers
+            .values()
+            .filter(|s| s.connected && !self.excluded_hosts.contains(&s.host))
+            .map(|s| s.host)
+            .collect();
         let mut out = Vec::new();
         let mut skipped = Vec::new();
-        // Look at each queued entry at most once per call.
         let mut budget = self.queue.len();
         while out.len() < max && budget > 0 {
             budget -= 1;
@@ -213,18 +330,16 @@ impl Scheduler {
             if !slot.wants_lease() {
                 continue; // stale entry
             }
-            if slot.involves(w) {
+            let lapsed_here = slot.lapsed.contains(&host) && live_hosts.iter().any(|h| !slot.lapsed.contains(h));
+            if slot.voted_host(host) || lapsed_here {
                 skipped.push(t);
                 continue;
             }
-            slot.leases.push(Lease {
+            slot.lease = Some(Lease {
                 worker: w,
                 deadline: now + self.policy.timeout,
                 hard_deadline: now + self.policy.max_age,
             });
-            if slot.wants_lease() {
-                self.queue.push_front(t);
-            }
             out.push(t);
         }
         // Tiles this worker may not take go back in front, in order, for other workers.
@@ -242,36 +357,54 @@ impl Scheduler {
             return;
         };
         for &t in &ws.leased {
-            for l in self.slots[t as usize].leases.iter_mut().filter(|l| l.worker == w) {
+            if let Some(l) = self.slots[t as usize].lease.as_mut().filter(|l| l.worker == w) {
                 l.deadline = (now + self.policy.timeout).min(l.hard_deadline);
             }
         }
     }
 
-    /// Drop every lease whose deadline has passed; returns the tiles released.
-    pub fn expire(&mut self, now: Millis) -> Vec<u32> {
+    /// Drop every lease whose deadline has passed; returns the tiles released and who
+    /// held them. Each goes to a worker on another host first.
+    pub fn expire(&mut self, now: Millis) -> Vec<(u32, WorkerId)> {
         let mut released = Vec::new();
         for (t, slot) in self.slots.iter_mut().enumerate() {
-            let before = slot.leases.len();
-            let workers = &mut self.workers;
-            slot.leases.retain(|l| {
-                let keep = l.deadline > now;
-                if !keep {
-                    if let Some(ws) = workers.get_mut(&l.worker) {
-                        ws.leased.remove(&(t as u32));
-                    }
-                }
-                keep
-            });
-            if slot.leases.len() < before {
-                released.push(t as u32);
+            let Some(l) = slot.lease.as_ref() else {
+                continue;
+            };
+            if l.deadline > now {
+                continue;
             }
+            let l = slot.lease.take().expect("checked above");
+            if let Some(ws) = self.workers.get_mut(&l.worker) {
+                ws.leased.remove(&(t as u32));
+                if !slot.lapsed.contains(&ws.host) {
+                    slot.lapsed.push(ws.host);
+                }
+            }
+            released.push((t as u32, l.worker));
         }
-        // Requeue in reverse so that the released tiles leave the queue in tile order.
-        for &t in released.iter().rev() {
-            requeue(&mut self.queue, &self.slots[t as usize], t);
+        for &(t, _) in released.iter().rev() {
+            self.queue.push_front(t);
         }
         released
+    }
+
+    /// Give up `w`'s lease on `tile` (its result was malformed): the tile goes back in
+    /// front of the queue.
+    pub fn drop_lease(&mut self, w: WorkerId, tile: u32) {
+        let Some(slot) = self.slots.get_mut(tile as usize) else {
+            return;
+        };
+        if slot.lease.as_ref().is_some_and(|l| l.worker == w) {
+            slot.lease = None;
+            if let Some(ws) = self.workers.get_mut(&w) {
+                ws.leased.remove(&tile);
+                if !slot.lapsed.contains(&ws.host) {
+                    slot.lapsed.push(ws.host);
+                }
+            }
+            self.queue.push_front(tile);
+        }
     }
 
     /// The worker disconnected: its leases return to the queue at once.
@@ -289,89 +422,166 @@ impl Scheduler {
         let leased = std::mem::take(&mut ws.leased);
         for t in leased.into_iter().rev() {
             let slot = &mut self.slots[t as usize];
-            slot.leases.retain(|l| l.worker != w);
-            requeue(&mut self.queue, slot, t);
+            if slot.lease.as_ref().is_some_and(|l| l.worker == w) {
+                slot.lease = None;
+                self.queue.push_front(t);
+            }
         }
     }
 
-    /// Exclude a faulty worker: drop its leases and undecided votes, and reopen tiles
-    /// decided on its vote alone.
-    pub fn exclude(&mut self, w: WorkerId) -> Exclusion {
-        self.workers.entry(w).or_default().excluded = true;
-        self.release_leases(w);
+    /// Exclude a host for the rest of the job: every connection from it, its leases and
+    /// undecided votes; tiles accepted on its renders alone are reopened.
+    pub fn exclude_host(&mut self, host: Host) -> Exclusion {
+        self.excluded_hosts.insert(host);
+        let workers: Vec<WorkerId> = self
+            .workers
+            .iter()
+            .filter(|(_, s)| s.host == host)
+            .map(|(&w, _)| w)
+            .collect();
+        for &w in &workers {
+            self.release_leases(w);
+        }
         let mut revoked = Vec::new();
         for (t, slot) in self.slots.iter_mut().enumerate() {
-            let before = slot.votes.len();
-            if slot.phase == Phase::Open {
-                slot.votes.retain(|v| v.0 != w);
-            }
-            let decided_by_w_alone = !matches!(slot.phase, Phase::Open) && slot.deciders == [w];
-            if decided_by_w_alone {
-                if matches!(slot.phase, Phase::Done(_)) {
-                    self.done -= 1;
+            let t = t as u32;
+            match slot.phase {
+                Phase::Open => {
+                    let before = slot.votes.len();
+                    slot.votes.retain(|v| v.host != host);
+                    if slot.votes.len() < before {
+                        self.queue.push_front(t);
+                    }
                 }
-                slot.phase = Phase::Open;
-                slot.votes.clear();
-                slot.deciders.clear();
-                revoked.push(t as u32);
-            }
-            if slot.votes.len() < before || decided_by_w_alone {
-                requeue(&mut self.queue, slot, t as u32);
+                // The coordinator's own render decides these; the vote stays, to be
+                // reported as a loser or winner.
+                Phase::Local => {}
+                Phase::Committing(_) | Phase::Done(_) => {
+                    let alone = !slot.local_confirmed
+                        && !slot.deciders.is_empty()
+                        && slot.deciders.iter().all(|d| workers.contains(d));
+                    if alone {
+                        if matches!(slot.phase, Phase::Done(_)) {
+                            self.done -= 1;
+                        }
+                        slot.phase = Phase::Open;
+                        slot.votes.clear();
+                        slot.deciders.clear();
+                        revoked.push(t);
+                        self.queue.push_front(t);
+                    }
+                }
             }
         }
-        Exclusion { revoked }
+        Exclusion { workers, revoked }
     }
 
     /// A result from `w` for `tile` with hash `hash`.
-    pub fn submit(&mut self, w: WorkerId, tile: u32, hash: Hash) -> Verdict {
-        if self.workers.get(&w).is_none_or(|s| s.excluded) {
+    pub fn submit(&mut self, w: WorkerId, tile: u32, hash: Hash, now: Millis) -> Verdict {
+        if self.is_excluded(w) {
             return Verdict::Excluded;
         }
         let Some(slot) = self.slots.get_mut(tile as usize) else {
             return Verdict::UnknownTile;
         };
-        // Whatever happens below, this worker's lease on the tile is over.
-        slot.leases.retain(|l| l.worker != w);
-        if let Some(ws) = self.workers.get_mut(&w) {
-            ws.leased.remove(&tile);
+        if slot.lease.as_ref().is_none_or(|l| l.worker != w) {
+            return Verdict::NotLeased;
         }
-        match slot.phase {
-            Phase::Committing(h) | Phase::Done(h) => return Verdict::Duplicate { matches: h == hash },
-            Phase::Open => {}
+        slot.lease = None;
+        let ws = self.workers.get_mut(&w).expect("a leaseholder is a known worker");
+        ws.leased.remove(&tile);
+        ws.delivered += 1;
+        let host = ws.host;
+        slot.votes.push(Vote { worker: w, host, hash });
+        let first = slot.votes[0].hash;
+        let agree = slot.votes.iter().all(|v| v.hash == first);
+        match (slot.check, slot.votes.len(), agree) {
+            (Check::None, _, true) | (Check::Peer, 2.., true) => {
+                slot.deciders = slot.votes.iter().map(|v| v.worker).collect();
+                slot.phase = Phase::Committing(hash);
+                Verdict::Accept { hash }
+            }
+            (Check::Peer, 1, _) => {
+                slot.since = now;
+                // Confirmations go first, so checks keep pace with the render.
+                self.queue.push_front(tile);
+                Verdict::AwaitConfirmation
+            }
+            _ => {
+                slot.phase = Phase::Local;
+                Verdict::NeedLocal
+            }
         }
-        if slot.votes.iter().any(|v| v.0 == w) {
-            return Verdict::Repeat;
+    }
+
+    /// Tiles that have awaited a peer confirmation for `grace` ms that no connected
+    /// worker can give (every live worker is on a host that already voted): they go to
+    /// the coordinator's own render instead, and are returned for the caller to render.
+    pub fn unconfirmable(&mut self, now: Millis, grace: Millis) -> Vec<u32> {
+        let live: BTreeSet<Host> = self
+            .workers
+            .values()
+            .filter(|s| s.connected && !self.excluded_hosts.contains(&s.host))
+            .map(|s| s.host)
+            .collect();
+        let mut out = Vec::new();
+        for (t, slot) in self.slots.iter_mut().enumerate() {
+            if slot.phase == Phase::Open
+                && slot.check == Check::Peer
+                && slot.votes.len() == 1
+                && slot.lease.is_none()
+                && now.saturating_sub(slot.since) >= grace
+                && live.iter().all(|h| slot.voted_host(*h))
+            {
+                slot.phase = Phase::Local;
+                out.push(t as u32);
+            }
         }
-        slot.votes.push((w, hash));
-        let agreeing = slot.votes.iter().filter(|v| v.1 == hash).count();
-        let decided = match slot.needed {
-            1 | 2 => agreeing == slot.needed,
-            _ => agreeing >= 2,
+        out
+    }
+
+    /// The coordinator's own render of `tile` hashes to `hash`: it is accepted, and the
+    /// workers whose votes differ are returned as losers (the caller excludes their
+    /// hosts). `None` if the tile was not waiting for it.
+    pub fn local_result(&mut self, tile: u32, hash: Hash) -> Option<Settlement> {
+        let slot = self.slots.get_mut(tile as usize)?;
+        if slot.phase != Phase::Local {
+            return None;
+        }
+        let mut s = Settlement::default();
+        for v in &slot.votes {
+            if v.hash == hash {
+                s.winners.push(v.worker);
+            } else {
+                s.losers.push((v.worker, v.host, v.hash));
+            }
+        }
+        slot.deciders = s.winners.clone();
+        slot.local_confirmed = true;
+        slot.phase = Phase::Committing(hash);
+        Some(s)
+    }
+
+    /// Who rendered and who confirmed the accepted `tile`.
+    pub fn provenance(&self, tile: u32) -> Provenance {
+        let Some(slot) = self.slots.get(tile as usize) else {
+            return Provenance::default();
         };
-        if decided {
-            let faulty: Vec<WorkerId> = slot.votes.iter().filter(|v| v.1 != hash).map(|v| v.0).collect();
-            slot.deciders = slot.votes.iter().filter(|v| v.1 == hash).map(|v| v.0).collect();
-            slot.phase = Phase::Committing(hash);
-            // Other outstanding leases on a decided tile are moot; their results will
-            // be duplicates.
-            for l in std::mem::take(&mut slot.leases) {
-                if let Some(ws) = self.workers.get_mut(&l.worker) {
-                    ws.leased.remove(&tile);
-                }
-            }
-            return Verdict::Accept { hash, faulty };
+        let accepted = match slot.phase {
+            Phase::Committing(h) | Phase::Done(h) => Some(h),
+            _ => None,
+        };
+        let agreeing: Vec<WorkerId> = slot
+            .votes
+            .iter()
+            .filter(|v| Some(v.hash) == accepted)
+            .map(|v| v.worker)
+            .collect();
+        Provenance {
+            rendered_by: agreeing.first().copied(),
+            confirmed_by: agreeing.iter().skip(1).copied().collect(),
+            local: slot.local_confirmed,
         }
-        let all_in = slot.votes.len() >= slot.needed;
-        if all_in {
-            // The votes so far do not decide the tile: ask for one more render.
-            if slot.votes.len() >= MAX_RENDERS_PER_TILE {
-                return Verdict::Unresolvable;
-            }
-            slot.needed = slot.votes.len() + 1;
-            requeue(&mut self.queue, slot, tile);
-            return Verdict::Dispute;
-        }
-        Verdict::Recorded
     }
 
     /// The accepted tile is durable: it counts as done. False if the tile was not
@@ -411,21 +621,25 @@ mod tests {
     const B: WorkerId = 2;
     const C: WorkerId = 3;
 
+    fn host(n: u8) -> Host {
+        Host::from([127, 0, 0, n])
+    }
+
     fn h(x: u8) -> Hash {
         [x; 32]
     }
 
     fn accept_and_commit(s: &mut Scheduler, w: WorkerId, t: u32, hash: Hash) {
-        assert!(matches!(s.submit(w, t, hash), Verdict::Accept { .. }));
+        assert_eq!(s.submit(w, t, hash, 0), Verdict::Accept { hash });
         assert!(s.committed(t));
         assert!(!s.committed(t), "committing twice counts once");
     }
 
     #[test]
     fn each_tile_is_leased_once_and_completes() {
-        let mut s = Scheduler::new(5, |_| false, POLICY);
-        s.connect(A);
-        s.connect(B);
+        let mut s = Scheduler::new(5, |_| Check::None, POLICY);
+        s.connect(A, host(1), 1);
+        s.connect(B, host(2), 1);
         assert_eq!(s.lease(A, 0, 3), vec![0, 1, 2]);
         assert_eq!(s.lease(B, 0, 3), vec![3, 4]);
         assert_eq!(s.lease(B, 0, 3), Vec::<u32>::new());
@@ -437,146 +651,166 @@ mod tests {
     }
 
     #[test]
-    fn accepted_tiles_are_not_done_until_committed() {
-        let mut s = Scheduler::new(1, |_| false, POLICY);
-        s.connect(A);
-        s.lease(A, 0, 1);
+    fn results_without_a_lease_do_not_count() {
+        let mut s = Scheduler::new(3, |_| Check::None, POLICY);
+        s.connect(A, host(1), 1);
+        s.connect(B, host(2), 1);
+        assert_eq!(s.submit(A, 0, h(1), 0), Verdict::NotLeased);
+        assert_eq!(s.lease(A, 0, 1), vec![0]);
+        assert_eq!(s.submit(B, 0, h(1), 0), Verdict::NotLeased, "leased to A, not B");
+        accept_and_commit(&mut s, A, 0, h(1));
         assert_eq!(
-            s.submit(A, 0, h(1)),
-            Verdict::Accept {
-                hash: h(1),
-                faulty: vec![]
-            }
+            s.submit(A, 0, h(1), 0),
+            Verdict::NotLeased,
+            "the lease ended with the result"
         );
-        assert!(!s.is_complete());
-        s.committed(0);
-        assert!(s.is_complete());
+        assert_eq!(s.submit(A, 9, h(1), 0), Verdict::UnknownTile);
     }
 
     #[test]
-    fn expired_leases_are_leased_again_and_heartbeats_renew_until_max_age() {
-        let mut s = Scheduler::new(2, |_| false, POLICY);
-        s.connect(A);
-        s.connect(B);
-        assert_eq!(s.lease(A, 0, 2), vec![0, 1]);
-        s.renew(A, 900);
-        assert_eq!(s.expire(1500), Vec::<u32>::new(), "renewed at 900, lapses at 1900");
-        for t in (1900..=4900).step_by(900) {
-            s.renew(A, t);
+    fn leases_are_capped_and_the_cap_grows_with_delivered_results() {
+        let mut s = Scheduler::new(100, |_| Check::None, POLICY);
+        s.connect(A, host(1), 1000);
+        let first = s.lease(A, 0, 1000);
+        assert_eq!(first.len(), START_CAP, "a new worker holds only a few tiles");
+        assert!(s.lease(A, 0, 1000).is_empty());
+        for &t in &first {
+            s.submit(A, t, h(0), 0);
         }
-        assert_eq!(s.expire(4999), Vec::<u32>::new());
-        // A hung worker keeps heartbeating, but the hard deadline is 5000.
-        s.renew(A, 5000);
-        assert_eq!(s.expire(5000), vec![0, 1]);
-        assert_eq!(s.lease(B, 5000, 5), vec![0, 1]);
-        // The late result from A is still welcome (the first to arrive decides).
-        assert!(matches!(s.submit(A, 0, h(9)), Verdict::Accept { .. }));
-        assert_eq!(s.submit(B, 0, h(9)), Verdict::Duplicate { matches: true });
+        assert_eq!(s.lease(A, 0, 1000).len(), START_CAP + 2 * START_CAP);
+        let mut s = Scheduler::new(100, |_| Check::None, POLICY);
+        s.connect(B, host(2), 1);
+        for _ in 0..20 {
+            for t in s.lease(B, 0, 1000) {
+                s.submit(B, t, h(0), 0);
+            }
+        }
+        assert_eq!(
+            s.lease(B, 0, 1000).len(),
+            START_CAP.max(LEASES_PER_THREAD),
+            "one thread's cap"
+        );
+    }
+
+    #[test]
+    fn lapsed_leases_go_to_another_host_first() {
+        let mut s = Scheduler::new(2, |_| Check::None, POLICY);
+        s.connect(A, host(1), 1);
+        assert_eq!(s.lease(A, 0, 2), vec![0, 1]);
+        // Heartbeats renew only up to the hard deadline.
+        s.renew(A, 900);
+        assert!(s.expire(1500).is_empty());
+        s.renew(A, 4500);
+        assert_eq!(s.expire(5000), vec![(0, A), (1, A)]);
+        // With no other host around, A may take them again...
+        assert_eq!(s.lease(A, 5000, 1), vec![0]);
+        // ...but once B is connected, B gets the rest first.
+        s.connect(B, host(2), 1);
+        assert!(s.lease(A, 5000, 1).is_empty());
+        assert_eq!(s.lease(B, 5000, 1), vec![1]);
+        assert_eq!(s.submit(A, 1, h(1), 0), Verdict::NotLeased);
     }
 
     #[test]
     fn disconnect_releases_leases_at_once() {
-        let mut s = Scheduler::new(3, |_| false, POLICY);
-        s.connect(A);
-        s.connect(B);
-        s.lease(A, 0, 3);
-        assert!(s.lease(B, 0, 3).is_empty());
+        let mut s = Scheduler::new(2, |_| Check::None, POLICY);
+        s.connect(A, host(1), 1);
+        s.connect(B, host(2), 1);
+        assert_eq!(s.lease(A, 0, 2), vec![0, 1]);
         s.disconnect(A);
-        assert_eq!(s.lease(B, 1, 3), vec![0, 1, 2]);
-        assert!(s.lease(A, 1, 3).is_empty(), "a disconnected worker gets nothing");
+        assert_eq!(s.lease(B, 0, 2), vec![0, 1]);
     }
 
     #[test]
-    fn sampled_tiles_go_to_two_different_workers() {
-        let mut s = Scheduler::new(2, |t| t == 1, POLICY);
-        s.connect(A);
-        s.connect(B);
-        assert_eq!(s.lease(A, 0, 5), vec![0, 1]);
-        assert_eq!(s.lease(A, 0, 5), Vec::<u32>::new(), "A may not verify itself");
-        assert_eq!(s.lease(B, 0, 5), vec![1]);
-        assert_eq!(s.submit(A, 1, h(1)), Verdict::Recorded);
-        assert_eq!(s.submit(A, 1, h(1)), Verdict::Repeat);
+    fn peer_checks_need_a_second_host() {
+        let mut s = Scheduler::new(1, |_| Check::Peer, POLICY);
+        s.connect(A, host(1), 1);
+        s.connect(A + 10, host(1), 1); // A's second connection, same host
+        s.connect(B, host(2), 1);
+        assert_eq!(s.lease(A, 0, 1), vec![0]);
+        assert_eq!(s.submit(A, 0, h(1), 0), Verdict::AwaitConfirmation);
+        assert!(s.lease(A + 10, 0, 1).is_empty(), "the same host cannot confirm itself");
+        assert_eq!(s.lease(B, 0, 1), vec![0]);
+        assert_eq!(s.submit(B, 0, h(1), 0), Verdict::Accept { hash: h(1) });
         assert_eq!(
-            s.submit(B, 1, h(1)),
-            Verdict::Accept {
-                hash: h(1),
-                faulty: vec![]
+            s.provenance(0),
+            Provenance {
+                rendered_by: Some(A),
+                confirmed_by: vec![B],
+                local: false
             }
         );
     }
 
     #[test]
-    fn disagreement_calls_a_third_worker_and_the_majority_wins() {
-        let mut s = Scheduler::new(1, |_| true, POLICY);
-        for w in [A, B, C] {
-            s.connect(w);
-        }
-        s.lease(A, 0, 1);
-        s.lease(B, 0, 1);
-        assert_eq!(s.submit(A, 0, h(1)), Verdict::Recorded);
-        assert_eq!(s.submit(B, 0, h(2)), Verdict::Dispute);
-        assert!(s.lease(A, 0, 1).is_empty() && s.lease(B, 0, 1).is_empty());
-        assert_eq!(s.lease(C, 0, 1), vec![0]);
-        assert_eq!(
-            s.submit(C, 0, h(1)),
-            Verdict::Accept {
-                hash: h(1),
-                faulty: vec![B]
-            }
-        );
-        assert_eq!(s.exclude(B), Exclusion::default());
-        assert_eq!(s.submit(B, 0, h(2)), Verdict::Excluded);
+    fn disagreement_is_settled_locally_and_excludes_the_losing_host() {
+        let mut s = Scheduler::new(3, |_| Check::Peer, POLICY);
+        s.connect(A, host(1), 1);
+        s.connect(B, host(2), 1);
+        s.connect(C, host(2), 1); // B's colleague on the same host
+        assert_eq!(s.lease(B, 0, 1), vec![0]);
+        assert_eq!(s.submit(B, 0, h(9), 0), Verdict::AwaitConfirmation);
+        assert_eq!(s.lease(A, 0, 1), vec![0]);
+        assert_eq!(s.submit(A, 0, h(1), 0), Verdict::NeedLocal);
+        assert!(!s.is_excluded(B));
+        let st = s.local_result(0, h(1)).unwrap();
+        assert_eq!(st.winners, vec![A]);
+        assert_eq!(st.losers, vec![(B, host(2), h(9))]);
+        let ex = s.exclude_host(host(2));
+        assert_eq!(ex.workers, vec![B, C]);
+        assert!(s.is_excluded(C), "exclusion is by host");
+        assert!(!s.connect(C + 1, host(2), 1), "the host cannot rejoin under a new id");
+        assert_eq!(s.submit(C, 1, h(1), 0), Verdict::Excluded);
+        assert!(s.committed(0));
+        assert!(s.provenance(0).local);
     }
 
     #[test]
-    fn excluding_a_worker_reopens_tiles_it_decided_alone() {
-        let mut s = Scheduler::new(3, |t| t == 2, POLICY);
-        s.connect(A);
-        s.connect(B);
-        s.lease(A, 0, 3);
-        accept_and_commit(&mut s, A, 0, h(0));
-        s.lease(B, 0, 3);
-        accept_and_commit(&mut s, B, 1, h(1));
-        assert_eq!(s.submit(A, 2, h(2)), Verdict::Recorded);
-        assert_eq!(s.done_count(), 2);
-        let ex = s.exclude(A);
+    fn exclusion_reopens_tiles_accepted_on_that_host_alone() {
+        let mut s = Scheduler::new(2, |_| Check::None, POLICY);
+        s.connect(A, host(1), 1);
+        s.connect(B, host(2), 1);
+        assert_eq!(s.lease(B, 0, 1), vec![0]);
+        accept_and_commit(&mut s, B, 0, h(5));
+        let ex = s.exclude_host(host(2));
         assert_eq!(ex.revoked, vec![0]);
-        assert_eq!(s.done_count(), 1);
-        // Tile 0 needs a render; tile 2 lost A's vote and needs one more besides B's lease.
-        assert_eq!(s.lease(C, 0, 5), Vec::<u32>::new(), "C is not connected yet");
-        s.connect(C);
-        let mut got = s.lease(C, 0, 5);
-        got.sort();
-        assert_eq!(got, vec![0, 2]);
+        assert_eq!(s.done_count(), 0);
+        assert_eq!(s.lease(A, 0, 2), vec![0, 1]);
     }
 
     #[test]
-    fn unknown_tiles_and_unknown_workers_are_rejected() {
-        let mut s = Scheduler::new(1, |_| false, POLICY);
-        s.connect(A);
-        assert_eq!(s.submit(A, 7, h(0)), Verdict::UnknownTile);
-        assert_eq!(s.submit(99, 0, h(0)), Verdict::Excluded);
+    fn unconfirmable_tiles_go_to_the_local_render() {
+        let mut s = Scheduler::new(1, |_| Check::Peer, POLICY);
+        s.connect(A, host(1), 1);
+        s.lease(A, 0, 1);
+        assert_eq!(s.submit(A, 0, h(1), 0), Verdict::AwaitConfirmation);
+        assert!(s.unconfirmable(10, 100).is_empty(), "not before the grace period");
+        assert_eq!(s.unconfirmable(100, 100), vec![0]);
+        assert!(s.unconfirmable(200, 100).is_empty());
+        let st = s.local_result(0, h(1)).unwrap();
+        assert_eq!(st.winners, vec![A]);
+        assert!(s.committed(0));
     }
 
     #[test]
-    fn restored_tiles_are_never_leased() {
-        let mut s = Scheduler::new(3, |_| false, POLICY);
+    fn local_checks_wait_for_the_coordinator() {
+        let mut s = Scheduler::new(1, |_| Check::Local, POLICY);
+        s.connect(A, host(1), 1);
+        s.lease(A, 0, 1);
+        assert_eq!(s.submit(A, 0, h(3), 0), Verdict::NeedLocal);
+        assert!(!s.committed(0));
+        assert_eq!(s.local_result(0, h(3)).unwrap().losers, vec![]);
+        assert!(s.local_result(0, h(3)).is_none(), "settled once");
+        assert!(s.committed(0));
+    }
+
+    #[test]
+    fn restore_counts_tiles_done_without_votes() {
+        let mut s = Scheduler::new(3, |_| Check::Peer, POLICY);
         s.restore(1, h(1));
         s.restore(1, h(1));
         assert_eq!(s.done_count(), 1);
-        s.connect(A);
-        assert_eq!(s.lease(A, 0, 5), vec![0, 2]);
-    }
-
-    #[test]
-    fn no_agreement_after_max_renders_is_unresolvable() {
-        let mut s = Scheduler::new(1, |_| true, POLICY);
-        let mut last = Verdict::Recorded;
-        for w in 1..=MAX_RENDERS_PER_TILE as u64 {
-            s.connect(w);
-            assert_eq!(s.lease(w, 0, 1), vec![0]);
-            last = s.submit(w, 0, h(w as u8));
-        }
-        assert_eq!(last, Verdict::Unresolvable);
+        s.connect(A, host(1), 1);
+        assert_eq!(s.lease(A, 0, 3), vec![0, 2]);
     }
 }

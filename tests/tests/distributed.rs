@@ -13,24 +13,25 @@ use std::time::{Duration, Instant};
 
 use kugel_coordinator::local::{render_distributed, LocalOptions};
 use kugel_coordinator::manifest::Manifest;
-use kugel_protocol::{AuthKey, CoordMsg, Role, WorkerMsg, MAGIC, PROTOCOL_VERSION};
+use kugel_protocol::{CoordMsg, WorkerMsg, MAGIC, PROTOCOL_VERSION};
 use kugel_shared::bvh::BvhPreset;
 use kugel_shared::render::render_image;
 use kugel_shared::settings::RenderSettings;
 use kugel_shared::{PreparedScene, Scene};
 
-const TOKEN: &str = "integration-test-token-0123456789";
-const LIMIT: Duration = Duration::from_secs(60);
+/// A fixed token for the tests (64 hex digits, as `kugel token` makes).
+pub(crate) const TOKEN: &str = "3f6c1d2e9a8b7c4d5e0f1a2b3c4d5e6f708192a3b4c5d6e7f8091a2b3c4d5e6f";
+pub(crate) const LIMIT: Duration = Duration::from_secs(60);
 
 /// `target/<profile>/`, from this test binary's path (`target/<profile>/deps/…`).
-fn profile_dir() -> PathBuf {
+pub(crate) fn profile_dir() -> PathBuf {
     let exe = std::env::current_exe().unwrap();
     exe.parent().and_then(Path::parent).unwrap().to_owned()
 }
 
 /// Paths of `kugel` and `kugel-worker`, built (once per test run) with this test's
 /// profile, so the tests never run stale binaries.
-fn bins() -> &'static (PathBuf, PathBuf) {
+pub(crate) fn bins() -> &'static (PathBuf, PathBuf) {
     static BINS: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
     BINS.get_or_init(|| {
         let dir = profile_dir();
@@ -44,6 +45,9 @@ fn bins() -> &'static (PathBuf, PathBuf) {
                 "-p",
                 "kugel-worker",
                 "--bins",
+                // The tests make workers misbehave on purpose; release builds cannot.
+                "--features",
+                "kugel-worker/fault-injection",
             ]);
             if dir.file_name().is_some_and(|n| n == "release") {
                 cmd.arg("--release");
@@ -65,7 +69,7 @@ fn bins() -> &'static (PathBuf, PathBuf) {
 }
 
 /// A 64×48 scene with three particles and one light: renders in milliseconds.
-fn tiny_scene(dir: &Path, shift: f64) -> PathBuf {
+pub(crate) fn tiny_scene(dir: &Path, shift: f64) -> PathBuf {
     let path = dir.join(format!("tiny-{shift}.toml"));
     let text = format!(
         r#"
@@ -109,7 +113,7 @@ opacity = 1.0
 }
 
 /// The in-process render's image hash (hex).
-fn reference_hash(scene: &Path) -> String {
+pub(crate) fn reference_hash(scene: &Path) -> String {
     let s = Scene::load(scene).unwrap();
     let settings = RenderSettings::from_spec(&s.render);
     let prepared = PreparedScene::new(s, BvhPreset::default());
@@ -118,7 +122,7 @@ fn reference_hash(scene: &Path) -> String {
 
 /// Lines a child process writes, collected by a thread, waited on with a deadline.
 #[derive(Clone, Default)]
-struct Log(Arc<(Mutex<Vec<String>>, Condvar)>);
+pub(crate) struct Log(Arc<(Mutex<Vec<String>>, Condvar)>);
 
 impl Log {
     fn collect(pipe: impl Read + Send + 'static) -> Log {
@@ -140,7 +144,7 @@ impl Log {
     }
 
     /// The first line containing `needle`; panics (with the log) after `LIMIT` or at EOF.
-    fn wait_for(&self, needle: &str) -> String {
+    pub(crate) fn wait_for(&self, needle: &str) -> String {
         let (m, c) = &*self.0;
         let deadline = Instant::now() + LIMIT;
         let mut lines = m.lock().unwrap();
@@ -156,15 +160,15 @@ impl Log {
         }
     }
 
-    fn text(&self) -> String {
+    pub(crate) fn text(&self) -> String {
         self.0 .0.lock().unwrap().join("\n")
     }
 }
 
 /// A child process killed when dropped.
-struct Proc {
-    child: Child,
-    stderr: Log,
+pub(crate) struct Proc {
+    pub(crate) child: Child,
+    pub(crate) stderr: Log,
 }
 
 impl Drop for Proc {
@@ -176,7 +180,7 @@ impl Drop for Proc {
 
 impl Proc {
     /// Wait for the process to exit; its success.
-    fn wait(&mut self) -> bool {
+    pub(crate) fn wait(&mut self) -> bool {
         let deadline = Instant::now() + LIMIT;
         loop {
             if let Some(s) = self.child.try_wait().unwrap() {
@@ -191,19 +195,19 @@ impl Proc {
         }
     }
 
-    fn sigkill(&mut self) {
+    pub(crate) fn sigkill(&mut self) {
         self.child.kill().unwrap();
         self.child.wait().unwrap();
     }
 }
 
 /// A coordinator process and the address it listens on.
-struct Coord {
-    proc: Proc,
-    addr: String,
+pub(crate) struct Coord {
+    pub(crate) proc: Proc,
+    pub(crate) addr: String,
 }
 
-fn serve(args: &[&str]) -> Coord {
+pub(crate) fn serve(args: &[&str]) -> Coord {
     let mut child = Command::new(&bins().0)
         .args(args)
         .args(["--listen", "127.0.0.1:0"])
@@ -221,11 +225,11 @@ fn serve(args: &[&str]) -> Coord {
     Coord { proc, addr }
 }
 
-fn worker(addr: &str, name: &str, env: &[(&str, &str)]) -> Proc {
+pub(crate) fn worker(addr: &str, name: &str, env: &[(&str, &str)]) -> Proc {
     worker_with(addr, name, env, &[])
 }
 
-fn worker_with(addr: &str, name: &str, env: &[(&str, &str)], args: &[&str]) -> Proc {
+pub(crate) fn worker_with(addr: &str, name: &str, env: &[(&str, &str)], args: &[&str]) -> Proc {
     let mut cmd = Command::new(&bins().1);
     cmd.args(["--connect", addr, "--threads", "2", "--name", name])
         .args(args)
@@ -242,7 +246,7 @@ fn worker_with(addr: &str, name: &str, env: &[(&str, &str)], args: &[&str]) -> P
     Proc { child, stderr }
 }
 
-fn status(addr: &str) -> serde_json::Value {
+pub(crate) fn status(addr: &str) -> serde_json::Value {
     let out = Command::new(&bins().0)
         .args(["status", addr, "--json"])
         .env("KUGEL_TOKEN", TOKEN)
@@ -257,7 +261,7 @@ fn status(addr: &str) -> serde_json::Value {
 }
 
 /// Poll `kugel status` until `tiles_done >= n`.
-fn wait_tiles_done(addr: &str, n: u64) -> serde_json::Value {
+pub(crate) fn wait_tiles_done(addr: &str, n: u64) -> serde_json::Value {
     let deadline = Instant::now() + LIMIT;
     loop {
         let s = status(addr);
@@ -269,7 +273,7 @@ fn wait_tiles_done(addr: &str, n: u64) -> serde_json::Value {
     }
 }
 
-fn manifest_of(out: &Path) -> Manifest {
+pub(crate) fn manifest_of(out: &Path) -> Manifest {
     Manifest::read(&out.with_extension("manifest.json")).unwrap()
 }
 
@@ -341,6 +345,42 @@ fn serve_with_three_workers_writes_image_and_manifest_and_verify_passes() {
         .unwrap();
     assert!(!v.status.success());
     assert!(String::from_utf8_lossy(&v.stderr).contains("tiles_root does not match"));
+    m.write(&mpath).unwrap();
+    let verify = |extra: &[&str]| {
+        let v = Command::new(&bins().0)
+            .args(["verify", mpath.to_str().unwrap(), "--seed", "3"])
+            .args(extra)
+            .output()
+            .unwrap();
+        (v.status.success(), String::from_utf8_lossy(&v.stderr).into_owned())
+    };
+    assert!(verify(&[]).0, "{}", verify(&[]).1);
+    // --sample 0 proves nothing.
+    let (ok, e) = verify(&["--sample", "0"]);
+    assert!(!ok && e.contains("--sample 0"), "{e}");
+    // An edited image_hash.
+    let mut edited = m.clone();
+    edited.image_hash = "0".repeat(64);
+    edited.write(&mpath).unwrap();
+    let (ok, e) = verify(&[]);
+    assert!(!ok && e.contains("image_hash"), "{e}");
+    // Another scene's manifest (its scene hash no longer matches the scene file).
+    let mut edited = m.clone();
+    edited.scene_hash = "1".repeat(64);
+    edited.write(&mpath).unwrap();
+    let (ok, e) = verify(&[]);
+    assert!(!ok && e.contains("scene changed"), "{e}");
+    m.write(&mpath).unwrap();
+    // One changed pixel in the EXR.
+    let mut img = kugel_shared::image::Image::read_exr(&out).unwrap();
+    img.pixels[8 * 64 + 9].rgba[1] += 0.25;
+    img.write_exr(&out).unwrap();
+    let (ok, e) = verify(&[]);
+    assert!(!ok && e.contains("1 tile(s) differ") && e.contains("[9]"), "{e}");
+    // A deleted EXR.
+    std::fs::remove_file(&out).unwrap();
+    let (ok, e) = verify(&[]);
+    assert!(!ok && e.contains("is missing"), "{e}");
 }
 
 #[test]
@@ -425,6 +465,7 @@ fn a_coordinator_killed_and_resumed_re_renders_only_what_was_not_journalled() {
         .append(true)
         .open(journal.join("journal.kgj"))
         .unwrap();
+    f.write_all(&kugel_coordinator::journal::SYNC).unwrap();
     f.write_all(&[200, 0, 0, 0, 1, 2, 3, 4, 5]).unwrap();
     drop(f);
 
@@ -433,7 +474,7 @@ fn a_coordinator_killed_and_resumed_re_renders_only_what_was_not_journalled() {
     assert!(c2.proc.wait(), "{}", c2.proc.stderr.text());
     assert!(b.wait());
     c2.proc.stderr.wait_for("(41 rendered in this run, 7 from the journal)");
-    c2.proc.stderr.wait_for("discarded a torn journal record");
+    c2.proc.stderr.wait_for("damaged byte(s)");
     assert_eq!(manifest_of(&out).image_hash, reference_hash(&scene));
 }
 
@@ -485,45 +526,19 @@ fn a_journal_of_another_scene_or_other_settings_is_refused() {
     assert!(e.contains("render settings"), "{e}");
 }
 
-/// Frame and send one message over a plain socket.
-fn send_msg(s: &mut TcpStream, m: &WorkerMsg) {
-    let body = postcard::to_stdvec(m).unwrap();
-    s.write_all(&(body.len() as u32).to_le_bytes()).unwrap();
-    s.write_all(&body).unwrap();
-}
-
-fn read_msg(s: &mut TcpStream) -> Option<CoordMsg> {
-    let mut len = [0u8; 4];
-    s.read_exact(&mut len).ok()?;
-    let mut body = vec![0; u32::from_le_bytes(len) as usize];
-    s.read_exact(&mut body).ok()?;
-    postcard::from_bytes(&body).ok()
-}
-
 /// True if the coordinator closes the connection (EOF or reset) within the limit.
-fn closed_by_peer(s: &mut TcpStream) -> bool {
+pub(crate) fn closed_by_peer(s: &mut TcpStream) -> bool {
     s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
     let mut buf = [0u8; 256];
     loop {
         match s.read(&mut buf) {
             Ok(0) => return true,
-            Ok(_) => continue, // e.g. a Refused message before the close
+            Ok(_) => continue, // e.g. the preamble before the close
             Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
                 return false
             }
             Err(_) => return true,
         }
-    }
-}
-
-fn hello(nonce: [u8; 32]) -> WorkerMsg {
-    WorkerMsg::Hello {
-        magic: MAGIC,
-        version: PROTOCOL_VERSION,
-        role: Role::Worker,
-        name: "test".into(),
-        threads: 1,
-        nonce,
     }
 }
 
@@ -543,23 +558,15 @@ fn wrong_tokens_and_hostile_peers_are_dropped_and_the_coordinator_carries_on() {
     let addr = c.addr.clone();
     let connect = || TcpStream::connect(&addr).unwrap();
 
-    // A worker with another token refuses the coordinator (and could not lease anyway).
-    let mut bad = worker(&addr, "intruder", &[("KUGEL_TOKEN", "some-other-token-0123456789")]);
+    // A worker with another token cannot complete the handshake.
+    let other = kugel_protocol::random_token();
+    let mut bad = worker(&addr, "intruder", &[("KUGEL_TOKEN", other.as_str())]);
     assert!(!bad.wait());
-    bad.stderr.wait_for("could not prove it holds our token");
-
-    // A client that answers the challenge without the token gets Refused and is dropped.
-    let mut s = connect();
-    send_msg(&mut s, &hello([1; 32]));
-    assert!(matches!(read_msg(&mut s), Some(CoordMsg::Challenge { .. })));
-    send_msg(&mut s, &WorkerMsg::Auth { proof: [0; 32] });
-    match read_msg(&mut s) {
-        Some(CoordMsg::Refused { reason }) => {
-            assert!(reason.contains("authentication failed"), "{reason}")
-        }
-        other => panic!("expected Refused, got {other:?}"),
-    }
-    assert!(closed_by_peer(&mut s));
+    bad.stderr.wait_for("different tokens");
+    // A weak token is refused before any connection.
+    let mut weak = worker(&addr, "weak", &[("KUGEL_TOKEN", "integration-test-token-0123456789")]);
+    assert!(!weak.wait());
+    weak.stderr.wait_for("64 hexadecimal digits");
 
     // Random bytes.
     let mut s = connect();
@@ -568,111 +575,86 @@ fn wrong_tokens_and_hostile_peers_are_dropped_and_the_coordinator_carries_on() {
         .collect();
     let _ = s.write_all(&junk);
     assert!(closed_by_peer(&mut s), "garbage");
-    // A huge length.
+    // The right preamble, then a Noise message claiming 64 KiB.
     let mut s = connect();
-    s.write_all(&u32::MAX.to_le_bytes()).unwrap();
-    assert!(closed_by_peer(&mut s), "huge length");
-    // A truncated frame, then EOF.
+    s.write_all(&MAGIC).unwrap();
+    s.write_all(&PROTOCOL_VERSION.to_le_bytes()).unwrap();
+    s.write_all(&[0xff, 0xff]).unwrap();
+    assert!(closed_by_peer(&mut s), "huge handshake message");
+    // Another protocol version is told why.
     let mut s = connect();
-    s.write_all(&[100, 0, 0, 0, 0, 1, 2]).unwrap();
+    s.write_all(&MAGIC).unwrap();
+    s.write_all(&(PROTOCOL_VERSION + 7).to_le_bytes()).unwrap();
+    let mut reply = Vec::new();
+    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+    let _ = s.read_to_end(&mut reply);
+    assert!(
+        String::from_utf8_lossy(&reply).contains("protocol version"),
+        "{:?}",
+        String::from_utf8_lossy(&reply)
+    );
+    // A truncated preamble, then EOF.
+    let mut s = connect();
+    s.write_all(&MAGIC[..5]).unwrap();
     s.shutdown(std::net::Shutdown::Write).unwrap();
-    assert!(closed_by_peer(&mut s), "truncated frame");
-    // Out of order: a result before authenticating.
-    let mut s = connect();
-    send_msg(&mut s, &WorkerMsg::Heartbeat);
-    assert!(closed_by_peer(&mut s), "message out of order");
-    // Authenticated, then a message that does not belong in the handshake.
-    let mut s = connect();
-    let key = AuthKey::from_token(TOKEN).unwrap();
-    send_msg(&mut s, &hello([2; 32]));
-    let Some(CoordMsg::Challenge { nonce, .. }) = read_msg(&mut s) else {
-        panic!("no challenge")
-    };
-    send_msg(
-        &mut s,
-        &WorkerMsg::Auth {
-            proof: *key.worker_proof(&nonce, &[2; 32]).as_bytes(),
-        },
-    );
-    assert!(matches!(read_msg(&mut s), Some(CoordMsg::Welcome(_))));
-    send_msg(&mut s, &WorkerMsg::Request { max: 4 });
-    assert!(closed_by_peer(&mut s), "request before Ready");
-    // Fully joined, then results that must be rejected: another job's, an unknown tile,
-    // a hash that does not match the bytes. The connection stays open throughout.
-    let mut s = connect();
-    send_msg(&mut s, &hello([3; 32]));
-    let Some(CoordMsg::Challenge { nonce, .. }) = read_msg(&mut s) else {
-        panic!("no challenge")
-    };
-    send_msg(
-        &mut s,
-        &WorkerMsg::Auth {
-            proof: *key.worker_proof(&nonce, &[3; 32]).as_bytes(),
-        },
-    );
-    let Some(CoordMsg::Welcome(info)) = read_msg(&mut s) else {
-        panic!("no welcome")
-    };
-    send_msg(
-        &mut s,
-        &WorkerMsg::Ready {
-            scene_hash: info.scene_hash,
-        },
-    );
-    let tile = kugel_shared::image::Tile {
-        x0: 0,
-        y0: 0,
-        width: 16,
-        height: 16,
-    };
-    let image = kugel_shared::image::TileImage {
-        tile,
-        pixels: vec![Default::default(); 256],
-    };
-    let result = |job_id, index, hash: Option<[u8; 32]>| {
-        WorkerMsg::Result(kugel_protocol::TileResult {
-            job_id,
-            index,
-            hash: hash.unwrap_or(*image.hash().as_bytes()),
-            canonical: kugel_protocol::Bytes(image.canonical_bytes()),
-        })
-    };
-    for (msg, why) in [
-        (result([9; 16], 0, None), "result for job"),
-        (result(info.job_id, 9999, None), "unknown tile 9999"),
-        (result(info.job_id, 0, Some([0; 32])), "does not match its pixels"),
-        (result(info.job_id, 1, None), "expected 5136 bytes"),
-    ] {
-        send_msg(&mut s, &msg);
-        match read_msg(&mut s) {
-            Some(CoordMsg::Rejected { reason, .. }) => assert!(reason.contains(why), "{reason}"),
-            other => panic!("expected Rejected ({why}), got {other:?}"),
-        }
-    }
-    drop(s);
-    // A worker that loaded another scene is refused.
-    let mut s = connect();
-    send_msg(&mut s, &hello([4; 32]));
-    let Some(CoordMsg::Challenge { nonce, .. }) = read_msg(&mut s) else {
-        panic!("no challenge")
-    };
-    send_msg(
-        &mut s,
-        &WorkerMsg::Auth {
-            proof: *key.worker_proof(&nonce, &[4; 32]).as_bytes(),
-        },
-    );
-    assert!(matches!(read_msg(&mut s), Some(CoordMsg::Welcome(_))));
-    send_msg(&mut s, &WorkerMsg::Ready { scene_hash: [7; 32] });
-    match read_msg(&mut s) {
-        Some(CoordMsg::Refused { reason }) => {
-            assert!(reason.contains("worker has scene 0707"), "{reason}")
-        }
-        other => panic!("expected Refused, got {other:?}"),
-    }
-    assert!(closed_by_peer(&mut s), "wrong scene");
+    assert!(closed_by_peer(&mut s), "truncated preamble");
     // A silent client stays connected meanwhile; it must not stall anyone else.
     let _silent = connect();
+
+    // Authenticated attacks, with the real protocol.
+    let rt = crate::attacks::runtime();
+    rt.block_on(async {
+        use crate::attacks::Adversary;
+        // A message that does not belong before Ready.
+        let mut a = Adversary::handshake(&addr, [127, 0, 0, 1], 1, "early").await;
+        a.send(&WorkerMsg::Request { max: 4 }).await;
+        assert!(a.closed().await, "request before Ready");
+        // Fully joined, then results that must be rejected: another job's, an unknown
+        // tile, a hash that does not match the bytes, the wrong size.
+        let mut a = Adversary::join(&addr, [127, 0, 0, 1], 1, "rejects").await;
+        let tile = kugel_shared::image::Tile {
+            x0: 0,
+            y0: 0,
+            width: 16,
+            height: 16,
+        };
+        let image = kugel_shared::image::TileImage {
+            tile,
+            pixels: vec![Default::default(); 256],
+        };
+        let job = a.job_id();
+        let result = |job_id, index, hash: Option<[u8; 32]>| {
+            WorkerMsg::Result(kugel_protocol::TileResult {
+                job_id,
+                index,
+                hash: hash.unwrap_or(*image.hash().as_bytes()),
+                canonical: kugel_protocol::Bytes(image.canonical_bytes()),
+            })
+        };
+        for (msg, why) in [
+            (result([9; 16], 0, None), "result for job"),
+            (result(job, 9999, None), "unknown tile 9999"),
+            (result(job, 0, Some([0; 32])), "does not match its pixels"),
+            (result(job, 1, None), "expected Some(5136) bytes"),
+            (result(job, 0, None), "not leased to this connection"),
+        ] {
+            a.send(&msg).await;
+            match a.recv().await {
+                Some(CoordMsg::Rejected { reason, .. }) => assert!(reason.contains(why), "{reason}"),
+                other => panic!("expected Rejected ({why}), got {other:?}"),
+            }
+        }
+        // A worker that loaded another scene is refused.
+        let mut a = Adversary::handshake(&addr, [127, 0, 0, 1], 1, "other-scene").await;
+        let Some(CoordMsg::Welcome(_)) = a.recv().await else {
+            panic!("no welcome")
+        };
+        a.send(&WorkerMsg::Ready { scene_hash: [7; 32] }).await;
+        match a.recv().await {
+            Some(CoordMsg::Refused { reason }) => assert!(reason.contains("worker has scene 0707"), "{reason}"),
+            other => panic!("expected Refused, got {other:?}"),
+        }
+    });
 
     // The coordinator still works for an honest worker.
     let st = status(&addr);
@@ -680,20 +662,34 @@ fn wrong_tokens_and_hostile_peers_are_dropped_and_the_coordinator_carries_on() {
     let mut w = worker(&addr, "honest", &[]);
     assert!(c.proc.wait(), "{}", c.proc.stderr.text());
     assert!(w.wait());
-    assert_eq!(manifest_of(&out).image_hash, reference_hash(&scene));
+    let m = manifest_of(&out);
+    assert_eq!(m.image_hash, reference_hash(&scene));
     let log = c.proc.stderr.text();
     for reason in [
-        "authentication failed",
+        "handshake failed",
+        "not a Kugel peer",
         "exceeds the limit",
-        "in the middle of a frame",
+        "protocol version",
         "unexpected message",
+        "hash-mismatch",
+        "unleased-result",
     ] {
         assert!(log.contains(reason), "no {reason:?} in the coordinator's log:\n{log}");
+    }
+    let kinds: Vec<&str> = m.incidents.iter().map(|i| i.kind.as_str()).collect();
+    for kind in [
+        "wrong-token",
+        "failed-handshake",
+        "hash-mismatch",
+        "unleased-result",
+        "malformed-result",
+    ] {
+        assert!(kinds.contains(&kind), "no {kind} incident in {kinds:?}");
     }
 }
 
 #[test]
-fn a_faulty_worker_is_outvoted_reported_and_excluded() {
+fn a_faulty_worker_is_caught_by_a_worker_on_another_host_and_excluded() {
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_scene(dir.path(), 0.0);
     let out = dir.path().join("out.exr");
@@ -707,20 +703,36 @@ fn a_faulty_worker_is_outvoted_reported_and_excluded() {
         "--verify-fraction",
         "1",
     ]);
-    // With two workers and every tile verified, both render every tile, so the faulty
-    // one certainly renders tile 5; the dispute then waits for a third worker.
-    let mut f = worker(&c.addr, "faulty", &[("KUGEL_WORKER_FAULT", "flip-bit:5")]);
-    let mut g1 = worker(&c.addr, "good-1", &[]);
-    c.proc.stderr.wait_for("two workers disagree on tile 5");
-    let mut g2 = worker(&c.addr, "good-2", &[]);
+    // Every tile is confirmed by a worker on another host: the two workers connect from
+    // two loopback addresses, so each confirms the other's tiles, tile 5 included; the
+    // disagreement is settled by the coordinator's own render.
+    let mut f = worker_with(
+        &c.addr,
+        "faulty",
+        &[("KUGEL_WORKER_FAULT", "flip-bit:5")],
+        &["--source-addr", "127.0.0.2"],
+    );
+    let mut g = worker_with(&c.addr, "good", &[], &["--source-addr", "127.0.0.3"]);
+    c.proc.stderr.wait_for("disagree on tile 5");
+    // The faulty host is excluded; another worker finishes its share.
+    let mut g2 = worker_with(&c.addr, "good-2", &[], &["--source-addr", "127.0.0.4"]);
     assert!(c.proc.wait(), "{}", c.proc.stderr.text());
-    assert!(g1.wait() && g2.wait());
+    assert!(g.wait() && g2.wait());
     assert!(!f.wait(), "the faulty worker is refused");
     f.stderr.wait_for("excluded");
     let m = manifest_of(&out);
     assert_eq!(m.image_hash, reference_hash(&scene));
     assert_eq!(m.faults.len(), 1, "{:?}", m.faults);
     assert_eq!((m.faults[0].worker.as_str(), m.faults[0].tile), ("faulty", 5));
+    assert_eq!(m.excluded_hosts, vec!["127.0.0.2".to_string()]);
+    assert_eq!(
+        m.tiles[5].provenance.confirmed_by.last().map(|s| s.as_str()),
+        Some("coordinator")
+    );
+    for t in &m.tiles {
+        assert_eq!(t.provenance.check, "peer");
+        assert!(!t.provenance.confirmed_by.is_empty(), "tile {} unconfirmed", t.index);
+    }
     c.proc.stderr.wait_for("FAULTY WORKER");
 }
 

@@ -23,6 +23,9 @@ use tracing::{info, warn};
 /// coordinator: `flip-bit:N` flips one bit of tile `N`'s first pixel; `exit-after:N`
 /// quits (as a crash would: the socket closes) after sending `N` results; `hang-after:N`
 /// goes silent after `N` results, holding its leases and its connection.
+///
+/// Only builds with the cargo feature `fault-injection` (which the integration tests
+/// turn on, and release builds do not) obey it; others refuse to start while it is set.
 pub const FAULT_ENV: &str = "KUGEL_WORKER_FAULT";
 
 /// A deliberate fault (tests only).
@@ -74,7 +77,12 @@ impl WorkerOptions {
             .map(|h| h.trim().to_owned())
             .unwrap_or_else(|_| "worker".into());
         let fault = match std::env::var(FAULT_ENV) {
-            Ok(v) if !v.is_empty() => Some(v.parse().map_err(|e: String| anyhow!(e))?),
+            Ok(v) if !v.is_empty() => {
+                if !cfg!(feature = "fault-injection") {
+                    bail!("{FAULT_ENV} is set, but this kugel-worker was built without the `fault-injection` feature; unset it");
+                }
+                Some(v.parse().map_err(|e: String| anyhow!(e))?)
+            }
             _ => None,
         };
         Ok(WorkerOptions {
@@ -92,11 +100,28 @@ pub struct WorkerReport {
     pub tiles_rendered: u64,
 }
 
-/// Connect to `addr`, retrying until `timeout` (the coordinator may still be starting).
-pub async fn connect(addr: &str, timeout: Duration) -> Result<TcpStream> {
+/// Connect to `addr`, retrying until `timeout` (the coordinator may still be starting);
+/// from the local address `source` if given (a multi-homed host choosing its network).
+pub async fn connect(addr: &str, timeout: Duration, source: Option<std::net::IpAddr>) -> Result<TcpStream> {
     let deadline = tokio::time::Instant::now() + timeout;
+    let attempt = || async {
+        let Some(ip) = source else {
+            return TcpStream::connect(addr).await;
+        };
+        let target = tokio::net::lookup_host(addr)
+            .await?
+            .find(|a| a.is_ipv4() == ip.is_ipv4())
+            .ok_or_else(|| std::io::Error::other(format!("{addr} has no address of the same family as {ip}")))?;
+        let socket = if ip.is_ipv4() {
+            tokio::net::TcpSocket::new_v4()?
+        } else {
+            tokio::net::TcpSocket::new_v6()?
+        };
+        socket.bind(std::net::SocketAddr::new(ip, 0))?;
+        socket.connect(target).await
+    };
     loop {
-        match TcpStream::connect(addr).await {
+        match attempt().await {
             Ok(s) => {
                 let _ = s.set_nodelay(true);
                 return Ok(s);

@@ -29,6 +29,9 @@ struct Args {
     /// Keep scenes here by hash, so a later job with the same scene skips the download.
     #[arg(long)]
     cache_dir: Option<PathBuf>,
+    /// Connect from this local address (on a host with several networks).
+    #[arg(long)]
+    source_addr: Option<std::net::IpAddr>,
     /// Seconds to keep trying to reach the coordinator.
     #[arg(long, default_value_t = 60)]
     connect_timeout: u64,
@@ -62,7 +65,12 @@ fn run(args: Args) -> Result<()> {
     // One runtime thread is plenty: it only moves messages; tiles render on rayon.
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     rt.block_on(async {
-        let stream = kugel_worker::connect(&args.connect, Duration::from_secs(args.connect_timeout)).await?;
+        let stream = kugel_worker::connect(
+            &args.connect,
+            Duration::from_secs(args.connect_timeout),
+            args.source_addr,
+        )
+        .await?;
         kugel_worker::run(stream, &key, &opts).await.map(|_| ())
     })
 }

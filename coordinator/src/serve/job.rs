@@ -8,12 +8,13 @@ use anyhow::{bail, Result};
 use kugel_protocol::{random_bytes, tile_from_canonical, JobId};
 use kugel_shared::bvh::BvhPreset;
 use kugel_shared::image::{Image, Tile};
-use kugel_shared::scheduler::{LeasePolicy, Scheduler};
+use kugel_shared::scheduler::{Check, LeasePolicy, Scheduler};
 use kugel_shared::settings::RenderSettings;
 use kugel_shared::Scene;
 use tracing::warn;
 
-use crate::journal::{JobHeader, Journal, JOURNAL_FORMAT};
+use crate::journal::{JobHeader, Journal, JournalKey, JOURNAL_FORMAT};
+use crate::manifest::Provenance;
 
 use super::Timing;
 
@@ -27,12 +28,16 @@ pub struct JobSpec {
     pub settings: RenderSettings,
     pub bvh: BvhPreset,
     pub tile_size: u32,
-    /// Fraction of tiles rendered twice on different workers, `0 ..= 1`.
+    /// Fraction of tiles confirmed by a second worker on another host, `0 ..= 1`.
     pub verify_fraction: f64,
-    /// Seed of the verification sample; random if `None`.
+    /// Fraction of tiles the coordinator renders itself and compares, `0 ..= 1`.
+    pub verify_local: f64,
+    /// Seed of the verification samples; random if `None`.
     pub verify_seed: Option<u64>,
     /// Journal directory; without one, nothing survives a crash.
     pub journal: Option<PathBuf>,
+    /// The key of the journal's records (`AuthKey::journal_key`).
+    pub journal_key: JournalKey,
     pub timing: Timing,
 }
 
@@ -45,32 +50,68 @@ pub struct Job {
     pub(super) scene_bytes: Arc<Vec<u8>>,
     pub(super) sched: Scheduler,
     pub(super) image: Image,
+    pub(super) provenance: Vec<Provenance>,
     pub(super) journal: Option<Journal>,
     /// Tiles restored from the journal.
     pub resumed: usize,
-    /// Bytes of a torn journal tail discarded on replay.
+    /// Bytes of damaged journal records skipped on replay.
     pub discarded_bytes: u64,
 }
 
-/// Whether tile `index` is in the verification sample of `seed` and `fraction`.
-pub fn in_sample(seed: u64, fraction: f64, index: u32) -> bool {
-    if fraction <= 0.0 {
-        return false;
+/// How tile `index` is checked under `seed`: a uniform draw `x` in `[0, 1)` from the
+/// seed and index; `x < local` is the local sample, `local <= x < local + peer` the
+/// peer sample (so the two are disjoint and each has its fraction).
+pub fn check_of(seed: u64, peer: f64, local: f64, index: u32) -> Check {
+    if peer <= 0.0 && local <= 0.0 {
+        return Check::None;
     }
     let mut h = blake3::Hasher::new();
     h.update(b"kugel-verify-sample\0")
         .update(&seed.to_le_bytes())
         .update(&index.to_le_bytes());
-    let x = u64::from_le_bytes(h.finalize().as_bytes()[..8].try_into().expect("8 bytes"));
-    (x as f64) < fraction * 18_446_744_073_709_551_616.0
+    let x = u64::from_le_bytes(h.finalize().as_bytes()[..8].try_into().expect("8 bytes")) as f64
+        / 18_446_744_073_709_551_616.0;
+    if x < local {
+        Check::Local
+    } else if x < local + peer {
+        Check::Peer
+    } else {
+        Check::None
+    }
+}
+
+/// Whether tile `index` is checked at all (either sample).
+pub fn in_sample(seed: u64, fraction: f64, index: u32) -> bool {
+    check_of(seed, fraction, 0.0, index) != Check::None
+}
+
+/// The name of a check, as the manifest writes it.
+pub fn check_name(c: Check) -> &'static str {
+    match c {
+        Check::None => "none",
+        Check::Peer => "peer",
+        Check::Local => "local",
+    }
 }
 
 impl Job {
     /// Prepare a job; with a journal directory, resume what it holds (a journal of
     /// another scene or other settings is refused).
     pub fn open(spec: JobSpec) -> Result<Job> {
-        if !(0.0..=1.0).contains(&spec.verify_fraction) {
-            bail!("--verify-fraction must be in [0, 1], got {}", spec.verify_fraction);
+        for (name, v) in [
+            ("--verify-fraction", spec.verify_fraction),
+            ("--verify-local", spec.verify_local),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                bail!("{name} must be in [0, 1], got {v}");
+            }
+        }
+        if spec.verify_fraction + spec.verify_local > 1.0 + 1e-12 {
+            bail!(
+                "--verify-fraction ({}) and --verify-local ({}) are disjoint samples: their sum must be at most 1",
+                spec.verify_fraction,
+                spec.verify_local
+            );
         }
         if spec.tile_size == 0 {
             bail!("--tile-size must be at least 1");
@@ -89,6 +130,7 @@ impl Job {
             height: h,
             tile_size: spec.tile_size,
             verify_fraction: spec.verify_fraction,
+            verify_local: spec.verify_local,
             verify_seed: spec
                 .verify_seed
                 .unwrap_or_else(|| u64::from_le_bytes(random_bytes::<8>())),
@@ -100,14 +142,29 @@ impl Job {
         let (header, journal, restored, discarded_bytes) = match &spec.journal {
             None => (want, None, BTreeMap::new(), 0),
             Some(dir) => {
-                let (j, replay) = Journal::open(dir, &want, &spec.scene)?;
+                let (j, replay) = Journal::open(dir, &spec.journal_key, &want, &spec.scene)?;
                 if !replay.created
                     && (replay.header.verify_fraction != want.verify_fraction
+                        || replay.header.verify_local != want.verify_local
                         || spec.verify_seed.is_some_and(|s| s != replay.header.verify_seed))
                 {
                     warn!(
-                        "resuming with the journal's verification sample (fraction {}, seed {}), not this run's",
-                        replay.header.verify_fraction, replay.header.verify_seed
+                        "resuming with the journal's verification samples (peer {}, local {}, seed {}), not this run's",
+                        replay.header.verify_fraction, replay.header.verify_local, replay.header.verify_seed
+                    );
+                }
+                if replay.discarded_bytes > 0 {
+                    warn!(
+                        "journal {}: skipped {} damaged byte(s) in {} stretch(es) at offsets {:?}; every valid record was kept{}",
+                        j.path().display(),
+                        replay.discarded_bytes,
+                        replay.damaged.len(),
+                        replay.damaged.iter().take(8).map(|d| d.0).collect::<Vec<_>>(),
+                        replay
+                            .damaged_copy
+                            .as_ref()
+                            .map(|p| format!("; the file as found is kept in {}", p.display()))
+                            .unwrap_or_default()
                     );
                 }
                 (replay.header, Some(j), replay.tiles, replay.discarded_bytes)
@@ -117,10 +174,16 @@ impl Job {
             timeout: spec.timing.lease_timeout.as_millis() as u64,
             max_age: spec.timing.max_lease.as_millis() as u64,
         };
-        let (seed, fraction) = (header.verify_seed, header.verify_fraction);
-        let mut sched = Scheduler::new(tiles.len(), |i| in_sample(seed, fraction, i), policy);
+        let (seed, peer, local) = (header.verify_seed, header.verify_fraction, header.verify_local);
+        let mut sched = Scheduler::new(tiles.len(), |i| check_of(seed, peer, local, i), policy);
+        let mut provenance: Vec<Provenance> = (0..tiles.len() as u32)
+            .map(|i| Provenance {
+                check: check_name(check_of(seed, peer, local, i)).into(),
+                ..Provenance::default()
+            })
+            .collect();
         let mut resumed = 0;
-        for (index, (hash, canonical)) in restored {
+        for (index, (hash, canonical, prov)) in restored {
             let tile = tile_from_canonical(&canonical.0).filter(|t| {
                 tiles.get(index as usize) == Some(&t.tile) && blake3::hash(&canonical.0).as_bytes() == &hash
             });
@@ -130,10 +193,8 @@ impl Job {
             };
             sched.restore(index, hash);
             image.insert(&tile);
+            provenance[index as usize] = prov;
             resumed += 1;
-        }
-        if discarded_bytes > 0 {
-            warn!("discarded a torn journal record ({discarded_bytes} bytes) at the end of the journal");
         }
         let scene_bytes = Arc::new(kugel_protocol::encode_scene(&spec.scene));
         Ok(Job {
@@ -144,6 +205,7 @@ impl Job {
             scene_bytes,
             sched,
             image,
+            provenance,
             journal,
             resumed,
             discarded_bytes,
@@ -156,5 +218,28 @@ impl Job {
 
     pub fn tile_count(&self) -> usize {
         self.tiles.len()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn samples_are_disjoint_and_near_their_fractions() {
+        let n = 20_000;
+        let (mut p, mut l) = (0, 0);
+        for i in 0..n {
+            match check_of(5, 0.25, 0.1, i) {
+                Check::Peer => p += 1,
+                Check::Local => l += 1,
+                Check::None => {}
+            }
+        }
+        assert!((p as f64 / n as f64 - 0.25).abs() < 0.02, "{p}");
+        assert!((l as f64 / n as f64 - 0.1).abs() < 0.02, "{l}");
+        assert!((0..100).all(|i| check_of(5, 1.0, 0.0, i) == Check::Peer));
+        assert!((0..100).all(|i| check_of(5, 0.0, 1.0, i) == Check::Local));
+        assert!((0..100).all(|i| check_of(5, 0.0, 0.0, i) == Check::None));
     }
 }

@@ -7,6 +7,7 @@ use kugel_protocol::{tile_from_canonical, Bytes};
 use kugel_shared::image::TileImage;
 
 use crate::journal::{Journal, Record};
+use crate::manifest::Provenance;
 
 use super::{Shared, State};
 
@@ -15,6 +16,7 @@ pub(super) enum JournalCmd {
         index: u32,
         hash: [u8; 32],
         canonical: Bytes,
+        provenance: Provenance,
     },
     Revoke {
         index: u32,
@@ -38,11 +40,21 @@ pub(super) fn journal_loop(mut journal: Journal, rx: std_mpsc::Receiver<JournalC
         let records: Vec<Record> = batch
             .drain(..)
             .map(|c| match c {
-                JournalCmd::Tile { index, hash, canonical } => {
+                JournalCmd::Tile {
+                    index,
+                    hash,
+                    canonical,
+                    provenance,
+                } => {
                     if let Some(t) = tile_from_canonical(&canonical.0) {
                         decoded.push((index, t));
                     }
-                    Record::Tile { index, hash, canonical }
+                    Record::Tile {
+                        index,
+                        hash,
+                        canonical,
+                        provenance,
+                    }
                 }
                 JournalCmd::Revoke { index } => Record::Revoke { index },
             })
@@ -70,16 +82,23 @@ pub(super) fn mark_committed(st: &mut State, index: u32, tile: &TileImage) {
     if st.sched.committed(index) {
         st.image.insert(tile);
         st.committed += 1;
+        st.first_commit.get_or_insert_with(std::time::Instant::now);
     }
 }
 
 /// Make an accepted tile durable (journal) or, without a journal, done at once.
-pub(super) fn commit(st: &mut State, index: u32, hash: [u8; 32], canonical: Bytes) {
+pub(super) fn commit(st: &mut State, index: u32, hash: [u8; 32], canonical: Bytes, provenance: Provenance) {
+    st.provenance[index as usize] = provenance.clone();
     match &st.journal_tx {
         Some(tx) => {
             // The journal thread marks the tile done after the fsync. If the thread has
             // died, `fatal` is set and the job is ending anyway.
-            let _ = tx.send(JournalCmd::Tile { index, hash, canonical });
+            let _ = tx.send(JournalCmd::Tile {
+                index,
+                hash,
+                canonical,
+                provenance,
+            });
         }
         None => {
             if let Some(tile) = tile_from_canonical(&canonical.0) {

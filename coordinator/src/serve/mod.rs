@@ -6,10 +6,17 @@
 //! one [`State`] behind a mutex that is never held across an `.await`. Journal writes
 //! and their fsyncs run on a dedicated thread that commits tiles in batches (group
 //! commit), so thousands of results per second cost a few fsyncs, and a tile counts as
-//! done only after its record is durable. The coordinator never renders.
+//! done only after its record is durable. The coordinator renders only to check: the
+//! tiles of the local sample, disputed tiles, and tiles no other host can confirm
+//! ([`arbiter`]).
+//!
+//! The threat model is in docs/DISTRIBUTED.md: every worker holds the token, so any
+//! of them may lie, and several connections may be one attacker. Results count only on
+//! a lease ([`kugel_shared::scheduler`]); votes and exclusions are per host.
 
 use std::collections::BTreeMap;
 use std::future::Future;
+use std::net::{IpAddr, SocketAddr};
 use std::sync::{mpsc as std_mpsc, Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
@@ -21,15 +28,16 @@ use tokio::net::TcpListener;
 use tokio::sync::{mpsc, Notify};
 use tracing::{info, warn};
 
-use crate::manifest::{self, FaultReport, Manifest, MANIFEST_FORMAT};
+use crate::manifest::{self, FaultReport, Incident, Manifest, Provenance, MANIFEST_FORMAT};
 
+mod arbiter;
 mod job;
 mod journal_writer;
 mod session;
 mod status;
 mod verdict;
 
-pub use job::{in_sample, Job, JobSpec};
+pub use job::{check_of, in_sample, Job, JobSpec};
 use journal_writer::{journal_loop, JournalCmd};
 use session::handle_peer;
 
@@ -39,7 +47,8 @@ pub struct Timing {
     /// A lease lapses this long after it was granted or last renewed by a heartbeat, and
     /// a worker silent this long is dropped.
     pub lease_timeout: Duration,
-    /// A lease lapses this long after it was granted, heartbeats or not (hung renders).
+    /// A lease lapses this long after it was granted, heartbeats or not (hung renders,
+    /// hoarders).
     pub max_lease: Duration,
     /// How often workers send heartbeats.
     pub heartbeat: Duration,
@@ -58,6 +67,30 @@ impl Default for Timing {
     }
 }
 
+/// Caps on connections and the coordinator's own checking work.
+#[derive(Clone, Copy, Debug)]
+pub struct Limits {
+    /// Connections (authenticated or not) from one address.
+    pub conns_per_addr: usize,
+    /// Connections still in their handshake from one address.
+    pub preauth_per_addr: usize,
+    /// Connections still in their handshake, in total.
+    pub preauth_total: usize,
+    /// Threads the coordinator renders its checks with.
+    pub verify_threads: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            conns_per_addr: 64,
+            preauth_per_addr: 8,
+            preauth_total: 256,
+            verify_threads: 1,
+        }
+    }
+}
+
 /// The result of a finished job.
 pub struct Rendered {
     pub image: Image,
@@ -70,8 +103,9 @@ pub struct Rendered {
 
 /// A worker as the coordinator sees it.
 struct Peer {
+    /// The name it gave, escaped for logs and terminals.
     name: String,
-    address: String,
+    address: SocketAddr,
     threads: u32,
     connected: bool,
     submitted: u64,
@@ -79,18 +113,107 @@ struct Peer {
     tx: mpsc::UnboundedSender<CoordMsg>,
 }
 
+impl Peer {
+    fn label(&self) -> String {
+        format!("{}@{}", self.name, self.address)
+    }
+}
+
+/// Counts of connections per address, for the caps.
+#[derive(Default)]
+struct Conns {
+    open: BTreeMap<IpAddr, usize>,
+    preauth: BTreeMap<IpAddr, usize>,
+    preauth_total: usize,
+}
+
+/// Logs at most `burst` lines per window, then one line saying how many it held back.
+struct RateLimit {
+    window: Instant,
+    logged: u32,
+    held: u64,
+}
+
+impl RateLimit {
+    const BURST: u32 = 10;
+    const WINDOW: Duration = Duration::from_secs(10);
+
+    fn new() -> RateLimit {
+        RateLimit {
+            window: Instant::now(),
+            logged: 0,
+            held: 0,
+        }
+    }
+
+    /// Whether to log this event; `Some(n)` when `n` held-back events should be reported.
+    fn allow(&mut self) -> (bool, Option<u64>) {
+        if self.window.elapsed() >= Self::WINDOW {
+            let held = std::mem::take(&mut self.held);
+            self.window = Instant::now();
+            self.logged = 1;
+            return (true, (held > 0).then_some(held));
+        }
+        if self.logged < Self::BURST {
+            self.logged += 1;
+            (true, None)
+        } else {
+            self.held += 1;
+            (false, None)
+        }
+    }
+}
+
 /// Everything the connection tasks share.
 struct State {
     sched: Scheduler,
     image: Image,
-    /// Hashes of votes on tiles not yet decided (to report a loser's hash).
-    votes: BTreeMap<(u32, WorkerId), [u8; 32]>,
     peers: BTreeMap<WorkerId, Peer>,
+    provenance: Vec<Provenance>,
     faults: Vec<FaultReport>,
+    /// Protocol violations by (kind, address, worker).
+    incidents: BTreeMap<(String, String, String), Incident>,
     /// Set when the job cannot finish; `run` returns it as the error.
     fatal: Option<String>,
     committed: usize,
+    /// When this run committed its first tile (for the rate and ETA).
+    first_commit: Option<Instant>,
     journal_tx: Option<std_mpsc::Sender<JournalCmd>>,
+    conns: Conns,
+    handshake_log: RateLimit,
+    violation_log: RateLimit,
+}
+
+impl State {
+    /// Record a protocol violation (and log it, rate-limited).
+    fn incident(&mut self, kind: &str, address: String, worker: String, tile: Option<u32>, detail: String) {
+        let (log, held) = self.violation_log.allow();
+        if let Some(n) = held {
+            warn!("{n} more protocol violation(s) not logged individually (see the manifest's incidents)");
+        }
+        if log {
+            warn!(peer = %address, worker = %worker, tile = ?tile, "{kind}: {detail}");
+        }
+        let e = self
+            .incidents
+            .entry((kind.to_owned(), address.clone(), worker.clone()))
+            .or_insert_with(|| Incident {
+                kind: kind.to_owned(),
+                address,
+                worker,
+                count: 0,
+                first_tile: tile,
+                detail,
+            });
+        e.count += 1;
+    }
+
+    fn peer_label(&self, w: WorkerId) -> (String, String) {
+        match self.peers.get(&w) {
+            Some(p) => (p.name.clone(), p.address.to_string()),
+            None => (format!("worker {w}"), String::new()),
+        }
+    }
 }
 
 struct Shared {
@@ -104,9 +227,10 @@ struct Shared {
     tiles: Vec<Tile>,
     scene_bytes: Arc<Vec<u8>>,
     timing: Timing,
+    limits: Limits,
     epoch: Instant,
-    started: Instant,
     resumed: usize,
+    arbiter: arbiter::Arbiter,
 }
 
 impl Shared {
@@ -128,6 +252,7 @@ pub async fn run(
     listener: TcpListener,
     key: AuthKey,
     job: Job,
+    limits: Limits,
     shutdown: impl Future<Output = ()>,
 ) -> Result<Rendered> {
     let Job {
@@ -138,6 +263,7 @@ pub async fn run(
         scene_bytes,
         sched,
         image,
+        provenance,
         journal,
         resumed,
         ..
@@ -153,16 +279,22 @@ pub async fn run(
     let journal_dir = journal.as_ref().and_then(|j| j.path().parent().map(|p| p.to_owned()));
     let (journal_tx, journal_rx) = std_mpsc::channel();
     let has_journal = journal.is_some();
+    let (arbiter, arbiter_rx) = arbiter::Arbiter::new();
     let shared = Arc::new(Shared {
         state: Mutex::new(State {
             sched,
             image,
-            votes: BTreeMap::new(),
             peers: BTreeMap::new(),
+            provenance,
             faults: Vec::new(),
+            incidents: BTreeMap::new(),
             fatal: None,
             committed: 0,
+            first_commit: None,
             journal_tx: has_journal.then_some(journal_tx),
+            conns: Conns::default(),
+            handshake_log: RateLimit::new(),
+            violation_log: RateLimit::new(),
         }),
         changed: Notify::new(),
         left: Notify::new(),
@@ -171,9 +303,10 @@ pub async fn run(
         tiles,
         scene_bytes,
         timing,
+        limits,
         epoch: Instant::now(),
-        started: Instant::now(),
         resumed,
+        arbiter,
     });
     let journal_thread = journal.map(|j| {
         let shared = shared.clone();
@@ -182,6 +315,13 @@ pub async fn run(
             .spawn(move || journal_loop(j, journal_rx, &shared))
             .expect("spawning the journal thread")
     });
+    let arbiter_thread = {
+        let shared = shared.clone();
+        std::thread::Builder::new()
+            .name("kugel-verify".into())
+            .spawn(move || arbiter::arbiter_loop(&shared, bvh, arbiter_rx))
+            .expect("spawning the verification thread")
+    };
     let addr = listener.local_addr().ok();
     info!(
         "job {} on {}: {} tiles, {} restored from the journal",
@@ -193,7 +333,8 @@ pub async fn run(
 
     let outcome = serve_until_done(&listener, &shared, shutdown).await;
 
-    // Tell every connected worker that we are done (or going away), then stop the journal.
+    // Tell every connected worker that we are done (or going away), then stop the
+    // journal and the verification thread.
     let peers: Vec<_> = {
         let mut st = shared.lock();
         st.journal_tx = None; // ends the journal thread once it has drained
@@ -203,6 +344,7 @@ pub async fn run(
             .map(|p| p.tx.clone())
             .collect()
     };
+    shared.arbiter.stop();
     for tx in peers {
         let _ = tx.send(match &outcome {
             Ok(()) => CoordMsg::Done,
@@ -223,6 +365,10 @@ pub async fn run(
             .context("joining the journal thread")?
             .map_err(|_| anyhow::anyhow!("the journal thread panicked"))?;
     }
+    tokio::task::spawn_blocking(move || arbiter_thread.join())
+        .await
+        .context("joining the verification thread")?
+        .map_err(|_| anyhow::anyhow!("the verification thread panicked"))?;
     if let Err(e) = outcome {
         let st = shared.lock();
         let hint = match &journal_dir {
@@ -250,10 +396,13 @@ pub async fn run(
         tile_size: header.tile_size,
         verify_fraction: header.verify_fraction,
         verify_seed: header.verify_seed,
-        tiles: manifest::tile_entries(&shared.tiles, &hashes),
+        tiles: manifest::tile_entries(&shared.tiles, &hashes, &st.provenance),
         tiles_root: manifest::tiles_root(&hashes).to_hex().to_string(),
         image_hash: st.image.hash().to_hex().to_string(),
+        verify_local: header.verify_local,
+        excluded_hosts: st.sched.excluded_hosts().map(|h| h.to_string()).collect(),
         faults: st.faults.clone(),
+        incidents: st.incidents.values().cloned().collect(),
     };
     Ok(Rendered {
         image: st.image.clone(),
@@ -292,19 +441,15 @@ async fn serve_until_done(
                 bail!("interrupted");
             }
             _ = shared.changed.notified() => {}
-            _ = ticker.tick() => {
-                let now = shared.now();
-                let released = shared.lock().sched.expire(now);
-                if !released.is_empty() {
-                    info!("{} lease(s) lapsed (worker silent or too slow); tiles {:?} go to other workers", released.len(), &released[..released.len().min(8)]);
-                }
-            }
+            _ = ticker.tick() => on_tick(shared),
             accepted = listener.accept() => match accepted {
                 Ok((stream, addr)) => {
-                    let id = next_id;
-                    next_id += 1;
-                    let shared = shared.clone();
-                    tokio::spawn(async move { handle_peer(shared, stream, addr, id).await });
+                    if let Some(admitted) = session::admit(shared, addr) {
+                        let id = next_id;
+                        next_id += 1;
+                        let shared = shared.clone();
+                        tokio::spawn(async move { handle_peer(shared, stream, addr, id, admitted).await });
+                    }
                 }
                 // Running out of file descriptors and the like: log, back off, carry on.
                 Err(e) => {
@@ -312,6 +457,42 @@ async fn serve_until_done(
                     tokio::time::sleep(Duration::from_millis(50)).await;
                 }
             },
+        }
+    }
+}
+
+/// Lapse overdue leases, and hand tiles no other host can confirm to the arbiter.
+fn on_tick(shared: &Shared) {
+    let now = shared.now();
+    let mut st = shared.lock();
+    let released = st.sched.expire(now);
+    if !released.is_empty() {
+        info!(
+            "{} lease(s) lapsed (worker silent, too slow, or holding tiles it does not render); tiles {:?} go to workers on other hosts first",
+            released.len(),
+            released.iter().take(8).map(|r| r.0).collect::<Vec<_>>()
+        );
+        for &(tile, w) in &released {
+            let (name, address) = st.peer_label(w);
+            st.incident(
+                "lease-lapsed",
+                address,
+                name,
+                Some(tile),
+                "a lease ran out without a result".into(),
+            );
+        }
+    }
+    let grace = shared.timing.lease_timeout.as_millis() as u64;
+    let local = st.sched.unconfirmable(now, grace);
+    drop(st);
+    if !local.is_empty() {
+        info!(
+            "no connected worker on another host can confirm {} tile(s) of the peer sample; the coordinator renders them itself",
+            local.len()
+        );
+        for t in local {
+            shared.arbiter.request(t);
         }
     }
 }

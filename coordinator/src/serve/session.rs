@@ -1,13 +1,13 @@
-//! One connection: the handshake, then a worker's session (lease requests, results,
-//! heartbeats) or a status query.
+//! One connection: admission (connection caps, excluded hosts), the Noise handshake,
+//! then a worker's session (lease requests, results, heartbeats) or a status query.
 
 use std::net::SocketAddr;
 use std::sync::Arc;
 
 use anyhow::{bail, Result};
 use kugel_protocol::{
-    expect_frame, hex, random_bytes, worker_msg_name, Bytes, Connection, CoordMsg, LeasedTile, ProtocolError, Role,
-    WorkerMsg, MAGIC, MAX_FRAME, PROTOCOL_VERSION,
+    escape, expect_frame, hex, server_handshake, worker_msg_name, Admission, Bytes, Connection, CoordMsg, LeasedTile,
+    ProtocolError, Role, WorkerMsg, MAX_FRAME,
 };
 use kugel_shared::scheduler::WorkerId;
 use tokio::net::TcpStream;
@@ -18,18 +18,96 @@ use super::status::status_session;
 use super::verdict::on_result;
 use super::{Peer, Shared};
 
-/// The most tiles one `Request` can lease.
+/// The most tiles one `Request` can lease (the scheduler's per-worker cap is lower).
 pub(super) const MAX_LEASE_PER_REQUEST: u32 = 1024;
 /// How long a worker is told to wait when nothing can be leased right now.
 pub(super) const WAIT_RETRY_MS: u32 = 50;
 
-pub(super) async fn handle_peer(shared: Arc<Shared>, stream: TcpStream, addr: SocketAddr, id: WorkerId) {
+/// A connection that passed the caps; `refusal` is set if it is to be told no.
+pub(super) struct Admitted {
+    refusal: Option<String>,
+}
+
+/// Count a new connection against the caps. `None`: drop it at once (too many
+/// connections in their handshake, in total or from this address); a refusal is sent
+/// in the preamble for too many connections from the address or an excluded host.
+pub(super) fn admit(shared: &Shared, addr: SocketAddr) -> Option<Admitted> {
+    let ip = addr.ip();
+    let limits = shared.limits;
+    let mut st = shared.lock();
+    let preauth_here = st.conns.preauth.get(&ip).copied().unwrap_or(0);
+    if st.conns.preauth_total >= limits.preauth_total || preauth_here >= limits.preauth_per_addr {
+        let (log, held) = st.handshake_log.allow();
+        if let Some(n) = held {
+            warn!("{n} more refused or failed handshake(s) not logged");
+        }
+        if log {
+            warn!(peer = %addr, "dropped a connection: {} connections are in their handshake ({preauth_here} from this address); caps {} in total, {} per address", st.conns.preauth_total, limits.preauth_total, limits.preauth_per_addr);
+        }
+        st.incident(
+            "connection-cap",
+            ip.to_string(),
+            String::new(),
+            None,
+            "too many connections in their handshake".into(),
+        );
+        return None;
+    }
+    let open_here = st.conns.open.get(&ip).copied().unwrap_or(0);
+    let refusal = if st.sched.is_host_excluded(ip) {
+        Some(format!(
+            "host {ip} is excluded from this job: a worker there returned a tile that differs from the coordinator's own render"
+        ))
+    } else if open_here >= limits.conns_per_addr {
+        Some(format!(
+            "too many connections from {ip} ({open_here}, the cap is {})",
+            limits.conns_per_addr
+        ))
+    } else {
+        None
+    };
+    *st.conns.open.entry(ip).or_default() += 1;
+    *st.conns.preauth.entry(ip).or_default() += 1;
+    st.conns.preauth_total += 1;
+    Some(Admitted { refusal })
+}
+
+fn authenticated(shared: &Shared, addr: SocketAddr) {
+    let mut st = shared.lock();
+    let ip = addr.ip();
+    if let Some(n) = st.conns.preauth.get_mut(&ip) {
+        *n -= 1;
+        if *n == 0 {
+            st.conns.preauth.remove(&ip);
+        }
+    }
+    st.conns.preauth_total -= 1;
+}
+
+pub(super) async fn handle_peer(
+    shared: Arc<Shared>,
+    stream: TcpStream,
+    addr: SocketAddr,
+    id: WorkerId,
+    admitted: Admitted,
+) {
     let _ = stream.set_nodelay(true);
-    match session(&shared, stream, addr, id).await {
+    let mut preauth = true;
+    match session(&shared, stream, addr, id, admitted, &mut preauth).await {
         Ok(()) => debug!(peer = %addr, "connection closed"),
         Err(e) => warn!(peer = %addr, "dropped connection: {e}"),
     }
+    if preauth {
+        authenticated(&shared, addr);
+    }
     let mut st = shared.lock();
+    let ip = addr.ip();
+    if let Some(n) = st.conns.open.get_mut(&ip) {
+        *n -= 1;
+        if *n == 0 {
+            st.conns.open.remove(&ip);
+        }
+    }
     if let Some(p) = st.peers.get_mut(&id) {
         p.connected = false;
         st.sched.disconnect(id);
@@ -44,61 +122,54 @@ pub(super) async fn refuse(conn: &mut Connection<TcpStream>, reason: String) -> 
     bail!("{reason}");
 }
 
-pub(super) async fn session(shared: &Arc<Shared>, stream: TcpStream, addr: SocketAddr, id: WorkerId) -> Result<()> {
-    let mut conn = Connection::new(stream);
-    let hs = shared.timing.handshake;
-    let hello: WorkerMsg = expect_frame(&mut conn, "Hello", hs).await?;
-    let WorkerMsg::Hello {
-        magic,
-        version,
-        role,
-        name,
-        threads,
-        nonce: worker_nonce,
-    } = hello
-    else {
-        return Err(ProtocolError::Unexpected {
-            got: worker_msg_name(&hello).into(),
-            expected: "Hello",
-        }
-        .into());
-    };
-    if magic != MAGIC {
-        return Err(ProtocolError::BadMagic.into());
-    }
-    if version != PROTOCOL_VERSION {
-        let e = ProtocolError::Version {
-            theirs: version,
-            ours: PROTOCOL_VERSION,
-        };
-        return refuse(&mut conn, e.to_string()).await;
-    }
-    let nonce = random_bytes::<32>();
-    let proof = *shared.key.coordinator_proof(&worker_nonce, &nonce).as_bytes();
-    conn.send(&CoordMsg::Challenge {
-        magic: MAGIC,
-        version: PROTOCOL_VERSION,
-        nonce,
-        proof,
+async fn session(
+    shared: &Arc<Shared>,
+    stream: TcpStream,
+    addr: SocketAddr,
+    id: WorkerId,
+    admitted: Admitted,
+    preauth: &mut bool,
+) -> Result<()> {
+    let refusal = admitted.refusal.clone();
+    let hs = server_handshake(stream, &shared.key, shared.timing.handshake, move || match refusal {
+        Some(r) => Admission::Refuse(r),
+        None => Admission::Accept,
     })
-    .await?;
-    let auth: WorkerMsg = expect_frame(&mut conn, "Auth", hs).await?;
-    let WorkerMsg::Auth { proof } = auth else {
-        return Err(ProtocolError::Unexpected {
-            got: worker_msg_name(&auth).into(),
-            expected: "Auth",
+    .await;
+    let (mut conn, role, name, threads) = match hs {
+        Ok(x) => x,
+        Err(e) => {
+            // Failed handshakes are what a guesser or a port scanner produces: counted,
+            // and logged at a bounded rate.
+            *preauth = false;
+            authenticated(shared, addr);
+            let mut st = shared.lock();
+            let kind = match (&e, &admitted.refusal) {
+                (_, Some(_)) => "refused-connection",
+                (ProtocolError::BadProof, _) => "wrong-token",
+                _ => "failed-handshake",
+            };
+            let (log, held) = st.handshake_log.allow();
+            if let Some(n) = held {
+                warn!("{n} more refused or failed handshake(s) not logged");
+            }
+            if log {
+                warn!(peer = %addr, "handshake failed: {e}");
+            }
+            st.incident(kind, addr.ip().to_string(), String::new(), None, e.to_string());
+            return Ok(());
         }
-        .into());
     };
-    // blake3::Hash compares in constant time.
-    if shared.key.worker_proof(&nonce, &worker_nonce) != blake3::Hash::from(proof) {
-        return refuse(&mut conn, ProtocolError::BadProof.to_string()).await;
-    }
-    let name: String = name.chars().take(128).collect();
+    *preauth = false;
+    authenticated(shared, addr);
+    let name = escape(&name);
     // Authenticated. Nothing a worker sends is bigger than one tile's result, so an
     // authenticated peer cannot make us allocate more than that either.
-    let largest = shared.tiles.iter().map(|t| t.pixel_count()).max().unwrap_or(0);
-    let limit = (16 + 20 * largest as u64 + 4096).min(MAX_FRAME as u64) as u32;
+    let largest = shared.tiles.iter().map(|t| t.pixel_count() as u64).max().unwrap_or(0);
+    let limit = largest
+        .checked_mul(20)
+        .and_then(|b| b.checked_add(16 + 4096))
+        .map_or(MAX_FRAME, |b| b.min(MAX_FRAME as u64) as u32);
     conn.set_max_frame(limit);
     match role {
         Role::Status => status_session(shared, &mut conn).await,
@@ -153,21 +224,28 @@ pub(super) async fn worker_session(
             .into())
         }
     }
-    {
+    let joined = {
         let mut st = shared.lock();
-        st.peers.insert(
-            id,
-            Peer {
-                name,
-                address: addr.to_string(),
-                threads,
-                connected: true,
-                submitted: 0,
-                excluded: false,
-                tx,
-            },
-        );
-        st.sched.connect(id);
+        let ok = st.sched.connect(id, addr.ip(), threads);
+        if ok {
+            st.peers.insert(
+                id,
+                Peer {
+                    name,
+                    address: addr,
+                    threads,
+                    connected: true,
+                    submitted: 0,
+                    excluded: false,
+                    tx,
+                },
+            );
+        }
+        ok
+    };
+    if !joined {
+        let reason = format!("host {} is excluded from this job", addr.ip());
+        return refuse(conn, reason).await;
     }
     let silence = shared.timing.lease_timeout;
     loop {
@@ -217,7 +295,7 @@ pub(super) fn on_worker_msg(shared: &Shared, id: WorkerId, m: WorkerMsg) -> Resu
             let mut st = shared.lock();
             if st.sched.is_excluded(id) {
                 return Ok(Some(CoordMsg::Refused {
-                    reason: "excluded: this worker's results disagreed with the majority".into(),
+                    reason: "excluded: a result from this host differed from the coordinator's own render".into(),
                 }));
             }
             if st.sched.is_complete() {

@@ -1,33 +1,40 @@
-//! Results: checked against their tile, voted on, accepted or rejected; losers excluded.
+//! Results: checked against their lease and their tile, then accepted, held for a
+//! confirmation, or sent to the coordinator's own render; hosts that lost excluded.
 
-use kugel_protocol::{hex, CoordMsg, TileResult};
+use std::net::IpAddr;
+
+use kugel_protocol::{hex, Bytes, CoordMsg, TileResult};
 use kugel_shared::image::Tile;
-use kugel_shared::scheduler::{Verdict, WorkerId};
+use kugel_shared::scheduler::{Check, Verdict, WorkerId};
 use tracing::warn;
 
-use crate::manifest::FaultReport;
+use crate::manifest::{FaultReport, Provenance};
 
+use super::job::check_name;
 use super::journal_writer::{commit, JournalCmd};
 use super::{Shared, State};
 
+/// What the coordinator's own render is called in provenance.
+pub(super) const COORDINATOR: &str = "coordinator";
+
 pub(super) fn on_result(shared: &Shared, id: WorkerId, r: TileResult) -> Option<CoordMsg> {
     let index = r.index;
-    let reject = |reason: String| {
-        warn!(worker = id, tile = index, "rejected result: {reason}");
+    let reject = |st: &mut State, kind: &str, reason: String| {
+        let (name, address) = st.peer_label(id);
+        st.incident(kind, address, name, Some(index), reason.clone());
         Some(CoordMsg::Rejected { index, reason })
     };
     if r.job_id != shared.info.job_id {
-        return reject(format!(
+        let reason = format!(
             "result for job {}, this coordinator runs job {}",
             hex(&r.job_id),
             hex(&shared.info.job_id)
-        ));
+        );
+        return reject(&mut shared.lock(), "wrong-job", reason);
     }
     let Some(expected) = shared.tiles.get(index as usize) else {
-        return reject(format!(
-            "unknown tile {index}: the job has {} tiles",
-            shared.tiles.len()
-        ));
+        let reason = format!("unknown tile {index}: the job has {} tiles", shared.tiles.len());
+        return reject(&mut shared.lock(), "unknown-tile", reason);
     };
     let bytes = &r.canonical.0;
     let rect = (bytes.len() >= 16).then(|| {
@@ -39,96 +46,141 @@ pub(super) fn on_result(shared: &Shared, id: WorkerId, r: TileResult) -> Option<
             height: u(3),
         }
     });
-    if rect != Some(*expected) || bytes.len() != 16 + 20 * expected.pixel_count() {
-        return reject(format!(
-            "tile {index}: {} canonical bytes for {:?}, expected {} bytes for {:?}",
+    let want_len = (expected.pixel_count() as u64)
+        .checked_mul(20)
+        .and_then(|b| b.checked_add(16));
+    if rect != Some(*expected) || Some(bytes.len() as u64) != want_len {
+        let reason = format!(
+            "tile {index}: {} canonical bytes for {:?}, expected {:?} bytes for {:?}",
             bytes.len(),
             rect,
-            16 + 20 * expected.pixel_count(),
+            want_len,
             expected
-        ));
+        );
+        let mut st = shared.lock();
+        st.sched.drop_lease(id, index);
+        return reject(&mut st, "malformed-result", reason);
     }
     // Re-hash: the worker's hash must describe the bytes that arrived.
     let hash = *blake3::hash(bytes).as_bytes();
     if hash != r.hash {
-        return reject(format!(
+        let reason = format!(
             "tile {index}: the worker's hash {} does not match its pixels ({})",
             hex(&r.hash),
             hex(&hash)
-        ));
+        );
+        let mut st = shared.lock();
+        st.sched.drop_lease(id, index);
+        return reject(&mut st, "hash-mismatch", reason);
     }
+    let now = shared.now();
     let mut st = shared.lock();
     if let Some(p) = st.peers.get_mut(&id) {
         p.submitted += 1;
     }
-    match st.sched.submit(id, index, hash) {
-        Verdict::Accept { hash, faulty } => {
-            for f in faulty {
-                let its = st.votes.get(&(index, f)).map(|h| hex(h)).unwrap_or_default();
-                exclude(&mut st, f, index, its, hex(&hash));
+    match st.sched.submit(id, index, hash, now) {
+        Verdict::Accept { hash } => {
+            let prov = provenance(&st, index, false);
+            commit(&mut st, index, hash, r.canonical, prov);
+            None
+        }
+        Verdict::AwaitConfirmation => None,
+        Verdict::NeedLocal => {
+            if st.sched.check(index) == Some(Check::Peer) {
+                warn!(
+                    tile = index,
+                    "workers on two hosts disagree on tile {index}; the coordinator renders it to decide"
+                );
             }
-            st.votes.retain(|k, _| k.0 != index);
-            commit(&mut st, index, hash, r.canonical);
-            None
-        }
-        Verdict::Recorded => {
-            st.votes.insert((index, id), hash);
-            None
-        }
-        Verdict::Dispute => {
-            warn!(tile = index, "two workers disagree on tile {index}; asking a third");
-            st.votes.insert((index, id), hash);
-            None
-        }
-        Verdict::Duplicate { matches } => {
-            if !matches {
-                warn!(worker = id, tile = index, "late result differs from the accepted one");
-            }
-            None
-        }
-        Verdict::Repeat => None,
-        Verdict::UnknownTile => reject(format!("unknown tile {index}")),
-        Verdict::Excluded => reject("this worker is excluded".into()),
-        Verdict::Unresolvable => {
-            st.fatal = Some(format!(
-                "tile {index}: {} renders on different workers and no two agree; check the workers' builds (renderer version {})",
-                kugel_shared::scheduler::MAX_RENDERS_PER_TILE,
-                kugel_shared::RENDERER_VERSION
-            ));
             drop(st);
-            shared.changed.notify_one();
+            shared.arbiter.request(index);
             None
         }
+        Verdict::NotLeased => reject(
+            &mut st,
+            "unleased-result",
+            format!("tile {index} is not leased to this connection now; the result does not count"),
+        ),
+        Verdict::UnknownTile => reject(&mut st, "unknown-tile", format!("unknown tile {index}")),
+        Verdict::Excluded => reject(&mut st, "excluded-result", "this worker's host is excluded".into()),
     }
 }
 
-/// Exclude a worker that lost a vote: report it, drop its leases and votes, reopen the
-/// tiles it decided alone (revoking their journal records), and disconnect it.
-pub(super) fn exclude(st: &mut State, w: WorkerId, tile: u32, its_hash: String, majority_hash: String) {
-    let ex = st.sched.exclude(w);
-    st.votes.retain(|k, _| k.1 != w);
-    let (name, address) = match st.peers.get_mut(&w) {
-        Some(p) => {
+/// The provenance of an accepted tile, from the scheduler's record of its votes.
+fn provenance(st: &State, index: u32, local: bool) -> Provenance {
+    let p = st.sched.provenance(index);
+    let label = |w: WorkerId| {
+        st.peers
+            .get(&w)
+            .map(|p| p.label())
+            .unwrap_or_else(|| format!("worker {w}"))
+    };
+    let mut confirmed_by: Vec<String> = p.confirmed_by.iter().map(|&w| label(w)).collect();
+    let rendered_by = match p.rendered_by {
+        Some(w) => label(w),
+        None => COORDINATOR.to_owned(),
+    };
+    if local && p.rendered_by.is_some() {
+        confirmed_by.push(COORDINATOR.to_owned());
+    }
+    Provenance {
+        check: check_name(st.sched.check(index).unwrap_or(Check::None)).to_owned(),
+        rendered_by,
+        confirmed_by,
+    }
+}
+
+/// The coordinator rendered `index` itself: accept its render, and exclude the hosts
+/// of every worker whose result differed.
+pub(super) fn settle(shared: &Shared, index: u32, canonical: Vec<u8>) {
+    let hash = *blake3::hash(&canonical).as_bytes();
+    let mut st = shared.lock();
+    let Some(s) = st.sched.local_result(index, hash) else {
+        return;
+    };
+    let prov = provenance(&st, index, true);
+    for (w, host, theirs) in s.losers {
+        exclude_host(&mut st, host, w, index, hex(&theirs), hex(&hash));
+    }
+    commit(&mut st, index, hash, Bytes(canonical), prov);
+}
+
+/// Exclude `host` for the rest of the job: its result for `tile` (from worker `w`)
+/// differed from the coordinator's render. Its connections are told and dropped; tiles
+/// accepted on its renders alone are reopened (their journal records revoked).
+fn exclude_host(st: &mut State, host: IpAddr, w: WorkerId, tile: u32, its_hash: String, accepted_hash: String) {
+    let already = st.sched.is_host_excluded(host);
+    let ex = st.sched.exclude_host(host);
+    let (name, address) = st.peer_label(w);
+    for c in &ex.workers {
+        if let Some(p) = st.peers.get_mut(c) {
             p.excluded = true;
             let _ = p.tx.send(CoordMsg::Refused {
-                reason: format!("excluded: your render of tile {tile} disagreed with the majority"),
+                reason: format!(
+                    "excluded: a render of tile {tile} from your host differs from the coordinator's own render"
+                ),
             });
-            (p.name.clone(), p.address.clone())
         }
-        None => (format!("worker {w}"), String::new()),
-    };
+    }
     warn!(
         worker = %name, peer = %address, tile,
-        "FAULTY WORKER: its tile {tile} hashes to {its_hash}, the majority's to {majority_hash}; excluded, {} tile(s) it decided alone will be rendered again",
+        "FAULTY WORKER: its tile {tile} hashes to {its_hash}, the coordinator's own render to {accepted_hash}; host {host} is excluded for the rest of the job ({} connection(s)), {} tile(s) accepted on its renders alone will be rendered again",
+        ex.workers.len(),
         ex.revoked.len()
     );
-    st.faults.push(FaultReport {
-        worker: name,
-        address,
-        tile,
-        its_hash,
-        majority_hash,
-    });
+    if !already || !st.faults.iter().any(|f| f.tile == tile && f.address == address) {
+        st.faults.push(FaultReport {
+            worker: name,
+            address,
+            tile,
+            its_hash,
+            accepted_hash,
+        });
+    }
+    for &index in &ex.revoked {
+        st.provenance[index as usize].rendered_by.clear();
+        st.provenance[index as usize].confirmed_by.clear();
+    }
     if let Some(tx) = &st.journal_tx {
         for &index in &ex.revoked {
             let _ = tx.send(JournalCmd::Revoke { index });

@@ -1,0 +1,104 @@
+//! The coordinator's own renders: the tiles of the local sample (`--verify-local`),
+//! tiles two hosts disagree on, and peer-sample tiles that no other host can confirm.
+//! They run on a dedicated thread with a small rayon pool, so they never delay the
+//! network; the scene is decoded and prepared on the first request only.
+
+use std::sync::{mpsc as std_mpsc, Mutex};
+
+use kugel_shared::bvh::BvhPreset;
+use kugel_shared::{render_tile, PreparedScene};
+use tracing::{error, info};
+
+use super::verdict::settle;
+use super::Shared;
+
+/// The handle the connection tasks use to ask for a render.
+pub(super) struct Arbiter {
+    tx: Mutex<Option<std_mpsc::Sender<u32>>>,
+}
+
+impl Arbiter {
+    pub(super) fn new() -> (Arbiter, std_mpsc::Receiver<u32>) {
+        let (tx, rx) = std_mpsc::channel();
+        (
+            Arbiter {
+                tx: Mutex::new(Some(tx)),
+            },
+            rx,
+        )
+    }
+
+    /// Render tile `index` and settle it ([`settle`]).
+    pub(super) fn request(&self, index: u32) {
+        if let Some(tx) = self.tx.lock().unwrap_or_else(|p| p.into_inner()).as_ref() {
+            let _ = tx.send(index);
+        }
+    }
+
+    /// No more requests: the thread ends after the current batch.
+    pub(super) fn stop(&self) {
+        self.tx.lock().unwrap_or_else(|p| p.into_inner()).take();
+    }
+}
+
+pub(super) fn arbiter_loop(shared: &Shared, bvh: BvhPreset, rx: std_mpsc::Receiver<u32>) {
+    let mut prepared: Option<PreparedScene> = None;
+    let mut pool: Option<rayon::ThreadPool> = None;
+    while let Ok(first) = rx.recv() {
+        let mut batch = vec![first];
+        while batch.len() < 256 {
+            match rx.try_recv() {
+                Ok(i) => batch.push(i),
+                Err(_) => break,
+            }
+        }
+        let pool = match &pool {
+            Some(p) => p,
+            None => match rayon::ThreadPoolBuilder::new()
+                .num_threads(shared.limits.verify_threads.max(1))
+                .thread_name(|i| format!("kugel-verify-{i}"))
+                .build()
+            {
+                Ok(p) => pool.insert(p),
+                Err(e) => {
+                    fatal(shared, format!("cannot start the verification threads: {e}"));
+                    return;
+                }
+            },
+        };
+        if prepared.is_none() {
+            let scene = match kugel_protocol::decode_scene(&shared.scene_bytes) {
+                Ok(s) => s,
+                Err(e) => {
+                    fatal(shared, format!("cannot decode the job's scene for verification: {e}"));
+                    return;
+                }
+            };
+            info!("preparing the scene for the coordinator's own verification renders");
+            prepared = Some(pool.install(|| PreparedScene::new(scene, bvh)));
+        }
+        let scene = prepared.as_ref().expect("prepared above");
+        let settings = shared.info.settings;
+        let rendered: Vec<(u32, Vec<u8>)> = pool.install(|| {
+            use rayon::prelude::*;
+            batch
+                .par_iter()
+                .map(|&i| {
+                    (
+                        i,
+                        render_tile(scene, &settings, shared.tiles[i as usize]).canonical_bytes(),
+                    )
+                })
+                .collect()
+        });
+        for (i, canonical) in rendered {
+            settle(shared, i, canonical);
+        }
+    }
+}
+
+fn fatal(shared: &Shared, msg: String) {
+    error!("{msg}");
+    shared.lock().fatal = Some(msg);
+    shared.changed.notify_one();
+}
