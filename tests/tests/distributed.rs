@@ -752,3 +752,115 @@ fn a_worker_with_a_scene_cache_downloads_a_scene_once() {
         assert_eq!(log.contains("scene from the cache"), run == 1, "run {run}: {log}");
     }
 }
+
+#[test]
+fn a_damaged_or_forged_journal_keeps_every_valid_record_and_the_image_is_identical() {
+    use kugel_coordinator::journal::{encode_record, Record};
+    use kugel_coordinator::manifest::Provenance;
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_scene(dir.path(), 0.0);
+    let out = dir.path().join("out.exr");
+    let journal = dir.path().join("journal");
+    let mut c1 = serve(&[
+        "serve",
+        scene.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--tile-size",
+        "8",
+        "--journal",
+        journal.to_str().unwrap(),
+    ]);
+    let a = worker(&c1.addr, "first", &[("KUGEL_WORKER_FAULT", "hang-after:10")]);
+    a.stderr.wait_for("hanging after 10 tiles");
+    wait_tiles_done(&c1.addr, 10);
+    c1.proc.sigkill();
+    drop(a);
+    let path = journal.join("journal.kgj");
+    let mut bytes = std::fs::read(&path).unwrap();
+    // One flipped byte in the middle of the file: inside one tile record.
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x20;
+    // A record forged without the token, and one claiming 2^31 x 2^31 pixels framed
+    // with the right key (as a buggy or hostile token holder could write).
+    let tile = |rect: [u32; 4]| -> Vec<u8> { rect.iter().flat_map(|v| v.to_le_bytes()).collect() };
+    let forged = Record::Tile {
+        index: 40,
+        hash: [1; 32],
+        canonical: kugel_protocol::Bytes(tile([0, 40, 8, 8])),
+        provenance: Provenance::default(),
+    };
+    encode_record(&[9; 32], &forged, &mut bytes);
+    let huge = Record::Tile {
+        index: 47,
+        hash: *blake3::hash(&tile([0, 0, 1 << 31, 1 << 31])).as_bytes(),
+        canonical: kugel_protocol::Bytes(tile([0, 0, 1 << 31, 1 << 31])),
+        provenance: Provenance::default(),
+    };
+    let key = kugel_protocol::AuthKey::from_token(TOKEN).unwrap().journal_key();
+    encode_record(&key, &huge, &mut bytes);
+    std::fs::write(&path, &bytes).unwrap();
+
+    let mut c2 = serve(&["resume", journal.to_str().unwrap()]);
+    let mut b = worker(&c2.addr, "second", &[]);
+    assert!(c2.proc.wait(), "{}", c2.proc.stderr.text());
+    assert!(b.wait());
+    // Ten journalled, one damaged: the other nine are kept.
+    c2.proc.stderr.wait_for("(39 rendered in this run, 9 from the journal)");
+    c2.proc.stderr.wait_for("damaged byte(s)");
+    c2.proc.stderr.wait_for("journal record of tile 47 does not fit");
+    assert_eq!(manifest_of(&out).image_hash, reference_hash(&scene));
+    let copies: Vec<_> = std::fs::read_dir(&journal)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().contains(".damaged-"))
+        .collect();
+    assert_eq!(copies.len(), 1, "a copy of the damaged journal is kept");
+    assert_eq!(std::fs::read(copies[0].path()).unwrap(), bytes);
+}
+
+#[test]
+fn an_unwritable_output_folder_is_refused_before_rendering() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_scene(dir.path(), 0.0);
+    // /proc accepts no new files, even from root.
+    let o = Command::new(&bins().0)
+        .args([
+            "serve",
+            scene.to_str().unwrap(),
+            "-o",
+            "/proc/out.exr",
+            "--listen",
+            "127.0.0.1:0",
+        ])
+        .env("KUGEL_TOKEN", TOKEN)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("cannot write to the output folder /proc"), "{e}");
+}
+
+#[test]
+fn kugel_token_makes_tokens_the_coordinator_accepts() {
+    let o = Command::new(&bins().0).arg("token").output().unwrap();
+    assert!(o.status.success());
+    let t = String::from_utf8(o.stdout).unwrap();
+    assert!(kugel_protocol::AuthKey::from_token(&t).is_ok(), "{t:?}");
+    let dir = tempfile::tempdir().unwrap();
+    let f = dir.path().join("token");
+    let o = Command::new(&bins().0)
+        .args(["token", "-o", f.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    use std::os::unix::fs::PermissionsExt;
+    assert_eq!(std::fs::metadata(&f).unwrap().permissions().mode() & 0o777, 0o600);
+    assert!(kugel_protocol::AuthKey::load(Some(&f)).is_ok());
+    // It never overwrites a token file.
+    let o = Command::new(&bins().0)
+        .args(["token", "-o", f.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+}
