@@ -31,7 +31,7 @@ mkdir -p "$KUGEL_JOURNAL"
 # a requeue (workers of the resumed job read the same file).
 TOKEN_FILE=${KUGEL_TOKEN_FILE:-$KUGEL_JOURNAL/token}
 if [[ ! -s "$TOKEN_FILE" ]]; then
-    (umask 077 && head -c 32 /dev/urandom | od -An -tx1 | tr -d ' \n' > "$TOKEN_FILE")
+    kugel token -o "$TOKEN_FILE"    # 256 random bits, mode 0600
 fi
 
 COORD_HOST=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)
