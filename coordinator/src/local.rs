@@ -116,6 +116,8 @@ pub fn render_scene_distributed(
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let threads = opts.threads_per_worker.unwrap_or((cores / opts.workers).max(1));
     let worker_bin = worker_binary()?;
+    let token = random_token();
+    let key = AuthKey::from_token(&token).map_err(|e| anyhow::anyhow!(e))?;
     let mut job = Job::open(JobSpec {
         scene_path: std::fs::canonicalize(scene_path).ok(),
         bvh: opts.bvh,
@@ -123,14 +125,12 @@ pub fn render_scene_distributed(
         verify_fraction: opts.verify_fraction,
         journal: opts.journal.clone(),
         max_frame: opts.max_frame,
-        ..JobSpec::new(scene, *settings)
+        ..JobSpec::new(scene, *settings, key.journal_key())
     })?;
     if opts.progress {
         let sink: Arc<dyn ProgressSink> = Arc::new(Reporter::stderr(Duration::from_secs(5)));
         job = job.with_progress(sink);
     }
-    let token = random_token();
-    let key = AuthKey::from_token(&token).map_err(|e| anyhow::anyhow!(e))?;
     // The coordinator needs little: two runtime threads leave the cores to the workers.
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -142,7 +142,12 @@ pub fn render_scene_distributed(
         let mut children = Vec::new();
         for i in 0..opts.workers {
             let mut cmd = tokio::process::Command::new(&worker_bin);
+            // Each local worker connects from its own loopback address (127.0.0.2, ...), so
+            // that the coordinator, which counts votes per host, lets them confirm each
+            // other's tiles (--verify-fraction).
+            let source = std::net::Ipv4Addr::from(u32::from(std::net::Ipv4Addr::new(127, 0, 0, 2)) + i as u32);
             cmd.args(["--connect", &addr, "--threads", &threads.to_string(), "--name", &format!("local-{i}")])
+                .args(["--source-addr", &source.to_string()])
                 .args(&opts.worker_args)
                 .env(TOKEN_ENV, &token)
                 .env(
@@ -174,7 +179,7 @@ pub fn render_scene_distributed(
             let _ = done_tx.send(());
             r
         });
-        let result = serve::run(listener, key, job, async {
+        let result = serve::run(listener, key, job, serve::Limits::default(), async {
             let _ = done_rx.await;
         })
         .await;
