@@ -252,6 +252,10 @@ impl Scene {
                 source,
             })?;
         }
+        crate::scene_source::check_particle_count(particles.len() as u64).map_err(|message| SceneError::Invalid {
+            path: origin.to_owned(),
+            message,
+        })?;
         Ok(Scene {
             image: head.image,
             camera: head.camera,

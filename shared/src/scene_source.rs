@@ -127,6 +127,20 @@ impl SceneScan {
     }
 }
 
+/// The most particles a scene may hold: the renderer indexes its spheres with `u32`
+/// (the tree's primitive list, the candidate lists), so more would not render.
+pub const MAX_PARTICLES: u64 = u32::MAX as u64;
+
+/// Refuse more particles than [`MAX_PARTICLES`], naming the count.
+pub fn check_particle_count(n: u64) -> Result<(), String> {
+    if n > MAX_PARTICLES {
+        return Err(format!(
+            "{n} particles: the renderer indexes particles with 32 bits, so a scene holds at most {MAX_PARTICLES}; split the scene or thin the particle files"
+        ));
+    }
+    Ok(())
+}
+
 /// Running counts of the scan's sink.
 struct Tally {
     hasher: ContentHasher,
@@ -233,6 +247,10 @@ pub fn scan_with_batch(path: &Path, chunk_size: u32, batch: usize) -> Result<Sce
         }
     }
     let particles = tally.hasher.count();
+    check_particle_count(particles).map_err(|message| SceneError::Invalid {
+        path: path.to_owned(),
+        message,
+    })?;
     Ok(SceneScan {
         image: head.image,
         camera: head.camera,
@@ -309,6 +327,16 @@ mod tests {
         // Loading from the listed files gives the same scene.
         let local: Vec<PathBuf> = s.files.files.iter().map(|f| f.path.clone()).collect();
         assert_eq!(s.files.load(&local).unwrap().content_hash(), scene.content_hash());
+    }
+
+    #[test]
+    fn more_particles_than_a_u32_index_are_refused_by_count() {
+        assert!(check_particle_count(MAX_PARTICLES).is_ok());
+        let e = check_particle_count(MAX_PARTICLES + 1).unwrap_err();
+        assert!(
+            e.contains("4294967296 particles") && e.contains("at most 4294967295"),
+            "{e}"
+        );
     }
 
     #[test]
