@@ -63,6 +63,7 @@ enum Phase {
 #[derive(Clone, Debug)]
 struct Lease {
     worker: WorkerId,
+    granted: Millis,
     deadline: Millis,
     /// A lease is never renewed past this, so a worker that heartbeats but never
     /// finishes (a hung render, a hoarder) loses the tile.
@@ -82,7 +83,13 @@ struct Slot {
     check: Check,
     /// Results received, first the primary render, then confirmations.
     votes: Vec<Vote>,
-    lease: Option<Lease>,
+    /// The lease, and at most one backup lease given to an idle worker on another host
+    /// once the first has been held for a lease timeout (the end of a job must not wait
+    /// for a slow or hoarding worker).
+    leases: Vec<Lease>,
+    /// Workers whose lease ended because another's result decided the tile: their late
+    /// results are ignored, not counted as violations.
+    superseded: Vec<WorkerId>,
     /// Hosts whose lease on this tile lapsed: other hosts get it first.
     lapsed: Vec<Host>,
     /// The workers whose renders the accepted hash rests on (for revocation).
@@ -95,7 +102,7 @@ struct Slot {
 
 impl Slot {
     fn wants_lease(&self) -> bool {
-        if self.phase != Phase::Open || self.lease.is_some() {
+        if self.phase != Phase::Open || !self.leases.is_empty() {
             return false;
         }
         match self.check {
@@ -147,6 +154,9 @@ pub enum Verdict {
     NeedLocal,
     /// The worker holds no lease on this tile now: the result does not count.
     NotLeased,
+    /// The worker's lease ended when another worker's result for the tile arrived
+    /// first (it had been backed up): ignored, not a violation.
+    Superseded,
     /// No such tile.
     UnknownTile,
     /// The worker (or its host) is excluded, or unknown: its results no longer count.
@@ -200,7 +210,8 @@ impl Scheduler {
                 phase: Phase::Open,
                 check: check(i),
                 votes: Vec::new(),
-                lease: None,
+                leases: Vec::new(),
+                superseded: Vec::new(),
                 lapsed: Vec::new(),
                 deciders: Vec::new(),
                 local_confirmed: false,
@@ -241,7 +252,7 @@ impl Scheduler {
 
     /// Tiles currently leased (to any worker).
     pub fn leased_count(&self) -> usize {
-        self.slots.iter().filter(|s| s.lease.is_some()).count()
+        self.slots.iter().filter(|s| !s.leases.is_empty()).count()
     }
 
     /// Mark a tile done from an earlier run's journal, without a vote.
@@ -335,8 +346,9 @@ impl Scheduler {
                 skipped.push(t);
                 continue;
             }
-            slot.lease = Some(Lease {
+            slot.leases.push(Lease {
                 worker: w,
+                granted: now,
                 deadline: now + self.policy.timeout,
                 hard_deadline: now + self.policy.max_age,
             });
@@ -345,6 +357,30 @@ impl Scheduler {
         // Tiles this worker may not take go back in front, in order, for other workers.
         for t in skipped.into_iter().rev() {
             self.queue.push_front(t);
+        }
+        if out.is_empty() && max > 0 {
+            // Nothing left to lease: back up tiles another host has held for a lease
+            // timeout, so a slow or hoarding worker cannot hold up the end of the job.
+            let hosts: BTreeMap<WorkerId, Host> = self.workers.iter().map(|(&k, s)| (k, s.host)).collect();
+            for (t, slot) in self.slots.iter_mut().enumerate() {
+                if out.len() >= max {
+                    break;
+                }
+                let stale = slot.phase == Phase::Open
+                    && slot.leases.len() == 1
+                    && now >= slot.leases[0].granted + self.policy.timeout
+                    && hosts.get(&slot.leases[0].worker) != Some(&host)
+                    && !slot.voted_host(host);
+                if stale {
+                    slot.leases.push(Lease {
+                        worker: w,
+                        granted: now,
+                        deadline: now + self.policy.timeout,
+                        hard_deadline: now + self.policy.max_age,
+                    });
+                    out.push(t as u32);
+                }
+            }
         }
         let ws = self.workers.get_mut(&w).expect("checked above");
         ws.leased.extend(out.iter().copied());
@@ -357,7 +393,7 @@ impl Scheduler {
             return;
         };
         for &t in &ws.leased {
-            if let Some(l) = self.slots[t as usize].lease.as_mut().filter(|l| l.worker == w) {
+            for l in self.slots[t as usize].leases.iter_mut().filter(|l| l.worker == w) {
                 l.deadline = (now + self.policy.timeout).min(l.hard_deadline);
             }
         }
@@ -367,43 +403,51 @@ impl Scheduler {
     /// held them. Each goes to a worker on another host first.
     pub fn expire(&mut self, now: Millis) -> Vec<(u32, WorkerId)> {
         let mut released = Vec::new();
+        let mut requeue = Vec::new();
         for (t, slot) in self.slots.iter_mut().enumerate() {
-            let Some(l) = slot.lease.as_ref() else {
-                continue;
-            };
-            if l.deadline > now {
+            if slot.leases.iter().all(|l| l.deadline > now) {
                 continue;
             }
-            let l = slot.lease.take().expect("checked above");
-            if let Some(ws) = self.workers.get_mut(&l.worker) {
-                ws.leased.remove(&(t as u32));
-                if !slot.lapsed.contains(&ws.host) {
-                    slot.lapsed.push(ws.host);
+            let workers = &mut self.workers;
+            slot.leases.retain(|l| {
+                if l.deadline > now {
+                    return true;
                 }
+                if let Some(ws) = workers.get_mut(&l.worker) {
+                    ws.leased.remove(&(t as u32));
+                    if !slot.lapsed.contains(&ws.host) {
+                        slot.lapsed.push(ws.host);
+                    }
+                }
+                released.push((t as u32, l.worker));
+                false
+            });
+            if slot.leases.is_empty() {
+                requeue.push(t as u32);
             }
-            released.push((t as u32, l.worker));
         }
-        for &(t, _) in released.iter().rev() {
+        for &t in requeue.iter().rev() {
             self.queue.push_front(t);
         }
         released
     }
-
     /// Give up `w`'s lease on `tile` (its result was malformed): the tile goes back in
     /// front of the queue.
     pub fn drop_lease(&mut self, w: WorkerId, tile: u32) {
         let Some(slot) = self.slots.get_mut(tile as usize) else {
             return;
         };
-        if slot.lease.as_ref().is_some_and(|l| l.worker == w) {
-            slot.lease = None;
+        if slot.leases.iter().any(|l| l.worker == w) {
+            slot.leases.retain(|l| l.worker != w);
             if let Some(ws) = self.workers.get_mut(&w) {
                 ws.leased.remove(&tile);
                 if !slot.lapsed.contains(&ws.host) {
                     slot.lapsed.push(ws.host);
                 }
             }
-            self.queue.push_front(tile);
+            if slot.leases.is_empty() {
+                self.queue.push_front(tile);
+            }
         }
     }
 
@@ -422,9 +466,11 @@ impl Scheduler {
         let leased = std::mem::take(&mut ws.leased);
         for t in leased.into_iter().rev() {
             let slot = &mut self.slots[t as usize];
-            if slot.lease.as_ref().is_some_and(|l| l.worker == w) {
-                slot.lease = None;
-                self.queue.push_front(t);
+            if slot.leases.iter().any(|l| l.worker == w) {
+                slot.leases.retain(|l| l.worker != w);
+                if slot.leases.is_empty() {
+                    self.queue.push_front(t);
+                }
             }
         }
     }
@@ -484,10 +530,22 @@ impl Scheduler {
         let Some(slot) = self.slots.get_mut(tile as usize) else {
             return Verdict::UnknownTile;
         };
-        if slot.lease.as_ref().is_none_or(|l| l.worker != w) {
+        if !slot.leases.iter().any(|l| l.worker == w) {
+            if slot.superseded.contains(&w) {
+                slot.superseded.retain(|&s| s != w);
+                return Verdict::Superseded;
+            }
             return Verdict::NotLeased;
         }
-        slot.lease = None;
+        // The tile moves on with this result: any other lease on it is over.
+        for l in std::mem::take(&mut slot.leases) {
+            if l.worker != w {
+                if let Some(ws) = self.workers.get_mut(&l.worker) {
+                    ws.leased.remove(&tile);
+                }
+                slot.superseded.push(l.worker);
+            }
+        }
         let ws = self.workers.get_mut(&w).expect("a leaseholder is a known worker");
         ws.leased.remove(&tile);
         ws.delivered += 1;
@@ -529,7 +587,7 @@ impl Scheduler {
             if slot.phase == Phase::Open
                 && slot.check == Check::Peer
                 && slot.votes.len() == 1
-                && slot.lease.is_none()
+                && slot.leases.is_empty()
                 && now.saturating_sub(slot.since) >= grace
                 && live.iter().all(|h| slot.voted_host(*h))
             {
@@ -709,6 +767,21 @@ mod tests {
         assert!(s.lease(A, 5000, 1).is_empty());
         assert_eq!(s.lease(B, 5000, 1), vec![1]);
         assert_eq!(s.submit(A, 1, h(1), 0), Verdict::NotLeased);
+    }
+
+    #[test]
+    fn tiles_held_too_long_are_backed_up_by_an_idle_host_and_the_first_result_wins() {
+        let mut s = Scheduler::new(2, |_| Check::None, POLICY);
+        s.connect(A, host(1), 1);
+        s.connect(B, host(2), 1);
+        assert_eq!(s.lease(A, 0, 2), vec![0, 1]);
+        assert!(s.lease(B, 500, 2).is_empty(), "not before a lease timeout");
+        assert_eq!(s.lease(B, 1000, 2), vec![0, 1]);
+        assert_eq!(s.submit(B, 0, h(1), 1000), Verdict::Accept { hash: h(1) });
+        assert_eq!(s.submit(A, 0, h(1), 1100), Verdict::Superseded);
+        assert_eq!(s.submit(A, 0, h(1), 1100), Verdict::NotLeased, "only once");
+        assert_eq!(s.submit(A, 1, h(2), 1100), Verdict::Accept { hash: h(2) });
+        assert_eq!(s.submit(B, 1, h(2), 1200), Verdict::Superseded);
     }
 
     #[test]

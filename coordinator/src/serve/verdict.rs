@@ -85,6 +85,8 @@ pub(super) fn on_result(shared: &Shared, id: WorkerId, r: TileResult) -> Option<
             None
         }
         Verdict::AwaitConfirmation => None,
+        // A backup lease's result arrived first; this one is late, not wrong.
+        Verdict::Superseded => None,
         Verdict::NeedLocal => {
             if st.sched.check(index) == Some(Check::Peer) {
                 warn!(
