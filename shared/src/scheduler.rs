@@ -200,6 +200,9 @@ pub struct Scheduler {
     excluded_hosts: BTreeSet<Host>,
     policy: LeasePolicy,
     done: usize,
+    /// Tiles given a backup lease, with the worker that had held them too long, until
+    /// the caller takes them ([`Scheduler::take_backed_up`]).
+    backed_up: Vec<(u32, WorkerId)>,
 }
 
 impl Scheduler {
@@ -225,6 +228,7 @@ impl Scheduler {
             excluded_hosts: BTreeSet::new(),
             policy,
             done: 0,
+            backed_up: Vec::new(),
         }
     }
 
@@ -372,6 +376,7 @@ impl Scheduler {
                     && hosts.get(&slot.leases[0].worker) != Some(&host)
                     && !slot.voted_host(host);
                 if stale {
+                    self.backed_up.push((t as u32, slot.leases[0].worker));
                     slot.leases.push(Lease {
                         worker: w,
                         granted: now,
@@ -385,6 +390,11 @@ impl Scheduler {
         let ws = self.workers.get_mut(&w).expect("checked above");
         ws.leased.extend(out.iter().copied());
         out
+    }
+
+    /// Tiles given a backup lease since the last call, and who had held each too long.
+    pub fn take_backed_up(&mut self) -> Vec<(u32, WorkerId)> {
+        std::mem::take(&mut self.backed_up)
     }
 
     /// A heartbeat from `w`: renew its leases up to their hard deadlines.
@@ -777,6 +787,7 @@ mod tests {
         assert_eq!(s.lease(A, 0, 2), vec![0, 1]);
         assert!(s.lease(B, 500, 2).is_empty(), "not before a lease timeout");
         assert_eq!(s.lease(B, 1000, 2), vec![0, 1]);
+        assert_eq!(s.take_backed_up(), vec![(0, A), (1, A)]);
         assert_eq!(s.submit(B, 0, h(1), 1000), Verdict::Accept { hash: h(1) });
         assert_eq!(s.submit(A, 0, h(1), 1100), Verdict::Superseded);
         assert_eq!(s.submit(A, 0, h(1), 1100), Verdict::NotLeased, "only once");

@@ -330,13 +330,15 @@ fn a_hoarder_holds_only_a_few_tiles_and_loses_them() {
     let m = manifest_of(&out);
     assert_eq!(m.image_hash, want);
     assert!(m.tiles.iter().all(|t| t.provenance.rendered_by.starts_with("honest@")));
-    let lapsed = m
+    // It lost its tiles by a lapse or to a backup lease, whichever came first.
+    let lost = m
         .incidents
         .iter()
-        .find(|i| i.kind == "lease-lapsed")
-        .expect("lapse incident");
-    assert_eq!(lapsed.worker, "hoarder");
-    assert!(c.proc.stderr.text().contains("lapsed"));
+        .find(|i| i.kind == "lease-lapsed" || i.kind == "lease-backed-up")
+        .expect("an incident for the hoarder");
+    assert_eq!(lost.worker, "hoarder");
+    let log = c.proc.stderr.text();
+    assert!(log.contains("lease-lapsed") || log.contains("lease-backed-up"), "{log}");
 }
 
 #[test]

@@ -302,6 +302,16 @@ pub(super) fn on_worker_msg(shared: &Shared, id: WorkerId, m: WorkerMsg) -> Resu
                 return Ok(Some(CoordMsg::Done));
             }
             let leased = st.sched.lease(id, now, max.clamp(1, MAX_LEASE_PER_REQUEST) as usize);
+            for (tile, holder) in st.sched.take_backed_up() {
+                let (name, address) = st.peer_label(holder);
+                st.incident(
+                    "lease-backed-up",
+                    address,
+                    name,
+                    Some(tile),
+                    "held a lease longer than the lease timeout; the tile was leased to another host as well".into(),
+                );
+            }
             if leased.is_empty() {
                 return Ok(Some(CoordMsg::Wait {
                     retry_ms: WAIT_RETRY_MS,
