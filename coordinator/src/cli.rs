@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -108,24 +108,34 @@ pub struct RenderArgs {
     pub tile_size: u32,
     #[command(flatten)]
     pub settings: SettingsArgs,
+    #[command(flatten)]
+    pub frames: crate::frames::FramesArgs,
 }
 
 /// Render a scene on this machine and write the EXR and PNG: by default as a
-/// coordinator with local worker processes, with `--in-process` directly.
+/// coordinator with local worker processes, with `--in-process` directly. With
+/// `--frames`, every frame of an animation ([`crate::frames`]).
 pub fn run_render(args: &RenderArgs) -> Result<()> {
-    let t0 = Instant::now();
-    check_output_path(&args.output)?;
     if !(0.0..=1.0).contains(&args.verify_fraction) {
         bail!("--verify-fraction must be in [0, 1], got {}", args.verify_fraction);
     }
-    let spinner = stage("loading the scene and its particle files");
-    let scene = load_scene(&args.scene);
-    spinner.finish_and_clear();
-    let scene = scene?;
+    crate::frames::run_render_frames(args)
+}
+
+/// Render one still scene (one frame) and write its EXR and PNG (`png`, if any).
+/// `label` prefixes the summary line (the frame, in an animation).
+pub fn render_still(
+    args: &RenderArgs,
+    scene: Scene,
+    output: &Path,
+    png: Option<&Path>,
+    label: &str,
+    t_load: Duration,
+) -> Result<()> {
+    let t0 = Instant::now();
     let settings = args.settings.settings(&scene)?;
     let effects = Effects::of_scene(&scene, &settings);
     let l_scale = l_scale(&scene);
-    let t_load = t0.elapsed();
     let (image, how) = if args.in_process {
         let pool = thread_pool(args.threads)?;
         let spinner = stage(&format!("building the BVH over {} particles", scene.particles.len()));
@@ -148,15 +158,14 @@ pub fn run_render(args: &RenderArgs) -> Result<()> {
         spinner.finish_and_clear();
         (image?.image, format!("{} worker process(es)", args.workers))
     };
-    let t_render = t0.elapsed() - t_load;
-    image.write_exr(&args.output)?;
-    if !args.no_png {
-        let png = args.png.clone().unwrap_or_else(|| args.output.with_extension("png"));
-        image.write_png(&png)?;
+    let t_render = t0.elapsed();
+    image.write_exr(output)?;
+    if let Some(png) = png {
+        image.write_png(png)?;
     }
     let pixels = image.width as f64 * image.height as f64;
     eprintln!(
-        "rendered {}x{} in {:.2} s ({how}; load {:.2} s, {:.0} pixels/s); model {}, {} light(s), global shadows {}, opaque limit {}, quadrature {}, accuracy {}, max error bound {:.3e} ({:.2e} of L_scale); image {}",
+        "{label}rendered {}x{} in {:.2} s ({how}; load {:.2} s, {:.0} pixels/s); model {}, {} light(s), global shadows {}, opaque limit {}, quadrature {}, accuracy {}, max error bound {:.3e} ({:.2e} of L_scale); image {}",
         image.width,
         image.height,
         t_render.as_secs_f64(),
@@ -195,7 +204,7 @@ fn print_scene_line(prepared: &PreparedScene) {
 }
 
 /// A spinner for a stage without a known length, on a terminal only.
-fn stage(message: &str) -> ProgressBar {
+pub fn stage(message: &str) -> ProgressBar {
     if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
         return ProgressBar::hidden();
     }
@@ -392,6 +401,7 @@ pub fn run_info(args: &InfoArgs) -> Result<String> {
         settings.quadrature_nodes
     );
     let _ = writeln!(out, "L_scale    {}", prepared.l_scale);
+    out.push_str(&crate::frames::describe_files(&args.scene)?);
     let grids = prepared.grids.iter().flatten().count();
     let _ = writeln!(
         out,

@@ -8,7 +8,9 @@
 
 pub mod bench;
 pub mod cli;
+pub mod colorbar;
 pub mod dist;
+pub mod frames;
 pub mod journal;
 pub mod local;
 pub mod manifest;

@@ -189,7 +189,7 @@ fn load_one(path: &Path) -> Result<(), String> {
         color: None,
         opacity: None,
         frame: None,
-        types: Default::default(),
+        ..Default::default()
     };
     let cpu0 = cpu_seconds();
     let t = Instant::now();

@@ -24,8 +24,11 @@
     clippy::neg_cmp_op_on_partial_ord
 )]
 
+pub mod animation;
 pub mod bvh;
 pub mod camera;
+pub mod camera_path;
+pub mod colormap;
 pub mod formats;
 pub mod geometry;
 pub mod image;

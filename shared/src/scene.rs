@@ -175,7 +175,7 @@ pub struct RenderSpec {
 #[serde(deny_unknown_fields)]
 struct SceneFile {
     image: ImageSpec,
-    camera: CameraSpec,
+    camera: crate::camera_path::CameraTable,
     #[serde(default)]
     light: Vec<Light>,
     #[serde(default)]
@@ -235,54 +235,9 @@ impl Scene {
     /// Parse and validate scene text. `origin` names the text in errors; `base_dir` is
     /// where relative particle-file paths start.
     pub fn from_toml_str(text: &str, origin: &Path, base_dir: &Path) -> Result<Scene, SceneError> {
-        let file: SceneFile = toml::from_str(text).map_err(|e| SceneError::Parse {
-            path: origin.to_owned(),
-            message: e.to_string().trim_end().to_owned(),
-        })?;
-        let invalid = |message: String| SceneError::Invalid {
-            path: origin.to_owned(),
-            message,
-        };
-        validate_image(&file.image).map_err(invalid)?;
-        validate_camera(&file.camera).map_err(invalid)?;
-        let lights = file
-            .light
-            .iter()
-            .enumerate()
-            .map(|(j, l)| {
-                validate_light(l).map_err(|m| invalid(format!("light {j} (the {}. [[light]] table): {m}", j + 1)))
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        validate_render(&file.render).map_err(invalid)?;
-
-        let mut particles = Vec::with_capacity(file.particle.len());
-        for (i, p) in file.particle.iter().enumerate() {
-            let particle = Particle {
-                center: p.center,
-                radius: p.radius,
-                color: p.color,
-                opacity: p.opacity,
-            };
-            validate_particle(&particle)
-                .map_err(|m| invalid(format!("particle {i} (the {}. [[particle]] table): {m}", i + 1)))?;
-            particles.push(particle);
-        }
-        for set in &file.particles {
-            // Appends in place: no second copy of a large set.
-            formats::load_set_into(set, base_dir, &mut particles).map_err(|source| SceneError::Format {
-                path: origin.to_owned(),
-                source,
-            })?;
-        }
-        Ok(Scene {
-            image: file.image,
-            camera: file.camera,
-            lights,
-            particles,
-            render: file.render,
-        })
+        let (parts, sets) = SceneParts::from_toml_str(text, origin)?;
+        parts.with_particles(&sets, origin, base_dir)
     }
-
     /// BLAKE3 over the scene's canonical encoding: every field that can change a pixel,
     /// in a fixed order, with particles streamed (no copy of the particle array is made).
     /// Two scenes with equal hashes render to identical images.
@@ -301,6 +256,109 @@ impl Scene {
             }
         }
         h.finalize()
+    }
+}
+
+/// A scene file parsed and validated up to its particle files: everything but the
+/// `[[particles]]` sets' contents, and the camera path if the camera moves. A frame of an
+/// animation is these parts with the frame's camera and particle files
+/// ([`crate::animation`]); a still scene is frame 0.
+#[derive(Clone, Debug)]
+pub struct SceneParts {
+    pub image: ImageSpec,
+    /// The camera at frame 0 (a still camera as written).
+    pub camera: CameraSpec,
+    pub camera_path: Option<crate::camera_path::CameraPath>,
+    pub lights: Vec<Light>,
+    /// The inline `[[particle]]` tables, validated.
+    pub inline: Vec<Particle>,
+    pub render: RenderSpec,
+}
+
+impl SceneParts {
+    /// Parse and validate scene text except the particle files; also the `[[particles]]`
+    /// tables as written.
+    pub fn from_toml_str(text: &str, origin: &Path) -> Result<(SceneParts, Vec<formats::ParticleSetSpec>), SceneError> {
+        let file: SceneFile = toml::from_str(text).map_err(|e| SceneError::Parse {
+            path: origin.to_owned(),
+            message: e.to_string().trim_end().to_owned(),
+        })?;
+        let invalid = |message: String| SceneError::Invalid {
+            path: origin.to_owned(),
+            message,
+        };
+        validate_image(&file.image).map_err(invalid)?;
+        let (camera, camera_path) = file.camera.resolve(validate_camera).map_err(invalid)?;
+        validate_camera(&camera).map_err(invalid)?;
+        let lights = file
+            .light
+            .iter()
+            .enumerate()
+            .map(|(j, l)| {
+                validate_light(l).map_err(|m| invalid(format!("light {j} (the {}. [[light]] table): {m}", j + 1)))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        validate_render(&file.render).map_err(invalid)?;
+
+        let mut inline = Vec::with_capacity(file.particle.len());
+        for (i, p) in file.particle.iter().enumerate() {
+            let particle = Particle {
+                center: p.center,
+                radius: p.radius,
+                color: p.color,
+                opacity: p.opacity,
+            };
+            validate_particle(&particle)
+                .map_err(|m| invalid(format!("particle {i} (the {}. [[particle]] table): {m}", i + 1)))?;
+            inline.push(particle);
+        }
+        let parts = SceneParts {
+            image: file.image,
+            camera,
+            camera_path,
+            lights,
+            inline,
+            render: file.render,
+        };
+        Ok((parts, file.particles))
+    }
+
+    /// The scene with these particle sets read (relative to `base_dir`), after the inline
+    /// particles, and the camera of `self.camera`.
+    pub fn with_particles(
+        &self,
+        sets: &[formats::ParticleSetSpec],
+        origin: &Path,
+        base_dir: &Path,
+    ) -> Result<Scene, SceneError> {
+        let mut particles = self.inline.clone();
+        for set in sets {
+            // Appends in place: no second copy of a large set.
+            formats::load_set_into(set, base_dir, &mut particles).map_err(|source| SceneError::Format {
+                path: origin.to_owned(),
+                source,
+            })?;
+        }
+        Ok(Scene {
+            image: self.image.clone(),
+            camera: self.camera.clone(),
+            lights: self.lights.clone(),
+            particles,
+            render: self.render.clone(),
+        })
+    }
+
+    /// The camera at `frame`, validated; the error names the frame.
+    pub fn camera_at(&self, frame: u64, origin: &Path) -> Result<CameraSpec, SceneError> {
+        let Some(path) = &self.camera_path else {
+            return Ok(self.camera.clone());
+        };
+        let c = path.at(frame);
+        validate_camera(&c).map_err(|m| SceneError::Invalid {
+            path: origin.to_owned(),
+            message: format!("the camera path at frame {frame}: {m}"),
+        })?;
+        Ok(c)
     }
 }
 
@@ -330,7 +388,7 @@ fn validate_image(im: &ImageSpec) -> Result<(), String> {
     Ok(())
 }
 
-fn validate_camera(c: &CameraSpec) -> Result<(), String> {
+pub(crate) fn validate_camera(c: &CameraSpec) -> Result<(), String> {
     for (name, v) in [("eye", &c.eye), ("look_at", &c.look_at), ("up", &c.up)] {
         if !finite3(v) {
             return Err(format!("[camera] {name} must be finite, got {v:?}"));

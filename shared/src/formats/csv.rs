@@ -12,7 +12,7 @@
 //! | `type`                      | type string for `[particles.types]`            |
 //! | `element`                   | element symbol: also consults the element table |
 //!
-//! Other columns are ignored. Every data row needs exactly the header's number of
+//! Other columns are read only when `color_by` or `opacity_by` names them. Every data row needs exactly the header's number of
 //! fields. Blank lines and lines starting with `#` are skipped; `\r\n` line ends are fine.
 
 use std::path::Path;
@@ -35,6 +35,25 @@ pub(crate) fn parse(
     out: &mut Vec<Particle>,
 ) -> Result<(), FormatError> {
     let data = src.bytes();
+    let (mut layout, atomistic, lines) = header(data, path)?;
+    layout.bind_attributes(spec, path)?;
+    let resolver = Resolver::new(src, path, spec, atomistic);
+    parse_rows_into(
+        src,
+        &data[lines.pos..],
+        lines.line,
+        out,
+        &layout,
+        &resolver,
+        true,
+        is_record,
+        &|p| p,
+    )?;
+    Ok(())
+}
+
+/// The header's layout, whether it has an element column, and the lines after it.
+pub(crate) fn header<'a>(data: &'a [u8], path: &Path) -> Result<(Layout, bool, Lines<'a>), FormatError> {
     let mut lines = Lines::new(data);
     let (header, header_line) = loop {
         match lines.next_line() {
@@ -89,19 +108,7 @@ pub(crate) fn parse(
             "CSV header: give `type` or `element`, not both",
         ));
     }
-    let resolver = Resolver::new(path, spec, atomistic);
-    parse_rows_into(
-        src,
-        &data[lines.pos..],
-        lines.line,
-        out,
-        &layout,
-        &resolver,
-        true,
-        is_record,
-        &|p| p,
-    )?;
-    Ok(())
+    Ok((layout, atomistic, lines))
 }
 
 #[cfg(test)]

@@ -14,7 +14,8 @@
 //! | `red green blue` or `r g b`    | linear RGB, all three or none                   |
 //! | `opacity` or `alpha`           | `Θ_max`                                         |
 //!
-//! Other columns (`id`, `mol`, `vx`, `c_*`, `v_*`, ...) are ignored; atom order is file
+//! Other columns (`id`, `mol`, `vx`, `c_*`, `v_*`, ...) are read only when `color_by` or
+//! `opacity_by` names them (any column can, `x` and `type` too); atom order is file
 //! order (not sorted by `id`). If both real and scaled coordinates are present, the real
 //! ones are used. Scaled coordinates map as LAMMPS defines them (Howto triclinic):
 //! `x = xlo + xs·lx + ys·xy + zs·xz`, `y = ylo + ys·ly + zs·yz`, `z = zlo + zs·lz`, where the
@@ -123,8 +124,9 @@ pub(crate) fn parse(
                 )
             })?;
             if index == frame {
-                let (layout, scaled, atomistic) =
+                let (mut layout, scaled, atomistic) =
                     layout(&item[5..]).map_err(|m| syntax(n, format!("ITEM: ATOMS: {m}")))?;
+                layout.bind_attributes(spec, path)?;
                 let unscale: Box<dyn Fn([f64; 3]) -> [f64; 3] + Sync> = if scaled {
                     let b = sim_box.ok_or_else(|| {
                         syntax(
@@ -136,7 +138,7 @@ pub(crate) fn parse(
                 } else {
                     Box::new(|p| p)
                 };
-                let resolver = Resolver::new(path, spec, atomistic);
+                let resolver = Resolver::new(src, path, spec, atomistic);
                 parse_rows_into(
                     src,
                     &data[range],
@@ -169,7 +171,7 @@ pub(crate) fn parse(
 
 /// Column roles from the names after `ITEM: ATOMS`; also whether coordinates are scaled
 /// and whether types are element symbols.
-fn layout(columns: &[u8]) -> Result<(Layout, bool, bool), String> {
+pub(crate) fn layout(columns: &[u8]) -> Result<(Layout, bool, bool), String> {
     let names: Vec<String> = fields(columns)
         .map(|f| String::from_utf8_lossy(f).into_owned())
         .collect();
@@ -216,7 +218,11 @@ fn layout(columns: &[u8]) -> Result<(Layout, bool, bool), String> {
     {
         return Err("give radius or diameter, not both".into());
     }
-    let layout = Layout::new(roles, names);
+    let mut layout = Layout::new(roles, names);
+    // LAMMPS atom types are integers: `color_by = "type"` colours by type.
+    for (i, name) in layout.names.iter().enumerate() {
+        layout.numeric[i] = name != "element";
+    }
     layout.check()?;
     Ok((layout, scaled, element))
 }

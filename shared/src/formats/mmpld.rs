@@ -24,6 +24,9 @@
 //! Some writers claim 1.3 but omit the frame timestamp; each frame is walked both ways
 //! and the reading that ends exactly at the frame table's next offset wins.
 //!
+//! `color_by = "intensity"` (and `opacity_by`) maps the raw intensity through the set's
+//! colour map and range instead of the file's grey ramp.
+//!
 //! Precedence for MMPLD: per-particle radius (xyzr) and colour, then `[particles.types]`
 //! keyed by the list's index in the frame (`"0"`, `"1"`, ...), then the list's global
 //! radius and colour (with its alpha as opacity), then the set's defaults.
@@ -264,7 +267,8 @@ pub(crate) fn parse(
     };
     let total: u64 = lists.iter().filter(|l| l.vertex_type != 0).map(|l| l.count).sum();
     out.reserve_exact(usize::try_from(total).unwrap_or(usize::MAX));
-    let resolver = Resolver::new(path, spec, false);
+    check_attributes(spec, path, frame, &lists)?;
+    let resolver = Resolver::new(src, path, spec, false);
     for (li, list) in lists.iter().enumerate() {
         if list.vertex_type == 0 {
             continue;
@@ -273,9 +277,53 @@ pub(crate) fn parse(
             radius: list.global_radius.map(f64::from),
             color: list.global_rgba.map(|c| [c[0], c[1], c[2]].map(|v| v as f64 / 255.0)),
             opacity: list.global_rgba.map(|c| c[3] as f64 / 255.0),
+            attr: [None, None],
         };
         let d = resolver.for_list(&li.to_string(), global);
         parse_list(src, list, &resolver, &d, out)?;
+    }
+    Ok(())
+}
+
+/// The numeric columns MMPLD offers to `color_by`: `intensity`, when every list with
+/// particles carries one (colour types 3 and 7).
+pub(crate) fn columns(lists: &[ListHeader]) -> Vec<String> {
+    let with = lists.iter().filter(|l| l.vertex_type != 0);
+    if with.clone().next().is_some() && with.clone().all(|l| matches!(l.colour_type, 3 | 7)) {
+        vec!["intensity".to_owned()]
+    } else {
+        Vec::new()
+    }
+}
+
+/// `color_by` and `opacity_by` can only name `intensity`, and only if every list has it.
+fn check_attributes(
+    spec: &ParticleSetSpec,
+    path: &Path,
+    frame: usize,
+    lists: &[ListHeader],
+) -> Result<(), FormatError> {
+    for (field, column) in ["color_by", "opacity_by"].into_iter().zip(spec.attribute_columns()) {
+        let Some(column) = column else { continue };
+        let bare = lists
+            .iter()
+            .position(|l| l.vertex_type != 0 && !matches!(l.colour_type, 3 | 7));
+        if column.eq_ignore_ascii_case("intensity") && bare.is_none() {
+            continue;
+        }
+        let available = match bare {
+            Some(li) if column.eq_ignore_ascii_case("intensity") => vec![format!(
+                "(none: list {li} of frame {frame} has colour type {} and no intensity)",
+                lists[li].colour_type
+            )],
+            _ => columns(lists),
+        };
+        return Err(FormatError::NoColumn {
+            path: path.to_owned(),
+            field,
+            column: column.to_owned(),
+            available,
+        });
     }
     Ok(())
 }
@@ -317,7 +365,10 @@ fn parse_list(
                 file.color = Some([r[c], r[c + 1], r[c + 2]].map(|v| v as f64 / 255.0));
                 file.opacity = Some(r[c + 3] as f64 / 255.0);
             }
-            3 => file.color = Some([grey(f(c)); 3]),
+            3 => {
+                file.color = Some([grey(f(c)); 3]);
+                file.attr = [Some(f(c)); 2];
+            }
             4 => file.color = Some([f(c), f(c + 4), f(c + 8)]),
             5 => {
                 file.color = Some([f(c), f(c + 4), f(c + 8)]);
@@ -327,7 +378,10 @@ fn parse_list(
                 file.color = Some([u16v(c), u16v(c + 2), u16v(c + 4)].map(|v| v / 65535.0));
                 file.opacity = Some(u16v(c + 6) / 65535.0);
             }
-            7 => file.color = Some([grey(d64(c)); 3]),
+            7 => {
+                file.color = Some([grey(d64(c)); 3]);
+                file.attr = [Some(d64(c)); 2];
+            }
             _ => {}
         }
         resolver.finish(center, file, d, None, at)

@@ -39,10 +39,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::scene::Particle;
 
-pub use resolve::{DEFAULT_COLOR, DEFAULT_OPACITY};
+pub use resolve::{RangeProbe, DEFAULT_COLOR, DEFAULT_OPACITY};
 
 /// A `[[particles]]` table: one particle set read from a file.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct ParticleSetSpec {
     /// `file`: path, required; relative paths start at the scene file's folder.
@@ -68,10 +68,45 @@ pub struct ParticleSetSpec {
     /// PDB `MODEL`s, MMPLD); an error for single-frame formats unless 0.
     #[serde(default)]
     pub frame: Option<usize>,
+    /// `color_by`: string, optional. Colour every particle by this numeric column of the
+    /// file (a LAMMPS dump column such as `c_pe` or `vx`, an extended-XYZ property such
+    /// as `energy` or `force[2]`, a CSV column, a PLY vertex property, or `intensity` for
+    /// MMPLD lists with intensity colours) through `colormap`. Wins over every other
+    /// source of colour. Limitations: a column the file lacks is an error that lists the
+    /// columns it has (`kugel info` lists them too); PDB files offer none.
+    #[serde(default)]
+    pub color_by: Option<String>,
+    /// `colormap`: string, default `"viridis"`. One of the names in
+    /// [`crate::colormap::Colormap`]: `viridis`, `magma`, `inferno`, `plasma`, `cividis`,
+    /// `turbo`, the diverging `rd-bu`, `spectral`, `br-bg`, `pu-or`, and `greys`. Maps are
+    /// defined in sRGB and decoded to linear RGB.
+    #[serde(default)]
+    pub colormap: Option<String>,
+    /// `color_range`: `[lo, hi]`, finite, `lo <= hi`, optional. The values that get the
+    /// map's two ends; values outside get the end colours. Default: the data's range
+    /// (over all frames rendered, for `kugel render --frames`), printed by `kugel render`.
+    #[serde(default)]
+    pub color_range: Option<[f64; 2]>,
+    /// `opacity_by`: string, optional. Set `Θ_max` of every particle from this numeric
+    /// column by the linear transfer `Θ = (v − lo) / (hi − lo)` clamped to `[0, 1]`
+    /// (`opacity_range`). Wins over every other source of opacity.
+    #[serde(default)]
+    pub opacity_by: Option<String>,
+    /// `opacity_range`: `[lo, hi]`, finite, `lo <= hi`, optional. `lo` maps to `Θ = 0`,
+    /// `hi` to `Θ = 1`. Default: the data's range, as for `color_range`.
+    #[serde(default)]
+    pub opacity_range: Option<[f64; 2]>,
     /// `[particles.types]`: per type or element overrides, keyed by the file's type
     /// string exactly as written (`1`, `O`, `Fe`).
     #[serde(default)]
     pub types: BTreeMap<String, TypeOverride>,
+}
+
+impl ParticleSetSpec {
+    /// The columns `color_by` and `opacity_by` name, in that order.
+    pub fn attribute_columns(&self) -> [Option<&str>; 2] {
+        [self.color_by.as_deref(), self.opacity_by.as_deref()]
+    }
 }
 
 /// Per-type values in `[particles.types]`; each overrides the element table and the
@@ -255,6 +290,14 @@ pub enum FormatError {
         at: Location,
         message: String,
     },
+    /// `color_by` or `opacity_by` names a column the file does not have.
+    #[error("{path}: {field} = \"{column}\": the file has no such numeric column; its columns are: {}", if available.is_empty() { "(none)".to_owned() } else { available.join(", ") })]
+    NoColumn {
+        path: PathBuf,
+        field: &'static str,
+        column: String,
+        available: Vec<String>,
+    },
     /// `frame = N` past the file's last frame.
     #[error("{path}: frame {frame} requested, but the file has {count} frame(s) (frames count from 0)")]
     FrameOutOfRange { path: PathBuf, frame: usize, count: usize },
@@ -305,9 +348,15 @@ impl Input {
     }
 
     pub(crate) fn source(&self) -> Source<'_> {
+        self.source_probing(None)
+    }
+
+    /// The bytes, for a read that records the attribute columns' range in `probe`.
+    pub(crate) fn source_probing<'a>(&'a self, probe: Option<&'a RangeProbe>) -> Source<'a> {
         Source {
             data: self.map.as_deref().unwrap_or(&[]),
             map: self.map.as_ref(),
+            probe,
         }
     }
 }
@@ -320,13 +369,19 @@ impl Input {
 pub(crate) struct Source<'a> {
     data: &'a [u8],
     map: Option<&'a memmap2::Mmap>,
+    /// Set when this read gathers the range of `color_by` / `opacity_by`.
+    pub(crate) probe: Option<&'a RangeProbe>,
 }
 
 impl<'a> Source<'a> {
     /// Bytes already in memory (tests): nothing to release.
     #[cfg(test)]
     pub(crate) fn in_memory(data: &'a [u8]) -> Source<'a> {
-        Source { data, map: None }
+        Source {
+            data,
+            map: None,
+            probe: None,
+        }
     }
 
     pub(crate) fn bytes(&self) -> &'a [u8] {
@@ -370,11 +425,20 @@ pub fn load_set(spec: &ParticleSetSpec, base_dir: &Path) -> Result<Vec<Particle>
 }
 
 /// Read one particle set and append it to `out`, in file order, without an intermediate
-/// copy. On error `out` is left as it was.
+/// copy. On error `out` is left as it was. A `color_by` or `opacity_by` without its range
+/// gets the data's range of this read (a first pass over the file gathers it).
 pub fn load_set_into(spec: &ParticleSetSpec, base_dir: &Path, out: &mut Vec<Particle>) -> Result<(), FormatError> {
     let path = base_dir.join(&spec.file);
+    let filled;
+    let spec = if needs_ranges(spec) {
+        let [c, o] = attribute_ranges_at(spec, &path)?;
+        filled = with_ranges(spec, [c.or(spec.color_range), o.or(spec.opacity_range)]);
+        &filled
+    } else {
+        spec
+    };
     let before = out.len();
-    let result = load_path_into(spec, &path, out);
+    let result = load_path_into(spec, &path, None, out);
     if result.is_err() {
         out.truncate(before);
         out.shrink_to(before);
@@ -382,26 +446,49 @@ pub fn load_set_into(spec: &ParticleSetSpec, base_dir: &Path, out: &mut Vec<Part
     result
 }
 
-fn load_path_into(spec: &ParticleSetSpec, path: &Path, out: &mut Vec<Particle>) -> Result<(), FormatError> {
+/// Whether `color_by` or `opacity_by` lacks its range.
+pub fn needs_ranges(spec: &ParticleSetSpec) -> bool {
+    (spec.color_by.is_some() && spec.color_range.is_none())
+        || (spec.opacity_by.is_some() && spec.opacity_range.is_none())
+}
+
+/// `spec` with these ranges for `color_by` and `opacity_by` (where given).
+pub fn with_ranges(spec: &ParticleSetSpec, ranges: [Option<[f64; 2]>; 2]) -> ParticleSetSpec {
+    let mut s = spec.clone();
+    if s.color_by.is_some() {
+        s.color_range = ranges[0].or(Some([0.0, 0.0]));
+    }
+    if s.opacity_by.is_some() {
+        s.opacity_range = ranges[1].or(Some([0.0, 0.0]));
+    }
+    s
+}
+
+/// The data's `[min, max]` of the `color_by` and `opacity_by` columns in the set's frame
+/// (`None` for a column not asked for, or a frame without particles). Reads the file.
+pub fn attribute_ranges(spec: &ParticleSetSpec, base_dir: &Path) -> Result<[Option<[f64; 2]>; 2], FormatError> {
+    attribute_ranges_at(spec, &base_dir.join(&spec.file))
+}
+
+fn attribute_ranges_at(spec: &ParticleSetSpec, path: &Path) -> Result<[Option<[f64; 2]>; 2], FormatError> {
+    let probe = RangeProbe::default();
+    let mut scratch = Vec::new();
+    load_path_into(spec, path, Some(&probe), &mut scratch)?;
+    let asked = spec.attribute_columns();
+    Ok([0, 1].map(|slot| asked[slot].and(probe.range(slot))))
+}
+
+fn load_path_into(
+    spec: &ParticleSetSpec,
+    path: &Path,
+    probe: Option<&RangeProbe>,
+    out: &mut Vec<Particle>,
+) -> Result<(), FormatError> {
     resolve::validate_spec(spec, path)?;
     let input = Input::open(path)?;
-    let src = input.source();
+    let src = input.source_probing(probe);
     let data = src.bytes();
-    let format = match &spec.format {
-        Some(name) => Format::from_name(name).ok_or_else(|| FormatError::UnknownFormat {
-            path: path.to_owned(),
-            message: format!(
-                "unknown format \"{name}\"; expected one of {}",
-                Format::ALL.map(|f| format!("\"{f}\"")).join(", ")
-            ),
-        })?,
-        None => Format::from_extension(path)
-            .or_else(|| Format::sniff(data))
-            .ok_or_else(|| FormatError::UnknownFormat {
-                path: path.to_owned(),
-                message: "cannot infer the format from the extension or the content; set format = \"...\" in the [[particles]] table".into(),
-            })?,
-    };
+    let format = detect(spec, path, data)?;
     let frame = spec.frame.unwrap_or(0);
     match format {
         Format::Xyz => xyz::parse(&src, path, spec, frame, out),
@@ -411,6 +498,91 @@ fn load_path_into(spec: &ParticleSetSpec, path: &Path, out: &mut Vec<Particle>) 
         Format::Ply => single_frame(path, frame).and_then(|_| ply::parse(&src, path, spec, out)),
         Format::Mmpld => mmpld::parse(&src, path, spec, frame, out),
     }
+}
+
+/// The set's format: `format = "..."`, else the extension, else the first bytes.
+pub(crate) fn detect(spec: &ParticleSetSpec, path: &Path, data: &[u8]) -> Result<Format, FormatError> {
+    match &spec.format {
+        Some(name) => Format::from_name(name).ok_or_else(|| FormatError::UnknownFormat {
+            path: path.to_owned(),
+            message: format!(
+                "unknown format \"{name}\"; expected one of {}",
+                Format::ALL.map(|f| format!("\"{f}\"")).join(", ")
+            ),
+        }),
+        None => Format::from_extension(path)
+            .or_else(|| Format::sniff(data))
+            .ok_or_else(|| FormatError::UnknownFormat {
+                path: path.to_owned(),
+                message: "cannot infer the format from the extension or the content; set format = \"...\" in the [[particles]] table".into(),
+            }),
+    }
+}
+
+/// What a particle file offers: its format, frame count and numeric columns.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FileInfo {
+    pub path: PathBuf,
+    pub format: Format,
+    /// Frames in the file (1 for single-frame formats).
+    pub frames: usize,
+    /// The numeric columns of frame 0 that `color_by` and `opacity_by` can name.
+    pub columns: Vec<String>,
+}
+
+/// Describe the file of a `[[particles]]` table (relative to `base_dir`).
+///
+/// Both facts come from the parsers themselves, so they agree with what a render reads:
+/// the parsers bind `color_by` right after reading a frame's header, so asking for a
+/// column no file can have stops there with the list of columns the header offers (no
+/// particle is read); asking for a frame past any file's end walks the frames without
+/// parsing their particles and reports how many there are.
+pub fn describe(spec: &ParticleSetSpec, base_dir: &Path) -> Result<FileInfo, FormatError> {
+    let path = base_dir.join(&spec.file);
+    let format = {
+        let input = Input::open(&path)?;
+        detect(spec, &path, input.source().bytes())?
+    };
+    let mut probe = spec.clone();
+    probe.color_by = Some("\u{0}kugel: list the columns".into());
+    probe.color_range = None;
+    probe.colormap = None;
+    probe.opacity_by = None;
+    probe.opacity_range = None;
+    probe.frame = Some(0);
+    let columns = match load_path_into(&probe, &path, None, &mut Vec::new()) {
+        Err(FormatError::NoColumn { available, .. }) => available,
+        Err(e) => return Err(e),
+        // No header was read (an empty PDB model, say): no columns.
+        Ok(()) => Vec::new(),
+    };
+    let frames = if matches!(format, Format::Csv | Format::Ply) {
+        1
+    } else {
+        let mut probe = spec.clone();
+        probe.color_by = None;
+        probe.opacity_by = None;
+        probe.color_range = None;
+        probe.opacity_range = None;
+        probe.colormap = None;
+        probe.frame = Some(usize::MAX);
+        match load_path_into(&probe, &path, None, &mut Vec::new()) {
+            Err(FormatError::FrameOutOfRange { count, .. }) => count,
+            Err(e) => return Err(e),
+            Ok(()) => {
+                return Err(FormatError::Spec {
+                    path,
+                    message: "the file reports more frames than can be counted".into(),
+                })
+            }
+        }
+    };
+    Ok(FileInfo {
+        path,
+        format,
+        frames,
+        columns,
+    })
 }
 
 /// Parse `count` fixed-size binary records of `stride` bytes starting at `data[0]` (file
@@ -491,6 +663,11 @@ pub(crate) mod test_util {
             color: None,
             opacity: None,
             frame: None,
+            color_by: None,
+            colormap: None,
+            color_range: None,
+            opacity_by: None,
+            opacity_range: None,
             types: BTreeMap::new(),
         }
     }

@@ -64,6 +64,17 @@ pub(crate) fn parse(
     frame: usize,
     out: &mut Vec<Particle>,
 ) -> Result<(), FormatError> {
+    // PDB's numeric fields are fixed-width record fields, not named columns.
+    for (field, column) in ["color_by", "opacity_by"].into_iter().zip(spec.attribute_columns()) {
+        if let Some(column) = column {
+            return Err(FormatError::NoColumn {
+                path: path.to_owned(),
+                field,
+                column: column.to_owned(),
+                available: Vec::new(),
+            });
+        }
+    }
     let data = src.bytes();
     // Find the frame's byte range and first line: a cheap sequential scan of line starts.
     let mut lines = Lines::new(data);
@@ -103,7 +114,7 @@ pub(crate) fn parse(
             })
         }
     };
-    let resolver = Resolver::new(path, spec, true);
+    let resolver = Resolver::new(src, path, spec, true);
     parse_lines_into(
         src,
         &data[start..end],

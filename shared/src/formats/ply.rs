@@ -257,7 +257,8 @@ pub(crate) fn parse(
     layout
         .check()
         .map_err(|m| FormatError::syntax(path, Location::Line(1), format!("PLY vertex element: {m}")))?;
-    let resolver = Resolver::new(path, spec, false);
+    layout.bind_attributes(spec, path)?;
+    let resolver = Resolver::new(src, path, spec, false);
     let body = &data[h.body..];
     if h.encoding == Encoding::Ascii {
         // One line per element instance: skip the elements before the vertices.
@@ -362,8 +363,13 @@ pub(crate) fn parse(
         let mut pos = [0.0; 3];
         let mut file = FileValues::default();
         let mut colour = [0.0; 3];
-        for (t, &o) in types.iter().zip(&offsets) {
+        for (k, (t, &o)) in types.iter().zip(&offsets).enumerate() {
             let v = t.1.read(&rec[o..], big);
+            for slot in 0..2 {
+                if layout.attr[slot] == Some(k) {
+                    file.attr[slot] = Some(v);
+                }
+            }
             match t.0 {
                 Role::X => pos[0] = v,
                 Role::Y => pos[1] = v,

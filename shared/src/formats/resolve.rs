@@ -16,8 +16,10 @@
 
 use std::collections::HashMap;
 use std::path::Path;
+use std::sync::atomic::{AtomicI64, Ordering};
 
-use super::{elements, FormatError, Location, ParticleSetSpec};
+use super::{elements, FormatError, Location, ParticleSetSpec, Source};
+use crate::colormap::{normalise, Colormap, Sampler};
 use crate::scene::{validate_particle, Particle};
 
 /// Colour of particles with none from anywhere else: white, linear RGB.
@@ -55,7 +57,101 @@ pub(crate) fn validate_spec(spec: &ParticleSetSpec, path: &Path) -> Result<(), F
     for (name, t) in &spec.types {
         check(&format!("types.{name}: "), t.radius, t.color, t.opacity)?;
     }
+    colormap(spec, path)?;
+    for (field, by, range) in [
+        ("color", &spec.color_by, spec.color_range),
+        ("opacity", &spec.opacity_by, spec.opacity_range),
+    ] {
+        if let Some([lo, hi]) = range {
+            if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+                return Err(bad(format!(
+                    "{field}_range must be two finite numbers [lo, hi] with lo <= hi, got [{lo}, {hi}]"
+                )));
+            }
+            if by.is_none() {
+                return Err(bad(format!(
+                    "{field}_range needs {field}_by = \"column\" (the column it applies to)"
+                )));
+            }
+        }
+        if by.as_deref().is_some_and(|c| c.trim().is_empty()) {
+            return Err(bad(format!("{field}_by must name a column, got an empty string")));
+        }
+    }
+    if spec.colormap.is_some() && spec.color_by.is_none() {
+        return Err(bad(
+            "colormap needs color_by = \"column\" (the column to colour by)".into()
+        ));
+    }
     Ok(())
+}
+
+/// The set's colour map (default viridis); an unknown name is an error listing the maps.
+pub(crate) fn colormap(spec: &ParticleSetSpec, path: &Path) -> Result<Colormap, FormatError> {
+    match &spec.colormap {
+        None => Ok(Colormap::default()),
+        Some(name) => Colormap::from_name(name).ok_or_else(|| FormatError::Spec {
+            path: path.to_owned(),
+            message: format!("unknown colormap \"{name}\"; expected one of {}", Colormap::names()),
+        }),
+    }
+}
+
+/// The data's range of the `color_by` and `opacity_by` columns (slots 0 and 1), gathered
+/// while a file is read; order-independent, so parallel parsing gives the same range.
+#[derive(Debug)]
+pub struct RangeProbe {
+    min: [AtomicI64; 2],
+    max: [AtomicI64; 2],
+}
+
+/// A total order on finite f64 as i64 (the IEEE bits, negatives flipped), so that atomic
+/// integer min/max compute the floating-point min/max.
+fn ordered(v: f64) -> i64 {
+    let b = v.to_bits() as i64;
+    b ^ (((b >> 63) as u64) >> 1) as i64
+}
+
+fn unordered(k: i64) -> f64 {
+    f64::from_bits((k ^ (((k >> 63) as u64) >> 1) as i64) as u64)
+}
+
+impl Default for RangeProbe {
+    fn default() -> Self {
+        RangeProbe {
+            min: [AtomicI64::new(i64::MAX), AtomicI64::new(i64::MAX)],
+            max: [AtomicI64::new(i64::MIN), AtomicI64::new(i64::MIN)],
+        }
+    }
+}
+
+impl RangeProbe {
+    fn record(&self, slot: usize, v: f64) {
+        let k = ordered(v);
+        // Read first: after the first few particles the extremes rarely move, and a
+        // shared cache line that is only read costs nothing across threads.
+        if k < self.min[slot].load(Ordering::Relaxed) {
+            self.min[slot].fetch_min(k, Ordering::Relaxed);
+        }
+        if k > self.max[slot].load(Ordering::Relaxed) {
+            self.max[slot].fetch_max(k, Ordering::Relaxed);
+        }
+    }
+
+    /// `[min, max]` of the values recorded in `slot`, or `None` if there were none.
+    pub fn range(&self, slot: usize) -> Option<[f64; 2]> {
+        let (lo, hi) = (
+            self.min[slot].load(Ordering::Relaxed),
+            self.max[slot].load(Ordering::Relaxed),
+        );
+        (lo <= hi).then(|| [unordered(lo), unordered(hi)])
+    }
+}
+
+/// `color_by` and `opacity_by` as the resolver applies them.
+struct Transfer {
+    color: Option<(Sampler, [f64; 2])>,
+    opacity: Option<[f64; 2]>,
 }
 
 /// The values a particle of one type gets when the file gives none (steps 2 to 5).
@@ -74,6 +170,8 @@ pub(crate) struct FileValues {
     pub radius: Option<f64>,
     pub color: Option<[f64; 3]>,
     pub opacity: Option<f64>,
+    /// The values of the `color_by` and `opacity_by` columns.
+    pub attr: [Option<f64>; 2],
 }
 
 /// The precedence rules for one set read from one file.
@@ -82,24 +180,72 @@ pub(crate) struct Resolver<'a> {
     spec: &'a ParticleSetSpec,
     atomistic: bool,
     untyped: TypeDefaults,
+    transfer: Transfer,
+    probe: Option<&'a RangeProbe>,
 }
 
 impl<'a> Resolver<'a> {
     /// `atomistic`: the format's types are element symbols (XYZ species, PDB elements,
-    /// a LAMMPS `element` column), so step 3 applies.
-    pub fn new(path: &'a Path, spec: &'a ParticleSetSpec, atomistic: bool) -> Resolver<'a> {
+    /// a LAMMPS `element` column), so step 3 applies. `src` says whether this read only
+    /// gathers the attribute columns' range ([`RangeProbe`]).
+    pub fn new(src: &Source<'a>, path: &'a Path, spec: &'a ParticleSetSpec, atomistic: bool) -> Resolver<'a> {
         let untyped = TypeDefaults {
             radius: spec.radius,
             color: spec.color,
             opacity: spec.opacity.unwrap_or(DEFAULT_OPACITY),
             unknown_element: false,
         };
+        // The spec was validated (validate_spec), so the map name is known. While
+        // probing the range is not known yet: any range serves, the colours are discarded.
+        let map = spec
+            .colormap
+            .as_deref()
+            .and_then(Colormap::from_name)
+            .unwrap_or_default();
+        let transfer = Transfer {
+            color: spec
+                .color_by
+                .as_ref()
+                .map(|_| (Sampler::new(map), spec.color_range.unwrap_or([0.0, 1.0]))),
+            opacity: spec
+                .opacity_by
+                .as_ref()
+                .map(|_| spec.opacity_range.unwrap_or([0.0, 1.0])),
+        };
         Resolver {
             path,
             spec,
             atomistic,
             untyped,
+            transfer,
+            probe: src.probe,
         }
+    }
+
+    /// The value of attribute `slot` (0 `color_by`, 1 `opacity_by`) of one particle:
+    /// present and finite, else an error naming the column.
+    fn attribute(&self, file: &FileValues, slot: usize, at: Location) -> Result<f64, FormatError> {
+        let (field, column) = match slot {
+            0 => ("color_by", self.spec.color_by.as_deref()),
+            _ => ("opacity_by", self.spec.opacity_by.as_deref()),
+        };
+        let column = column.unwrap_or("?");
+        let v = file.attr[slot].ok_or_else(|| FormatError::MissingValue {
+            path: self.path.to_owned(),
+            at,
+            message: format!("particle has no value for {field} = \"{column}\""),
+        })?;
+        if !v.is_finite() {
+            return Err(FormatError::InvalidParticle {
+                path: self.path.to_owned(),
+                at,
+                message: format!("{field} = \"{column}\": value {v} is not finite"),
+            });
+        }
+        if let Some(p) = self.probe {
+            p.record(slot, v);
+        }
+        Ok(v)
     }
 
     /// Defaults for particles without a type.
@@ -179,16 +325,23 @@ impl<'a> Resolver<'a> {
                 });
             }
         };
-        let color = match file.color.or(d.color) {
-            Some(c) => c,
-            None if d.unknown_element => return Err(unknown("color")),
-            None => DEFAULT_COLOR,
+        let color = match (&self.transfer.color, file.color.or(d.color)) {
+            // color_by wins over every other colour (MODEL.md §1: C is linear RGB).
+            (Some((map, [lo, hi])), _) => map.at(normalise(self.attribute(&file, 0, at)?, *lo, *hi)),
+            (None, Some(c)) => c,
+            (None, None) if d.unknown_element => return Err(unknown("color")),
+            (None, None) => DEFAULT_COLOR,
+        };
+        let opacity = match self.transfer.opacity {
+            // The linear transfer Θ = (v − lo) / (hi − lo), clamped to [0, 1].
+            Some([lo, hi]) => normalise(self.attribute(&file, 1, at)?, lo, hi),
+            None => file.opacity.unwrap_or(d.opacity),
         };
         let p = Particle {
             center,
             radius,
             color,
-            opacity: file.opacity.unwrap_or(d.opacity),
+            opacity,
         };
         validate_particle(&p).map_err(|message| FormatError::InvalidParticle {
             path: self.path.to_owned(),
@@ -242,7 +395,7 @@ mod tests {
     #[test]
     fn file_beats_types_beats_elements_beats_defaults() {
         let s = set();
-        let r = Resolver::new(Path::new("f"), &s, true);
+        let r = Resolver::new(&Source::in_memory(b""), Path::new("f"), &s, true);
         let at = Location::Line(1);
         // O: radius and opacity from [particles.types], colour from the element table.
         let d = r.for_type("O");
@@ -265,7 +418,7 @@ mod tests {
         assert_eq!(p.radius, elements::lookup("C").unwrap().vdw_radius);
         assert_eq!(p.opacity, 0.3);
         // Not atomistic: the element table is not consulted.
-        let r = Resolver::new(Path::new("f"), &s, false);
+        let r = Resolver::new(&Source::in_memory(b""), Path::new("f"), &s, false);
         let p = r
             .finish([0.0; 3], FileValues::default(), &r.for_type("C"), Some("C"), at)
             .unwrap();
@@ -275,7 +428,7 @@ mod tests {
     #[test]
     fn no_radius_names_the_fix() {
         let s = spec(Path::new("f"));
-        let r = Resolver::new(Path::new("run.dump"), &s, false);
+        let r = Resolver::new(&Source::in_memory(b""), Path::new("run.dump"), &s, false);
         let e = r
             .finish(
                 [0.0; 3],
@@ -290,7 +443,7 @@ mod tests {
             m.contains("run.dump") && m.contains("line 10") && m.contains("radius"),
             "{m}"
         );
-        let r = Resolver::new(Path::new("a.xyz"), &s, true);
+        let r = Resolver::new(&Source::in_memory(b""), Path::new("a.xyz"), &s, true);
         let e = r
             .finish(
                 [0.0; 3],
@@ -306,7 +459,7 @@ mod tests {
     #[test]
     fn invalid_values_are_rejected() {
         let s = spec(Path::new("f"));
-        let r = Resolver::new(Path::new("f"), &s, false);
+        let r = Resolver::new(&Source::in_memory(b""), Path::new("f"), &s, false);
         let file = FileValues {
             radius: Some(-1.0),
             ..FileValues::default()

@@ -9,11 +9,12 @@
 //! so the error is deterministic too.
 
 use std::mem::MaybeUninit;
+use std::path::Path;
 
 use rayon::prelude::*;
 
 use super::resolve::{FileValues, Resolver, TypeCache};
-use super::{FormatError, Location, Source, WINDOW};
+use super::{FormatError, Location, ParticleSetSpec, Source, WINDOW};
 use crate::scene::Particle;
 
 /// Strip ASCII whitespace (including a Windows `\r`) from both ends.
@@ -291,6 +292,10 @@ pub(crate) struct Layout {
     pub opacity_scale: f64,
     /// Extra columns after the last known one are allowed (plain XYZ).
     pub allow_extra: bool,
+    /// Which columns hold numbers (all but type and string columns).
+    pub numeric: Vec<bool>,
+    /// The columns of `color_by` and `opacity_by`, once bound ([`Layout::bind_attributes`]).
+    pub attr: [Option<usize>; 2],
 }
 
 /// One parsed row.
@@ -302,13 +307,52 @@ pub(crate) struct Row<'a> {
 
 impl Layout {
     pub fn new(roles: Vec<Role>, names: Vec<String>) -> Layout {
+        let numeric = roles.iter().map(|&r| r != Role::Type).collect();
         Layout {
             roles,
             names,
             color_scale: 1.0,
             opacity_scale: 1.0,
             allow_extra: false,
+            numeric,
+            attr: [None, None],
         }
+    }
+
+    /// The names of the numeric columns, the ones `color_by` can name.
+    pub fn numeric_names(&self) -> Vec<String> {
+        self.names
+            .iter()
+            .zip(&self.numeric)
+            .filter(|(_, &n)| n)
+            .map(|(c, _)| c.clone())
+            .collect()
+    }
+
+    /// Bind `color_by` and `opacity_by` of `spec` to their columns (exact names); a name
+    /// the file lacks is an error listing the numeric columns it has.
+    pub fn bind_attributes(&mut self, spec: &ParticleSetSpec, path: &Path) -> Result<(), FormatError> {
+        for (slot, field) in [(0, "color_by"), (1, "opacity_by")] {
+            let Some(column) = spec.attribute_columns()[slot] else {
+                continue;
+            };
+            // The exact name, else the one name that matches without case (CSV headers
+            // are read in lower case).
+            let numeric = |i: &usize| self.numeric[*i];
+            let exact = (0..self.names.len()).filter(numeric).find(|&i| self.names[i] == column);
+            let loose: Vec<usize> = (0..self.names.len())
+                .filter(numeric)
+                .filter(|&i| self.names[i].eq_ignore_ascii_case(column))
+                .collect();
+            let found = exact.or(if loose.len() == 1 { Some(loose[0]) } else { None });
+            self.attr[slot] = Some(found.ok_or_else(|| FormatError::NoColumn {
+                path: path.to_owned(),
+                field,
+                column: column.to_owned(),
+                available: self.numeric_names(),
+            })?);
+        }
+        Ok(())
     }
 
     pub fn has(&self, r: Role) -> bool {
@@ -352,6 +396,11 @@ impl Layout {
                     )
                 })
             };
+            for slot in 0..2 {
+                if self.attr[slot] == Some(n) {
+                    file.attr[slot] = Some(num()?);
+                }
+            }
             match role {
                 Role::Skip => {}
                 Role::X => pos[0] = num()?,

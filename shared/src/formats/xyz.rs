@@ -87,9 +87,10 @@ pub(crate) fn parse(
             ));
         };
         if index == frame {
-            let layout =
+            let mut layout =
                 layout_from_comment(comment).map_err(|m| FormatError::syntax(path, Location::Line(n_line + 1), m))?;
-            let resolver = Resolver::new(path, spec, true);
+            layout.bind_attributes(spec, path)?;
+            let resolver = Resolver::new(src, path, spec, true);
             parse_rows_into(
                 src,
                 &data[range],
@@ -108,7 +109,7 @@ pub(crate) fn parse(
 }
 
 /// The column layout of a frame: from `Properties=` if the comment has one, else plain.
-fn layout_from_comment(comment: &[u8]) -> Result<Layout, String> {
+pub(crate) fn layout_from_comment(comment: &[u8]) -> Result<Layout, String> {
     let Some(props) = key_values(comment)
         .into_iter()
         .find(|(k, _)| k.eq_ignore_ascii_case("properties"))
@@ -127,6 +128,7 @@ fn layout_from_comment(comment: &[u8]) -> Result<Layout, String> {
     }
     let mut roles = Vec::new();
     let mut names = Vec::new();
+    let mut numeric = Vec::new();
     let has_species = parts
         .chunks(3)
         .any(|c| matches!(c[0].to_ascii_lowercase().as_str(), "species" | "element" | "symbol"));
@@ -165,6 +167,7 @@ fn layout_from_comment(comment: &[u8]) -> Result<Layout, String> {
             Some(rs) => roles.extend_from_slice(rs),
             None => roles.extend(std::iter::repeat_n(Role::Skip, n)),
         }
+        numeric.extend(std::iter::repeat_n(real, n));
         for k in 0..n {
             names.push(if n == 1 {
                 c[0].to_owned()
@@ -173,7 +176,8 @@ fn layout_from_comment(comment: &[u8]) -> Result<Layout, String> {
             });
         }
     }
-    let layout = Layout::new(roles, names);
+    let mut layout = Layout::new(roles, names);
+    layout.numeric = numeric;
     layout
         .check()
         .map_err(|m| format!("Properties=\"{props}\": {m} (expected pos:R:3)"))?;

@@ -1,0 +1,310 @@
+//! Animations: a scene file rendered at many frames.
+//!
+//! Frame `n` of a scene is the still scene with (a) every *animated* `[[particles]]` set
+//! reading frame `n` of its file, (b) the camera path at `n` ([`crate::camera_path`]),
+//! and (c) `color_range` / `opacity_range` fixed to the values the whole animation uses.
+//! A set is animated when its table has no `frame = ...` and its file has more than one
+//! frame; single-frame files and sets pinned with `frame = k` are the same in every
+//! frame. A frame is therefore an ordinary [`Scene`], and its image is bit-identical to a
+//! one-frame render of that scene (MODEL.md §8: pixels depend on the scene only).
+//!
+//! Everything that can fail for some frame fails in [`Animation::plan`], before anything
+//! renders: a frame past an animated file's end, a camera path that degenerates at some
+//! frame. Default ranges are the data's `[min, max]` over every frame rendered, which
+//! needs one read of each animated file per frame before the first render; give
+//! `color_range` to skip it.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+use crate::formats::{self, FileInfo, ParticleSetSpec};
+use crate::scene::{SceneError, SceneParts};
+use crate::Scene;
+
+/// Which frames to render: `--frames A..B` (inclusive), `A..B:STEP`, `N`, or `all`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FrameSelection {
+    /// Frames `first, first + step, ...` up to and including `last`.
+    Range { first: u64, last: u64, step: u64 },
+    /// Every frame of the animated files (or of the camera path, for a still scene).
+    All,
+}
+
+impl FromStr for FrameSelection {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        let s = s.trim();
+        if s.eq_ignore_ascii_case("all") {
+            return Ok(FrameSelection::All);
+        }
+        let bad =
+            || format!("--frames: expected A..B, A..B:STEP, N or all (frames count from 0, B inclusive), got \"{s}\"");
+        let (range, step) = match s.split_once(':') {
+            Some((r, st)) => (r, st.trim().parse::<u64>().map_err(|_| bad())?),
+            None => (s, 1),
+        };
+        if step == 0 {
+            return Err(format!("--frames: the step must be at least 1, got \"{s}\""));
+        }
+        let (first, last) = match range.split_once("..") {
+            Some((a, b)) => (
+                a.trim().parse::<u64>().map_err(|_| bad())?,
+                b.trim().trim_start_matches('=').parse::<u64>().map_err(|_| bad())?,
+            ),
+            None => {
+                let n = range.trim().parse::<u64>().map_err(|_| bad())?;
+                (n, n)
+            }
+        };
+        if last < first {
+            return Err(format!("--frames: {last} is before {first} in \"{s}\""));
+        }
+        Ok(FrameSelection::Range { first, last, step })
+    }
+}
+
+impl fmt::Display for FrameSelection {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            FrameSelection::All => f.write_str("all"),
+            FrameSelection::Range { first, last, step: 1 } => write!(f, "{first}..{last}"),
+            FrameSelection::Range { first, last, step } => write!(f, "{first}..{last}:{step}"),
+        }
+    }
+}
+
+/// A scene file ready to be rendered at any frame.
+#[derive(Clone, Debug)]
+pub struct Animation {
+    pub origin: PathBuf,
+    pub base_dir: PathBuf,
+    pub parts: SceneParts,
+    /// The `[[particles]]` tables as written.
+    pub sets: Vec<ParticleSetSpec>,
+    /// What each set's file offers, in the same order; filled by [`Animation::describe`]
+    /// (a still render needs none of it).
+    pub files: Vec<FileInfo>,
+}
+
+/// The frames to render and the ranges they share.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Plan {
+    pub frames: Vec<u64>,
+    /// Per set: the `color_range` and `opacity_range` every frame uses (`None` where
+    /// the set has no `color_by` / `opacity_by`).
+    pub ranges: Vec<[Option<[f64; 2]>; 2]>,
+    /// Per set: whether the range was the data's (true) or given in the table.
+    pub ranges_from_data: Vec<[bool; 2]>,
+}
+
+impl Animation {
+    /// Parse and validate the scene file (particle files are not read yet).
+    pub fn load(path: &Path) -> Result<Animation, SceneError> {
+        let text = std::fs::read_to_string(path).map_err(|source| SceneError::Io {
+            path: path.to_owned(),
+            source,
+        })?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        Animation::from_toml_str(&text, path, base)
+    }
+
+    /// [`Animation::load`] for scene text: `origin` names it, `base_dir` is where
+    /// relative particle-file paths start.
+    pub fn from_toml_str(text: &str, origin: &Path, base_dir: &Path) -> Result<Animation, SceneError> {
+        let (parts, sets) = SceneParts::from_toml_str(text, origin)?;
+        Ok(Animation {
+            origin: origin.to_owned(),
+            base_dir: base_dir.to_owned(),
+            parts,
+            sets,
+            files: Vec::new(),
+        })
+    }
+
+    /// Describe every set's file: format, frame count, columns (walks multi-frame files).
+    pub fn describe(&mut self) -> Result<(), SceneError> {
+        if self.files.len() == self.sets.len() {
+            return Ok(());
+        }
+        self.files = self
+            .sets
+            .iter()
+            .map(|s| formats::describe(s, &self.base_dir))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|source| SceneError::Format {
+                path: self.origin.clone(),
+                source,
+            })?;
+        Ok(())
+    }
+
+    /// Whether set `i` reads a different frame of its file in each animation frame
+    /// (false until [`Animation::describe`] has run: a still scene animates nothing).
+    pub fn is_animated(&self, i: usize) -> bool {
+        self.sets[i].frame.is_none() && self.files.get(i).is_some_and(|f| f.frames > 1)
+    }
+
+    /// The frames `all` stands for: those of the animated files (the most any has),
+    /// else the camera path's (to its last key, or one orbit), else frame 0 alone.
+    pub fn all_frames(&self) -> u64 {
+        let files = (0..self.sets.len())
+            .filter(|&i| self.is_animated(i))
+            .map(|i| self.files[i].frames as u64)
+            .max();
+        if let Some(n) = files {
+            return n;
+        }
+        match &self.parts.camera_path {
+            Some(p) => p.last_key_frame().map(|f| f + 1).or(p.turn_frames()).unwrap_or(1),
+            None => 1,
+        }
+    }
+
+    fn error(&self, message: String) -> SceneError {
+        SceneError::Invalid {
+            path: self.origin.clone(),
+            message,
+        }
+    }
+
+    /// The frames of `selection`, checked against every animated file and the camera
+    /// path, and the colour and opacity ranges they share (the data's over these frames
+    /// where the scene gives none). Nothing is rendered; errors name file and frame.
+    /// `None` is the still scene: frame 0, every set as written.
+    pub fn plan(&mut self, selection: Option<FrameSelection>) -> Result<Plan, SceneError> {
+        let frames: Vec<u64> = match selection {
+            None => vec![0],
+            Some(sel) => {
+                self.describe()?;
+                match sel {
+                    FrameSelection::All => (0..self.all_frames()).collect(),
+                    FrameSelection::Range { first, last, step } => (first..=last).step_by(step as usize).collect(),
+                }
+            }
+        };
+        let selection = selection.map_or("(still)".to_owned(), |s| s.to_string());
+        if frames.len() > 10_000_000 {
+            return Err(self.error(format!("--frames {selection}: {} frames is too many", frames.len())));
+        }
+        let last = *frames.last().expect("a selection has at least one frame");
+        for (i, f) in self.files.iter().enumerate() {
+            if self.is_animated(i) && last >= f.frames as u64 {
+                return Err(self.error(format!(
+                    "--frames {selection} asks for frame {last}, but particle file {} has {} frames (0..{}); choose frames within it",
+                    f.path.display(),
+                    f.frames,
+                    f.frames - 1
+                )));
+            }
+        }
+        for &f in &frames {
+            self.parts.camera_at(f, &self.origin)?;
+        }
+        let mut ranges = Vec::with_capacity(self.sets.len());
+        let mut from_data = Vec::with_capacity(self.sets.len());
+        for (i, set) in self.sets.iter().enumerate() {
+            let given = [set.color_range, set.opacity_range];
+            let asked = set.attribute_columns().map(|c| c.is_some());
+            let mut r = [0, 1].map(|s| if asked[s] { given[s] } else { None });
+            let missing = [0, 1].map(|s| asked[s] && given[s].is_none());
+            if missing.iter().any(|&m| m) {
+                // The data's range over the frames rendered (one read if not animated).
+                let reads: Vec<Option<usize>> = if self.is_animated(i) {
+                    frames.iter().map(|&f| Some(f as usize)).collect()
+                } else {
+                    vec![set.frame]
+                };
+                let mut acc: [Option<[f64; 2]>; 2] = [None, None];
+                for frame in reads {
+                    let mut s = set.clone();
+                    s.frame = frame;
+                    let got = formats::attribute_ranges(&s, &self.base_dir).map_err(|source| SceneError::Format {
+                        path: self.origin.clone(),
+                        source,
+                    })?;
+                    for slot in 0..2 {
+                        acc[slot] = match (acc[slot], got[slot]) {
+                            (Some([a, b]), Some([c, d])) => Some([a.min(c), b.max(d)]),
+                            (a, b) => a.or(b),
+                        };
+                    }
+                }
+                for slot in 0..2 {
+                    if missing[slot] {
+                        r[slot] = Some(acc[slot].unwrap_or([0.0, 0.0]));
+                    }
+                }
+            }
+            ranges.push(r);
+            from_data.push(missing);
+        }
+        Ok(Plan {
+            frames,
+            ranges,
+            ranges_from_data: from_data,
+        })
+    }
+
+    /// The particle sets of frame `frame` with the plan's ranges.
+    pub fn sets_at(&self, frame: u64, plan: &Plan) -> Vec<ParticleSetSpec> {
+        self.sets
+            .iter()
+            .enumerate()
+            .map(|(i, set)| {
+                let mut s = formats::with_ranges(set, plan.ranges[i]);
+                if self.is_animated(i) {
+                    s.frame = Some(frame as usize);
+                }
+                s
+            })
+            .collect()
+    }
+
+    /// Frame `frame` as a still scene: read its particles, place its camera.
+    pub fn scene_at(&self, frame: u64, plan: &Plan) -> Result<Scene, SceneError> {
+        let mut parts = self.parts.clone();
+        parts.camera = parts.camera_at(frame, &self.origin)?;
+        parts.with_particles(&self.sets_at(frame, plan), &self.origin, &self.base_dir)
+    }
+}
+
+/// An output path for frame `frame`: the last run of `#` in the file name replaced by the
+/// zero-padded frame number (at least as many digits as `#`s). `None` without a `#`.
+pub fn frame_path(pattern: &Path, frame: u64) -> Option<PathBuf> {
+    let name = pattern.file_name()?.to_str()?;
+    let end = name.rfind('#')? + 1;
+    let start = name[..end].trim_end_matches('#').len();
+    let width = end - start;
+    let file = format!("{}{:0width$}{}", &name[..start], frame, &name[end..]);
+    Some(pattern.with_file_name(file))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn selections_parse() {
+        let r = |first, last, step| FrameSelection::Range { first, last, step };
+        assert_eq!("0..99".parse(), Ok(r(0, 99, 1)));
+        assert_eq!("0..99:5".parse(), Ok(r(0, 99, 5)));
+        assert_eq!("7".parse(), Ok(r(7, 7, 1)));
+        assert_eq!("3..=4".parse(), Ok(r(3, 4, 1)));
+        assert_eq!("ALL".parse(), Ok(FrameSelection::All));
+        for bad in ["", "a..b", "5..2", "0..9:0", "-1..3", "1..2:x"] {
+            assert!(bad.parse::<FrameSelection>().is_err(), "{bad}");
+        }
+        assert_eq!(r(0, 99, 5).to_string(), "0..99:5");
+    }
+
+    #[test]
+    fn frame_paths_pad_the_hashes() {
+        let p = |s: &str, f| frame_path(Path::new(s), f).map(|p| p.display().to_string());
+        assert_eq!(p("out/run_####.exr", 7).as_deref(), Some("out/run_0007.exr"));
+        assert_eq!(p("f#.exr", 123).as_deref(), Some("f123.exr"));
+        assert_eq!(p("a##b##.exr", 3).as_deref(), Some("a##b03.exr"));
+        assert_eq!(p("dir#/out.exr", 3), None);
+    }
+}
