@@ -30,7 +30,7 @@ fn profile_dir() -> PathBuf {
 
 /// Paths of `kugel` and `kugel-worker`, built (once per test run) with this test's
 /// profile, so the tests never run stale binaries.
-fn bins() -> &'static (PathBuf, PathBuf) {
+pub(crate) fn bins() -> &'static (PathBuf, PathBuf) {
     static BINS: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
     BINS.get_or_init(|| {
         let dir = profile_dir();

@@ -2,6 +2,7 @@
 
 #![allow(clippy::needless_range_loop)]
 
+mod animation;
 mod common;
 mod determinism;
 mod distributed;

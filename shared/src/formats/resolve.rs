@@ -408,6 +408,7 @@ mod tests {
             radius: Some(2.0),
             color: Some([1.0, 0.0, 0.0]),
             opacity: Some(0.1),
+            attr: [None, None],
         };
         let p = r.finish([0.0; 3], file, &d, Some("O"), at).unwrap();
         assert_eq!((p.radius, p.color, p.opacity), (2.0, [1.0, 0.0, 0.0], 0.1));
