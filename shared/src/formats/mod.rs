@@ -17,9 +17,12 @@
 //! the parallel line parser the text formats share. `docs/FORMATS.md` is the user's
 //! reference.
 //!
-//! Files are memory-mapped and parsed straight into the caller's `Vec<Particle>`, in
-//! file order (the order is the renderer's tie-breaker, MODEL.md §8); text formats parse
-//! line chunks on all cores. On any error nothing is appended.
+//! Files are memory-mapped and parsed into a [`ParticleSink`] in file order (the order is
+//! the renderer's tie-breaker, MODEL.md §8), window by window; text formats parse line
+//! chunks on all cores. A `Vec<Particle>` sink gets the particles straight into its
+//! spare capacity (no intermediate copy; [`load_set_into`] appends nothing on error); a
+//! bounded [`BatchSink`] sees them in batches of constant size, for validating and
+//! hashing a scene of any size without holding it.
 
 pub mod csv;
 pub mod elements;
@@ -28,6 +31,7 @@ pub mod mmpld;
 pub mod pdb;
 pub mod ply;
 mod resolve;
+pub mod sink;
 mod text;
 pub mod xyz;
 
@@ -40,6 +44,7 @@ use serde::{Deserialize, Serialize};
 use crate::scene::Particle;
 
 pub use resolve::{RangeProbe, DEFAULT_COLOR, DEFAULT_OPACITY};
+pub use sink::{BatchSink, ParticleSink};
 
 /// A `[[particles]]` table: one particle set read from a file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
@@ -438,7 +443,7 @@ pub fn load_set_into(spec: &ParticleSetSpec, base_dir: &Path, out: &mut Vec<Part
         spec
     };
     let before = out.len();
-    let result = load_path_into(spec, &path, None, out);
+    let result = load_path_probing(spec, &path, None, out);
     if result.is_err() {
         out.truncate(before);
         out.shrink_to(before);
@@ -472,17 +477,33 @@ pub fn attribute_ranges(spec: &ParticleSetSpec, base_dir: &Path) -> Result<[Opti
 
 fn attribute_ranges_at(spec: &ParticleSetSpec, path: &Path) -> Result<[Option<[f64; 2]>; 2], FormatError> {
     let probe = RangeProbe::default();
-    let mut scratch = Vec::new();
-    load_path_into(spec, path, Some(&probe), &mut scratch)?;
+    // The particles of this read are not kept: a bounded sink that drops each batch.
+    let mut discard = BatchSink::new(1 << 16, |_: &[Particle]| {});
+    load_path_probing(spec, path, Some(&probe), &mut discard)?;
     let asked = spec.attribute_columns();
     Ok([0, 1].map(|slot| asked[slot].and(probe.range(slot))))
 }
 
-fn load_path_into(
+/// Read one particle set from `path` (the set's `file`, already resolved) into any sink,
+/// in file order. On error, particles of earlier windows may have reached the sink. A
+/// `color_by` or `opacity_by` without its range gets the data's range of this read (a
+/// first pass over the file, into a bounded sink, gathers it).
+pub fn load_path_into(spec: &ParticleSetSpec, path: &Path, out: &mut dyn ParticleSink) -> Result<(), FormatError> {
+    if needs_ranges(spec) {
+        let [c, o] = attribute_ranges_at(spec, path)?;
+        let filled = with_ranges(spec, [c.or(spec.color_range), o.or(spec.opacity_range)]);
+        return load_path_probing(&filled, path, None, out);
+    }
+    load_path_probing(spec, path, None, out)
+}
+
+/// [`load_path_into`] as written (no range filled in), recording the attribute columns'
+/// range in `probe` if given.
+fn load_path_probing(
     spec: &ParticleSetSpec,
     path: &Path,
     probe: Option<&RangeProbe>,
-    out: &mut Vec<Particle>,
+    out: &mut dyn ParticleSink,
 ) -> Result<(), FormatError> {
     resolve::validate_spec(spec, path)?;
     let input = Input::open(path)?;
@@ -550,7 +571,7 @@ pub fn describe(spec: &ParticleSetSpec, base_dir: &Path) -> Result<FileInfo, For
     probe.opacity_by = None;
     probe.opacity_range = None;
     probe.frame = Some(0);
-    let columns = match load_path_into(&probe, &path, None, &mut Vec::new()) {
+    let columns = match load_path_probing(&probe, &path, None, &mut Vec::new()) {
         Err(FormatError::NoColumn { available, .. }) => available,
         Err(e) => return Err(e),
         // No header was read (an empty PDB model, say): no columns.
@@ -566,7 +587,7 @@ pub fn describe(spec: &ParticleSetSpec, base_dir: &Path) -> Result<FileInfo, For
         probe.opacity_range = None;
         probe.colormap = None;
         probe.frame = Some(usize::MAX);
-        match load_path_into(&probe, &path, None, &mut Vec::new()) {
+        match load_path_probing(&probe, &path, None, &mut Vec::new()) {
             Err(FormatError::FrameOutOfRange { count, .. }) => count,
             Err(e) => return Err(e),
             Ok(()) => {
@@ -586,16 +607,17 @@ pub fn describe(spec: &ParticleSetSpec, base_dir: &Path) -> Result<FileInfo, For
 }
 
 /// Parse `count` fixed-size binary records of `stride` bytes starting at `data[0]` (file
-/// offset `base`) in parallel, appending one particle per record to `out` in order, one
-/// window at a time. `data` must hold `count * stride` bytes. On error nothing is
-/// appended; the earliest failing record's error is returned.
+/// offset `base`) in parallel, passing one particle per record to `out` in order, one
+/// window (at most [`WINDOW`] bytes and [`ParticleSink::batch_limit`] records) at a
+/// time. `data` must hold `count * stride` bytes. On error the earliest failing record's
+/// error is returned, and the failing window is not committed.
 pub(crate) fn parse_fixed_into<F>(
     src: &Source<'_>,
     data: &[u8],
     base: u64,
     stride: usize,
     count: usize,
-    out: &mut Vec<Particle>,
+    out: &mut dyn ParticleSink,
     parse: F,
 ) -> Result<(), FormatError>
 where
@@ -604,14 +626,17 @@ where
     use rayon::prelude::*;
     const CHUNK: usize = 16 << 10;
     debug_assert!(data.len() >= count * stride);
-    let before = out.len();
-    out.reserve_exact(count);
-    let per_window = WINDOW.checked_div(stride).map_or(count, |n| n.max(1)).max(1);
+    out.reserve(count);
+    let per_window = WINDOW
+        .checked_div(stride)
+        .map_or(count, |n| n.max(1))
+        .min(out.batch_limit())
+        .max(1);
     let mut first = 0;
     while first < count {
         let n = per_window.min(count - first);
-        let spare = &mut out.spare_capacity_mut()[..n];
-        let results: Vec<Result<(), FormatError>> = spare
+        let slots = out.batch(n);
+        let results: Vec<Result<(), FormatError>> = slots
             .par_chunks_mut(CHUNK)
             .enumerate()
             .map(|(c, slots)| {
@@ -624,12 +649,10 @@ where
             })
             .collect();
         if let Some(e) = results.into_iter().find_map(Result::err) {
-            out.truncate(before);
             return Err(e);
         }
-        // SAFETY: every one of the `n` slots after the current length was written above
-        // (all chunks succeeded), and `Particle` is `Copy`, so error paths leak nothing.
-        unsafe { out.set_len(out.len() + n) };
+        // Every one of the `n` slots was written above (all chunks succeeded).
+        out.commit(n);
         src.release(&data[first * stride..(first + n) * stride]);
         first += n;
     }
@@ -750,7 +773,7 @@ mod tests {
         parse_fixed_into(&Source::in_memory(&data), &data, 100, 8, n, &mut out, parse).unwrap();
         assert_eq!(out.len(), n + 1);
         assert!(out[1..].iter().enumerate().all(|(i, q)| q.center[0] == i as f64));
-        // An error in the third window leaves the output as it was.
+        // An error in the second window: the first reached the sink, the second did not.
         let mut data = data;
         data[15_000 * 8..15_001 * 8].copy_from_slice(&15_000.5f64.to_le_bytes());
         let mut out = vec![p([-1.0; 3], 1.0, [1.0; 3], 1.0)];
@@ -759,7 +782,52 @@ mod tests {
             matches!(e, FormatError::Syntax { at: Location::Byte(b), .. } if b == 100 + 15_000 * 8),
             "{e}"
         );
-        assert_eq!(out.len(), 1);
+        assert_eq!(out.len(), 1 + WINDOW / 8);
+    }
+
+    #[test]
+    fn a_bounded_sink_gets_the_same_particles_in_small_batches() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut csv = String::from("x,y,z,radius\n");
+        let mut ply = format!(
+            "ply\nformat binary_little_endian 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty float radius\nend_header\n",
+            20_000
+        )
+        .into_bytes();
+        for i in 0..20_000 {
+            csv.push_str(&format!("{i},0,{},0.5\n", i % 7));
+            for v in [i as f32, 1.0, 2.0, 0.25] {
+                ply.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        std::fs::write(dir.path().join("a.csv"), &csv).unwrap();
+        std::fs::write(dir.path().join("a.ply"), &ply).unwrap();
+        for name in ["a.csv", "a.ply"] {
+            let whole = load_set(&spec(Path::new(name)), dir.path()).unwrap();
+            let (mut got, mut batches, mut largest) = (Vec::new(), 0, 0);
+            let mut sink = BatchSink::new(7, |b: &[Particle]| {
+                got.extend_from_slice(b);
+                batches += 1;
+                largest = largest.max(b.len());
+            });
+            load_path_into(&spec(Path::new(name)), &dir.path().join(name), &mut sink).unwrap();
+            drop(sink);
+            assert_eq!(got, whole, "{name}");
+            assert!(
+                largest <= 7 && batches >= 20_000 / 7,
+                "{name}: {batches} batches, largest {largest}"
+            );
+        }
+        // Lines shorter than any valid record (here invalid ones) still fit the batches:
+        // the window is split, and the error names the first bad line.
+        std::fs::write(
+            dir.path().join("b.csv"),
+            format!("x,y,z,radius\n{}", "1\n".repeat(1000)),
+        )
+        .unwrap();
+        let mut sink = BatchSink::new(3, |_: &[Particle]| {});
+        let e = load_path_into(&spec(Path::new("b.csv")), &dir.path().join("b.csv"), &mut sink).unwrap_err();
+        assert!(e.to_string().contains("line 2"), "{e}");
     }
 
     #[test]
