@@ -467,3 +467,51 @@ color_by = "t"
     ok(kugel(d, &["render", "still.toml", "--in-process", "-o", "s.exr"]));
     assert_eq!(a, std::fs::read(d.join("s.exr")).unwrap());
 }
+
+#[test]
+fn binary_formats_colour_by_their_properties() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let want = [0.0, 0.5, 1.0].map(|t| Sampler::new(Colormap::Plasma).at(t));
+    // MMPLD, two frames of float xyzr with f32 intensities 0, 2, 4 (frame 0) and 4, 2, 0.
+    let list = |vals: [f32; 3]| {
+        let mut b = Vec::new();
+        for (i, v) in vals.iter().enumerate() {
+            for x in [i as f32, 0.0, 0.0, 0.5, *v] {
+                b.extend(x.to_le_bytes());
+            }
+        }
+        (2u8, 3u8, 0.0f32, [0u8; 4], b, 3u64)
+    };
+    let bytes = formats::mmpld::write_for_tests(103, true, &[vec![list([0.0, 2.0, 4.0])], vec![list([4.0, 2.0, 0.0])]]);
+    std::fs::write(d.join("i.mmpld"), bytes).unwrap();
+    let mut s = set("i.mmpld");
+    s.color_by = Some("intensity".into());
+    s.colormap = Some("plasma".into());
+    s.color_range = Some([0.0, 4.0]);
+    let colours: Vec<_> = formats::load_set(&s, d).unwrap().iter().map(|p| p.color).collect();
+    assert_eq!(colours, want.to_vec());
+    s.frame = Some(1);
+    let colours: Vec<_> = formats::load_set(&s, d).unwrap().iter().map(|p| p.color).collect();
+    assert_eq!(colours, vec![want[2], want[1], want[0]]);
+    let info = formats::describe(&s, d).unwrap();
+    assert_eq!((info.frames, info.columns.clone()), (2, vec!["intensity".to_owned()]));
+    s.color_by = Some("temperature".into());
+    let e = formats::load_set(&s, d).unwrap_err().to_string();
+    assert!(e.contains("i.mmpld") && e.contains("its columns are: intensity"), "{e}");
+    // Binary little-endian PLY with a double `temp` property.
+    let mut ply = b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nproperty double temp\nend_header\n".to_vec();
+    for (i, t) in [300.0f64, 350.0, 400.0].iter().enumerate() {
+        for x in [i as f32, 0.0, 0.0] {
+            ply.extend(x.to_le_bytes());
+        }
+        ply.extend(t.to_le_bytes());
+    }
+    std::fs::write(d.join("t.ply"), ply).unwrap();
+    let mut s = set("t.ply");
+    s.color_by = Some("temp".into());
+    s.colormap = Some("plasma".into());
+    // Default range: the data's [300, 400].
+    let colours: Vec<_> = formats::load_set(&s, d).unwrap().iter().map(|p| p.color).collect();
+    assert_eq!(colours, want.to_vec());
+}
