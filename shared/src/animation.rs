@@ -220,6 +220,11 @@ impl Animation {
                 for frame in reads {
                     let mut s = set.clone();
                     s.frame = frame;
+                    s.seek = self
+                        .files
+                        .get(i)
+                        .and_then(|info| info.seeks.get(frame.unwrap_or(0)))
+                        .copied();
                     let got = formats::attribute_ranges(&s, &self.base_dir).map_err(|source| SceneError::Format {
                         path: self.origin.clone(),
                         source,
@@ -257,6 +262,9 @@ impl Animation {
                 if self.is_animated(i) {
                     s.frame = Some(frame as usize);
                 }
+                // Start reading at the frame, not at the top of the file.
+                let f = s.frame.unwrap_or(0);
+                s.seek = self.files.get(i).and_then(|info| info.seeks.get(f)).copied();
                 s
             })
             .collect()

@@ -515,3 +515,48 @@ fn binary_formats_colour_by_their_properties() {
     let colours: Vec<_> = formats::load_set(&s, d).unwrap().iter().map(|p| p.color).collect();
     assert_eq!(colours, want.to_vec());
 }
+
+#[test]
+fn frames_read_from_their_seek_equal_frames_read_from_the_top() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    write_dump(d);
+    let mut xyz = String::new();
+    for f in 0..FRAMES {
+        xyz += &format!(
+            "\n2\nProperties=species:S:1:pos:R:3:q:R:1 time={f}\nO 0 0 {f} 1\nH 1 0 0 {}\n",
+            f * 2
+        );
+    }
+    std::fs::write(d.join("t.xyz"), xyz).unwrap();
+    for (file, by) in [("traj.dump", "c_pe"), ("t.xyz", "q")] {
+        let mut s = set(file);
+        s.color_by = Some(by.into());
+        s.color_range = Some([0.0, 10.0]);
+        let info = formats::describe(&s, d).unwrap();
+        assert_eq!(info.frames, FRAMES, "{file}");
+        assert_eq!(info.seeks.len(), FRAMES, "{file}");
+        for f in 0..FRAMES {
+            s.frame = Some(f);
+            s.seek = None;
+            let top = formats::load_set(&s, d).unwrap();
+            s.seek = Some(info.seeks[f]);
+            assert_eq!(formats::load_set(&s, d).unwrap(), top, "{file} frame {f}");
+            // A seek for another frame is ignored, not misread.
+            s.seek = Some(info.seeks[(f + 1) % FRAMES]);
+            assert_eq!(formats::load_set(&s, d).unwrap(), top, "{file} frame {f}");
+        }
+        // Errors keep their true line numbers when read from a seek.
+        let bad = std::fs::read_to_string(d.join(file)).unwrap();
+        let lines: Vec<&str> = bad.lines().collect();
+        let last = lines.len();
+        let mut broken = lines[..last - 1].join("\n");
+        broken += "\nnot a number here at all\n";
+        std::fs::write(d.join(format!("bad-{file}")), broken).unwrap();
+        let mut s = set(&format!("bad-{file}"));
+        s.frame = Some(FRAMES - 1);
+        s.seek = Some(info.seeks[FRAMES - 1]);
+        let e = formats::load_set(&s, d).unwrap_err().to_string();
+        assert!(e.contains(&format!("line {last}")), "{file}: {e}");
+    }
+}

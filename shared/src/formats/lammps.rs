@@ -26,7 +26,7 @@ use std::path::Path;
 
 use super::resolve::Resolver;
 use super::text::{fields, parse_f64, parse_rows_into, show, trim, Layout, Lines, Role};
-use super::{FormatError, Location, ParticleSetSpec, ParticleSink, Source};
+use super::{FormatError, FrameSeek, Location, ParticleSetSpec, ParticleSink, Source};
 
 /// The simulation box: origin and the three edge vectors' components (LAMMPS' restricted
 /// triclinic form: `a = (lx, 0, 0)`, `b = (xy, ly, 0)`, `c = (xz, yz, lz)`).
@@ -59,10 +59,13 @@ pub(crate) fn parse(
     out: &mut dyn ParticleSink,
 ) -> Result<(), FormatError> {
     let data = src.bytes();
+    let start = FrameSeek::for_frame(spec.seek, frame, data.len());
     let mut lines = Lines::new(data);
+    lines.pos = start.byte;
+    lines.line = start.line;
     let mut count: Option<usize> = None;
     let mut sim_box: Option<SimBox> = None;
-    let mut index = 0;
+    let mut index = start.index;
     let syntax = |n: u64, m: String| FormatError::syntax(path, Location::Line(n), m);
     while let Some((line, n)) = lines.next_line() {
         let t = trim(line);
@@ -166,6 +169,45 @@ pub(crate) fn parse(
         frame,
         count: index,
     })
+}
+
+/// Where each frame starts: frame 0 at the top, frame `k + 1` on the line after frame
+/// `k`'s atom lines. A scan of line ends only; it stops at the first thing it cannot
+/// follow (the parser reports that properly when the frame is read).
+pub(crate) fn frame_starts(data: &[u8]) -> Vec<FrameSeek> {
+    let mut starts = vec![FrameSeek {
+        index: 0,
+        byte: 0,
+        line: 1,
+    }];
+    let mut lines = Lines::new(data);
+    let mut count: Option<usize> = None;
+    while let Some((line, _)) = lines.next_line() {
+        let Some(item) = trim(line).strip_prefix(b"ITEM:") else {
+            continue;
+        };
+        let item = trim(item);
+        if item.starts_with(b"NUMBER OF ATOMS") {
+            count = lines
+                .next_line()
+                .and_then(|(v, _)| std::str::from_utf8(trim(v)).ok()?.parse().ok());
+        } else if item.starts_with(b"ATOMS") {
+            let Some(n) = count else { break };
+            if lines.skip(n).is_none() {
+                break;
+            }
+            starts.push(FrameSeek {
+                index: starts.len(),
+                byte: lines.pos,
+                line: lines.line,
+            });
+        }
+    }
+    // The last entry is the end of the file, not a frame.
+    if starts.len() > 1 {
+        starts.pop();
+    }
+    starts
 }
 
 /// Column roles from the names after `ITEM: ATOMS`; also whether coordinates are scaled

@@ -105,6 +105,36 @@ pub struct ParticleSetSpec {
     /// string exactly as written (`1`, `O`, `Fe`).
     #[serde(default)]
     pub types: BTreeMap<String, TypeOverride>,
+    /// Not a scene field: where `frame` starts in the file, when an animation knows it
+    /// ([`describe`] finds it), so that reading frame 99 does not walk frames 0 to 98.
+    /// Only used if its `index` is `frame`; particles are the same either way.
+    #[serde(skip)]
+    pub seek: Option<FrameSeek>,
+}
+
+/// Where one frame of a text trajectory (LAMMPS dump, XYZ) starts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub struct FrameSeek {
+    /// The frame's index in the file.
+    pub index: usize,
+    /// Byte offset of the frame's first line.
+    pub byte: usize,
+    /// That line's number (1-based), for error messages.
+    pub line: u64,
+}
+
+impl FrameSeek {
+    /// The starting point for reading frame `frame`: this seek if it is that frame's.
+    pub(crate) fn for_frame(seek: Option<FrameSeek>, frame: usize, len: usize) -> FrameSeek {
+        match seek {
+            Some(s) if s.index == frame && s.byte <= len => s,
+            _ => FrameSeek {
+                index: 0,
+                byte: 0,
+                line: 1,
+            },
+        }
+    }
 }
 
 impl ParticleSetSpec {
@@ -549,6 +579,8 @@ pub struct FileInfo {
     pub frames: usize,
     /// The numeric columns of frame 0 that `color_by` and `opacity_by` can name.
     pub columns: Vec<String>,
+    /// Where each frame starts (LAMMPS dumps and XYZ files; empty for other formats).
+    pub seeks: Vec<FrameSeek>,
 }
 
 /// Describe the file of a `[[particles]]` table (relative to `base_dir`).
@@ -598,11 +630,24 @@ pub fn describe(spec: &ParticleSetSpec, base_dir: &Path) -> Result<FileInfo, For
             }
         }
     };
+    let seeks = match format {
+        Format::LammpsDump | Format::Xyz => {
+            let input = Input::open(&path)?;
+            let data = input.source().bytes();
+            if format == Format::Xyz {
+                xyz::frame_starts(data)
+            } else {
+                lammps::frame_starts(data)
+            }
+        }
+        _ => Vec::new(),
+    };
     Ok(FileInfo {
         path,
         format,
         frames,
         columns,
+        seeks,
     })
 }
 

@@ -93,7 +93,6 @@ impl<'a> Lines<'a> {
     }
 
     /// Skip `n` lines; returns the byte range they span, or `None` if the data has fewer.
-    #[cfg(test)]
     pub fn skip(&mut self, n: usize) -> Option<std::ops::Range<usize>> {
         self.skip_releasing(n, None)
     }

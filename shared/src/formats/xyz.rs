@@ -22,7 +22,7 @@ use std::path::Path;
 
 use super::resolve::Resolver;
 use super::text::{parse_rows_into, show, trim, Layout, Lines, Role};
-use super::{FormatError, Location, ParticleSetSpec, ParticleSink, Source};
+use super::{FormatError, FrameSeek, Location, ParticleSetSpec, ParticleSink, Source};
 
 /// Parse frame `frame` of an XYZ file into `out`.
 pub(crate) fn parse(
@@ -33,8 +33,11 @@ pub(crate) fn parse(
     out: &mut dyn ParticleSink,
 ) -> Result<(), FormatError> {
     let data = src.bytes();
+    let start = FrameSeek::for_frame(spec.seek, frame, data.len());
     let mut lines = Lines::new(data);
-    let mut index = 0;
+    lines.pos = start.byte;
+    lines.line = start.line;
+    let mut index = start.index;
     loop {
         // The count line; at the end of the data, the frame does not exist.
         let (count_line, n_line) = loop {
@@ -105,6 +108,36 @@ pub(crate) fn parse(
         }
         index += 1;
     }
+}
+
+/// Where each frame starts (the line before its atom count, blank lines included). A scan
+/// of line ends only; it stops at the first thing it cannot follow.
+pub(crate) fn frame_starts(data: &[u8]) -> Vec<FrameSeek> {
+    let mut starts = Vec::new();
+    let mut lines = Lines::new(data);
+    loop {
+        let (byte, line) = (lines.pos, lines.line);
+        let count = loop {
+            match lines.next_line() {
+                Some((l, _)) if trim(l).is_empty() => {}
+                Some((l, _)) => break std::str::from_utf8(trim(l)).ok().and_then(|s| s.parse::<usize>().ok()),
+                None => break None,
+            }
+        };
+        let Some(count) = count else { break };
+        if lines.next_line().is_none() || lines.skip(count).is_none() {
+            break;
+        }
+        starts.push(FrameSeek {
+            index: starts.len(),
+            byte,
+            line,
+        });
+    }
+    if starts.is_empty() {
+        starts.push(FrameSeek::default());
+    }
+    starts
 }
 
 /// The column layout of a frame: from `Properties=` if the comment has one, else plain.
