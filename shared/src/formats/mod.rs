@@ -726,17 +726,7 @@ pub(crate) mod test_util {
     pub fn spec(file: &Path) -> ParticleSetSpec {
         ParticleSetSpec {
             file: file.to_owned(),
-            format: None,
-            radius: None,
-            color: None,
-            opacity: None,
-            frame: None,
-            color_by: None,
-            colormap: None,
-            color_range: None,
-            opacity_by: None,
-            opacity_range: None,
-            types: BTreeMap::new(),
+            ..ParticleSetSpec::default()
         }
     }
 
