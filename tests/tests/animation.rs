@@ -560,3 +560,23 @@ fn frames_read_from_their_seek_equal_frames_read_from_the_top() {
         assert!(e.contains(&format!("line {last}")), "{file}: {e}");
     }
 }
+
+#[test]
+fn video_without_ffmpeg_is_refused_before_rendering() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    write_dump(d);
+    std::fs::write(d.join("anim.toml"), scene_text(STILL, "")).unwrap();
+    // A PATH with no ffmpeg on it.
+    let empty = d.join("empty-path");
+    std::fs::create_dir(&empty).unwrap();
+    let out = Command::new(&bins().0)
+        .args(["render", "anim.toml", "--in-process", "--frames", "all", "-o", "v_####.exr", "--video", "v.mp4"])
+        .current_dir(d)
+        .env("PATH", &empty)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("ffmpeg is not on the PATH"), "{err}");
+    assert!(!d.join("v_0000.exr").exists());
+}
