@@ -6,6 +6,9 @@
 //! - [`scene`]: the scene file (TOML), validated, with particles from inline tables or
 //!   from particle files ([`formats`]).
 //! - [`camera`]: primary rays and the fixed sample grid (MODEL.md §7).
+//! - [`camera_path`]: `[[camera.key]]` and `[camera.orbit]`, a camera per frame.
+//! - [`colormap`]: colour maps for `color_by`, decoded from sRGB to linear RGB.
+//! - [`animation`]: frame `n` of a scene as a still scene, and the plan of a `--frames` run.
 //! - [`bvh`]: the bounding-volume hierarchy, a conservative filter (the only module that
 //!   imports obvhs).
 //! - [`geometry`]: exact f64 ray–sphere chords.

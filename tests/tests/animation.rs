@@ -571,12 +571,25 @@ fn video_without_ffmpeg_is_refused_before_rendering() {
     let empty = d.join("empty-path");
     std::fs::create_dir(&empty).unwrap();
     let out = Command::new(&bins().0)
-        .args(["render", "anim.toml", "--in-process", "--frames", "all", "-o", "v_####.exr", "--video", "v.mp4"])
+        .args([
+            "render",
+            "anim.toml",
+            "--in-process",
+            "--frames",
+            "all",
+            "-o",
+            "v_####.exr",
+            "--video",
+            "v.mp4",
+        ])
         .current_dir(d)
         .env("PATH", &empty)
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && err.contains("ffmpeg is not on the PATH"), "{err}");
+    assert!(
+        !out.status.success() && err.contains("ffmpeg is not on the PATH"),
+        "{err}"
+    );
     assert!(!d.join("v_0000.exr").exists());
 }
