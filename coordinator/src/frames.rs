@@ -162,9 +162,9 @@ pub fn describe_files(scene: &Path) -> Result<String> {
 /// State the colour and opacity ranges, and where they come from.
 fn report_ranges(animation: &Animation, plan: &Plan, animated: bool) {
     let over = if animated {
-        format!("over the {} frame(s) rendered", plan.frames.len())
+        format!(" over the {} frame(s) rendered", plan.frames.len())
     } else {
-        "of the data".to_owned()
+        String::new()
     };
     for (i, set) in animation.sets.iter().enumerate() {
         for (slot, (field, column)) in ["color", "opacity"]
@@ -176,7 +176,7 @@ fn report_ranges(animation: &Animation, plan: &Plan, animated: bool) {
                 continue;
             };
             let whence = if plan.ranges_from_data[i][slot] {
-                format!("the data's range {over}")
+                format!("the data's range{over}")
             } else {
                 "as given".to_owned()
             };
