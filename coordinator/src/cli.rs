@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -116,79 +116,107 @@ pub struct RenderArgs {
     pub verbose: bool,
     #[command(flatten)]
     pub settings: SettingsArgs,
+    #[command(flatten)]
+    pub frames: crate::frames::FramesArgs,
 }
 
 /// Render a scene on this machine and write the EXR and PNG: by default as a
-/// coordinator with local worker processes, with `--in-process` directly.
+/// coordinator with local worker processes, with `--in-process` directly. With
+/// `--frames`, every frame of an animation ([`crate::frames`]).
 pub fn run_render(args: &RenderArgs) -> Result<()> {
-    let t0 = Instant::now();
-    check_output_path(&args.output)?;
     if !(0.0..=1.0).contains(&args.verify_fraction) {
         bail!("--verify-fraction must be in [0, 1], got {}", args.verify_fraction);
     }
-    let (image, how, effects, l_scale, t_load, settings) = if args.in_process {
-        let spinner = stage("loading the scene and its particle files");
-        let scene = load_scene(&args.scene);
-        spinner.finish_and_clear();
-        let scene = scene?;
-        let settings = args.settings.settings(&scene)?;
-        let effects = Effects::of_scene(&scene, &settings);
-        let l_scale = l_scale(&scene);
-        let t_load = t0.elapsed();
-        let pool = thread_pool(args.threads)?;
-        let spinner = stage(&format!("building the BVH over {} particles", scene.particles.len()));
-        let prepared = pool.install(|| PreparedScene::new(scene, args.settings.bvh));
-        spinner.finish_and_clear();
-        print_scene_line(&prepared);
-        let image = pool.install(|| render_with_progress(&prepared, &settings, args.tile_size.max(1)));
-        (image, "in process".to_owned(), effects, l_scale, t_load, settings)
-    } else {
-        // The coordinator scans the scene (validates and hashes it without holding its
-        // particles); the workers read the files themselves.
-        let spinner = stage("checking the scene and hashing its particle files");
-        let scene = kugel_shared::scene_source::scan(&args.scene, kugel_shared::content::CHUNK_SIZE)
-            .map_err(|e| anyhow::anyhow!("{e}"));
-        spinner.finish_and_clear();
-        let scene = scene?;
-        let settings = args.settings.settings_for(&scene.render)?;
-        let effects = Effects::new(
-            scene.lights.len(),
-            scene.visible as usize,
-            scene.opaque as usize,
-            &settings,
-        );
-        let l_scale = scene.l_scale();
-        let t_load = t0.elapsed();
-        eprintln!(
-            "{} particles in {} file(s) ({:.1} MB), rendering with {} local worker process(es)",
-            scene.particles,
-            scene.files.files.len() - 1,
-            scene.files.total_bytes() as f64 / 1e6,
-            args.workers
-        );
-        let opts = LocalOptions {
-            workers: args.workers,
-            threads_per_worker: args.threads,
-            tile_size: args.tile_size.max(1),
-            bvh: args.settings.bvh,
-            verify_fraction: args.verify_fraction,
-            progress: true,
-            verbose: args.verbose,
-            ..LocalOptions::default()
-        };
-        let image = render_scene_distributed(scene, &args.scene, &settings, &opts)?.image;
-        let how = format!("{} worker process(es)", args.workers);
-        (image, how, effects, l_scale, t_load, settings)
+    crate::frames::run_render_frames(args)
+}
+
+/// What [`render_still`] renders: a scene loaded in this process (`--in-process`), or a
+/// scene file that the local workers read themselves (the coordinator only scans it).
+pub enum Still {
+    Loaded(Scene),
+    File(PathBuf),
+}
+
+/// Render one still scene (one frame) and write its EXR and PNG (`png`, if any).
+/// `label` prefixes the summary line (the frame, in an animation); `t_load` is the time
+/// already spent loading it.
+pub fn render_still(
+    args: &RenderArgs,
+    still: Still,
+    output: &Path,
+    png: Option<&Path>,
+    label: &str,
+    t_load: Duration,
+) -> Result<()> {
+    let t0 = Instant::now();
+    let (image, how, effects, l_scale, t_scan, settings) = match still {
+        Still::Loaded(scene) => {
+            let settings = args.settings.settings(&scene)?;
+            let effects = Effects::of_scene(&scene, &settings);
+            let l_scale = l_scale(&scene);
+            let pool = thread_pool(args.threads)?;
+            let spinner = stage(&format!("building the BVH over {} particles", scene.particles.len()));
+            let prepared = pool.install(|| PreparedScene::new(scene, args.settings.bvh));
+            spinner.finish_and_clear();
+            print_scene_line(&prepared);
+            let image = pool.install(|| render_with_progress(&prepared, &settings, args.tile_size.max(1)));
+            (
+                image,
+                "in process".to_owned(),
+                effects,
+                l_scale,
+                Duration::ZERO,
+                settings,
+            )
+        }
+        Still::File(scene_path) => {
+            // The coordinator scans the scene (validates and hashes it without holding its
+            // particles); the workers read the files themselves.
+            let spinner = stage("checking the scene and hashing its particle files");
+            let scene = kugel_shared::scene_source::scan(&scene_path, kugel_shared::content::CHUNK_SIZE)
+                .map_err(|e| anyhow::anyhow!("{e}"));
+            spinner.finish_and_clear();
+            let scene = scene?;
+            let settings = args.settings.settings_for(&scene.render)?;
+            let effects = Effects::new(
+                scene.lights.len(),
+                scene.visible as usize,
+                scene.opaque as usize,
+                &settings,
+            );
+            let l_scale = scene.l_scale();
+            let t_scan = t0.elapsed();
+            eprintln!(
+                "{} particles in {} file(s) ({:.1} MB), rendering with {} local worker process(es)",
+                scene.particles,
+                scene.files.files.len() - 1,
+                scene.files.total_bytes() as f64 / 1e6,
+                args.workers
+            );
+            let opts = LocalOptions {
+                workers: args.workers,
+                threads_per_worker: args.threads,
+                tile_size: args.tile_size.max(1),
+                bvh: args.settings.bvh,
+                verify_fraction: args.verify_fraction,
+                progress: true,
+                verbose: args.verbose,
+                ..LocalOptions::default()
+            };
+            let image = render_scene_distributed(scene, &scene_path, &settings, &opts)?.image;
+            let how = format!("{} worker process(es)", args.workers);
+            (image, how, effects, l_scale, t_scan, settings)
+        }
     };
-    let t_render = t0.elapsed() - t_load;
-    image.write_exr(&args.output)?;
-    if !args.no_png {
-        let png = args.png.clone().unwrap_or_else(|| args.output.with_extension("png"));
-        image.write_png(&png)?;
+    let t_render = t0.elapsed().saturating_sub(t_scan);
+    let t_load = t_load + t_scan;
+    image.write_exr(output)?;
+    if let Some(png) = png {
+        image.write_png(png)?;
     }
     let pixels = image.width as f64 * image.height as f64;
     eprintln!(
-        "rendered {}x{} in {:.2} s ({how}; load {:.2} s, {:.0} pixels/s); model {}, {} light(s), global shadows {}, opaque limit {}, quadrature {}, accuracy {}, max error bound {:.3e} ({:.2e} of L_scale); image {}",
+        "{label}rendered {}x{} in {:.2} s ({how}; load {:.2} s, {:.0} pixels/s); model {}, {} light(s), global shadows {}, opaque limit {}, quadrature {}, accuracy {}, max error bound {:.3e} ({:.2e} of L_scale); image {}",
         image.width,
         image.height,
         t_render.as_secs_f64(),
@@ -227,7 +255,7 @@ fn print_scene_line(prepared: &PreparedScene) {
 }
 
 /// A spinner for a stage without a known length, on a terminal only.
-fn stage(message: &str) -> ProgressBar {
+pub fn stage(message: &str) -> ProgressBar {
     if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
         return ProgressBar::hidden();
     }
@@ -424,6 +452,7 @@ pub fn run_info(args: &InfoArgs) -> Result<String> {
         settings.quadrature_nodes
     );
     let _ = writeln!(out, "L_scale    {}", prepared.l_scale);
+    out.push_str(&crate::frames::describe_files(&args.scene)?);
     let grids = prepared.grids.iter().flatten().count();
     let _ = writeln!(
         out,

@@ -175,7 +175,7 @@ pub struct RenderSpec {
 #[serde(deny_unknown_fields)]
 struct SceneFile {
     image: ImageSpec,
-    camera: CameraSpec,
+    camera: crate::camera_path::CameraTable,
     #[serde(default)]
     light: Vec<Light>,
     #[serde(default)]
@@ -276,11 +276,15 @@ impl Scene {
 }
 
 /// A scene file parsed and validated, before its particle files are read: everything
-/// but the `[[particles]]` sets' particles.
+/// but the `[[particles]]` sets' particles, and the camera path if the camera moves. A
+/// frame of an animation is this head with the frame's camera and particle files
+/// ([`crate::animation`]); a still scene is frame 0.
 #[derive(Clone, Debug)]
 pub struct SceneHead {
     pub image: ImageSpec,
+    /// The camera at frame 0 (a still camera as written).
     pub camera: CameraSpec,
+    pub camera_path: Option<crate::camera_path::CameraPath>,
     pub lights: Vec<Light>,
     pub render: RenderSpec,
     /// The inline `[[particle]]` tables, validated.
@@ -301,7 +305,8 @@ impl SceneHead {
             message,
         };
         validate_image(&file.image).map_err(invalid)?;
-        validate_camera(&file.camera).map_err(invalid)?;
+        let (camera, camera_path) = file.camera.resolve(validate_camera).map_err(invalid)?;
+        validate_camera(&camera).map_err(invalid)?;
         let lights = file
             .light
             .iter()
@@ -325,12 +330,42 @@ impl SceneHead {
         }
         Ok(SceneHead {
             image: file.image,
-            camera: file.camera,
+            camera,
+            camera_path,
             lights,
             render: file.render,
             inline,
             sets: file.particles,
         })
+    }
+
+    /// The scene with these particle sets read (relative to `base_dir`) after the inline
+    /// particles, and the camera of `self.camera`. An animation passes each frame's sets.
+    pub fn with_particles(
+        &self,
+        sets: &[formats::ParticleSetSpec],
+        origin: &Path,
+        base_dir: &Path,
+    ) -> Result<Scene, SceneError> {
+        let head = SceneHead {
+            sets: sets.to_vec(),
+            ..self.clone()
+        };
+        let paths: Vec<PathBuf> = sets.iter().map(|s| base_dir.join(&s.file)).collect();
+        Scene::from_head(head, origin, &paths)
+    }
+
+    /// The camera at `frame`, validated; the error names the frame.
+    pub fn camera_at(&self, frame: u64, origin: &Path) -> Result<CameraSpec, SceneError> {
+        let Some(path) = &self.camera_path else {
+            return Ok(self.camera.clone());
+        };
+        let c = path.at(frame);
+        validate_camera(&c).map_err(|m| SceneError::Invalid {
+            path: origin.to_owned(),
+            message: format!("the camera path at frame {frame}: {m}"),
+        })?;
+        Ok(c)
     }
 }
 
@@ -418,7 +453,7 @@ fn validate_image(im: &ImageSpec) -> Result<(), String> {
     Ok(())
 }
 
-fn validate_camera(c: &CameraSpec) -> Result<(), String> {
+pub(crate) fn validate_camera(c: &CameraSpec) -> Result<(), String> {
     for (name, v) in [("eye", &c.eye), ("look_at", &c.look_at), ("up", &c.up)] {
         if !finite3(v) {
             return Err(format!("[camera] {name} must be finite, got {v:?}"));

@@ -14,7 +14,8 @@
 //! | `red green blue` or `r g b`    | linear RGB, all three or none                   |
 //! | `opacity` or `alpha`           | `Θ_max`                                         |
 //!
-//! Other columns (`id`, `mol`, `vx`, `c_*`, `v_*`, ...) are ignored; atom order is file
+//! Other columns (`id`, `mol`, `vx`, `c_*`, `v_*`, ...) are read only when `color_by` or
+//! `opacity_by` names them (any column can, `x` and `type` too); atom order is file
 //! order (not sorted by `id`). If both real and scaled coordinates are present, the real
 //! ones are used. Scaled coordinates map as LAMMPS defines them (Howto triclinic):
 //! `x = xlo + xs·lx + ys·xy + zs·xz`, `y = ylo + ys·ly + zs·yz`, `z = zlo + zs·lz`, where the
@@ -25,7 +26,7 @@ use std::path::Path;
 
 use super::resolve::Resolver;
 use super::text::{fields, parse_f64, parse_rows_into, show, trim, Layout, Lines, Role};
-use super::{FormatError, Location, ParticleSetSpec, ParticleSink, Source};
+use super::{FormatError, FrameSeek, Location, ParticleSetSpec, ParticleSink, Source};
 
 /// The simulation box: origin and the three edge vectors' components (LAMMPS' restricted
 /// triclinic form: `a = (lx, 0, 0)`, `b = (xy, ly, 0)`, `c = (xz, yz, lz)`).
@@ -58,10 +59,13 @@ pub(crate) fn parse(
     out: &mut dyn ParticleSink,
 ) -> Result<(), FormatError> {
     let data = src.bytes();
+    let start = FrameSeek::for_frame(spec.seek, frame, data.len());
     let mut lines = Lines::new(data);
+    lines.pos = start.byte;
+    lines.line = start.line;
     let mut count: Option<usize> = None;
     let mut sim_box: Option<SimBox> = None;
-    let mut index = 0;
+    let mut index = start.index;
     let syntax = |n: u64, m: String| FormatError::syntax(path, Location::Line(n), m);
     while let Some((line, n)) = lines.next_line() {
         let t = trim(line);
@@ -122,8 +126,9 @@ pub(crate) fn parse(
                 )
             })?;
             if index == frame {
-                let (layout, scaled, atomistic) =
+                let (mut layout, scaled, atomistic) =
                     layout(&item[5..]).map_err(|m| syntax(n, format!("ITEM: ATOMS: {m}")))?;
+                layout.bind_attributes(spec, path)?;
                 let unscale: Box<dyn Fn([f64; 3]) -> [f64; 3] + Sync> = if scaled {
                     let b = sim_box.ok_or_else(|| {
                         syntax(
@@ -135,7 +140,7 @@ pub(crate) fn parse(
                 } else {
                     Box::new(|p| p)
                 };
-                let resolver = Resolver::new(path, spec, atomistic);
+                let resolver = Resolver::new(src, path, spec, atomistic);
                 parse_rows_into(
                     src,
                     &data[range],
@@ -166,9 +171,48 @@ pub(crate) fn parse(
     })
 }
 
+/// Where each frame starts: frame 0 at the top, frame `k + 1` on the line after frame
+/// `k`'s atom lines. A scan of line ends only; it stops at the first thing it cannot
+/// follow (the parser reports that properly when the frame is read).
+pub(crate) fn frame_starts(data: &[u8]) -> Vec<FrameSeek> {
+    let mut starts = vec![FrameSeek {
+        index: 0,
+        byte: 0,
+        line: 1,
+    }];
+    let mut lines = Lines::new(data);
+    let mut count: Option<usize> = None;
+    while let Some((line, _)) = lines.next_line() {
+        let Some(item) = trim(line).strip_prefix(b"ITEM:") else {
+            continue;
+        };
+        let item = trim(item);
+        if item.starts_with(b"NUMBER OF ATOMS") {
+            count = lines
+                .next_line()
+                .and_then(|(v, _)| std::str::from_utf8(trim(v)).ok()?.parse().ok());
+        } else if item.starts_with(b"ATOMS") {
+            let Some(n) = count else { break };
+            if lines.skip(n).is_none() {
+                break;
+            }
+            starts.push(FrameSeek {
+                index: starts.len(),
+                byte: lines.pos,
+                line: lines.line,
+            });
+        }
+    }
+    // The last entry is the end of the file, not a frame.
+    if starts.len() > 1 {
+        starts.pop();
+    }
+    starts
+}
+
 /// Column roles from the names after `ITEM: ATOMS`; also whether coordinates are scaled
 /// and whether types are element symbols.
-fn layout(columns: &[u8]) -> Result<(Layout, bool, bool), String> {
+pub(crate) fn layout(columns: &[u8]) -> Result<(Layout, bool, bool), String> {
     let names: Vec<String> = fields(columns)
         .map(|f| String::from_utf8_lossy(f).into_owned())
         .collect();
@@ -215,7 +259,11 @@ fn layout(columns: &[u8]) -> Result<(Layout, bool, bool), String> {
     {
         return Err("give radius or diameter, not both".into());
     }
-    let layout = Layout::new(roles, names);
+    let mut layout = Layout::new(roles, names);
+    // LAMMPS atom types are integers: `color_by = "type"` colours by type.
+    for (i, name) in layout.names.iter().enumerate() {
+        layout.numeric[i] = name != "element";
+    }
     layout.check()?;
     Ok((layout, scaled, element))
 }

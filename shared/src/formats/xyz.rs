@@ -22,7 +22,7 @@ use std::path::Path;
 
 use super::resolve::Resolver;
 use super::text::{parse_rows_into, show, trim, Layout, Lines, Role};
-use super::{FormatError, Location, ParticleSetSpec, ParticleSink, Source};
+use super::{FormatError, FrameSeek, Location, ParticleSetSpec, ParticleSink, Source};
 
 /// Parse frame `frame` of an XYZ file into `out`.
 pub(crate) fn parse(
@@ -33,8 +33,11 @@ pub(crate) fn parse(
     out: &mut dyn ParticleSink,
 ) -> Result<(), FormatError> {
     let data = src.bytes();
+    let start = FrameSeek::for_frame(spec.seek, frame, data.len());
     let mut lines = Lines::new(data);
-    let mut index = 0;
+    lines.pos = start.byte;
+    lines.line = start.line;
+    let mut index = start.index;
     loop {
         // The count line; at the end of the data, the frame does not exist.
         let (count_line, n_line) = loop {
@@ -86,9 +89,10 @@ pub(crate) fn parse(
             ));
         };
         if index == frame {
-            let layout =
+            let mut layout =
                 layout_from_comment(comment).map_err(|m| FormatError::syntax(path, Location::Line(n_line + 1), m))?;
-            let resolver = Resolver::new(path, spec, true);
+            layout.bind_attributes(spec, path)?;
+            let resolver = Resolver::new(src, path, spec, true);
             parse_rows_into(
                 src,
                 &data[range],
@@ -106,8 +110,38 @@ pub(crate) fn parse(
     }
 }
 
+/// Where each frame starts (the line before its atom count, blank lines included). A scan
+/// of line ends only; it stops at the first thing it cannot follow.
+pub(crate) fn frame_starts(data: &[u8]) -> Vec<FrameSeek> {
+    let mut starts = Vec::new();
+    let mut lines = Lines::new(data);
+    loop {
+        let (byte, line) = (lines.pos, lines.line);
+        let count = loop {
+            match lines.next_line() {
+                Some((l, _)) if trim(l).is_empty() => {}
+                Some((l, _)) => break std::str::from_utf8(trim(l)).ok().and_then(|s| s.parse::<usize>().ok()),
+                None => break None,
+            }
+        };
+        let Some(count) = count else { break };
+        if lines.next_line().is_none() || lines.skip(count).is_none() {
+            break;
+        }
+        starts.push(FrameSeek {
+            index: starts.len(),
+            byte,
+            line,
+        });
+    }
+    if starts.is_empty() {
+        starts.push(FrameSeek::default());
+    }
+    starts
+}
+
 /// The column layout of a frame: from `Properties=` if the comment has one, else plain.
-fn layout_from_comment(comment: &[u8]) -> Result<Layout, String> {
+pub(crate) fn layout_from_comment(comment: &[u8]) -> Result<Layout, String> {
     let Some(props) = key_values(comment)
         .into_iter()
         .find(|(k, _)| k.eq_ignore_ascii_case("properties"))
@@ -126,6 +160,7 @@ fn layout_from_comment(comment: &[u8]) -> Result<Layout, String> {
     }
     let mut roles = Vec::new();
     let mut names = Vec::new();
+    let mut numeric = Vec::new();
     let has_species = parts
         .chunks(3)
         .any(|c| matches!(c[0].to_ascii_lowercase().as_str(), "species" | "element" | "symbol"));
@@ -164,6 +199,7 @@ fn layout_from_comment(comment: &[u8]) -> Result<Layout, String> {
             Some(rs) => roles.extend_from_slice(rs),
             None => roles.extend(std::iter::repeat_n(Role::Skip, n)),
         }
+        numeric.extend(std::iter::repeat_n(real, n));
         for k in 0..n {
             names.push(if n == 1 {
                 c[0].to_owned()
@@ -172,7 +208,8 @@ fn layout_from_comment(comment: &[u8]) -> Result<Layout, String> {
             });
         }
     }
-    let layout = Layout::new(roles, names);
+    let mut layout = Layout::new(roles, names);
+    layout.numeric = numeric;
     layout
         .check()
         .map_err(|m| format!("Properties=\"{props}\": {m} (expected pos:R:3)"))?;
