@@ -156,7 +156,7 @@ pub fn run_render(args: &RenderArgs) -> Result<()> {
     }
     let pixels = image.width as f64 * image.height as f64;
     eprintln!(
-        "rendered {}x{} in {:.2} s ({how}; load {:.2} s, {:.0} pixels/s); model {}, {} light(s), global shadows {}, opaque limit {}, quadrature {}, accuracy {}, max error bound {:.3e} ({:.2e} of L_scale); image {}",
+        "rendered {}x{} in {:.2} s ({how}; load {:.2} s, {:.0} pixels/s); model {}, {} light(s), global shadows {}, opaque limit {}, quadrature {}, accuracy {}, max error bound {:.3e} ({:.2e} of L_scale), {} of {} bounds estimated, the rest proven; image {}",
         image.width,
         image.height,
         t_render.as_secs_f64(),
@@ -170,6 +170,8 @@ pub fn run_render(args: &RenderArgs) -> Result<()> {
         settings.accuracy.name(),
         image.max_error(),
         image.max_error() as f64 / l_scale.max(f64::MIN_POSITIVE),
+        image.estimated_count(),
+        image.pixels.len(),
         image.hash(),
     );
     Ok(())
@@ -177,7 +179,7 @@ pub fn run_render(args: &RenderArgs) -> Result<()> {
 
 /// Counts, bounds and memory of a prepared scene, on stderr.
 fn print_scene_line(prepared: &PreparedScene) {
-    if let Some((lo, hi)) = prepared.bvh.bounds() {
+    if let Some((lo, hi)) = prepared.world_bounds() {
         eprintln!(
             "{} particles ({} dropped with opacity 0, {} opaque), bounds [{:.4}, {:.4}, {:.4}] .. [{:.4}, {:.4}, {:.4}], {:.1} MiB",
             prepared.spheres.len(),
@@ -308,6 +310,9 @@ pub fn run_probe(args: &ProbeArgs) -> Result<String> {
         "alpha": 1.0 - p.transmittance,
         "error_bound": p.error,
         "normalized_error_bound": p.error / prepared.l_scale.max(f64::MIN_POSITIVE),
+        // "proven" or "estimated": whether the bound rests on a Gauss–Kronrod (or Gauss)
+        // estimate anywhere (docs/MODEL.md §9.6).
+        "bound": if p.estimated { "estimated" } else { "proven" },
         "l_scale": prepared.l_scale,
         "quadrature_intervals": p.intervals,
         "secondary_rays": p.evaluations,
@@ -352,7 +357,7 @@ pub fn run_info(args: &InfoArgs) -> Result<String> {
         prepared.opaque_count,
         prepared.spheres.len()
     );
-    if let Some((lo, hi)) = prepared.bvh.bounds() {
+    if let Some((lo, hi)) = prepared.world_bounds() {
         let _ = writeln!(
             out,
             "bounds     [{:.6}, {:.6}, {:.6}] .. [{:.6}, {:.6}, {:.6}]",

@@ -85,6 +85,27 @@ impl Camera {
     }
 }
 
+impl Camera {
+    /// A bound on how far the computed primary ray `ray` may lie from the real one of
+    /// MODEL.md §7 near its origin, sideways (docs/MODEL.md §9.1): the rounding of the
+    /// origin (`eye + p_x r + p_y u`) and of the frame. The direction's rounding, which
+    /// grows with the distance, is counted where chords are computed
+    /// ([`crate::geometry::chord_hit`]).
+    pub fn origin_uncertainty(&self, ray: &Ray) -> f64 {
+        let u = crate::geometry::U;
+        // origin = eye + p_x r + p_y u: two products and two sums per coordinate (2u of
+        // each term's size), and r, u carry a few u of their own (normalize, cross), in
+        // the Euclidean norm (√3 times the largest coordinate's). Perspective rays start
+        // at the eye itself: 0.
+        match self.projection {
+            Projection::Perspective => 0.0,
+            Projection::Orthographic => {
+                4.0 * u * self.eye.abs().max_element() + 16.0 * u * (ray.origin - self.eye).abs().max_element()
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -47,37 +47,94 @@ pub fn sigma(opacity: f64, radius: f64) -> f64 {
     -libm::log1p(-opacity) / (2.0 * radius)
 }
 
+/// The unit roundoff of f64, `u = 2^-53`: every correctly rounded operation has a
+/// relative error of at most `u` (docs/MODEL.md §9, the error bound).
+pub const U: f64 = f64::EPSILON / 2.0;
+
+/// A ray–sphere chord as its midpoint parameter and half-length (docs/MODEL.md §9.1).
+///
+/// `t_in`, `t_out` are the end points (Haines's formulation, accurate relative to their
+/// own size); `half` is the half-length taken straight from the discriminant, so
+/// `2·half` keeps every digit even where the end points are large and nearly equal (a
+/// small sphere far from the ray origin). `err` bounds the error of each end point
+/// against the real-number ray (both rounding and the ray's lateral uncertainty `λ`):
+/// `|t̃ − t| ≤ err`, and `|2·half − ℓ| ≤ 2·err`.
+///
+/// A near miss (the computed ray passes outside the ball, but within `λ` of it) comes
+/// back with `half = 0`, `t_in = t_out` and `err` the half-length the real ray might have.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Hit {
+    pub t_in: f64,
+    pub t_out: f64,
+    pub half: f64,
+    pub err: f64,
+}
+
 /// The parameters `t_in < t_out` at which the ray `o + t·d` (`|d| = 1`) enters and
 /// leaves the open ball, or `None` where it misses or only touches (chord length 0, which
 /// sees nothing of the sphere: MODEL.md §5).
 #[inline]
 pub fn chord(origin: DVec3, dir: DVec3, center: DVec3, radius: f64) -> Option<(f64, f64)> {
+    match chord_hit(origin, dir, center, radius, 0.0) {
+        Some(h) if h.half > 0.0 => Some((h.t_in, h.t_out)),
+        _ => None,
+    }
+}
+
+/// The chord of the ray `o + t·d` (`|d| = 1`) through the open ball, with its error
+/// (docs/MODEL.md §9.1). `lam0` bounds the ray's lateral uncertainty at its origin
+/// (how far the computed ray may lie from the real one there); the direction's own
+/// rounding adds `8u` per unit of distance.
+///
+/// `None`: a clean miss (also the tangent ray, which sees nothing: MODEL.md §5). A hit
+/// with `half = 0`: a near miss, see [`Hit`].
+#[inline]
+pub fn chord_hit(origin: DVec3, dir: DVec3, center: DVec3, radius: f64, lam0: f64) -> Option<Hit> {
     // Offset of the origin from the centre, and the ray parameter of closest approach.
     let f = origin - center;
     let b = f.dot(dir);
     // Perpendicular offset of the centre from the ray: r² − |l|² is the discriminant.
     let l = f - b * dir;
-    // Quick rejection well clear of the surface; the precise test below decides near it.
     let l2 = l.length_squared();
-    if l2 > radius * radius * (1.0 + 1e-9) {
+    // The lateral uncertainty here: the origin's, the direction's over the distance, and
+    // the rounding of f and l (each a few u of |f| ≤ |b| + r).
+    let lam = lam0 + 8.0 * U * (b.abs() + radius);
+    // Quick rejection well clear of the surface; the precise test below decides near it.
+    let reach = radius + lam;
+    if l2 > reach * reach * (1.0 + 1e-9) {
         return None;
     }
     let l_len = l2.sqrt();
+    // disc = r² − |l|², and how far the real ray's may differ: |l| moves by up to lam.
+    let ddisc = lam * (2.0 * l_len + lam) + 4.0 * U * radius * radius;
     if l_len >= radius {
-        return None;
+        if l_len - radius >= lam {
+            return None;
+        }
+        // A near miss: the real ray may cross a chord of half-length up to √ddisc.
+        return Some(Hit {
+            t_in: -b,
+            t_out: -b,
+            half: 0.0,
+            err: ddisc.sqrt(),
+        });
     }
     let disc = (radius - l_len) * (radius + l_len);
+    let half = disc.sqrt();
     let f_len = f.length();
     let c = (f_len - radius) * (f_len + radius);
     // q has the sign of −b so that −b and ∓√disc never cancel.
-    let q = if b > 0.0 { -b - disc.sqrt() } else { -b + disc.sqrt() };
+    let q = if b > 0.0 { -b - half } else { -b + half };
     let (t0, t1) = (c / q, q);
     let (t_in, t_out) = if t0 < t1 { (t0, t1) } else { (t1, t0) };
-    if t_in < t_out {
-        Some((t_in, t_out))
-    } else {
-        None
+    if !(t_in < t_out) {
+        return None;
     }
+    // |√a − √b| ≤ min(√|a − b|, |a − b| / √a): the half-length's error; the end points
+    // add the rounding of the midpoint −b = −f·d (4u|f|) and of their own size.
+    let e_half = if disc > ddisc { ddisc / half } else { ddisc.sqrt() };
+    let err = e_half + 4.0 * U * (f_len + t_in.abs().max(t_out.abs()));
+    Some(Hit { t_in, t_out, half, err })
 }
 
 #[cfg(test)]
@@ -103,11 +160,25 @@ mod tests {
 
     #[test]
     fn far_from_origin_keeps_digits() {
-        // A unit sphere at 1e6 seen from 1e6 + 10: the chord is exactly [9, 11] up to
-        // the rounding of the 1e6 offsets.
-        let c = DVec3::splat(1e6);
-        let (a, b) = chord(c + DVec3::new(0.0, 0.0, 10.0), DVec3::NEG_Z, c, 1.0).unwrap();
-        assert!((a - 9.0).abs() < 1e-9 && (b - 11.0).abs() < 1e-9, "{a} {b}");
+        // A sphere of radius 1e-6 seen from 3e6 away, off-centre by half its radius: the
+        // end points near 3e6 are 4.7e-10 apart at best, the half-length comes from the
+        // discriminant and keeps its digits: √(1 − 1/4)·1e-6.
+        let (r, y) = (1e-6, 0.5e-6);
+        let h = chord_hit(DVec3::new(0.0, y, 3e6), DVec3::NEG_Z, DVec3::ZERO, r, 0.0).unwrap();
+        let want = 0.75f64.sqrt() * r;
+        assert!(((h.half - want) / want).abs() < 4.0 * U, "{} vs {want}", h.half);
+        // The end points alone would have lost a quarter of a thousandth of it.
+        assert!(h.err < 1e-3 * h.half, "err {:e}", h.err);
+        // Not the centred case: the same ray along a generic direction, from far away.
+        let d = DVec3::new(1.0, 2.0, 3.0).normalize();
+        let off = DVec3::new(2.0, -1.0, 0.0).normalize() * y;
+        let o = off - 3e6 * d;
+        let h = chord_hit(o, d, DVec3::ZERO, r, 0.0).unwrap();
+        // The computed origin lies within u·3e6 of the intended one: the impact
+        // parameter, and with it the half-length, is known to that; err must cover it.
+        let lateral = 4.0 * U * 3e6;
+        let slack = (y + lateral) * (y + lateral) - y * y;
+        assert!((h.half - want).abs() <= slack / h.half + h.err, "{} vs {want}", h.half);
     }
 
     #[test]
@@ -127,7 +198,11 @@ mod tests {
     fn sigma_limits() {
         assert_eq!(sigma(0.0, 1.0), 0.0);
         assert_eq!(sigma(1.0, 1.0), f64::INFINITY);
-        let s = sigma(1.0 - 1e-12, 1.0);
-        assert!((s - 12.0 * std::f64::consts::LN_10 / 2.0).abs() < 1e-3);
+        // Θ = 1e-17: 1 − Θ rounds to 1, so ln(1 − Θ) would give 0; log1p keeps Θ/2r.
+        let s = sigma(1e-17, 1.0);
+        assert!(((s - 5e-18) / 5e-18).abs() < 4.0 * U, "{s:e}");
+        // 1 − Θ = 2^-40 exactly: σ = 40·ln 2 / 2 to the last digits.
+        let s = sigma(1.0 - 2f64.powi(-40), 1.0);
+        assert!(((s - 20.0 * std::f64::consts::LN_2) / s).abs() < 4.0 * U, "{s}");
     }
 }

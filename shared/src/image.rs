@@ -47,6 +47,42 @@ pub struct Pixel {
     pub error: f32,
 }
 
+impl Pixel {
+    /// Store a pixel computed in f64: the radiance and alpha rounded to f32, and the
+    /// error bound rounded *up* to f32 with the f32 rounding of the radiance added to it
+    /// (docs/MODEL.md §9.6), so that the stored bound covers the stored value.
+    ///
+    /// The bound's lowest mantissa bit says how it was obtained: even for a proven
+    /// bound, odd where part of it rests on an estimate (rounding up to the next f32 of
+    /// the right parity moves it by at most two f32 steps, and never down). The wire
+    /// format and the canonical bytes carry it unchanged. [`Pixel::bound_is_estimated`]
+    /// reads it back.
+    pub fn from_f64(rgb: [f64; 3], alpha: f64, error: f64, estimated: bool) -> Pixel {
+        let rgba = [rgb[0] as f32, rgb[1] as f32, rgb[2] as f32, alpha as f32];
+        let mut e = error;
+        for c in 0..3 {
+            e += (rgb[c] - rgba[c] as f64).abs();
+        }
+        // The additions above, rounded up.
+        e *= 1.0 + 8.0 * f64::EPSILON;
+        let mut f = e as f32;
+        if (f as f64) < e {
+            f = f.next_up();
+        }
+        if !f.is_finite() {
+            f = f32::INFINITY;
+        } else if (f.to_bits() & 1 == 1) != estimated {
+            f = f.next_up();
+        }
+        Pixel { rgba, error: f }
+    }
+
+    /// Whether the stored error bound rests on an estimate (see [`Pixel::from_f64`]).
+    pub fn bound_is_estimated(&self) -> bool {
+        self.error.is_finite() && self.error.to_bits() & 1 == 1
+    }
+}
+
 /// A rendered tile: pixels row by row.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TileImage {
@@ -123,6 +159,12 @@ impl Image {
             height: self.height,
         };
         blake3::hash(&canonical_bytes(&whole, &self.pixels))
+    }
+
+    /// How many pixels have a bound that rests on an estimate rather than a proof
+    /// ([`Pixel::bound_is_estimated`], docs/MODEL.md §9.6).
+    pub fn estimated_count(&self) -> usize {
+        self.pixels.iter().filter(|p| p.bound_is_estimated()).count()
     }
 
     /// Largest per-pixel error bound.

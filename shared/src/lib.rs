@@ -1,7 +1,7 @@
 //! Kugel's library: everything the `kugel` coordinator and the `kugel-worker` share.
 //!
-//! The optical model is fixed in `MODEL.md` (the project's contract, kept beside the
-//! repository in `../shared/MODEL.md`); the modules below cite its sections.
+//! The optical model is fixed in `docs/MODEL.md` (the equations the code implements and
+//! what the error bound covers); the modules below cite its sections.
 //!
 //! - [`scene`]: the scene file (TOML), validated, with particles from inline tables or
 //!   from particle files ([`formats`]).
@@ -9,9 +9,11 @@
 //! - [`bvh`]: the bounding-volume hierarchy, a conservative filter (the only module that
 //!   imports obvhs).
 //! - [`geometry`]: exact f64 ray–sphere chords.
-//! - [`model`]: the emission–absorption model (MODEL.md §1–5).
+//! - [`model`]: the emission–absorption model (MODEL.md §1–5): `medium`, `source`,
+//!   `candidates`, `breaks`.
 //! - [`quadrature`]: Gauss–Legendre, Gauss–Kronrod and Riemann rules (MODEL.md §6).
-//! - [`render`]: `render_tile`, pure and synchronous.
+//! - [`render`]: `render_tile`, pure and synchronous: `prepare`, `integrate`, and the
+//!   error bound of docs/MODEL.md §9.
 //! - [`image`]: tiles, images, EXR and PNG output written atomically.
 //! - [`settings`]: accuracy presets and render settings.
 

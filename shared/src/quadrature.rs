@@ -245,15 +245,21 @@ struct Interval {
     ub: f64,
     value: [f64; 3],
     err: f64,
+    /// `err` is the Kronrod estimate, not the proven cap.
+    estimated: bool,
 }
 
-/// Apply the Kronrod pair on `[ua, ub]` of substitution `map`.
+/// Apply the Kronrod pair on `[ua, ub]` of substitution `map`. The error is the
+/// estimate `KRONROD_SAFETY·|K − G|`, or where that is larger, the proven
+/// `width_w · range`: the rule's value (positive weights summing to the width in `w`)
+/// and the exact integral both lie within `width_w · [lo, hi]` of the integrand.
 fn kronrod_interval(
     pair: &KronrodPair,
     maps: &[Substitution],
     map: usize,
     ua: f64,
     ub: f64,
+    range: f64,
     f: &mut impl FnMut(f64) -> [f64; 3],
 ) -> Interval {
     let h = ub - ua;
@@ -267,13 +273,15 @@ fn kronrod_interval(
             g[c] += pair.gauss[i] * h * dw * s[c];
         }
     }
-    let err = KRONROD_SAFETY * (0..3).map(|c| (k[c] - g[c]).abs()).fold(0.0, f64::max);
+    let est = KRONROD_SAFETY * (0..3).map(|c| (k[c] - g[c]).abs()).fold(0.0, f64::max);
+    let proven = (maps[map].map(ub).0 - maps[map].map(ua).0) * range;
     Interval {
         map,
         ua,
         ub,
         value: k,
-        err,
+        err: est.min(proven),
+        estimated: est < proven,
     }
 }
 
@@ -281,17 +289,20 @@ fn kronrod_interval(
 /// `maps`: bisect the interval with the largest `|K − G|` until the sum of the estimates
 /// is within `allowed`, or 2,000 intervals are in use. Every decision depends only on
 /// computed values (ties: the interval first in order), so the result is deterministic
-/// (MODEL.md §6). Returns the sum of the Kronrod values and of the estimates.
+/// (MODEL.md §6). `range` bounds the integrand's spread (`hi − lo`, largest channel).
+/// Returns the sum of the Kronrod values, of the error bounds, and whether any of them
+/// is an estimate rather than the proven cap (docs/MODEL.md §9.6).
 pub fn adaptive(
     pair: &KronrodPair,
     maps: &[Substitution],
     allowed: f64,
+    range: f64,
     f: &mut impl FnMut(f64) -> [f64; 3],
     intervals: &mut u32,
-) -> ([f64; 3], f64) {
+) -> ([f64; 3], f64, bool) {
     const MAX_INTERVALS: usize = 2000;
     let mut list: Vec<Interval> = (0..maps.len())
-        .map(|m| kronrod_interval(pair, maps, m, 0.0, 1.0, f))
+        .map(|m| kronrod_interval(pair, maps, m, 0.0, 1.0, range, f))
         .collect();
     loop {
         let total_err: f64 = list.iter().map(|i| i.err).sum();
@@ -311,21 +322,23 @@ pub fn adaptive(
         if !(mid > ua && mid < ub) {
             break;
         }
-        let left = kronrod_interval(pair, maps, m, ua, mid, f);
-        let right = kronrod_interval(pair, maps, m, mid, ub, f);
+        let left = kronrod_interval(pair, maps, m, ua, mid, range, f);
+        let right = kronrod_interval(pair, maps, m, mid, ub, range, f);
         list[worst] = left;
         list.insert(worst + 1, right);
     }
     *intervals += list.len() as u32;
     let mut v = [0.0; 3];
     let mut e = 0.0;
+    let mut estimated = false;
     for iv in &list {
         for c in 0..3 {
             v[c] += iv.value[c];
         }
         e += iv.err;
+        estimated |= iv.estimated;
     }
-    (v, e)
+    (v, e, estimated)
 }
 
 #[cfg(test)]

@@ -111,14 +111,57 @@ fn sigma(p: &Particle) -> f64 {
     -(-p.opacity).ln_1p() / (2.0 * p.radius)
 }
 
+fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+fn at(o: [f64; 3], d: [f64; 3], t: f64) -> [f64; 3] {
+    [o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]]
+}
+
 /// The simple model (MODEL.md §2) along `o + t d`, `t ∈ [0, len]`, with background `bg`,
-/// by stepping through the sorted chord end points. No opaque particles.
-pub fn brute_simple(ps: &[Particle], o: [f64; 3], d: [f64; 3], len: f64, bg: [f64; 3]) -> [f64; 3] {
-    let mut cuts = vec![0.0, len];
-    let mut chords = Vec::new();
-    for p in ps {
+/// by stepping through the sorted chord end points. An opaque particle on the way ends
+/// the ray with its colour as the background (MODEL.md §5; several entered at one `t`:
+/// their mean). `skip`: a particle left out.
+fn brute_simple_skip(ps: &[Particle], o: [f64; 3], d: [f64; 3], len: f64, bg: [f64; 3], skip: usize) -> [f64; 3] {
+    // Where the first opaque particle starts, and its colour (the mean of ties).
+    let mut end = len;
+    let mut back = bg;
+    let mut ties = 0.0;
+    for (i, p) in ps.iter().enumerate() {
+        if p.opacity < 1.0 || i == skip {
+            continue;
+        }
         if let Some((a, b)) = chord(o, d, p) {
-            let (a, b) = (a.max(0.0), b.min(len));
+            let a = a.max(0.0);
+            if a < b && a <= end {
+                if a < end || ties == 0.0 {
+                    end = a;
+                    back = [0.0; 3];
+                    ties = 0.0;
+                }
+                ties += 1.0;
+                for c in 0..3 {
+                    back[c] += p.color[c];
+                }
+            }
+        }
+    }
+    if ties > 0.0 {
+        back = back.map(|v| v / ties);
+    }
+    let mut cuts = vec![0.0, end];
+    let mut chords = Vec::new();
+    for (i, p) in ps.iter().enumerate() {
+        if p.opacity >= 1.0 || i == skip {
+            continue;
+        }
+        if let Some((a, b)) = chord(o, d, p) {
+            let (a, b) = (a.max(0.0), b.min(end));
             if a < b {
                 cuts.push(a);
                 cuts.push(b);
@@ -153,29 +196,40 @@ pub fn brute_simple(ps: &[Particle], o: [f64; 3], d: [f64; 3], len: f64, bg: [f6
         }
     }
     for c in 0..3 {
-        l[c] += (-tau).exp() * bg[c];
+        l[c] += (-tau).exp() * back[c];
     }
     l
 }
 
-/// `S(x)` of MODEL.md §3 for semi-transparent particles.
+/// `L_j(x)` of MODEL.md §3 for one light (the light's intensity where `x` is a point
+/// light's position), leaving particle `skip` out.
+fn brute_light(ps: &[Particle], l: &Light, x: [f64; 3], skip: usize) -> [f64; 3] {
+    match l {
+        Light::Directional { direction, intensity } => brute_simple_skip(
+            ps,
+            x,
+            [-direction[0], -direction[1], -direction[2]],
+            1e30,
+            *intensity,
+            skip,
+        ),
+        Light::Point { position, intensity } => {
+            let v = sub(*position, x);
+            let n = dot(v, v).sqrt();
+            if n == 0.0 {
+                *intensity
+            } else {
+                brute_simple_skip(ps, x, [v[0] / n, v[1] / n, v[2] / n], n, *intensity, skip)
+            }
+        }
+    }
+}
+
+/// `S(x)` of MODEL.md §3.
 pub fn brute_source(ps: &[Particle], lights: &[Light], x: [f64; 3]) -> [f64; 3] {
     let mut s = [0.0; 3];
     for l in lights {
-        let v = match l {
-            Light::Directional { direction, intensity } => {
-                brute_simple(ps, x, [-direction[0], -direction[1], -direction[2]], 1e30, *intensity)
-            }
-            Light::Point { position, intensity } => {
-                let v = [position[0] - x[0], position[1] - x[1], position[2] - x[2]];
-                let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-                if n == 0.0 {
-                    *intensity
-                } else {
-                    brute_simple(ps, x, [v[0] / n, v[1] / n, v[2] / n], n, *intensity)
-                }
-            }
-        };
+        let v = brute_light(ps, l, x, usize::MAX);
         for c in 0..3 {
             s[c] += v[c] / lights.len() as f64;
         }
@@ -183,22 +237,184 @@ pub fn brute_source(ps: &[Particle], lights: &[Light], x: [f64; 3]) -> [f64; 3] 
     s
 }
 
-/// The pixel radiance of MODEL.md §3 along one primary ray by the composite midpoint
-/// rule with `n` steps per piece, in `w = 1 − exp(−σ(t − t_k))`: brute force.
-pub fn brute_pixel(ps: &[Particle], lights: &[Light], o: [f64; 3], d: [f64; 3], bg: [f64; 3], n: usize) -> [f64; 3] {
-    let mut cuts = vec![0.0];
-    let mut chords = Vec::new();
+/// `S_opaque(x_e)` of MODEL.md §5 for opaque particle `host` entered at `x_e` by a ray
+/// along `d`, written from the formula.
+fn brute_source_opaque(ps: &[Particle], lights: &[Light], host: usize, x_e: [f64; 3], d: [f64; 3]) -> [f64; 3] {
+    let p = &ps[host];
+    let nv = sub(x_e, p.center);
+    let nl = dot(nv, nv).sqrt();
+    let n = nv.map(|v| v / nl);
+    let mu_v = -dot(d, n);
+    let mut s = [0.0; 3];
+    for l in lights {
+        let to = match l {
+            Light::Directional { direction, .. } => direction.map(|v| -v),
+            Light::Point { position, .. } => {
+                let v = sub(*position, x_e);
+                let len = dot(v, v).sqrt();
+                v.map(|c| c / len)
+            }
+        };
+        let mu_j = dot(to, n);
+        let term = if mu_j > 0.0 {
+            let lj = brute_light(ps, l, x_e, host);
+            [0, 1, 2].map(|c| mu_j / (mu_j + mu_v) * lj[c] + mu_v / (mu_j + mu_v) * p.color[c])
+        } else {
+            p.color
+        };
+        for c in 0..3 {
+            s[c] += term[c] / lights.len() as f64;
+        }
+    }
+    s
+}
+
+/// The brute force's answer and its checked accuracy.
+#[derive(Clone, Copy, Debug)]
+pub struct Brute {
+    pub rgb: [f64; 3],
+    /// `|R(2n) − R(n)|` (largest channel) of the Richardson-extrapolated midpoint sums
+    /// (see [`brute_pixel_checked`]): the composite midpoint rule with smoothed ends
+    /// converges like `n^-2` on every sub-interval between break points (measured: the
+    /// difference falls by 4.0 per doubling), so `R` converges like `n^-4` and its
+    /// error is far below this difference.
+    pub accuracy: f64,
+}
+
+/// Every `t` at which a secondary ray from `o + t d` to `light` may be tangent to a
+/// particle (a superset of the break points of MODEL.md §6: both roots of each
+/// quadratic, whether or not the tangent point lies between `x` and the light), and the
+/// closest approach to a point light. Textbook formulas, written for the test.
+fn brute_breaks(ps: &[Particle], light: &Light, o: [f64; 3], d: [f64; 3], out: &mut Vec<f64>) {
+    let roots = |a: f64, b: f64, c: f64, out: &mut Vec<f64>| {
+        if a.abs() < 1e-300 {
+            return;
+        }
+        let disc = b * b - 4.0 * a * c;
+        if disc >= 0.0 {
+            out.push((-b - disc.sqrt()) / (2.0 * a));
+            out.push((-b + disc.sqrt()) / (2.0 * a));
+        }
+    };
     for p in ps {
+        match light {
+            Light::Directional { direction, .. } => {
+                // |q⊥(t)|² = r², q(t) = x(t) − M, ⊥ to the light's direction.
+                let l = *direction;
+                let q0 = sub(o, p.center);
+                let perp = |v: [f64; 3]| {
+                    let k = dot(v, l);
+                    [v[0] - k * l[0], v[1] - k * l[1], v[2] - k * l[2]]
+                };
+                let (a0, a1) = (perp(q0), perp(d));
+                roots(dot(a1, a1), 2.0 * dot(a0, a1), dot(a0, a0) - p.radius * p.radius, out);
+            }
+            Light::Point { position, .. } => {
+                // (|p|² − r²)|y|² − (p·y)² = 0, y(t) = x(t) − P, p = M − P.
+                let pv = sub(p.center, *position);
+                let k = dot(pv, pv) - p.radius * p.radius;
+                let y0 = sub(o, *position);
+                let (py0, py1) = (dot(pv, y0), dot(pv, d));
+                roots(
+                    k * dot(d, d) - py1 * py1,
+                    2.0 * (k * dot(y0, d) - py0 * py1),
+                    k * dot(y0, y0) - py0 * py0,
+                    out,
+                );
+            }
+        }
+    }
+    if let Light::Point { position, .. } = light {
+        out.push(dot(sub(*position, o), d));
+    }
+}
+
+/// The pixel radiance of MODEL.md §3–5 along one primary ray: each piece of constant
+/// medium split at every break point of every light, the composite midpoint rule with
+/// `n` steps in `u` per sub-interval (sub-intervals no thicker than optical depth 1/2),
+/// `w = 3u² − 2u³` smoothing both ends, in each sub-interval's `w = 1 − exp(−σ(t − t_a))`; opaque particles end the ray with `S_opaque` (MODEL.md
+/// §5). `ext[i]`: particle `i` uses the extended source (front-k, MODEL.md §4); `None`:
+/// all do. Run at `n`, `2n` and `4n`, which gives its accuracy.
+pub fn brute_pixel_checked(
+    ps: &[Particle],
+    lights: &[Light],
+    o: [f64; 3],
+    d: [f64; 3],
+    bg: [f64; 3],
+    n: usize,
+    ext: Option<&[bool]>,
+) -> Brute {
+    // The midpoint rule's error expands in even powers of 1/n (Euler–Maclaurin), so one
+    // Richardson step removes the n^-2 term: R(n) = (4·B(2n) − B(n))/3. R(2n) is the
+    // answer, |R(2n) − R(n)| (far above R(2n)'s own error) its accuracy.
+    let b1 = brute_pixel_ext(ps, lights, o, d, bg, n, ext);
+    let b2 = brute_pixel_ext(ps, lights, o, d, bg, 2 * n, ext);
+    let b4 = brute_pixel_ext(ps, lights, o, d, bg, 4 * n, ext);
+    let r1 = [0, 1, 2].map(|c| (4.0 * b2[c] - b1[c]) / 3.0);
+    let r2 = [0, 1, 2].map(|c| (4.0 * b4[c] - b2[c]) / 3.0);
+    Brute {
+        rgb: r2,
+        accuracy: max_abs_diff(r1, r2),
+    }
+}
+
+/// [`brute_pixel_checked`] at `n` steps only, with every particle extended.
+pub fn brute_pixel(ps: &[Particle], lights: &[Light], o: [f64; 3], d: [f64; 3], bg: [f64; 3], n: usize) -> [f64; 3] {
+    brute_pixel_ext(ps, lights, o, d, bg, n, None)
+}
+
+fn brute_pixel_ext(
+    ps: &[Particle],
+    lights: &[Light],
+    o: [f64; 3],
+    d: [f64; 3],
+    bg: [f64; 3],
+    n: usize,
+    ext: Option<&[bool]>,
+) -> [f64; 3] {
+    let is_ext = |i: usize| ext.is_none_or(|e| e[i]) && !lights.is_empty();
+    // The first opaque entry.
+    let mut t_e = f64::INFINITY;
+    let mut hosts: Vec<usize> = Vec::new();
+    for (i, p) in ps.iter().enumerate() {
+        if p.opacity < 1.0 {
+            continue;
+        }
         if let Some((a, b)) = chord(o, d, p) {
             let a = a.max(0.0);
+            if a < b && a <= t_e {
+                if a < t_e {
+                    hosts.clear();
+                }
+                t_e = a;
+                hosts.push(i);
+            }
+        }
+    }
+    let mut cuts = vec![0.0];
+    if t_e.is_finite() {
+        cuts.push(t_e);
+    }
+    let mut chords = Vec::new();
+    for (i, p) in ps.iter().enumerate() {
+        if p.opacity >= 1.0 {
+            continue;
+        }
+        if let Some((a, b)) = chord(o, d, p) {
+            let (a, b) = (a.max(0.0), b.min(t_e));
             if a < b {
                 cuts.push(a);
                 cuts.push(b);
-                chords.push((a, b, p));
+                chords.push((a, b, i));
             }
         }
     }
     cuts.sort_by(f64::total_cmp);
+    let mut breaks = Vec::new();
+    for l in lights {
+        brute_breaks(ps, l, o, d, &mut breaks);
+    }
+    breaks.sort_by(f64::total_cmp);
     let mut tau: f64 = 0.0;
     let mut out = [0.0; 3];
     for w in cuts.windows(2) {
@@ -207,32 +423,79 @@ pub fn brute_pixel(ps: &[Particle], lights: &[Light], o: [f64; 3], d: [f64; 3], 
             continue;
         }
         let mid = 0.5 * (t0 + t1);
-        let s: f64 = chords
+        let inside: Vec<usize> = chords
             .iter()
             .filter(|(a, b, _)| *a < mid && mid < *b)
-            .map(|(_, _, p)| sigma(p))
-            .sum();
+            .map(|c| c.2)
+            .collect();
+        let s: f64 = inside.iter().map(|&i| sigma(&ps[i])).sum();
         if s == 0.0 {
             continue;
         }
+        let s_ext: f64 = inside.iter().filter(|&&i| is_ext(i)).map(|&i| sigma(&ps[i])).sum();
+        let mut simple = [0.0; 3];
+        for &i in inside.iter().filter(|&&i| !is_ext(i)) {
+            for c in 0..3 {
+                simple[c] += sigma(&ps[i]) * ps[i].color[c] / s;
+            }
+        }
         let theta = 1.0 - (-s * (t1 - t0)).exp();
         let mut acc = [0.0; 3];
-        for i in 0..n {
-            let wv = theta * (i as f64 + 0.5) / n as f64;
-            let t = t0 - (-wv).ln_1p() / s;
-            let x = [o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]];
-            let src = brute_source(ps, lights, x);
-            for c in 0..3 {
-                acc[c] += src[c] * theta / n as f64;
+        if s_ext > 0.0 {
+            // Sub-intervals between the break points inside the piece, none thicker than
+            // an optical depth of 1/2: on each, in its own w = 1 − exp(−σ(t − t_a)), the
+            // integrand is smooth and dt/dw stays within a factor 1.65.
+            let mut edges = vec![t0];
+            let steps = (s * (t1 - t0) / 0.5).ceil() as usize;
+            for k in 1..steps {
+                edges.push(t0 + (t1 - t0) * k as f64 / steps as f64);
+            }
+            edges.extend(breaks.iter().copied().filter(|&t| t > t0 && t < t1));
+            edges.push(t1);
+            edges.sort_by(f64::total_cmp);
+            for e in edges.windows(2) {
+                let (ta, tb) = (e[0], e[1]);
+                if tb <= ta {
+                    continue;
+                }
+                let ta_trans = (-s * (ta - t0)).exp();
+                let th = 1.0 - (-s * (tb - ta)).exp();
+                for k in 0..n {
+                    let u = (k as f64 + 0.5) / n as f64;
+                    let (sm, dsm) = (u * u * (3.0 - 2.0 * u), 6.0 * u * (1.0 - u));
+                    let wv = th * sm;
+                    let t = ta - (-wv).ln_1p() / s;
+                    let src = brute_source(ps, lights, at(o, d, t));
+                    for c in 0..3 {
+                        acc[c] += ta_trans * src[c] * th * dsm / n as f64;
+                    }
+                }
             }
         }
         for c in 0..3 {
-            out[c] += (-tau).exp() * acc[c];
+            out[c] += (-tau).exp() * (acc[c] * s_ext / s + simple[c] * theta);
         }
         tau += s * (t1 - t0);
     }
+    let back = if t_e.is_finite() {
+        let x_e = at(o, d, t_e);
+        let mut m = [0.0; 3];
+        for &h in &hosts {
+            let v = if is_ext(h) {
+                brute_source_opaque(ps, lights, h, x_e, d)
+            } else {
+                ps[h].color
+            };
+            for c in 0..3 {
+                m[c] += v[c] / hosts.len() as f64;
+            }
+        }
+        m
+    } else {
+        bg
+    };
     for c in 0..3 {
-        out[c] += (-tau).exp() * bg[c];
+        out[c] += (-tau).exp() * back[c];
     }
     out
 }

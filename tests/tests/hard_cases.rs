@@ -14,9 +14,30 @@ fn nearly_opaque_is_stable_and_not_the_limit() {
     // Θ = 1 − 1e-12: σr ≈ 13.8, the exact model is still visibly different from the
     // limit (MODEL.md §5), and the quadrature must stay accurate.
     check_backlit(1.0, 0.0, 1.0 - 1e-12, 1e-6);
-    let sigma = -(-(1.0 - 1e-12f64)).ln_1p() / 2.0;
-    let exact = backlit_closed_form(sigma, 2.0, 0.0, 1.0, 0.0);
-    assert!((exact - 0.5).abs() < 1e-12, "through the centre the layer is thick");
+    // The renderer's image at Θ = 1 − 1e-12 against its image of the limit Θ = 1: near
+    // the rim the layer is thin and the two differ visibly; through the centre they agree.
+    let img = |opacity: f64, x: f64| {
+        let mut cam = orthographic(10.0, 0.001);
+        cam.eye[0] = x;
+        cam.look_at[0] = x;
+        let p = prepare(scene(
+            1,
+            1,
+            cam,
+            [0.05; 3],
+            vec![directional([0.0, 0.0, -1.0], [1.0, 0.9, 0.8])],
+            vec![particle([0.0; 3], 1.0, [0.2, 0.6, 0.9], opacity)],
+        ));
+        pixel(&p, &reference(), 0, 0).rgb
+    };
+    // At x = 0.999 the chord is 0.089 long: σℓ ≈ 1.2, a thin layer.
+    let rim = max_abs_diff(img(1.0 - 1e-12, 0.999), img(1.0, 0.999));
+    assert!(rim > 1e-3, "the exact model near the rim is not the limit: {rim:e}");
+    let centre = max_abs_diff(img(1.0 - 1e-12, 0.0), img(1.0, 0.0));
+    assert!(
+        centre < rim,
+        "through the centre the layer is thick: {centre:e} vs {rim:e}"
+    );
 }
 
 #[test]
@@ -124,7 +145,7 @@ fn point_light_inside_a_particle_and_at_a_sample_point() {
     let p = prepare(sc);
     // The centre pixel's ray passes through the light itself.
     for (i, j) in [(2, 2), (3, 2), (1, 3)] {
-        let ray = p.camera.sample_ray(i, j, 0, 0);
+        let ray = p.world_ray(i, j, 0, 0);
         let brute = brute_pixel(
             &ps,
             &lights,
@@ -145,7 +166,7 @@ fn point_light_inside_a_particle_and_at_a_sample_point() {
     // At the light's own position the source is the light's intensity (MODEL.md §3).
     let src = p.source_scene();
     let mut scratch = Default::default();
-    let s = src.source(DVec3::ZERO, &[LightCandidates::default()], &mut scratch);
+    let (s, _) = src.source(DVec3::ZERO, 0.0, &[LightCandidates::default()], &mut scratch);
     assert_eq!(s, [1.0, 0.8, 0.6]);
 }
 
@@ -173,7 +194,7 @@ fn a_thousand_lights() {
         ps.clone(),
     );
     let p = prepare(sc);
-    let ray = p.camera.sample_ray(1, 1, 0, 0);
+    let ray = p.world_ray(1, 1, 0, 0);
     let brute = brute_pixel(&ps, &lights, ray.origin.to_array(), ray.dir.to_array(), [0.0; 3], 400);
     let got = pixel(&p, &RenderSettings::default(), 1, 1);
     assert!(max_abs_diff(got.rgb, brute) < 1e-4, "{:?} vs {brute:?}", got.rgb);

@@ -2,6 +2,7 @@
 
 #![allow(clippy::needless_range_loop)]
 
+mod bounds;
 mod common;
 mod determinism;
 mod distributed;
@@ -9,3 +10,4 @@ mod formats;
 mod hard_cases;
 mod invariants;
 mod model;
+mod scale;

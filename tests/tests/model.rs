@@ -19,7 +19,7 @@ fn one_sphere_closed_form_eq7() {
     let sigma = -(-0.5f64).ln_1p() / 2.0;
     for j in 0..9 {
         for i in 0..9 {
-            let ray = p.camera.sample_ray(i, j, 0, 0);
+            let ray = p.world_ray(i, j, 0, 0);
             let off2 = ray.origin.x * ray.origin.x + ray.origin.y * ray.origin.y;
             let ell = if off2 < 1.0 { 2.0 * (1.0 - off2).sqrt() } else { 0.0 };
             let theta = 1.0 - (-sigma * ell).exp();
@@ -31,7 +31,19 @@ fn one_sphere_closed_form_eq7() {
                 got.rgb
             );
             assert!((1.0 - got.transmittance - theta).abs() < 1e-14);
-            assert_eq!(got.error, 0.0, "the closed form has no quadrature error");
+            // No quadrature, but rounding: a bound that is never a bare 0, proven, tiny.
+            let err = max_abs_diff(got.rgb, want);
+            assert!(
+                got.error > 0.0 && got.error < 1e-13,
+                "closed-form bound {:e}",
+                got.error
+            );
+            assert!(
+                err <= got.error,
+                "pixel ({i}, {j}): error {err:e} above the bound {:e}",
+                got.error
+            );
+            assert!(!got.estimated, "the closed form's bound is proven");
         }
     }
     // The centre ray sees Θ_max exactly.
@@ -67,7 +79,7 @@ pub fn check_backlit(radius: f64, offset: f64, opacity: f64, tol: f64) {
     let s = reference();
     for j in 0..5 {
         for i in 0..7 {
-            let ray = p.camera.sample_ray(i, j, 0, 0);
+            let ray = p.world_ray(i, j, 0, 0);
             let (dx, dy) = ((ray.origin.x - offset) / radius, (ray.origin.y - offset) / radius);
             let off2 = dx * dx + dy * dy;
             let ell = if off2 < 1.0 {
@@ -197,39 +209,53 @@ fn check_general_scene_against_brute_force(p: kugel_shared::PreparedScene) {
     let (ps, lights, bg) = (sc.particles.clone(), sc.lights.clone(), sc.image.background);
     let s = reference();
     for (i, j) in [(2, 2), (3, 3), (4, 2), (5, 3), (3, 1), (4, 4), (1, 3)] {
-        let ray = p.camera.sample_ray(i, j, 0, 0);
-        let brute = brute_pixel(&ps, &lights, ray.origin.to_array(), ray.dir.to_array(), bg, 20_000);
+        let ray = p.world_ray(i, j, 0, 0);
+        let brute = brute_pixel_checked(&ps, &lights, ray.origin.to_array(), ray.dir.to_array(), bg, 50, None);
+        assert!(
+            brute.accuracy < 1e-8,
+            "pixel ({i}, {j}): the brute force is only good to {:e}",
+            brute.accuracy
+        );
         let got = pixel(&p, &s, i, j);
-        let err = max_abs_diff(got.rgb, brute);
-        // The brute force itself is accurate to ~1e-8 at 20,000 steps per piece.
+        let err = max_abs_diff(got.rgb, brute.rgb);
         assert!(
             err < 1e-6,
-            "pixel ({i}, {j}): {:?} vs brute force {brute:?}: {err:e}",
-            got.rgb
+            "pixel ({i}, {j}): {:?} vs brute force {:?}: {err:e}",
+            got.rgb,
+            brute.rgb
         );
         assert!(
-            err <= got.error + 2e-8,
+            err <= got.error + brute.accuracy,
             "pixel ({i}, {j}): error {err:e} above the reported bound {:e}",
             got.error
         );
     }
 }
 
+/// Gauss and Riemann errors fall as the nodes grow, measured against the independent
+/// brute force (not against the renderer itself); adaptive meets each tolerance.
 #[test]
 fn quadrature_error_falls_as_nodes_grow() {
     let sc = general_scene();
+    let (ps, lights, bg) = (sc.particles.clone(), sc.lights.clone(), sc.image.background);
     let p = prepare(sc);
     let (i, j) = (3, 3);
-    let exact = pixel(
-        &p,
-        &RenderSettings::default().with_accuracy(kugel_shared::settings::Accuracy::Reference),
-        i,
-        j,
-    )
-    .rgb;
+    let ray = p.world_ray(i, j, 0, 0);
+    let brute = brute_pixel_checked(&ps, &lights, ray.origin.to_array(), ray.dir.to_array(), bg, 50, None);
+    assert!(brute.accuracy < 1e-8, "brute force accuracy {:e}", brute.accuracy);
+    let exact = brute.rgb;
     let errs = |m: QuadratureMethod, ns: &[u32]| -> Vec<f64> {
         ns.iter()
-            .map(|&n| max_abs_diff(pixel(&p, &with_method(m, n), i, j).rgb, exact))
+            .map(|&n| {
+                let px = pixel(&p, &with_method(m, n), i, j);
+                let e = max_abs_diff(px.rgb, exact);
+                assert!(
+                    e <= px.error + brute.accuracy,
+                    "{m:?} {n}: error {e:e} above bound {:e}",
+                    px.error
+                );
+                e
+            })
             .collect()
     };
     let g = errs(QuadratureMethod::Gauss, &[1, 2, 4, 8, 16]);
@@ -250,7 +276,7 @@ fn quadrature_error_falls_as_nodes_grow() {
             let px = pixel(&p, &s, i, j);
             let e = max_abs_diff(px.rgb, exact);
             assert!(
-                e <= px.error + 1e-9,
+                e <= px.error + brute.accuracy,
                 "tolerance {tol}: error {e:e} above bound {:e}",
                 px.error
             );
@@ -259,6 +285,10 @@ fn quadrature_error_falls_as_nodes_grow() {
         })
         .collect();
     assert!(adaptive[2] <= adaptive[0], "{adaptive:?}");
+    assert!(
+        adaptive[2] > 0.0 && adaptive[2] < 1e-6,
+        "reference is within 1e-6: {adaptive:?}"
+    );
 }
 
 /// `front_k = 0` is the simple model everywhere: the same as rendering without lights.
@@ -280,19 +310,85 @@ fn front_k_zero_is_the_simple_model() {
     }
 }
 
-/// The seed's front-k approximation moves towards the exact image as k grows.
+/// Each k of the seed's front-k approximation agrees with the brute force given the ranking of MODEL.md §4 (entry `t`,
+/// unclipped, ties by index) computed here independently.
 #[test]
-fn front_k_converges_to_exact() {
-    let p = prepare(general_scene());
-    let exact = pixel(&p, &RenderSettings::default(), 3, 3).rgb;
-    let err = |k| {
-        let s = RenderSettings {
-            front_k: FrontK::First(k),
-            ..RenderSettings::default()
-        };
-        max_abs_diff(pixel(&p, &s, 3, 3).rgb, exact)
+fn front_k_ranks_by_entry_and_matches_brute_force() {
+    let sc = general_scene();
+    let (ps, lights, bg) = (sc.particles.clone(), sc.lights.clone(), sc.image.background);
+    let p = prepare(sc);
+    let mut tested = 0;
+    for (i, j) in [(3, 3), (4, 2), (2, 2)] {
+        let ray = p.world_ray(i, j, 0, 0);
+        let (o, d) = (ray.origin.to_array(), ray.dir.to_array());
+        // The chords this ray crosses, by (entry, index).
+        let mut hits: Vec<(f64, usize)> = ps
+            .iter()
+            .enumerate()
+            .filter_map(|(k, q)| {
+                let f = [o[0] - q.center[0], o[1] - q.center[1], o[2] - q.center[2]];
+                let b = f[0] * d[0] + f[1] * d[1] + f[2] * d[2];
+                let disc = b * b - (f[0] * f[0] + f[1] * f[1] + f[2] * f[2] - q.radius * q.radius);
+                (disc > 0.0 && -b + disc.sqrt() > 0.0).then(|| (-b - disc.sqrt(), k))
+            })
+            .collect();
+        hits.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let exact = pixel(&p, &reference(), i, j).rgb;
+        for k in 0..=hits.len() {
+            let mut ext = vec![false; ps.len()];
+            for h in hits.iter().take(k) {
+                ext[h.1] = true;
+            }
+            let s = RenderSettings {
+                front_k: FrontK::First(k as u64),
+                ..reference()
+            };
+            let got = pixel(&p, &s, i, j);
+            let brute = brute_pixel_checked(&ps, &lights, o, d, bg, 50, Some(&ext));
+            let err = max_abs_diff(got.rgb, brute.rgb);
+            assert!(
+                err <= got.error + brute.accuracy && err < 2e-6,
+                "pixel ({i}, {j}), k = {k}: {:?} vs brute force {:?} ({err:e}, bound {:e})",
+                got.rgb,
+                brute.rgb,
+                got.error
+            );
+            let to_exact = max_abs_diff(got.rgb, exact);
+            if k == hits.len() {
+                assert_eq!(to_exact, 0.0, "k = hits is the exact model, bit for bit");
+            }
+            tested += (k > 0 && k < hits.len()) as usize;
+        }
+    }
+    assert!(tested > 0, "some ray crosses two or more particles");
+}
+
+/// The tie rule of MODEL.md §4: two particles entered at the same `t` (same centre and
+/// radius) rank by input index, so `front_k = 1` extends the first of them only.
+#[test]
+fn front_k_ties_go_to_the_lower_index() {
+    let lights = vec![directional([0.3, -1.0, -0.5], [1.0, 1.0, 1.0])];
+    let ps = vec![
+        particle([0.0; 3], 1.0, [0.9, 0.1, 0.1], 0.6),
+        particle([0.0; 3], 1.0, [0.1, 0.1, 0.9], 0.6),
+        particle([0.0, 1.6, -0.5], 0.6, [0.5, 0.5, 0.5], 0.9),
+    ];
+    let sc = scene(1, 1, orthographic(5.0, 0.01), [0.0; 3], lights.clone(), ps.clone());
+    let p = prepare(sc);
+    let s = RenderSettings {
+        front_k: FrontK::First(1),
+        ..reference()
     };
-    let e: Vec<f64> = (0..4).map(err).collect();
-    assert!(e[0] > 1e-3, "the simple model differs visibly here: {e:?}");
-    assert_eq!(e[3], 0.0, "k >= number of crossed particles is exact: {e:?}");
+    let got = pixel(&p, &s, 0, 0);
+    let ray = p.world_ray(0, 0, 0, 0);
+    let (o, d) = (ray.origin.to_array(), ray.dir.to_array());
+    let first = brute_pixel_checked(&ps, &lights, o, d, [0.0; 3], 50, Some(&[true, false, false]));
+    let second = brute_pixel_checked(&ps, &lights, o, d, [0.0; 3], 50, Some(&[false, true, false]));
+    let (e1, e2) = (max_abs_diff(got.rgb, first.rgb), max_abs_diff(got.rgb, second.rgb));
+    assert!(
+        e1 <= got.error + first.accuracy,
+        "lower index extended: {e1:e} (bound {:e})",
+        got.error
+    );
+    assert!(e2 > 1e-3, "the two choices differ visibly here: {e2:e}");
 }

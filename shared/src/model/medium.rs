@@ -9,16 +9,37 @@
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
-use crate::geometry::Sphere;
+use crate::geometry::{Sphere, U};
 
 /// A chord of sphere `index` along a ray: `t ∈ [t_in, t_out]`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Chord {
     pub t_in: f64,
     pub t_out: f64,
+    /// `t_out − t_in` as accurately as the geometry knows it: `2·half` from the
+    /// discriminant while the chord is whole, the difference once it is clipped
+    /// (docs/MODEL.md §9.1). Never the difference of two large, nearly equal end points.
+    pub len: f64,
+    /// A bound on each end point's error (docs/MODEL.md §9.1).
+    pub err: f64,
     pub index: u32,
     /// Uses the extended source (front-k, MODEL.md §4). Always true on secondary rays.
     pub ext: bool,
+}
+
+impl Chord {
+    /// The chord of a [`crate::geometry::Hit`] with positive half-length.
+    #[inline]
+    pub fn from_hit(h: &crate::geometry::Hit, index: u32, ext: bool) -> Chord {
+        Chord {
+            t_in: h.t_in,
+            t_out: h.t_out,
+            len: 2.0 * h.half,
+            err: h.err,
+            index,
+            ext,
+        }
+    }
 }
 
 /// Sort chords by `(t_in, index)` (MODEL.md §8).
@@ -39,6 +60,11 @@ pub struct Piece {
     pub emit_simple: [f64; 3],
     /// `ε_k / σ_k` over all particles: the colour of the simple model on this piece.
     pub color: [f64; 3],
+    /// `Δ_k`, the piece's length (a chord's `len` where the piece is one whole chord).
+    pub len: f64,
+    /// A bound on the relative error of `σ_k`, `σ_ext` and the colour sums from the
+    /// running sums of an overlap (0 for a piece of one particle).
+    pub rel_err: f64,
 }
 
 /// Running sums over the chords that cover the current point of a sweep.
@@ -136,6 +162,9 @@ impl ActiveSums {
             let inv = 1.0 / self.sigma;
             [self.emit_all[0] * inv, self.emit_all[1] * inv, self.emit_all[2] * inv]
         };
+        // The running sums' bound, the rounding of a fresh sum over the members, and
+        // of the division for the colour.
+        let rel_err = self.err / self.sigma + (self.members.len() as f64 + 2.0) * 2.0 * U;
         Piece {
             t0,
             t1,
@@ -143,6 +172,8 @@ impl ActiveSums {
             sigma_ext: self.sigma_ext,
             emit_simple: self.emit_simple,
             color,
+            len: t1 - t0,
+            rel_err,
         }
     }
 }
@@ -186,6 +217,8 @@ impl Sweep {
                         sigma_ext: if c.ext { s.sigma } else { 0.0 },
                         emit_simple: if c.ext { [0.0; 3] } else { s.color.map(|x| s.sigma * x) },
                         color: s.color,
+                        len: c.len,
+                        rel_err: 0.0,
                     });
                 }
             }
@@ -272,8 +305,12 @@ pub fn clip_and_cut_between(
     let mut inside = false;
     for c in chords.iter_mut() {
         let raw_in = c.t_in;
-        c.t_in = c.t_in.max(d_min);
-        c.t_out = c.t_out.min(d_max);
+        if c.t_in < d_min || c.t_out > d_max {
+            // Clipped: the length is now the difference of the clipped end points.
+            c.t_in = c.t_in.max(d_min);
+            c.t_out = c.t_out.min(d_max);
+            c.len = c.t_out - c.t_in;
+        }
         if spheres[c.index as usize].is_opaque() && c.t_in < c.t_out && c.t_in <= t_o {
             if c.t_in < t_o {
                 inside = false;
@@ -295,7 +332,10 @@ pub fn clip_and_cut_between(
     opaque.sort_unstable_by_key(|c| c.index);
     chords.retain(|c| c.t_in < t_o && !spheres[c.index as usize].is_opaque());
     for c in chords.iter_mut() {
-        c.t_out = c.t_out.min(t_o);
+        if c.t_out > t_o {
+            c.t_out = t_o;
+            c.len = c.t_out - c.t_in;
+        }
     }
     sort_chords(chords);
     Some(OpaqueHit { t: t_o, inside })
@@ -316,50 +356,87 @@ pub fn mean_color(opaque: &[Chord], spheres: &[Sphere]) -> [f64; 3] {
 
 /// The simple model over pieces (MODEL.md §2) with radiance `background` entering at
 /// the far end: `L = B·T(0, D) + Σ_k T(0, t_k) · C_k · Θ_k`, `Θ_k = −expm1(−σ_k Δ_k)`.
-/// Returns `L` and `T(0, D)`.
+/// Returns the running sums: `L`, `T(0, D)` and the error terms of docs/MODEL.md §8.
 ///
 /// The transmittance is carried as the product `T(0, t_k+1) = T(0, t_k) · (1 − Θ_k)`,
 /// one `expm1` per piece; its rounding is absolute (below 1e-16 per piece), which is what
 /// the error of a radiance bounded by `L_scale` needs.
-pub fn simple_radiance(pieces: &[Piece], background: [f64; 3]) -> ([f64; 3], f64) {
+pub fn simple_radiance(pieces: &[Piece], background: [f64; 3]) -> Radiance {
     let mut acc = Radiance::default();
     for p in pieces {
-        acc.add(p.sigma * (p.t1 - p.t0), p.color);
+        acc.add_piece(p);
     }
     acc.finish(background)
 }
 
 /// The running sums of [`simple_radiance`], shared with the secondary rays' fast path
-/// so that both give the same bits.
-pub(crate) struct Radiance {
-    pub(crate) l: [f64; 3],
-    pub(crate) t: f64,
+/// so that both give the same bits, and the error terms that go with them
+/// (docs/MODEL.md §9.2, §9.3).
+#[derive(Clone, Copy, Debug)]
+pub struct Radiance {
+    /// `L`, then (after [`Radiance::finish`]) with the background.
+    pub l: [f64; 3],
+    /// The transmittance so far.
+    pub t: f64,
+    /// Pieces added: the arithmetic's rounding is `(6n + 8)·u·L_scale` (§9.3).
+    pub n: u32,
+    /// Weight on the range of the inputs (`max_c (hi_c − lo_c)`): optical depth that
+    /// may be wrong, from chord errors and the sums of overlaps (§9.2).
+    pub g: f64,
+    /// Weight on `L_scale`: the colour sums' relative errors (§9.2).
+    pub c: f64,
 }
 
 impl Default for Radiance {
     fn default() -> Self {
-        Radiance { l: [0.0; 3], t: 1.0 }
+        Radiance {
+            l: [0.0; 3],
+            t: 1.0,
+            n: 0,
+            g: 0.0,
+            c: 0.0,
+        }
     }
 }
 
 impl Radiance {
     /// A piece of optical depth `od` and colour `color`.
     #[inline]
-    pub(crate) fn add(&mut self, od: f64, color: [f64; 3]) {
+    pub fn add(&mut self, od: f64, color: [f64; 3]) {
         let theta = -libm::expm1(-od);
         let w = self.t * theta;
         for c in 0..3 {
             self.l[c] += w * color[c];
         }
         self.t *= 1.0 - theta;
+        self.n += 1;
+    }
+
+    /// A piece of the sweep, with its sums' error: `σ_k` off by `rel_err` moves the
+    /// optical depth by `rel_err·σ_k·Δ_k`, the colour by `2·rel_err·L_scale`.
+    #[inline]
+    pub fn add_piece(&mut self, p: &Piece) {
+        if p.rel_err > 0.0 {
+            let od = p.sigma * p.len;
+            self.g += self.t * (p.rel_err * od).min(1.0);
+            self.c += self.t * -libm::expm1(-od) * 2.0 * p.rel_err;
+        }
+        self.add(p.sigma * p.len, p.color);
     }
 
     #[inline]
-    pub(crate) fn finish(mut self, background: [f64; 3]) -> ([f64; 3], f64) {
+    pub fn finish(mut self, background: [f64; 3]) -> Radiance {
         for c in 0..3 {
             self.l[c] += self.t * background[c];
         }
-        (self.l, self.t)
+        self
+    }
+
+    /// The bound on `|L − L_exact|` (largest channel) from these sums: the optical-depth
+    /// and colour terms plus the arithmetic's rounding (docs/MODEL.md §9.2, §9.3).
+    #[inline]
+    pub fn error(&self, range: f64, l_scale: f64) -> f64 {
+        range * self.g.min(1.0) + l_scale * (self.c + (6.0 * self.n as f64 + 8.0) * U)
     }
 }
 
@@ -372,6 +449,8 @@ mod tests {
         Chord {
             t_in,
             t_out,
+            len: t_out - t_in,
+            err: 0.0,
             index,
             ext,
         }

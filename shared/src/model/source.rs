@@ -8,7 +8,7 @@ use glam::DVec3;
 use super::candidates::LightCandidates;
 use super::medium::{clip_and_cut_between, mean_color, Chord, Piece, Radiance, Sweep};
 use crate::bvh::Bvh;
-use crate::geometry::{chord, Sphere};
+use crate::geometry::{chord_hit, Sphere, U};
 use crate::lightgrid::LightGrid;
 
 /// A light as the model uses it.
@@ -59,6 +59,10 @@ pub struct SourceScene<'a> {
     /// A secondary ray that walks the tree stops where its transmittance falls to this
     /// (0: never); see [`SourceScene::light_radiance`].
     pub walk_stop: f64,
+    /// `max_c (hi_c − lo_c)` over the inputs, and `L_scale` (MODEL.md §5, §6): what the
+    /// error terms of docs/MODEL.md §9 are weighted by.
+    pub range: f64,
+    pub l_scale: f64,
 }
 
 /// Scratch space for source evaluations, reused across samples.
@@ -73,7 +77,9 @@ pub struct SourceScratch {
 impl SourceScene<'_> {
     /// Collect the chords of the secondary ray `x + s·l` that meet `s ∈ (s_a, s_b)`, a
     /// segment of its length (`0 ≤ s_a < s_b ≤ d`), from `cands` (or the tree), leaving
-    /// out sphere `skip`.
+    /// out sphere `skip`. `lam0` is the ray's lateral uncertainty at `x`; the chords' own
+    /// errors and those of near misses go into `g` (weights on the range, docs/MODEL.md
+    /// §9.2), opaque spheres' near misses as a whole range.
     pub(crate) fn secondary_chords(
         &self,
         x: DVec3,
@@ -81,7 +87,9 @@ impl SourceScene<'_> {
         (s_a, s_b): (f64, f64),
         cands: &LightCandidates,
         skip: Option<u32>,
+        lam0: f64,
         out: &mut Vec<Chord>,
+        g: &mut f64,
     ) {
         out.clear();
         let spheres = self.spheres;
@@ -90,14 +98,16 @@ impl SourceScene<'_> {
                 return;
             }
             let s = &spheres[i as usize];
-            if let Some((t_in, t_out)) = chord(x, l, s.center, s.radius) {
-                if t_out > s_a && t_in < s_b {
-                    out.push(Chord {
-                        t_in,
-                        t_out,
-                        index: i,
-                        ext: true,
-                    });
+            if let Some(h) = chord_hit(x, l, s.center, s.radius, lam0) {
+                // Moving one end by err changes the optical depth by σ·err at most; an
+                // opaque chord's entry is counted where the ray stops, its near miss as a
+                // whole range (min(1, ∞) = 1).
+                let counts = !(h.half > 0.0 && s.is_opaque());
+                if counts && h.t_out + h.err > s_a && h.t_in - h.err < s_b {
+                    *g += (2.0 * s.sigma * h.err).min(1.0);
+                }
+                if h.half > 0.0 && h.t_out > s_a && h.t_in < s_b {
+                    out.push(Chord::from_hit(&h, i, true));
                 }
             }
         };
@@ -108,45 +118,53 @@ impl SourceScene<'_> {
     }
 
     /// `L_j(x)`: the simple model along the secondary ray from `x` to light `j`, with the
-    /// light as background (MODEL.md §3). An opaque particle on the way is the
-    /// background instead, with its colour (§5).
+    /// light as background (MODEL.md §3), and a bound on its error (largest channel,
+    /// docs/MODEL.md §9.2–8.3). An opaque particle on the way is the background instead,
+    /// with its colour (§5). `lam_x` bounds how far `x` may lie from the real point.
     ///
     /// With a candidate list (or `walk_stop = 0`) the ray is one segment. Without one it
     /// walks the tree front to back in segments that double in length and stops once
     /// `T(x, s) ≤ walk_stop`: what lies beyond is then replaced by the light's intensity,
-    /// which changes `L_j` by at most `walk_stop · range`. In a dense medium (a liquid
-    /// drawn at van der Waals radii) a secondary ray crosses hundreds of overlapping
-    /// spheres, of which the first few dozen decide `L_j`.
+    /// which changes `L_j` by at most `walk_stop · range` (the caller counts that). In a
+    /// dense medium (a liquid drawn at van der Waals radii) a secondary ray crosses
+    /// hundreds of overlapping spheres, of which the first few dozen decide `L_j`.
     pub fn light_radiance(
         &self,
         x: DVec3,
+        lam_x: f64,
         j: usize,
         cands: &LightCandidates,
         skip: Option<u32>,
         s: &mut SourceScratch,
-    ) -> [f64; 3] {
+    ) -> ([f64; 3], f64) {
         let light = &self.lights[j];
         let Some((l, d)) = light.secondary(x) else {
-            return light.intensity;
+            return (light.intensity, 0.0);
+        };
+        // The direction towards a point light carries the rounding of P − x.
+        let lam0 = match light.kind {
+            LightKind::Directional { .. } => lam_x,
+            LightKind::Point { position } => lam_x + 2.0 * U * (x.abs().max_element() + position.abs().max_element()),
         };
         // The segments: [0, d] whole, or from 0 in steps of diag/64, 2·diag/64, … up to
-        // where the ray leaves the scene's box (padded: nothing lies beyond).
+        // where the ray leaves the scene's box (padded: nothing lies beyond). The scene
+        // is of unit size after preparation (docs/MODEL.md §9.5), so diag/64 > 0.
         let (mut end, mut len) = (d, f64::INFINITY);
         if cands.list().is_none() && self.walk_stop > 0.0 {
             let Some((lo, hi)) = self.bvh.bounds() else {
-                return light.intensity;
+                return (light.intensity, 0.0);
             };
             let diag = (hi - lo).length();
             end = d.min(((lo + hi) * 0.5 - x).dot(l) + diag);
-            // Never 0 (a scene of subnormal size): the segments must grow to reach the end.
-            len = (diag / 64.0).max(f64::MIN_POSITIVE);
+            len = diag / 64.0;
         }
         let spheres = self.spheres;
         let mut acc = Radiance::default();
+        let mut g = 0.0;
         let mut s_a = 0.0f64;
         while s_a < end {
             let s_b = if s_a + len >= end { end } else { s_a + len };
-            self.secondary_chords(x, l, (s_a, s_b), cands, skip, &mut s.chords);
+            self.secondary_chords(x, l, (s_a, s_b), cands, skip, lam0, &mut s.chords, &mut g);
             let hit = clip_and_cut_between(&mut s.chords, spheres, s_a, s_b, &mut s.opaque);
             if s.chords.windows(2).all(|w| w[1].t_in >= w[0].t_out) {
                 // Chords that do not overlap are the pieces the sweep would make: the
@@ -154,18 +172,24 @@ impl SourceScene<'_> {
                 for c in &s.chords {
                     let sp = &spheres[c.index as usize];
                     if sp.sigma > 0.0 {
-                        acc.add(sp.sigma * (c.t_out - c.t_in), sp.color);
+                        acc.add(sp.sigma * c.len, sp.color);
                     }
                 }
             } else {
                 s.pieces.clear();
                 s.sweep.pieces(&s.chords, spheres, &mut s.pieces);
                 for p in &s.pieces {
-                    acc.add(p.sigma * (p.t1 - p.t0), p.color);
+                    acc.add_piece(p);
                 }
             }
             if hit.is_some() {
-                return acc.finish(mean_color(&s.opaque, spheres)).0;
+                // The opaque entry may be off by its chord's error: the medium in front
+                // of it (at most every chord's σ) by as much.
+                let e = s.opaque.iter().map(|c| c.err).fold(0.0, f64::max);
+                let front: f64 = s.chords.iter().map(|c| spheres[c.index as usize].sigma).sum();
+                g += (e * front).min(1.0);
+                let acc = acc.finish(mean_color(&s.opaque, spheres));
+                return (acc.l, acc.error(self.range, self.l_scale) + self.range * g.min(1.0));
             }
             if acc.t <= self.walk_stop {
                 break;
@@ -173,53 +197,70 @@ impl SourceScene<'_> {
             s_a = s_b;
             len *= 2.0;
         }
-        acc.finish(light.intensity).0
+        let acc = acc.finish(light.intensity);
+        (acc.l, acc.error(self.range, self.l_scale) + self.range * g.min(1.0))
     }
 
-    /// `S(x) = (1/m) Σ_j L_j(x)` (MODEL.md §3, seed eq. 14).
-    pub fn source(&self, x: DVec3, cands: &[LightCandidates], s: &mut SourceScratch) -> [f64; 3] {
+    /// `S(x) = (1/m) Σ_j L_j(x)` (MODEL.md §3, seed eq. 14), and a bound on its error.
+    pub fn source(&self, x: DVec3, lam_x: f64, cands: &[LightCandidates], s: &mut SourceScratch) -> ([f64; 3], f64) {
         let mut sum = [0.0; 3];
+        let mut err = 0.0;
         for j in 0..self.lights.len() {
-            let l = self.light_radiance(x, j, &cands[j], None, s);
+            let (l, e) = self.light_radiance(x, lam_x, j, &cands[j], None, s);
             for c in 0..3 {
                 sum[c] += l[c];
             }
+            err += e;
         }
         let m = self.lights.len() as f64;
-        [sum[0] / m, sum[1] / m, sum[2] / m]
+        (
+            [sum[0] / m, sum[1] / m, sum[2] / m],
+            err / m + (m + 2.0) * U * self.l_scale,
+        )
     }
 
     /// The opaque limit `S_opaque(x_e)` of MODEL.md §5 for the primary ray `dir`
-    /// entering opaque sphere `host` at `x_e`:
+    /// entering opaque sphere `host` at `x_e`, and a bound on its error:
     ///
     /// `(1/m) Σ_j [μ_j/(μ_j+μ_v) · L'_j(x_e) + μ_v/(μ_j+μ_v) · C]` for `μ_j > 0`, else `C`,
     /// with `μ_v = −d·n`, `μ_j = ℓ_j·n` and `L'_j` leaving the host out.
+    ///
+    /// `x_e` may be `lam_x` off, so the normal `δn ≤ 2·lam_x/r + 4u` and each `μ` by
+    /// `δμ ≤ δn + 3u`; the weight `a = μ_j/(μ_j+μ_v)` then moves by at most
+    /// `δμ/(μ_j+μ_v)` (also across `μ_j = 0`, where the formula switches to `C`), which
+    /// moves the term by that times the range (docs/MODEL.md §9.4).
     pub fn source_opaque(
         &self,
         x_e: DVec3,
+        lam_x: f64,
         dir: DVec3,
         host: u32,
         cands: &[LightCandidates],
         s: &mut SourceScratch,
-    ) -> [f64; 3] {
+    ) -> ([f64; 3], f64) {
         let sphere = &self.spheres[host as usize];
         let n = ((x_e - sphere.center) / sphere.radius).normalize();
         // The entry point of a ray that hits the sphere has −d·n ≥ 0; a grazing entry
         // (μ_v = 0) weights every lit term entirely to L'_j, as the formula says.
         let mu_v = (-dir.dot(n)).max(0.0);
+        let d_mu = 2.0 * lam_x / sphere.radius + 7.0 * U;
         let c = sphere.color;
         let mut sum = [0.0; 3];
+        let mut err = 0.0;
         for j in 0..self.lights.len() {
             let light = &self.lights[j];
             let term = match light.secondary(x_e) {
                 Some((l, _)) => {
                     let mu_j = l.dot(n);
+                    let da = (d_mu / (mu_j.max(0.0) + mu_v)).min(1.0);
                     if mu_j > 0.0 {
-                        let lj = self.light_radiance(x_e, j, &cands[j], Some(host), s);
+                        let (lj, e) = self.light_radiance(x_e, lam_x, j, &cands[j], Some(host), s);
                         let a = mu_j / (mu_j + mu_v);
                         let b = mu_v / (mu_j + mu_v);
+                        err += a * e + (da + 4.0 * U) * self.range;
                         [a * lj[0] + b * c[0], a * lj[1] + b * c[1], a * lj[2] + b * c[2]]
                     } else {
+                        err += da * self.range;
                         c
                     }
                 }
@@ -231,6 +272,9 @@ impl SourceScene<'_> {
             }
         }
         let m = self.lights.len() as f64;
-        [sum[0] / m, sum[1] / m, sum[2] / m]
+        (
+            [sum[0] / m, sum[1] / m, sum[2] / m],
+            err / m + (m + 4.0) * U * self.l_scale,
+        )
     }
 }

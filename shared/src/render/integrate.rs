@@ -4,6 +4,7 @@
 
 use super::{PreparedScene, Rules, Sample, Scratch};
 use crate::camera::Ray;
+use crate::geometry::U;
 use crate::model::{tangencies, LightCandidates, LightKind, Piece, SourceScene, SourceScratch};
 use crate::quadrature::{adaptive, apply_rule, Substitution};
 use crate::settings::QuadratureMethod;
@@ -14,6 +15,7 @@ pub(super) fn integrate_extended(
     scene: &PreparedScene,
     rules: &Rules,
     ray: &Ray,
+    lam0: f64,
     t_opaque: Option<f64>,
     sc: &mut Scratch,
 ) -> Sample {
@@ -21,20 +23,22 @@ pub(super) fn integrate_extended(
     // transmittance cut-off, a hundredth for secondary rays that stop early, the rest
     // for the quadrature.
     let budget = rules.tolerance * scene.l_scale;
-    let range = (0..3).map(|c| scene.hi[c] - scene.lo[c]).fold(0.0f64, f64::max);
+    let range = scene.range;
     let walk_err = 0.01 * budget;
     let src = SourceScene {
         walk_stop: if range > 0.0 { walk_err / range } else { 1.0 },
         ..scene.source_scene()
     };
     let at = |t: f64| ray.origin + t * ray.dir;
+    // How far the point x(t) may lie from the real one (docs/MODEL.md §9.1).
+    let lam_at = |t: f64, x: glam::DVec3| lam0 + 8.0 * U * (t.abs() + x.abs().max_element());
     let mut out = Sample::default();
     // Optical depth in front of each piece, and the weight of the extended source.
     let mut w_sum = 0.0;
     {
         let mut tau = 0.0;
         for p in &sc.pieces {
-            let od = p.sigma * (p.t1 - p.t0);
+            let od = p.sigma * p.len;
             if p.sigma_ext > 0.0 {
                 w_sum += libm::exp(-tau) * (p.sigma_ext / p.sigma) * -libm::expm1(-od);
             }
@@ -53,7 +57,7 @@ pub(super) fn integrate_extended(
     let mut tau = 0.0;
     for p in &pieces {
         sc.taus.push(tau);
-        tau += p.sigma * (p.t1 - p.t0);
+        tau += p.sigma * p.len;
     }
     sc.taus.push(tau);
     let taus = std::mem::take(&mut sc.taus);
@@ -65,7 +69,13 @@ pub(super) fn integrate_extended(
     }
     for k in 0..n {
         let p = &pieces[k];
-        let (trans, theta) = (libm::exp(-taus[k]), -libm::expm1(-p.sigma * (p.t1 - p.t0)));
+        let (trans, theta) = (libm::exp(-taus[k]), -libm::expm1(-p.sigma * p.len));
+        // The overlap sums' rounding (docs/MODEL.md §9.2): the optical depth and the
+        // colours may be off by rel_err of themselves.
+        if p.rel_err > 0.0 {
+            out.error +=
+                trans * ((p.rel_err * p.sigma * p.len).min(1.0) * range + theta * 2.0 * p.rel_err * scene.l_scale);
+        }
         if k >= cut || p.sigma_ext == 0.0 {
             // The simple source (all of it, past the cut-off).
             for c in 0..3 {
@@ -82,25 +92,26 @@ pub(super) fn integrate_extended(
             out.rgb[c] += trans * p.emit_simple[c] / p.sigma * theta;
         }
         piece_candidates(scene, &src, ray, p.t0, p.t1, sc);
+        let pm = PieceMap {
+            piece: p,
+            tau0: taus[k],
+            tau1: taus[k + 1],
+            lam0,
+        };
         // Secondary rays through the tree stop early, each changing S by at most
         // walk_err (SourceScene::light_radiance), over this piece's weight T(0, t_k)·Θ_k.
         if sc.cands.iter().any(|c| c.list().is_none()) {
             out.error += p.sigma_ext / p.sigma * trans * theta * walk_err;
         }
         let (j, err) = if rules.method == QuadratureMethod::Riemann {
-            let (j, e) = riemann_piece(&src, rules, ray, p, theta, range, &sc.cands, &mut sc.source, &mut out);
+            let (j, e) = riemann_piece(&src, rules, ray, &pm, theta, scene, &sc.cands, &mut sc.source, &mut out);
             (j.map(|v| trans * v), trans * e)
         } else {
-            let map = PieceMap {
-                piece: p,
-                tau0: taus[k],
-                tau1: taus[k + 1],
-            };
             integrate_piece(
                 &src,
                 rules,
                 ray,
-                &map,
+                &pm,
                 density,
                 range,
                 &sc.breaks,
@@ -123,6 +134,7 @@ pub(super) fn integrate_extended(
         Some(t) => {
             // T(0, t_e) · S_opaque(x_e), the mean over opaque particles entered together.
             let x_e = at(t);
+            let lam_e = lam_at(t, x_e);
             let mut sum = [0.0; 3];
             if !cut && sc.opaque.iter().any(|o| o.ext) {
                 piece_candidates(scene, &src, ray, t, t, sc);
@@ -131,11 +143,14 @@ pub(super) fn integrate_extended(
                 }
             }
             let opaque = std::mem::take(&mut sc.opaque);
+            let mut err = 0.0f64;
             for o in &opaque {
                 let ext = o.ext;
                 let v = if ext && !cut {
                     out.evaluations += scene.lights.len() as u32;
-                    src.source_opaque(x_e, ray.dir, o.index, &sc.cands, &mut sc.source)
+                    let (v, e) = src.source_opaque(x_e, lam_e, ray.dir, o.index, &sc.cands, &mut sc.source);
+                    err = err.max(e);
+                    v
                 } else {
                     scene.spheres[o.index as usize].color
                 };
@@ -148,6 +163,7 @@ pub(super) fn integrate_extended(
             for c in 0..3 {
                 out.rgb[c] += trans * sum[c] / n;
             }
+            out.error += trans * err;
             out.transmittance = 0.0;
         }
         None => {
@@ -157,6 +173,11 @@ pub(super) fn integrate_extended(
             out.transmittance = trans;
         }
     }
+    // The arithmetic's rounding (docs/MODEL.md §9.3): every sum here is of non-negative
+    // terms weighted by at most 1 in all, each term with a few roundings of its own; the
+    // 128 covers the rules' weights, whose sums are within 90u of 1.
+    out.error +=
+        (8.0 * n as f64 + 2.0 * out.evaluations as f64 + 64.0 * out.intervals as f64 + 128.0) * U * scene.l_scale;
     out
 }
 
@@ -203,42 +224,45 @@ fn piece_candidates(scene: &PreparedScene, src: &SourceScene<'_>, ray: &Ray, t0:
 
 /// The seed's eq. 13 on one piece, in t: `n` equal steps, the integrand
 /// `σ S(x(t)) e^{−σ(t − t_k)}` at each step's start. Returns `J_k` (without the
-/// transmittance in front of the piece) and an estimate from the `n/2`-step sum on every
-/// other node (`Θ_k` times the range of the source for `n = 1`).
+/// transmittance in front of the piece) and a proven bound on its error: the exact
+/// `J_k = ∫_0^{Θ_k} S dw` lies in `[Θ_k·lo_c, Θ_k·hi_c]` per channel (MODEL.md §5), so
+/// the sum is at most its distance to the far end of that interval away. The sum itself
+/// is not a convex combination and may leave the bounds (MODEL.md §5 exempts it); the
+/// bound still binds (docs/MODEL.md §9.6).
 fn riemann_piece(
     src: &SourceScene<'_>,
     rules: &Rules,
     ray: &Ray,
-    p: &Piece,
+    map: &PieceMap<'_>,
     theta: f64,
-    range: f64,
+    scene: &PreparedScene,
     cands: &[LightCandidates],
     scratch: &mut SourceScratch,
     stats: &mut Sample,
 ) -> ([f64; 3], f64) {
+    let p = map.piece;
     let n = rules.riemann_n;
-    let dt = (p.t1 - p.t0) / n as f64;
+    let dt = p.len / n as f64;
     let mut total = [0.0; 3];
-    let mut half = [0.0; 3];
     for i in 0..n {
         let t = p.t0 + i as f64 * dt;
         stats.evaluations += cands.len() as u32;
-        let s = src.source(ray.origin + t * ray.dir, cands, scratch);
+        let x = ray.origin + t * ray.dir;
+        let (s, _) = src.source(x, map.lam_at(t, x), cands, scratch);
         let g = p.sigma * libm::exp(-p.sigma * (t - p.t0)) * dt;
         for c in 0..3 {
             total[c] += g * s[c];
-            if i % 2 == 0 {
-                half[c] += 2.0 * g * s[c];
-            }
         }
     }
     stats.intervals += 1;
-    let err = if n >= 2 {
-        (0..3).map(|c| (total[c] - half[c]).abs()).fold(0.0, f64::max)
-    } else {
-        theta * range
-    };
-    (total, err)
+    let err = (0..3)
+        .map(|c| {
+            (total[c] - theta * scene.lo[c])
+                .abs()
+                .max((theta * scene.hi[c] - total[c]).abs())
+        })
+        .fold(0.0, f64::max);
+    (total, err * (1.0 + 8.0 * U) + 4.0 * U * theta * scene.l_scale)
 }
 
 /// One piece in the global transmittance variable `w = 1 − T(0, t)`: on it
@@ -249,9 +273,16 @@ struct PieceMap<'a> {
     /// Optical depth at the piece's start and end.
     tau0: f64,
     tau1: f64,
+    /// The primary ray's lateral uncertainty at its origin.
+    lam0: f64,
 }
 
 impl PieceMap<'_> {
+    /// How far `x = x(t)` may lie from the real point (docs/MODEL.md §9.1).
+    fn lam_at(&self, t: f64, x: glam::DVec3) -> f64 {
+        self.lam0 + 8.0 * U * (t.abs() + x.abs().max_element())
+    }
+
     /// `t(w)`: `τ = −log1p(−w)`, `t = t_k + (τ − τ_k)/σ_k`.
     fn t_of_w(&self, w: f64) -> f64 {
         let p = self.piece;
@@ -320,9 +351,16 @@ fn integrate_light(
     let w_start = -libm::expm1(-map.tau0);
     let w_end = -libm::expm1(-map.tau1);
     let evaluations = std::cell::Cell::new(0u32);
+    // The largest error bound of any L_j value used: with positive weights summing to
+    // the sub-interval's width, the rule's value moves by at most width times that.
+    let eval_err = std::cell::Cell::new(0.0f64);
     let mut eval = |w: f64| {
         evaluations.set(evaluations.get() + 1);
-        src.light_radiance(ray.origin + map.t_of_w(w) * ray.dir, j, cands, None, scratch)
+        let t = map.t_of_w(w);
+        let x = ray.origin + t * ray.dir;
+        let (v, e) = src.light_radiance(x, map.lam_at(t, x), j, cands, None, scratch);
+        eval_err.set(eval_err.get().max(e));
+        v
     };
     // Sub-intervals between the break points, in w; an end at a break point is
     // smoothed (L_j behaves like a square root there), the piece's ends are not.
@@ -351,9 +389,10 @@ fn integrate_light(
             })
             .collect();
         let allowed = density * (w_end - w_start);
-        let (v, e) = adaptive(&rules.kronrod, &maps, allowed, &mut eval, &mut stats.intervals);
+        let (v, e, estimated) = adaptive(&rules.kronrod, &maps, allowed, range, &mut eval, &mut stats.intervals);
         stats.evaluations += evaluations.get();
-        return (v, e);
+        stats.estimated |= estimated;
+        return (v, e + (w_end - w_start) * eval_err.get());
     }
     for pair in edges.windows(2) {
         let ((wa, sa), (wb, sb)) = (pair[0], pair[1]);
@@ -368,12 +407,21 @@ fn integrate_light(
         };
         stats.intervals += 1;
         let full = apply_rule(&rules.gauss.nodes, &rules.gauss.weights, 0.0, 1.0, &sub, &mut eval);
+        // The rule's value and the exact integral both lie within the width times the
+        // bounds of S: a proven cap on the estimate (docs/MODEL.md §9.6).
+        let proven = (wb - wa) * range;
         let e = match &rules.gauss_half {
             Some(h) => {
                 let coarse = apply_rule(&h.nodes, &h.weights, 0.0, 1.0, &sub, &mut eval);
-                (0..3).map(|c| (full[c] - coarse[c]).abs()).fold(0.0, f64::max)
+                let est = (0..3).map(|c| (full[c] - coarse[c]).abs()).fold(0.0, f64::max);
+                if est < proven {
+                    stats.estimated = true;
+                    est
+                } else {
+                    proven
+                }
             }
-            None => (wb - wa) * range,
+            None => proven,
         };
         for c in 0..3 {
             total[c] += full[c];
@@ -381,5 +429,5 @@ fn integrate_light(
         err += e;
     }
     stats.evaluations += evaluations.get();
-    (total, err)
+    (total, err + (w_end - w_start) * eval_err.get())
 }

@@ -14,14 +14,16 @@ pub mod prepare;
 use serde::Serialize;
 
 use crate::camera::Ray;
-use crate::geometry::chord;
+use crate::geometry::{chord_hit, U};
 use crate::image::{Image, Pixel, Tile, TileImage};
-use crate::model::{clip_and_cut, mean_color, simple_radiance, Chord, LightCandidates, Piece, SourceScratch, Sweep};
+use crate::model::{
+    clip_and_cut_between, mean_color, simple_radiance, Chord, LightCandidates, Piece, SourceScratch, Sweep,
+};
 use crate::quadrature::{gauss_legendre, KronrodPair, Rule};
 use crate::settings::{QuadratureMethod, RenderSettings};
 
 use integrate::integrate_extended;
-pub use prepare::{l_scale, Effects, PreparedScene};
+pub use prepare::{l_scale, length_scale, Effects, PreparedScene};
 
 /// One sample's result, in f64.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
@@ -29,9 +31,13 @@ pub struct Sample {
     pub rgb: [f64; 3],
     /// `T(0, ∞)` along the primary ray.
     pub transmittance: f64,
-    /// A bound on `|rgb − rgb_exact|` (largest channel, radiance units) from the
-    /// quadrature and any early cut-off. The closed form has 0.
+    /// A bound on `|rgb − rgb_exact|` (largest channel, radiance units) against the
+    /// real-number model: geometry, arithmetic, quadrature and cut-offs (docs/MODEL.md
+    /// §8). Never a bare 0 where the image is not black.
     pub error: f64,
+    /// Part of `error` rests on an estimate (a Gauss–Kronrod or Gauss difference times
+    /// a safety factor) rather than a proof (docs/MODEL.md §9.6).
+    pub estimated: bool,
     /// Quadrature intervals (summed over the lights, each integrated on its own) and
     /// light evaluations `L_j(x)` used, one secondary ray each, for cost reports.
     pub intervals: u32,
@@ -42,6 +48,8 @@ pub struct Sample {
 #[derive(Default)]
 pub struct Scratch {
     pub(crate) chords: Vec<Chord>,
+    /// Spheres the computed primary ray just misses but the real one may cross.
+    pub(crate) near: Vec<u32>,
     pub(crate) opaque: Vec<Chord>,
     pub(crate) pieces: Vec<Piece>,
     pub(crate) sweep: Sweep,
@@ -90,15 +98,7 @@ pub fn render_tile(scene: &PreparedScene, settings: &RenderSettings, tile: Tile)
     for j in tile.y0..tile.y0 + tile.height {
         for i in tile.x0..tile.x0 + tile.width {
             let p = render_pixel(scene, settings, &rules, i, j, &mut scratch);
-            pixels.push(Pixel {
-                rgba: [
-                    p.rgb[0] as f32,
-                    p.rgb[1] as f32,
-                    p.rgb[2] as f32,
-                    (1.0 - p.transmittance) as f32,
-                ],
-                error: p.error as f32,
-            });
+            pixels.push(Pixel::from_f64(p.rgb, 1.0 - p.transmittance, p.error, p.estimated));
         }
     }
     TileImage { tile, pixels }
@@ -121,7 +121,7 @@ pub fn render_image(scene: &PreparedScene, settings: &RenderSettings, tile_size:
 }
 
 /// A pixel: the mean of its `s²` samples (MODEL.md §7), in f64. The error bound of a
-/// mean is the mean of the bounds.
+/// mean is the mean of the bounds plus the mean's rounding.
 pub fn render_pixel(
     scene: &PreparedScene,
     settings: &RenderSettings,
@@ -141,6 +141,7 @@ pub fn render_pixel(
             }
             acc.transmittance += r.transmittance;
             acc.error += r.error;
+            acc.estimated |= r.estimated;
             acc.intervals += r.intervals;
             acc.evaluations += r.evaluations;
         }
@@ -150,11 +151,18 @@ pub fn render_pixel(
         acc.rgb[c] /= n;
     }
     acc.transmittance /= n;
-    acc.error /= n;
+    // The mean's own rounding (n additions and a division) on top of the mean bound.
+    acc.error = acc.error / n + (n + 2.0) * U * scene.l_scale;
     acc
 }
 
-/// One primary ray: `I = I_B·T(0,∞) + ∫ σ(x)·source(x)·T(0,t) dt` (MODEL.md §3, §4).
+/// One primary ray: `I = I_B·T(0,∞) + ∫ σ(x)·source(x)·T(0,t) dt` (MODEL.md §3, §4),
+/// with its error bound (docs/MODEL.md §9).
+///
+/// The ray is rebased at the first chord it meets (docs/MODEL.md §9.1): its origin
+/// moves to `o' = o + t_r·d` (one correctly rounded fused multiply–add per coordinate)
+/// and every chord is computed again from there, so that chords far from the camera are
+/// differences of small numbers, not of two large, nearly equal ray parameters.
 pub fn render_sample(
     scene: &PreparedScene,
     settings: &RenderSettings,
@@ -163,25 +171,73 @@ pub fn render_sample(
     sc: &mut Scratch,
 ) -> Sample {
     let spheres = &scene.spheres;
-    // Collect every chord in front of the camera, exactly.
+    let lam_eye = scene.camera.origin_uncertainty(ray);
+    // Collect every chord in front of the camera, and the near misses.
     sc.chords.clear();
+    sc.near.clear();
     scene.bvh.ray_candidates(ray.origin, ray.dir, f64::INFINITY, |i| {
         let s = &spheres[i as usize];
-        if let Some((t_in, t_out)) = chord(ray.origin, ray.dir, s.center, s.radius) {
-            if t_out > 0.0 {
-                sc.chords.push(Chord {
-                    t_in,
-                    t_out,
-                    index: i,
-                    ext: true,
-                });
+        if let Some(h) = chord_hit(ray.origin, ray.dir, s.center, s.radius, lam_eye) {
+            if h.t_out + h.err > 0.0 {
+                if h.half > 0.0 && h.t_out > 0.0 {
+                    sc.chords.push(Chord::from_hit(&h, i, true));
+                } else {
+                    sc.near.push(i);
+                }
             }
         }
     });
+    // Rebase at the first entry in front of the camera (none where the camera is inside
+    // a chord: the ray must start where it starts).
+    let t_r = sc.chords.iter().map(|c| c.t_in).fold(f64::INFINITY, f64::min);
+    let (ray, lam0, d_min) = if t_r > 0.0 && t_r.is_finite() {
+        let o = ray.origin;
+        let d = ray.dir;
+        let o2 = glam::DVec3::new(
+            libm::fma(t_r, d.x, o.x),
+            libm::fma(t_r, d.y, o.y),
+            libm::fma(t_r, d.z, o.z),
+        );
+        let lam = lam_eye + 8.0 * U * t_r + 2.0 * U * o2.abs().max_element();
+        let moved = Ray { origin: o2, dir: d };
+        let mut k = 0;
+        for n in 0..sc.chords.len() {
+            let c = sc.chords[n];
+            let s = &spheres[c.index as usize];
+            match chord_hit(o2, d, s.center, s.radius, lam) {
+                Some(h) if h.half > 0.0 => {
+                    sc.chords[k] = Chord::from_hit(&h, c.index, true);
+                    k += 1;
+                }
+                Some(_) => sc.near.push(c.index),
+                None => {}
+            }
+        }
+        sc.chords.truncate(k);
+        (moved, lam, -t_r)
+    } else {
+        (*ray, lam_eye, 0.0)
+    };
+    // The geometry's share of the bound (docs/MODEL.md §9.2): each chord's end points
+    // may be off by err, each near miss may be a chord of half-length err.
+    let mut g = 0.0;
+    for c in &sc.chords {
+        let s = &spheres[c.index as usize];
+        if !s.is_opaque() {
+            g += (2.0 * s.sigma * c.err).min(1.0);
+        }
+    }
+    for &i in &sc.near {
+        let s = &spheres[i as usize];
+        if let Some(h) = chord_hit(ray.origin, ray.dir, s.center, s.radius, lam0) {
+            g += (2.0 * s.sigma * h.err).min(1.0);
+        }
+    }
     let k = settings.front_k.count();
     let extended = !scene.lights.is_empty() && k > 0;
-    // Front-k: rank by chord entry, ties by index (MODEL.md §4). With k at least the
-    // number of chords every chord is extended: the same path as the exact model.
+    // Front-k: rank by chord entry, unclipped, ties by index (MODEL.md §4). With k at
+    // least the number of chords every chord is extended: the same path as the exact
+    // model.
     if extended && k < sc.chords.len() {
         sc.ranks.clear();
         sc.ranks.extend(sc.chords.iter().map(|c| (c.t_in, c.index)));
@@ -197,13 +253,22 @@ pub fn render_sample(
             c.ext = false;
         }
     }
-    let hit = clip_and_cut(&mut sc.chords, spheres, f64::INFINITY, &mut sc.opaque);
+    let hit = clip_and_cut_between(&mut sc.chords, spheres, d_min, f64::INFINITY, &mut sc.opaque);
+    if hit.is_some() {
+        // The opaque entry may be off by its chord's error: the medium in front of it
+        // (at most every chord's σ) by as much.
+        let e = sc.opaque.iter().map(|c| c.err).fold(0.0, f64::max);
+        let front: f64 = sc.chords.iter().map(|c| spheres[c.index as usize].sigma).sum();
+        g += (e * front).min(1.0);
+    }
+    let geometry = scene.range * g.min(1.0);
     // A camera inside an opaque particle sees its colour (MODEL.md §5).
     if let Some(h) = hit {
         if h.inside {
             return Sample {
                 rgb: mean_color(&sc.opaque, spheres),
                 transmittance: 0.0,
+                error: geometry + 4.0 * U * scene.l_scale,
                 ..Sample::default()
             };
         }
@@ -217,12 +282,15 @@ pub fn render_sample(
             Some(_) => mean_color(&sc.opaque, spheres),
             None => scene.background,
         };
-        let (rgb, trans) = simple_radiance(&sc.pieces, background);
+        let r = simple_radiance(&sc.pieces, background);
         return Sample {
-            rgb,
-            transmittance: if hit.is_some() { 0.0 } else { trans },
+            rgb: r.l,
+            transmittance: if hit.is_some() { 0.0 } else { r.t },
+            error: geometry + r.error(scene.range, scene.l_scale),
             ..Sample::default()
         };
     }
-    integrate_extended(scene, rules, ray, hit.map(|h| h.t), sc)
+    let mut out = integrate_extended(scene, rules, &ray, lam0, hit.map(|h| h.t), sc);
+    out.error += geometry;
+    out
 }

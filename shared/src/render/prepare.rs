@@ -30,9 +30,56 @@ pub struct PreparedScene {
     /// output lies between them (MODEL.md §5).
     pub lo: [f64; 3],
     pub hi: [f64; 3],
+    /// `max_c (hi_c − lo_c)`: what a wrong weight can cost (docs/MODEL.md §9).
+    pub range: f64,
     /// How many particles were dropped at load for `Θ = 0`, and how many are opaque.
     pub dropped_transparent: usize,
     pub opaque_count: usize,
+    /// The power of two every length was multiplied by (docs/MODEL.md §9.5): spheres,
+    /// camera, lights and tree are in these units, `world = prepared / length_scale`.
+    pub length_scale: f64,
+}
+
+/// The power of two `2^−e` that brings the scene's largest length (a coordinate, radius
+/// or view height) into `[1, 2)` (docs/MODEL.md §9.5). Scaling a scene by `2^k` shifts
+/// `e` by `k`, so the prepared scene, and with it the image, is the same bits.
+pub fn length_scale(scene: &Scene) -> f64 {
+    let mut m = 0.0f64;
+    let mut see = |v: f64| m = m.max(v.abs());
+    for p in &scene.particles {
+        p.center.iter().for_each(|&x| see(x));
+        see(p.radius);
+    }
+    let c = &scene.camera;
+    c.eye.iter().chain(&c.look_at).for_each(|&x| see(x));
+    if let Some(h) = c.view_height {
+        see(h);
+    }
+    for l in &scene.lights {
+        if let Light::Point { position, .. } = l {
+            position.iter().for_each(|&x| see(x));
+        }
+    }
+    if !(m.is_normal()) {
+        return 1.0;
+    }
+    // m = 2^e · (1 + f): the biased exponent is e + 1023, and 2^−e has biased −e + 1023.
+    let e = ((m.to_bits() >> 52) & 0x7ff) as i64 - 1023;
+    f64::from_bits(((1023 - e) as u64) << 52)
+}
+
+/// The scene with every length multiplied by the power of two `k` (exact where the
+/// results stay normal, which scene validation ensures).
+fn scale_lengths(scene: &mut Scene, k: f64) {
+    let c = &mut scene.camera;
+    c.eye = c.eye.map(|x| x * k);
+    c.look_at = c.look_at.map(|x| x * k);
+    c.view_height = c.view_height.map(|h| h * k);
+    for l in &mut scene.lights {
+        if let Light::Point { position, .. } = l {
+            *position = position.map(|x| x * k);
+        }
+    }
 }
 
 /// What a render will simulate, for `info`, `probe` and the summary line.
@@ -96,7 +143,10 @@ fn input_bounds(background: [f64; 3], colors: impl Iterator<Item = [f64; 3]>) ->
 impl PreparedScene {
     /// Prepare a validated scene: drop `Θ = 0` particles (they change nothing, MODEL.md
     /// §5), compute `σ`, build the tree.
-    pub fn new(scene: Scene, preset: BvhPreset) -> PreparedScene {
+    pub fn new(mut scene: Scene, preset: BvhPreset) -> PreparedScene {
+        // Every length in units of the scene's own size (docs/MODEL.md §9.5).
+        let k = length_scale(&scene);
+        scale_lengths(&mut scene, k);
         let camera = Camera::new(&scene.camera, &scene.image);
         let total = scene.particles.len();
         // Convert in place where the allocation allows: Particle and Sphere are the same size.
@@ -104,7 +154,11 @@ impl PreparedScene {
             .particles
             .into_iter()
             .filter(|p| p.opacity > 0.0)
-            .map(|p| Sphere::from_particle(&p))
+            .map(|mut p| {
+                p.center = p.center.map(|x| x * k);
+                p.radius *= k;
+                Sphere::from_particle(&p)
+            })
             .collect();
         let dropped_transparent = total - spheres.len();
         let lights: Vec<ModelLight> = scene
@@ -154,9 +208,28 @@ impl PreparedScene {
             l_scale,
             lo,
             hi,
+            range: (0..3).map(|c| hi[c] - lo[c]).fold(0.0f64, f64::max),
             dropped_transparent,
             opaque_count,
+            length_scale: k,
         }
+    }
+
+    /// The primary ray of sample `(a, b)` of pixel `(i, j)` in world units (the camera
+    /// works in prepared units; the power-of-two factor is undone exactly).
+    pub fn world_ray(&self, i: u32, j: u32, a: u32, b: u32) -> crate::camera::Ray {
+        let r = self.camera.sample_ray(i, j, a, b);
+        crate::camera::Ray {
+            origin: r.origin / self.length_scale,
+            dir: r.dir,
+        }
+    }
+
+    /// The tree's bounds in world units.
+    pub fn world_bounds(&self) -> Option<(DVec3, DVec3)> {
+        self.bvh
+            .bounds()
+            .map(|(lo, hi)| (lo / self.length_scale, hi / self.length_scale))
     }
 
     /// What the settings make this scene simulate.
@@ -179,6 +252,8 @@ impl PreparedScene {
             lights: &self.lights,
             grids: &self.grids,
             walk_stop: 0.0,
+            range: self.range,
+            l_scale: self.l_scale,
         }
     }
 }
