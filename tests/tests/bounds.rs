@@ -320,4 +320,4 @@ fn golden_image_hash() {
     assert_eq!(img.hash().to_hex().as_str(), GOLDEN, "the image bits changed");
 }
 
-const GOLDEN: &str = "b37d65337e70d71fdb67cb46cfe44648d67c3284b6ab5ba0f6bf0d22b052a0c0";
+const GOLDEN: &str = "97493ffe162b39d61907da361d407b673fbd5f88fc31f90052b54f5b356fb3f0";

@@ -358,11 +358,6 @@ pub fn brute_pixel_checked(
     }
 }
 
-/// [`brute_pixel_checked`] at `n` steps only, with every particle extended.
-pub fn brute_pixel(ps: &[Particle], lights: &[Light], o: [f64; 3], d: [f64; 3], bg: [f64; 3], n: usize) -> [f64; 3] {
-    brute_pixel_ext(ps, lights, o, d, bg, n, None)
-}
-
 fn brute_pixel_ext(
     ps: &[Particle],
     lights: &[Light],

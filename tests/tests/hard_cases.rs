@@ -144,24 +144,32 @@ fn point_light_inside_a_particle_and_at_a_sample_point() {
     let (ps, lights) = (sc.particles.clone(), sc.lights.clone());
     let p = prepare(sc);
     // The centre pixel's ray passes through the light itself.
-    for (i, j) in [(2, 2), (3, 2), (1, 3)] {
-        let ray = p.world_ray(i, j, 0, 0);
-        let brute = brute_pixel(
-            &ps,
-            &lights,
-            ray.origin.to_array(),
-            ray.dir.to_array(),
-            [0.0; 3],
-            20_000,
-        );
-        let got = pixel(&p, &reference(), i, j);
-        let err = max_abs_diff(got.rgb, brute);
-        assert!(
-            err <= got.error + 2e-8,
-            "pixel ({i}, {j}): error {err:e} above the bound {:e}",
-            got.error
-        );
-        assert!(err < 1e-6, "pixel ({i}, {j}): {:?} vs {brute:?}", got.rgb);
+    for j in 0..5 {
+        for i in 0..5 {
+            let ray = p.world_ray(i, j, 0, 0);
+            let brute = brute_pixel_checked(
+                &ps,
+                &lights,
+                ray.origin.to_array(),
+                ray.dir.to_array(),
+                [0.0; 3],
+                50,
+                None,
+            );
+            assert!(
+                brute.accuracy < 1e-8,
+                "pixel ({i}, {j}): brute force good to {:e}",
+                brute.accuracy
+            );
+            let got = pixel(&p, &reference(), i, j);
+            let err = max_abs_diff(got.rgb, brute.rgb);
+            assert!(
+                err <= got.error + brute.accuracy,
+                "pixel ({i}, {j}): error {err:e} above the bound {:e}",
+                got.error
+            );
+            assert!(err < 1e-6, "pixel ({i}, {j}): {:?} vs {:?}", got.rgb, brute.rgb);
+        }
     }
     // At the light's own position the source is the light's intensity (MODEL.md §3).
     let src = p.source_scene();
@@ -195,9 +203,24 @@ fn a_thousand_lights() {
     );
     let p = prepare(sc);
     let ray = p.world_ray(1, 1, 0, 0);
-    let brute = brute_pixel(&ps, &lights, ray.origin.to_array(), ray.dir.to_array(), [0.0; 3], 400);
+    let brute = brute_pixel_checked(
+        &ps,
+        &lights,
+        ray.origin.to_array(),
+        ray.dir.to_array(),
+        [0.0; 3],
+        4,
+        None,
+    );
+    assert!(brute.accuracy < 1e-5, "brute force good to {:e}", brute.accuracy);
     let got = pixel(&p, &RenderSettings::default(), 1, 1);
-    assert!(max_abs_diff(got.rgb, brute) < 1e-4, "{:?} vs {brute:?}", got.rgb);
+    let err = max_abs_diff(got.rgb, brute.rgb);
+    assert!(err < 1e-4, "{:?} vs {:?}", got.rgb, brute.rgb);
+    assert!(
+        err <= got.error + brute.accuracy,
+        "error {err:e} above the bound {:e}",
+        got.error
+    );
 }
 
 #[test]

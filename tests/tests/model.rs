@@ -105,7 +105,8 @@ pub fn check_backlit(radius: f64, offset: f64, opacity: f64, tol: f64) {
                 got.error
             );
             assert!(
-                err <= got.error + 1e-12,
+                // The closed form here is itself computed in f64: a few 1e-16.
+                err <= got.error + 1e-15,
                 "pixel ({i}, {j}): true error {err:e} above the reported bound {:e}",
                 got.error
             );

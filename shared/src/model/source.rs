@@ -65,6 +65,11 @@ pub struct SourceScene<'a> {
     pub l_scale: f64,
 }
 
+/// A secondary ray's segment is rebased at its first chord where that chord starts more
+/// than this many of its shortest chord's lengths away (docs/MODEL.md §9.1): there the
+/// end points near `s` would lose `log2(ratio)` bits of the length.
+pub const REBASE_RATIO: f64 = 4096.0;
+
 /// Scratch space for source evaluations, reused across samples.
 #[derive(Default)]
 pub struct SourceScratch {
@@ -165,7 +170,36 @@ impl SourceScene<'_> {
         while s_a < end {
             let s_b = if s_a + len >= end { end } else { s_a + len };
             self.secondary_chords(x, l, (s_a, s_b), cands, skip, lam0, &mut s.chords, &mut g);
-            let hit = clip_and_cut_between(&mut s.chords, spheres, s_a, s_b, &mut s.opaque);
+            // Chords far from x next to their length (a small sphere near a far point
+            // light): rebase this segment at its first chord, as primary rays are
+            // (docs/MODEL.md §9.1), so their lengths keep their digits. Scale-free, and
+            // rare: one comparison otherwise.
+            let (mut d_lo, mut d_hi) = (s_a, s_b);
+            let first = s.chords.iter().map(|c| c.t_in).fold(f64::INFINITY, f64::min);
+            let shortest = s.chords.iter().map(|c| c.len).fold(f64::INFINITY, f64::min);
+            if first > 0.0 && first.is_finite() && first > REBASE_RATIO * shortest {
+                let x2 = DVec3::new(
+                    libm::fma(first, l.x, x.x),
+                    libm::fma(first, l.y, x.y),
+                    libm::fma(first, l.z, x.z),
+                );
+                // The bound keeps the errors found before rebasing (and the near misses):
+                // larger, so still a bound.
+                let mut k = 0;
+                for n in 0..s.chords.len() {
+                    let c = s.chords[n];
+                    let sp = &spheres[c.index as usize];
+                    if let Some(h) = chord_hit(x2, l, sp.center, sp.radius, 0.0) {
+                        if h.half > 0.0 {
+                            s.chords[k] = Chord::from_hit(&h, c.index, true);
+                            k += 1;
+                        }
+                    }
+                }
+                s.chords.truncate(k);
+                (d_lo, d_hi) = (s_a - first, s_b - first);
+            }
+            let hit = clip_and_cut_between(&mut s.chords, spheres, d_lo, d_hi, &mut s.opaque);
             if s.chords.windows(2).all(|w| w[1].t_in >= w[0].t_out) {
                 // Chords that do not overlap are the pieces the sweep would make: the
                 // same sums, bit for bit, without building them.
