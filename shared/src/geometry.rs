@@ -167,8 +167,9 @@ mod tests {
         let h = chord_hit(DVec3::new(0.0, y, 3e6), DVec3::NEG_Z, DVec3::ZERO, r, 0.0).unwrap();
         let want = 0.75f64.sqrt() * r;
         assert!(((h.half - want) / want).abs() < 4.0 * U, "{} vs {want}", h.half);
-        // The end points alone would have lost a quarter of a thousandth of it.
-        assert!(h.err < 1e-3 * h.half, "err {:e}", h.err);
+        // The end points near 3e6 are only known to a few 1e-10 (their own rounding and
+        // the direction's over the distance): the bound says so, and stays small.
+        assert!(h.err > 4.0 * U * 3e6 && h.err < 1e-2 * h.half, "err {:e}", h.err);
         // Not the centred case: the same ray along a generic direction, from far away.
         let d = DVec3::new(1.0, 2.0, 3.0).normalize();
         let off = DVec3::new(2.0, -1.0, 0.0).normalize() * y;

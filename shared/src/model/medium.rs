@@ -164,7 +164,12 @@ impl ActiveSums {
         };
         // The running sums' bound, the rounding of a fresh sum over the members, and
         // of the division for the colour.
-        let rel_err = self.err / self.sigma + (self.members.len() as f64 + 2.0) * 2.0 * U;
+        // A single member was summed afresh: its σ and colour exactly.
+        let rel_err = if self.alive_count == 1 {
+            0.0
+        } else {
+            self.err / self.sigma + (self.members.len() as f64 + 2.0) * 2.0 * U
+        };
         Piece {
             t0,
             t1,

@@ -66,8 +66,9 @@ pub struct SourceScene<'a> {
 }
 
 /// A secondary ray's segment is rebased at its first chord where that chord starts more
-/// than this many of its shortest chord's lengths away (docs/MODEL.md §9.1): there the
-/// end points near `s` would lose `log2(ratio)` bits of the length.
+/// than this many radii of its smallest sphere away (docs/MODEL.md §9.1): there the end
+/// points near `s` would lose `log2(ratio)` bits of the overlaps' lengths (whole chords
+/// keep theirs anyway, from the half-length). Grazing chords do not trigger it.
 pub const REBASE_RATIO: f64 = 4096.0;
 
 /// Scratch space for source evaluations, reused across samples.
@@ -176,8 +177,12 @@ impl SourceScene<'_> {
             // rare: one comparison otherwise.
             let (mut d_lo, mut d_hi) = (s_a, s_b);
             let first = s.chords.iter().map(|c| c.t_in).fold(f64::INFINITY, f64::min);
-            let shortest = s.chords.iter().map(|c| c.len).fold(f64::INFINITY, f64::min);
-            if first > 0.0 && first.is_finite() && first > REBASE_RATIO * shortest {
+            let smallest = s
+                .chords
+                .iter()
+                .map(|c| spheres[c.index as usize].radius)
+                .fold(f64::INFINITY, f64::min);
+            if first > 0.0 && first.is_finite() && first > REBASE_RATIO * smallest {
                 let x2 = DVec3::new(
                     libm::fma(first, l.x, x.x),
                     libm::fma(first, l.y, x.y),
