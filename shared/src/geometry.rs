@@ -96,10 +96,16 @@ pub fn chord_hit(origin: DVec3, dir: DVec3, center: DVec3, radius: f64, lam0: f6
     // Perpendicular offset of the centre from the ray: r² − |l|² is the discriminant.
     let l = f - b * dir;
     let l2 = l.length_squared();
+    // Quick rejection well clear of the surface, as cheap as without the uncertainty:
+    // with lam0 ≤ 1e-10·r and |b| ≤ 1e5·r the uncertainty below is under 2e-10·r, inside
+    // the 1e-9 margin (which is 5e-10·r wide), so no near miss is lost. Otherwise, and
+    // near the surface, the precise tests below decide.
+    if l2 > radius * radius * (1.0 + 1e-9) && lam0 <= 1e-10 * radius && b.abs() <= 1e5 * radius {
+        return None;
+    }
     // The lateral uncertainty here: the origin's, the direction's over the distance, and
     // the rounding of f and l (each a few u of |f| ≤ |b| + r).
     let lam = lam0 + 8.0 * U * (b.abs() + radius);
-    // Quick rejection well clear of the surface; the precise test below decides near it.
     let reach = radius + lam;
     if l2 > reach * reach * (1.0 + 1e-9) {
         return None;
