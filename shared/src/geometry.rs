@@ -70,6 +70,22 @@ pub struct Hit {
     pub err: f64,
 }
 
+/// The rare path of [`chord_hit`]: outside the ball, but maybe within `lam` of it. A
+/// near miss: the real ray may cross a chord of half-length up to `√ddisc`.
+#[cold]
+#[inline(never)]
+fn near_miss(b: f64, l_len: f64, radius: f64, lam: f64, ddisc: f64) -> Option<Hit> {
+    if l_len - radius >= lam {
+        return None;
+    }
+    Some(Hit {
+        t_in: -b,
+        t_out: -b,
+        half: 0.0,
+        err: ddisc.sqrt(),
+    })
+}
+
 /// The parameters `t_in < t_out` at which the ray `o + t·d` (`|d| = 1`) enters and
 /// leaves the open ball, or `None` where it misses or only touches (chord length 0, which
 /// sees nothing of the sphere: MODEL.md §5).
@@ -88,7 +104,7 @@ pub fn chord(origin: DVec3, dir: DVec3, center: DVec3, radius: f64) -> Option<(f
 ///
 /// `None`: a clean miss (also the tangent ray, which sees nothing: MODEL.md §5). A hit
 /// with `half = 0`: a near miss, see [`Hit`].
-#[inline]
+#[inline(always)]
 pub fn chord_hit(origin: DVec3, dir: DVec3, center: DVec3, radius: f64, lam0: f64) -> Option<Hit> {
     // Offset of the origin from the centre, and the ray parameter of closest approach.
     let f = origin - center;
@@ -114,16 +130,7 @@ pub fn chord_hit(origin: DVec3, dir: DVec3, center: DVec3, radius: f64, lam0: f6
     // disc = r² − |l|², and how far the real ray's may differ: |l| moves by up to lam.
     let ddisc = lam * (2.0 * l_len + lam) + 4.0 * U * radius * radius;
     if l_len >= radius {
-        if l_len - radius >= lam {
-            return None;
-        }
-        // A near miss: the real ray may cross a chord of half-length up to √ddisc.
-        return Some(Hit {
-            t_in: -b,
-            t_out: -b,
-            half: 0.0,
-            err: ddisc.sqrt(),
-        });
+        return near_miss(b, l_len, radius, lam, ddisc);
     }
     let disc = (radius - l_len) * (radius + l_len);
     let half = disc.sqrt();
