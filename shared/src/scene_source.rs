@@ -144,6 +144,7 @@ pub fn check_particle_count(n: u64) -> Result<(), String> {
 /// Running counts of the scan's sink.
 struct Tally {
     hasher: ContentHasher,
+    lengths: crate::scene::LengthRange,
     visible: u64,
     opaque: u64,
     color_range: Option<([f64; 3], [f64; 3])>,
@@ -152,6 +153,7 @@ struct Tally {
 impl Tally {
     fn add(&mut self, batch: &[Particle]) {
         self.hasher.update(batch);
+        self.lengths.add(batch);
         for p in batch {
             if p.opacity > 0.0 {
                 self.visible += 1;
@@ -196,6 +198,7 @@ pub fn scan_with_batch(path: &Path, chunk_size: u32, batch: usize) -> Result<Sce
     let mut sets = Vec::with_capacity(head.sets.len());
     let mut tally = Tally {
         hasher: ContentHasher::new(&head.image, &head.camera, &head.lights),
+        lengths: crate::scene::LengthRange::new(&head.camera, &head.lights),
         visible: 0,
         opaque: 0,
         color_range: None,
@@ -247,10 +250,12 @@ pub fn scan_with_batch(path: &Path, chunk_size: u32, batch: usize) -> Result<Sce
         }
     }
     let particles = tally.hasher.count();
-    check_particle_count(particles).map_err(|message| SceneError::Invalid {
+    let invalid = |message| SceneError::Invalid {
         path: path.to_owned(),
         message,
-    })?;
+    };
+    check_particle_count(particles).map_err(invalid)?;
+    tally.lengths.check(&head.camera).map_err(invalid)?;
     Ok(SceneScan {
         image: head.image,
         camera: head.camera,

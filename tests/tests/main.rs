@@ -4,6 +4,7 @@
 
 mod animation;
 mod attacks;
+mod bounds;
 mod common;
 mod determinism;
 mod distributed;
@@ -11,4 +12,5 @@ mod formats;
 mod hard_cases;
 mod invariants;
 mod model;
+mod scale;
 mod transfer;
