@@ -249,6 +249,11 @@ fn five_conflicting_voters_on_five_hosts_never_stop_the_job() {
         &["--verify-fraction", "1", "--lease-timeout", "2", "--heartbeat", "0.5"],
     );
     let addr = c.addr.clone();
+    // The honest worker joins first: the coordinator renders every disputed tile itself,
+    // so with a tiny scene the voters alone can finish the job before a worker started
+    // after them has connected.
+    let mut w = worker_with(&addr, "honest", &[], &["--source-addr", "127.0.0.2"]);
+    w.stderr.wait_for("joined");
     let attackers: Vec<_> = (0..5u8)
         .map(|k| {
             let addr = addr.clone();
@@ -262,8 +267,6 @@ fn five_conflicting_voters_on_five_hosts_never_stop_the_job() {
             })
         })
         .collect();
-    std::thread::sleep(Duration::from_millis(300));
-    let mut w = worker_with(&addr, "honest", &[], &["--source-addr", "127.0.0.2"]);
     assert!(c.proc.wait(), "the job must not abort: {}", c.proc.stderr.text());
     assert!(w.wait());
     for a in attackers {
