@@ -23,7 +23,10 @@ fn an_unreachable_coordinator_is_given_up_after_the_timeout() {
     let t0 = Instant::now();
     let out = worker()
         .args(["--connect", "127.0.0.1:9", "--connect-timeout", "1"])
-        .env("KUGEL_TOKEN", "0123456789abcdef0123456789abcdef")
+        .env(
+            "KUGEL_TOKEN",
+            "0123456789abcdef0123456789abcdef0123456789abcdef0123456789abcdef",
+        )
         .output()
         .unwrap();
     assert!(!out.status.success());
