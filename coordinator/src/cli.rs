@@ -10,7 +10,7 @@ use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use kugel_shared::bvh::BvhPreset;
 use kugel_shared::image::{Image, Tile};
-use kugel_shared::render::{l_scale, render_pixel, render_tile, Effects, PreparedScene, Rules, Scratch};
+use kugel_shared::render::{l_scale, render_tile, Effects, PreparedScene};
 
 use crate::local::{render_scene_distributed, LocalOptions};
 use kugel_shared::settings::{Accuracy, FrontK, QuadratureMethod, RenderSettings};
@@ -297,25 +297,8 @@ pub fn run_probe(args: &ProbeArgs) -> Result<String> {
         );
     }
     let prepared = PreparedScene::new(scene, args.settings.bvh);
-    let rules = Rules::new(&settings);
-    let mut scratch = Scratch::default();
-    let t0 = Instant::now();
-    let p = render_pixel(&prepared, &settings, &rules, x, y, &mut scratch);
-    let seconds = t0.elapsed().as_secs_f64();
-    let json = serde_json::json!({
-        "pixel": [x, y],
-        "rgb": p.rgb,
-        "alpha": 1.0 - p.transmittance,
-        "error_bound": p.error,
-        "normalized_error_bound": p.error / prepared.l_scale.max(f64::MIN_POSITIVE),
-        "l_scale": prepared.l_scale,
-        "quadrature_intervals": p.intervals,
-        "secondary_rays": p.evaluations,
-        "effects": prepared.effects(&settings),
-        "settings": settings,
-        "seconds": seconds,
-    });
-    Ok(json.to_string())
+    let record = kugel_shared::api::probe_record(&prepared, &settings, x, y).map_err(anyhow::Error::msg)?;
+    Ok(record.to_string())
 }
 
 /// `kugel info` arguments.

@@ -14,6 +14,7 @@
 //! - [`render`]: `render_tile`, pure and synchronous.
 //! - [`image`]: tiles, images, EXR and PNG output written atomically.
 //! - [`settings`]: accuracy presets and render settings.
+//! - [`api`]: entry points for embedding: a cancellable whole-image render, the probe record.
 
 // Channel loops `for c in 0..3` index several arrays at once; iterators would hide the
 // symmetry of the formulas. Shading functions take the symbols of MODEL.md as arguments.
@@ -24,6 +25,7 @@
     clippy::neg_cmp_op_on_partial_ord
 )]
 
+pub mod api;
 pub mod bvh;
 pub mod camera;
 pub mod formats;

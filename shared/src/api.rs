@@ -1,0 +1,81 @@
+//! Entry points for programs that embed the renderer (the Python package, the `kugel`
+//! command): a whole-image render that a caller can cancel between tiles, and the record
+//! `kugel probe` prints for one pixel.
+//!
+//! Both call the functions `kugel render --in-process` and `kugel probe` call
+//! ([`render_tile`], [`render_pixel`]), so the pixels, the image hash and the probe's
+//! numbers are the same whoever calls them (MODEL.md §8).
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use crate::image::{Image, Tile};
+use crate::render::{render_pixel, render_tile, PreparedScene, Rules, Scratch};
+use crate::settings::RenderSettings;
+
+/// Render the whole image in tiles of `tile_size` on the current rayon pool, calling
+/// `on_tile` after each tile. Once `cancel` is set, no further tile starts and the result
+/// is `None`; tiles already running finish first (a tile is the unit of work, so a
+/// cancel takes effect within one tile's time).
+pub fn render_image_cancellable(
+    prepared: &PreparedScene,
+    settings: &RenderSettings,
+    tile_size: u32,
+    cancel: &AtomicBool,
+    on_tile: &(dyn Fn() + Sync),
+) -> Option<Image> {
+    use rayon::prelude::*;
+    let tiles = Tile::grid(prepared.width, prepared.height, tile_size.max(1));
+    let results: Vec<_> = tiles
+        .par_iter()
+        .map(|&t| {
+            if cancel.load(Ordering::Relaxed) {
+                return None;
+            }
+            let r = render_tile(prepared, settings, t);
+            on_tile();
+            Some(r)
+        })
+        .collect();
+    let mut image = Image::new(prepared.width, prepared.height);
+    for t in results {
+        image.insert(&t?);
+    }
+    Some(image)
+}
+
+/// One pixel as `kugel probe` prints it: f64 `rgb`, `alpha`, the error bound in radiance
+/// units and divided by `L_scale`, the work done, the effects and settings, and the
+/// seconds it took. `(x, y)` is column and row from the top left; outside the image is an
+/// error naming the image's size.
+pub fn probe_record(
+    prepared: &PreparedScene,
+    settings: &RenderSettings,
+    x: u32,
+    y: u32,
+) -> Result<serde_json::Value, String> {
+    if x >= prepared.width || y >= prepared.height {
+        return Err(format!(
+            "pixel ({x}, {y}) is outside the {}x{} image: X must be < width and Y < height",
+            prepared.width, prepared.height
+        ));
+    }
+    let rules = Rules::new(settings);
+    let mut scratch = Scratch::default();
+    let t0 = Instant::now();
+    let p = render_pixel(prepared, settings, &rules, x, y, &mut scratch);
+    let seconds = t0.elapsed().as_secs_f64();
+    Ok(serde_json::json!({
+        "pixel": [x, y],
+        "rgb": p.rgb,
+        "alpha": 1.0 - p.transmittance,
+        "error_bound": p.error,
+        "normalized_error_bound": p.error / prepared.l_scale.max(f64::MIN_POSITIVE),
+        "l_scale": prepared.l_scale,
+        "quadrature_intervals": p.intervals,
+        "secondary_rays": p.evaluations,
+        "effects": prepared.effects(settings),
+        "settings": settings,
+        "seconds": seconds,
+    }))
+}
