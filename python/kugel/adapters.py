@@ -40,7 +40,7 @@ def per_atom(
     r_u = np.empty(len(unique))
     c_u = np.empty((len(unique), 3))
     o_u = np.empty(len(unique))
-    for k, sym in enumerate(unique):
+    for k, sym in enumerate(unique.tolist()):
         over = dict(types.get(sym, {}))
         unknown = set(over) - {"radius", "color", "opacity"}
         if unknown:

@@ -15,6 +15,7 @@ use pyo3::prelude::*;
 use serde::Serialize;
 
 use kugel_shared::bvh::BvhPreset;
+use kugel_shared::formats::FormatError;
 use kugel_shared::render::PreparedScene;
 use kugel_shared::scene::{CameraSpec, ImageSpec, Light, Particle, Projection, SceneError};
 use kugel_shared::Scene;
@@ -40,14 +41,18 @@ impl SceneCore {
     }
 }
 
-/// A scene error as the Python exception that fits it: a missing file is
-/// `FileNotFoundError`, another read error `OSError`, everything else `ValueError`.
+/// A scene error as the Python exception that fits it: a missing scene or particle
+/// file is `FileNotFoundError`, another read error `OSError`, everything else `ValueError`.
 pub fn scene_error(e: SceneError) -> PyErr {
     match &e {
         SceneError::Io { source, .. } if source.kind() == std::io::ErrorKind::NotFound => {
             PyFileNotFoundError::new_err(e.to_string())
         }
         SceneError::Io { .. } => PyOSError::new_err(e.to_string()),
+        SceneError::Format {
+            source: FormatError::Io { source, .. },
+            ..
+        } if source.kind() == std::io::ErrorKind::NotFound => PyFileNotFoundError::new_err(e.to_string()),
         _ => PyValueError::new_err(e.to_string()),
     }
 }

@@ -1,0 +1,92 @@
+"""probe equals `kugel probe`; the GIL is released while rendering; Ctrl-C stops a render."""
+
+from __future__ import annotations
+
+import _thread
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import kugel
+
+from conftest import EXAMPLES
+
+
+def without_seconds(record: dict) -> dict:
+    return {k: v for k, v in record.items() if k != "seconds"}
+
+
+@pytest.mark.parametrize("pixel, options", [((160, 120), {}), ((150, 100), {"accuracy": "reference"}), ((3, 5), {"front_k": 1})])
+def test_probe_is_the_cli_record(cli_probe, pixel, options):
+    scene = kugel.Scene.from_toml(EXAMPLES / "quickstart.toml")
+    flags = [x for k, v in options.items() for x in (f"--{k.replace('_', '-')}", v)]
+    cli = cli_probe(EXAMPLES / "quickstart.toml", *pixel, *flags)
+    py = kugel.probe(scene, *pixel, **options)
+    assert set(py) == set(cli)
+    assert without_seconds(py) == without_seconds(cli)
+
+
+def test_probe_agrees_with_the_rendered_pixel():
+    scene = kugel.Scene.from_toml(EXAMPLES / "quickstart.toml")
+    r = kugel.render(scene, accuracy="preview")
+    p = kugel.probe(scene, 200, 90, accuracy="preview")
+    assert np.array_equal(r.rgba[90, 200, :3], np.float32(p["rgb"]))
+    assert r.rgba[90, 200, 3] == np.float32(p["alpha"])
+    assert r.error_bound[90, 200] == float(np.float32(p["error_bound"]))
+
+
+def heavy_scene(size, n=300):
+    """Seconds of work: many overlapping spheres under two lights at reference accuracy."""
+    rng = np.random.default_rng(3)
+    return kugel.Scene(
+        width=size,
+        height=size,
+        camera=kugel.Camera(eye=(0, 0, 9), look_at=(0, 0, 0)),
+        lights=[kugel.Light.directional(direction=(0.3, -1, -0.4)), kugel.Light.point(position=(1, 2, 3))],
+        centers=rng.normal(scale=1.2, size=(n, 3)),
+        radii=rng.uniform(0.1, 0.4, n),
+        colors=rng.uniform(0, 1, (n, 3)),
+        opacities=rng.uniform(0.05, 0.6, n),
+    )
+
+
+def test_the_gil_is_released_while_rendering():
+    scene = heavy_scene(96)
+    ticks = []
+    done = threading.Event()
+
+    def tick():
+        while not done.is_set():
+            ticks.append(time.perf_counter())
+            time.sleep(0.005)
+
+    t = threading.Thread(target=tick)
+    t.start()
+    try:
+        t0 = time.perf_counter()
+        r = kugel.render(scene)
+        t1 = time.perf_counter()
+    finally:
+        done.set()
+        t.join()
+    during = [x for x in ticks if t0 < x < t1]
+    # A Python thread kept running the whole time the render took.
+    assert r.seconds > 0.2
+    assert len(during) > 0.5 * (t1 - t0) / 0.005 * 0.5
+
+
+def test_ctrl_c_stops_a_render_and_the_scene_stays_usable():
+    scene = heavy_scene(200, n=400)
+    kugel.probe(scene, 0, 0)  # prepare the scene first: the interrupt falls in the render
+    timer = threading.Timer(0.5, _thread.interrupt_main)
+    t0 = time.perf_counter()
+    timer.start()
+    with pytest.raises(KeyboardInterrupt):
+        kugel.render(scene, accuracy="reference")
+    stopped = time.perf_counter() - t0
+    timer.cancel()
+    # The whole render takes some 15 s on 2 cores; a tile about 0.1 s.
+    assert stopped < 3.0, f"the render took {stopped:.1f} s to stop"
+    assert kugel.probe(scene, 100, 100, accuracy="preview")["pixel"] == [100, 100]
