@@ -1,7 +1,7 @@
 """From numpy arrays to an image: the time spent outside the renderer, and the render time
 against `kugel render --in-process` on the same scene, measured side by side in one run.
 
-    python python/benches/bench_arrays.py [--count 1000000] [--size 480x270] [--reps 2]
+    python python/benches/bench_arrays.py [--count 1000000] [--size 480x270] [--reps 2] [--threads N]
 
 The scene is `kugel bench scene perf` (docs/PERFORMANCE.md): its particles are read from
 the CSV it writes into numpy arrays (not timed: that is the user's data), then
@@ -41,6 +41,7 @@ def main() -> int:
     ap.add_argument("--count", type=int, default=1_000_000)
     ap.add_argument("--size", default="480x270")
     ap.add_argument("--reps", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=None, help="rendering threads for both (default: all cores)")
     ap.add_argument("--kugel", type=Path, default=ROOT / "target" / "release" / "kugel")
     args = ap.parse_args()
 
@@ -90,7 +91,8 @@ def main() -> int:
     cli_times, py_times, outside, hashes = [], [], [], set()
     for rep in range(args.reps):
         err = subprocess.run(
-            [args.kugel, "render", toml_path, "-o", tmp / "cli.exr", "--in-process", "--no-png"],
+            [args.kugel, "render", toml_path, "-o", tmp / "cli.exr", "--in-process", "--no-png"]
+            + ([] if args.threads is None else ["--threads", str(args.threads)]),
             check=True,
             capture_output=True,
             text=True,
@@ -101,7 +103,7 @@ def main() -> int:
         hashes.add(m.group(3))
         s, t_scene = scene()
         t0 = time.perf_counter()
-        r = kugel.render(s)
+        r = kugel.render(s, threads=args.threads)
         wall = time.perf_counter() - t0
         py_times.append(r.seconds)
         outside.append((t_scene, wall - r.seconds))
@@ -112,10 +114,11 @@ def main() -> int:
             f"{t_scene:.3f} s Scene(...) + {wall - r.seconds:.3f} s render call = {t_scene + wall - r.seconds:.3f} s"
         )
         del s, r
-    ratio = statistics.mean(py_times) / statistics.mean(cli_times)
+    ratios = [p / c for p, c in zip(py_times, cli_times)]
     print(
-        f"mean render: Python {statistics.mean(py_times):.2f} s, CLI {statistics.mean(cli_times):.2f} s "
-        f"(ratio {ratio:.3f}); outside the renderer at most {max(a + b for a, b in outside):.3f} s"
+        f"median render: Python {statistics.median(py_times):.2f} s, CLI {statistics.median(cli_times):.2f} s; "
+        f"Python/CLI per rep {', '.join(f'{x:.3f}' for x in ratios)} (median {statistics.median(ratios):.3f}); "
+        f"outside the renderer at most {max(a + b for a, b in outside):.3f} s"
     )
     if len(hashes) != 1:
         print(f"image hashes differ: {sorted(hashes)}", file=sys.stderr)
