@@ -26,16 +26,20 @@ use crate::arrays;
 #[pyclass(module = "kugel._kugel", frozen)]
 pub struct SceneCore {
     pub scene: Arc<Scene>,
-    /// The scene file it came from, recorded in a distributed render's manifest.
+    /// The scene file it came from, which a distributed render reads.
     pub origin: Option<PathBuf>,
+    /// For a scene built in Python: its `[image]`, `[camera]` and `[[light]]` tables as
+    /// given, in TOML, for the scene files a distributed render writes.
+    pub header: Option<String>,
     pub prepared: Mutex<Option<(BvhPreset, Arc<PreparedScene>)>>,
 }
 
 impl SceneCore {
-    fn new(scene: Scene, origin: Option<PathBuf>) -> SceneCore {
+    fn new(scene: Scene, origin: Option<PathBuf>, header: Option<String>) -> SceneCore {
         SceneCore {
             scene: Arc::new(scene),
             origin,
+            header,
             prepared: Mutex::new(None),
         }
     }
@@ -72,10 +76,15 @@ struct Header {
 const ORIGIN: &str = "kugel.Scene";
 
 impl Header {
+    /// The tables as scene-file text.
+    fn to_toml(&self) -> PyResult<String> {
+        toml::to_string(self).map_err(|e| PyValueError::new_err(format!("{ORIGIN}: {e}")))
+    }
+
     /// Validate through the scene file's parser; particle files are read relative to the
     /// current folder. Holds no Python objects, so it runs without the GIL.
     fn parse(&self) -> PyResult<Scene> {
-        let text = toml::to_string(self).map_err(|e| PyValueError::new_err(format!("{ORIGIN}: {e}")))?;
+        let text = self.to_toml()?;
         Scene::from_toml_str(&text, Path::new(ORIGIN), Path::new(".")).map_err(scene_error)
     }
 }
@@ -185,13 +194,14 @@ fn lights(list: Vec<(String, [f64; 3], [f64; 3])>) -> PyResult<Vec<Light>> {
     list.iter().map(|(k, v, e)| light(k, *v, *e)).collect()
 }
 
-/// Header, camera (given, or fitted to `particles`) and particles into one scene.
+/// Header, camera (given, or fitted to `particles`) and particles into one scene; the
+/// scene and its header's text.
 fn assemble(
     image: &ImageArgs,
     camera: Option<CameraArgs>,
     light_list: Vec<(String, [f64; 3], [f64; 3])>,
     particles: Vec<Particle>,
-) -> PyResult<Scene> {
+) -> PyResult<(Scene, String)> {
     let image = image.spec();
     let camera = match camera {
         Some(c) => c.spec()?,
@@ -201,15 +211,24 @@ fn assemble(
             fit_camera(&particles, w, h, 30.0)
         }
     };
-    let mut scene = Header {
+    let header = Header {
         image,
         camera,
         light: lights(light_list)?,
         particles: Vec::new(),
-    }
-    .parse()?;
+    };
+    let mut scene = header.parse()?;
     scene.particles = particles;
-    Ok(scene)
+    Ok((scene, header.to_toml()?))
+}
+
+impl SceneCore {
+    /// The header of a scene built in Python (see [`SceneCore::header`]).
+    pub fn header_toml(&self) -> PyResult<String> {
+        self.header
+            .clone()
+            .ok_or_else(|| PyValueError::new_err("this scene has no header of its own (it came from a scene file)"))
+    }
 }
 
 #[pymethods]
@@ -218,7 +237,9 @@ impl SceneCore {
     #[staticmethod]
     fn from_toml(py: Python<'_>, path: PathBuf) -> PyResult<SceneCore> {
         let scene = py.detach(|| Scene::load(&path)).map_err(scene_error)?;
-        Ok(SceneCore::new(scene, Some(path)))
+        // Absolute, so that a later distributed render finds it whatever the folder then.
+        let path = std::fs::canonicalize(&path).unwrap_or(path);
+        Ok(SceneCore::new(scene, Some(path), None))
     }
 
     /// A scene from numpy arrays (see `kugel.Scene`).
@@ -239,7 +260,8 @@ impl SceneCore {
         let colors = arrays::vec3_input("colors", colors, true)?;
         let opacities = arrays::scalar_input("opacities", opacities)?;
         let particles = arrays::particles(py, &centers, &radii, &colors, &opacities)?;
-        Ok(SceneCore::new(assemble(&image, camera, lights, particles)?, None))
+        let (scene, header) = assemble(&image, camera, lights, particles)?;
+        Ok(SceneCore::new(scene, None, Some(header)))
     }
 
     /// A scene from one particle file: `set` holds the `[[particles]]` table's fields
@@ -270,8 +292,8 @@ impl SceneCore {
             particles: vec![table],
         };
         let loaded = py.detach(|| header.parse())?;
-        let scene = assemble(&image, camera, lights, loaded.particles)?;
-        Ok(SceneCore::new(scene, None))
+        let (scene, header) = assemble(&image, camera, lights, loaded.particles)?;
+        Ok(SceneCore::new(scene, None, Some(header)))
     }
 
     /// Number of particles, `Θ = 0` ones included (they are dropped when rendering).

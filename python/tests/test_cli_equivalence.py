@@ -164,5 +164,9 @@ def test_from_file_is_the_particles_table(cli_render, tmp_path):
 def test_threads_and_workers_do_not_change_pixels(kugel_bin, quickstart_result):
     scene = kugel.Scene(**QUICKSTART)
     assert kugel.render(scene, threads=1).image_hash == quickstart_result.image_hash
+    # Built in Python: written for the workers as a scene file and a CSV of its particles.
     assert kugel.render(scene, workers=2, threads=1).image_hash == quickstart_result.image_hash
+    # Read from a scene file: rendered from that file, as `kugel render --workers 1` does.
+    from_toml = kugel.Scene.from_toml(EXAMPLES / "quickstart.toml")
+    assert kugel.render(from_toml, workers=1).image_hash == quickstart_result.image_hash
     assert kugel.render(scene, tile_size=7, bvh="fastest").image_hash == quickstart_result.image_hash
