@@ -90,3 +90,20 @@ def test_ctrl_c_stops_a_render_and_the_scene_stays_usable():
     # The whole render takes some 15 s on 2 cores; a tile about 0.1 s.
     assert stopped < 3.0, f"the render took {stopped:.1f} s to stop"
     assert kugel.probe(scene, 100, 100, accuracy="preview")["pixel"] == [100, 100]
+
+
+def test_ctrl_c_during_the_preparation_returns_at_once():
+    """The BVH build cannot stop half-way; the interrupt is raised without waiting for it."""
+    rng = np.random.default_rng(5)
+    n = 400_000
+    scene = kugel.Scene(width=8, height=8, centers=rng.uniform(-1, 1, (n, 3)), radii=0.003, opacities=0.5)
+    timer = threading.Timer(0.05, _thread.interrupt_main)
+    t0 = time.perf_counter()
+    timer.start()
+    with pytest.raises(KeyboardInterrupt):
+        kugel.render(scene)
+    stopped = time.perf_counter() - t0
+    timer.cancel()
+    r = kugel.render(scene)
+    assert r.prepare_seconds > 0
+    assert stopped < r.prepare_seconds, f"stopped after {stopped:.2f} s, the preparation takes {r.prepare_seconds:.2f} s"
