@@ -79,3 +79,54 @@ pub fn probe_record(
         "seconds": seconds,
     }))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bvh::BvhPreset;
+    use crate::render::render_image;
+    use crate::Scene;
+    use std::path::Path;
+
+    fn prepared() -> PreparedScene {
+        let text = "[image]\nwidth = 21\nheight = 13\n[camera]\neye = [0.0, 0.0, 6.0]\nlook_at = [0.0, 0.0, 0.0]\n\
+                    [[light]]\nkind = \"point\"\nposition = [1.0, 2.0, 3.0]\n\
+                    [[particle]]\ncenter = [0.0, 0.0, 0.0]\nradius = 1.0\ncolor = [0.9, 0.4, 0.1]\nopacity = 0.6\n\
+                    [[particle]]\ncenter = [0.5, 0.3, 0.8]\nradius = 0.5\ncolor = [0.2, 0.5, 0.9]\nopacity = 1.0\n";
+        let scene = Scene::from_toml_str(text, Path::new("test.toml"), Path::new(".")).unwrap();
+        PreparedScene::new(scene, BvhPreset::default())
+    }
+
+    #[test]
+    fn uncancelled_render_is_render_image_and_calls_back_per_tile() {
+        let p = prepared();
+        let s = RenderSettings::default();
+        let count = std::sync::atomic::AtomicUsize::new(0);
+        let image = render_image_cancellable(&p, &s, 8, &AtomicBool::new(false), &|| {
+            count.fetch_add(1, Ordering::Relaxed);
+        })
+        .unwrap();
+        assert_eq!(image.hash(), render_image(&p, &s, 32).hash());
+        assert_eq!(count.into_inner(), 3 * 2);
+    }
+
+    #[test]
+    fn cancelled_render_returns_none() {
+        let p = prepared();
+        assert!(render_image_cancellable(&p, &RenderSettings::default(), 8, &AtomicBool::new(true), &|| {}).is_none());
+    }
+
+    #[test]
+    fn probe_record_is_the_rendered_pixel_and_refuses_pixels_outside() {
+        let p = prepared();
+        let s = RenderSettings::default();
+        let image = render_image(&p, &s, 32);
+        let r = probe_record(&p, &s, 10, 6).unwrap();
+        let px = image.pixels[6 * 21 + 10];
+        assert_eq!(r["rgb"][0].as_f64().unwrap() as f32, px.rgba[0]);
+        assert_eq!(r["alpha"].as_f64().unwrap() as f32, px.rgba[3]);
+        assert_eq!(r["pixel"], serde_json::json!([10, 6]));
+        let e = probe_record(&p, &s, 21, 0).unwrap_err();
+        assert!(e.contains("outside the 21x13 image"), "{e}");
+    }
+}
