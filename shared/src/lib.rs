@@ -21,6 +21,7 @@
 //! - [`settings`]: accuracy presets and render settings.
 //! - [`content`]: BLAKE3 file digests with verifiable chunks; [`scene_source`]: a scene
 //!   as its content-addressed files, and the coordinator's streaming scan of them.
+//! - [`api`]: entry points for embedding: a cancellable whole-image render, the probe record.
 
 // Channel loops `for c in 0..3` index several arrays at once; iterators would hide the
 // symmetry of the formulas. Shading functions take the symbols of MODEL.md as arguments.
@@ -32,6 +33,7 @@
 )]
 
 pub mod animation;
+pub mod api;
 pub mod bvh;
 pub mod camera;
 pub mod camera_path;
