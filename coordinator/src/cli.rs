@@ -133,7 +133,7 @@ pub fn run_render(args: &RenderArgs) -> Result<()> {
 /// What [`render_still`] renders: a scene loaded in this process (`--in-process`), or a
 /// scene file that the local workers read themselves (the coordinator only scans it).
 pub enum Still {
-    Loaded(Scene),
+    Loaded(Box<Scene>),
     File(PathBuf),
 }
 
@@ -151,6 +151,7 @@ pub fn render_still(
     let t0 = Instant::now();
     let (image, how, effects, l_scale, t_scan, settings) = match still {
         Still::Loaded(scene) => {
+            let scene = *scene;
             let settings = args.settings.settings(&scene)?;
             let effects = Effects::of_scene(&scene, &settings);
             let l_scale = l_scale(&scene);

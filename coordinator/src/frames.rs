@@ -103,7 +103,7 @@ pub fn run_render_frames(args: &RenderArgs) -> Result<()> {
         // In process the frame is loaded here; local workers read a still scene file
         // (the scene file itself, or this frame's, written by the animation).
         let still = if args.in_process {
-            Still::Loaded(animation.scene_at(frame, &plan).map_err(|e| anyhow!("{e}"))?)
+            Still::Loaded(Box::new(animation.scene_at(frame, &plan).map_err(|e| anyhow!("{e}"))?))
         } else if let Some(dir) = &frame_dir {
             let text = animation.scene_file_at(frame, &plan).map_err(|e| anyhow!("{e}"))?;
             let path = dir.path().join(format!("frame-{frame}.toml"));
