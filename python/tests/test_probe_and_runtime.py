@@ -34,7 +34,17 @@ def test_probe_agrees_with_the_rendered_pixel():
     p = kugel.probe(scene, 200, 90, accuracy="preview")
     assert np.array_equal(r.rgba[90, 200, :3], np.float32(p["rgb"]))
     assert r.rgba[90, 200, 3] == np.float32(p["alpha"])
-    assert r.error_bound[90, 200] == float(np.float32(p["error_bound"]))
+    # The stored bound is the probe's f64 bound plus the f32 rounding of the colour,
+    # rounded up to an f32 whose lowest bit says whether it is estimated (docs/MODEL.md §9.6).
+    e = p["error_bound"] + sum(abs(c - float(np.float32(c))) for c in p["rgb"])
+    e *= 1.0 + 8.0 * np.finfo(np.float64).eps
+    f = np.float32(e)
+    if float(f) < e:
+        f = np.nextafter(f, np.float32(np.inf))
+    if bool(f.view(np.uint32) & 1) != (p["bound"] == "estimated"):
+        f = np.nextafter(f, np.float32(np.inf))
+    assert r.error_bound[90, 200] == float(f)
+    assert r.error_bound[90, 200] >= p["error_bound"]
 
 
 def heavy_scene(size, n=300):
