@@ -29,7 +29,9 @@ fn arb_light() -> impl Strategy<Value = Light> {
     ]
 }
 
-fn arb_scene() -> impl Strategy<Value = Scene> {
+/// A random small scene: 1–4 particles (some opaque, some nearly so), 0–2 lights, a
+/// random background, a perspective camera. Shared with `scale.rs`.
+pub(crate) fn arb_scene() -> impl Strategy<Value = Scene> {
     (
         prop::collection::vec(arb_particle(), 1..5),
         prop::collection::vec(arb_light(), 0..3),

@@ -7,42 +7,12 @@ use std::path::Path;
 
 use kugel_shared::camera::Camera;
 use kugel_shared::render::render_image;
-use kugel_shared::scene::{Light, Particle, Scene};
+use kugel_shared::scene::{Light, Scene};
 use kugel_shared::settings::RenderSettings;
 use proptest::prelude::*;
 
 use crate::common::*;
-
-fn arb_color() -> impl Strategy<Value = [f64; 3]> {
-    [0.0..1.0f64, 0.0..1.0f64, 0.0..1.0f64]
-}
-
-fn arb_particle() -> impl Strategy<Value = Particle> {
-    (
-        [-1.5..1.5f64, -1.5..1.5f64, -1.5..1.5f64],
-        0.2..1.2f64,
-        arb_color(),
-        prop_oneof![3 => 0.05..0.95f64, 1 => Just(1.0), 1 => Just(0.999_999)],
-    )
-        .prop_map(|(c, r, col, o)| particle(c, r, col, o))
-}
-
-fn arb_light() -> impl Strategy<Value = Light> {
-    prop_oneof![
-        ([-1.0..1.0f64, -1.0..-0.1f64, -1.0..1.0f64], arb_color()).prop_map(|(d, e)| directional(d, e)),
-        ([-3.0..3.0f64, -3.0..3.0f64, -3.0..3.0f64], arb_color()).prop_map(|(p, e)| point(p, e)),
-    ]
-}
-
-fn arb_scene() -> impl Strategy<Value = Scene> {
-    (
-        prop::collection::vec(arb_particle(), 1..5),
-        prop::collection::vec(arb_light(), 0..3),
-        arb_color(),
-        [-1.0..1.0f64, -1.0..1.0f64],
-    )
-        .prop_map(|(ps, ls, bg, e)| scene(6, 5, perspective([e[0], e[1], 7.0], 45.0), bg, ls, ps))
-}
+use crate::invariants::arb_scene;
 
 /// Apply `f` to every position of the scene and `g` to every other length.
 fn map_lengths(sc: &Scene, f: &dyn Fn(f64) -> f64, g: &dyn Fn(f64) -> f64) -> Scene {
