@@ -61,25 +61,6 @@ fn opaque_scene() -> Scene {
     )
 }
 
-fn general_scene() -> Scene {
-    scene(
-        8,
-        6,
-        perspective([0.3, 0.4, 6.0], 40.0),
-        [0.05, 0.05, 0.1],
-        vec![
-            directional([-0.5, -1.0, -0.2], [1.0, 0.9, 0.7]),
-            point([2.0, 2.5, 1.5], [0.6, 0.8, 1.0]),
-        ],
-        vec![
-            particle([-0.5, 0.0, 0.0], 1.0, [0.9, 0.2, 0.1], 0.7),
-            particle([0.6, 0.2, -0.3], 0.9, [0.1, 0.5, 0.9], 0.5),
-            particle([0.1, 1.4, 0.2], 0.5, [0.9, 0.9, 0.2], 0.95),
-            particle([0.2, -0.6, 1.1], 0.35, [0.3, 0.9, 0.3], 0.3),
-        ],
-    )
-}
-
 #[test]
 fn every_pixel_of_the_general_scene_is_within_its_bound() {
     let sc = general_scene();

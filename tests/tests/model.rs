@@ -169,27 +169,6 @@ fn opaque_limit_weights() {
     }
 }
 
-/// A general scene (overlaps, a point light and a directional light, shadows cast by
-/// one particle on another) against the brute-force integration of `common`.
-fn general_scene() -> kugel_shared::Scene {
-    scene(
-        8,
-        6,
-        perspective([0.3, 0.4, 6.0], 40.0),
-        [0.05, 0.05, 0.1],
-        vec![
-            directional([-0.5, -1.0, -0.2], [1.0, 0.9, 0.7]),
-            point([2.0, 2.5, 1.5], [0.6, 0.8, 1.0]),
-        ],
-        vec![
-            particle([-0.5, 0.0, 0.0], 1.0, [0.9, 0.2, 0.1], 0.7),
-            particle([0.6, 0.2, -0.3], 0.9, [0.1, 0.5, 0.9], 0.5),
-            particle([0.1, 1.4, 0.2], 0.5, [0.9, 0.9, 0.2], 0.95),
-            particle([0.2, -0.6, 1.1], 0.35, [0.3, 0.9, 0.3], 0.3),
-        ],
-    )
-}
-
 #[test]
 fn reference_agrees_with_brute_force_and_bounds_its_error() {
     check_general_scene_against_brute_force(prepare(general_scene()));
