@@ -88,20 +88,23 @@ pub enum BenchCommand {
         #[arg(long, default_value = "dense.toml")]
         name: String,
     },
-    /// Print a generated scene file: `dense`, the accuracy report's scene, or `perf`, a
-    /// cloud of `bench perf` (with `--particles FILE` for its particles, as CSV).
+    /// Print a generated scene file: `dense`, the accuracy report's scene, `perf`, a
+    /// cloud of `bench perf`, or `mixed`, the half-opaque cloud of issue 14 (`perf` and
+    /// `mixed` with `--particles FILE` for their particles, as CSV).
     Scene {
         name: String,
-        /// `perf`: particle count.
+        /// `perf`, `mixed`: particle count.
         #[arg(long, default_value_t = 1_000_000)]
         count: usize,
         /// `perf`: light count.
         #[arg(long, default_value_t = 1)]
         lights: usize,
-        /// `perf`: image size, WxH.
-        #[arg(long, default_value = "1920x1080", value_parser = parse_size)]
-        size: (u32, u32),
-        /// `perf`: the CSV file to write the particles to; the scene file refers to it.
+        /// `perf`, `mixed`: image size, WxH (default 1920x1080 for `perf`, 640x480 for
+        /// `mixed`).
+        #[arg(long, value_parser = parse_size)]
+        size: Option<(u32, u32)>,
+        /// `perf`, `mixed`: the CSV file to write the particles to; the scene file refers
+        /// to it.
         #[arg(long)]
         particles: Option<PathBuf>,
     },
@@ -198,10 +201,20 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 let Some(path) = particles else {
                     bail!("the perf scene writes its particles to a file: give --particles FILE.csv");
                 };
-                print!("{}", scenes::perf_files(*count, *lights, *size, path)?);
+                print!(
+                    "{}",
+                    scenes::perf_files(*count, *lights, size.unwrap_or((1920, 1080)), path)?
+                );
                 Ok(())
             }
-            _ => bail!("unknown scene {name:?}: the generated scenes are: dense, perf"),
+            "mixed" => {
+                let Some(path) = particles else {
+                    bail!("the mixed scene writes its particles to a file: give --particles FILE.csv");
+                };
+                print!("{}", scenes::mixed_files(*count, size.unwrap_or((640, 480)), path)?);
+                Ok(())
+            }
+            _ => bail!("unknown scene {name:?}: the generated scenes are: dense, perf, mixed"),
         },
     }
 }
