@@ -119,6 +119,56 @@ struct Node {
     count: u32,
 }
 
+/// The slab test of a ray against boxes, in the tree's local frame.
+struct Slab {
+    o: DVec3,
+    inv: DVec3,
+}
+
+impl Slab {
+    fn new(o: DVec3, dir: DVec3) -> Slab {
+        // A finite stand-in for 1/0 keeps 0 · (1/d) from being NaN when the ray lies in
+        // a slab's plane, so the plain comparisons below (minsd/maxsd, not the
+        // NaN-aware f64::min) are exact: a ray in the plane counts as inside the slab,
+        // a ray parallel to it outside gets an empty interval, as with ±∞.
+        let inv = (DVec3::ONE / dir).map(|v| if v.is_finite() { v } else { 1e300f64.copysign(v) });
+        Slab { o, inv }
+    }
+
+    /// The ray's parameter interval `[t0, t1]` inside the box, clipped to
+    /// `[t_min, t_max]`; empty where `t0 > t1`.
+    #[inline(always)]
+    fn interval(&self, lo: DVec3, hi: DVec3, t_min: f64, t_max: f64) -> (f64, f64) {
+        #[inline(always)]
+        fn lt_min(a: f64, b: f64) -> f64 {
+            if a < b {
+                a
+            } else {
+                b
+            }
+        }
+        #[inline(always)]
+        fn gt_max(a: f64, b: f64) -> f64 {
+            if a > b {
+                a
+            } else {
+                b
+            }
+        }
+        let a = (lo - self.o) * self.inv;
+        let b = (hi - self.o) * self.inv;
+        let t0 = gt_max(
+            gt_max(gt_max(lt_min(a.x, b.x), lt_min(a.y, b.y)), lt_min(a.z, b.z)),
+            t_min,
+        );
+        let t1 = lt_min(
+            lt_min(lt_min(gt_max(a.x, b.x), gt_max(a.y, b.y)), gt_max(a.z, b.z)),
+            t_max,
+        );
+        (t0, t1)
+    }
+}
+
 /// The BVH over a scene's spheres.
 pub struct Bvh {
     nodes: Vec<Node>,
@@ -308,44 +358,88 @@ impl Bvh {
 
     /// The same for `t ∈ [t_min, t_max]`.
     pub fn ray_candidates_between(&self, origin: DVec3, dir: DVec3, t_min: f64, t_max: f64, f: impl FnMut(u32)) {
-        let o = origin - self.frame;
-        // A finite stand-in for 1/0 keeps 0 · (1/d) from being NaN when the ray lies in
-        // a slab's plane, so the plain comparisons below (minsd/maxsd, not the
-        // NaN-aware f64::min) are exact: a ray in the plane counts as inside the slab,
-        // a ray parallel to it outside gets an empty interval, as with ±∞.
-        let inv = (DVec3::ONE / dir).map(|v| if v.is_finite() { v } else { 1e300f64.copysign(v) });
-        #[inline(always)]
-        fn lt_min(a: f64, b: f64) -> f64 {
-            if a < b {
-                a
-            } else {
-                b
-            }
-        }
-        #[inline(always)]
-        fn gt_max(a: f64, b: f64) -> f64 {
-            if a > b {
-                a
-            } else {
-                b
-            }
-        }
+        let slab = Slab::new(origin - self.frame, dir);
         self.traverse(
             |lo, hi| {
-                let a = (lo - o) * inv;
-                let b = (hi - o) * inv;
-                let t0 = gt_max(
-                    gt_max(gt_max(lt_min(a.x, b.x), lt_min(a.y, b.y)), lt_min(a.z, b.z)),
-                    t_min,
-                );
-                let t1 = lt_min(
-                    lt_min(lt_min(gt_max(a.x, b.x), gt_max(a.y, b.y)), gt_max(a.z, b.z)),
-                    t_max,
-                );
+                let (t0, t1) = slab.interval(lo, hi, t_min, t_max);
                 t0 <= t1
             },
             f,
         );
+    }
+
+    /// Front-to-back traversal of the ray `o + t·d`, `t ≥ 0`, that stops early: the
+    /// near child is visited first, and a node is skipped when its box's entry `t`
+    /// exceeds the current `limit`. `leaf` gets the spheres of each leaf reached and
+    /// returns the new limit, which may only shrink.
+    ///
+    /// Every sphere whose box the ray enters at some `t ≤ L` (`L` the final limit) is
+    /// passed to `leaf`: a node skipped had its entry above the limit of its time, which
+    /// is at least `L`, and the boxes contain their spheres. Which further spheres are
+    /// passed depends on the tree, so a caller must ignore those that start beyond `L`
+    /// and make the limit a function of the spheres before it (MODEL.md §8).
+    pub fn ray_ordered(&self, origin: DVec3, dir: DVec3, limit: f64, mut leaf: impl FnMut(&[u32]) -> f64) {
+        let Some(root) = self.nodes.first() else {
+            return;
+        };
+        let slab = Slab::new(origin - self.frame, dir);
+        let mut limit = limit;
+        let (t0, t1) = slab.interval(root.lo, root.hi, 0.0, f64::INFINITY);
+        if t0 > t1 || t0 > limit {
+            return;
+        }
+        // Entries (node, entry t); the same fixed/heap stack as `traverse`.
+        let mut small = [(0u32, 0f64); 128];
+        let mut big = Vec::new();
+        let stack: &mut [(u32, f64)] = if self.stack_depth <= small.len() {
+            &mut small
+        } else {
+            big.resize(self.stack_depth, (0, 0.0));
+            &mut big
+        };
+        let mut len = 1;
+        stack[0] = (0, t0);
+        while len > 0 {
+            len -= 1;
+            let (id, t_entry) = stack[len];
+            if t_entry > limit {
+                continue;
+            }
+            let n = &self.nodes[id as usize];
+            if n.count > 0 {
+                let first = n.first as usize;
+                limit = leaf(&self.prims[first..first + n.count as usize]);
+                continue;
+            }
+            let (a, b) = (n.first, n.first + 1);
+            let (na, nb) = (&self.nodes[a as usize], &self.nodes[b as usize]);
+            let (a0, a1) = slab.interval(na.lo, na.hi, 0.0, limit);
+            let (b0, b1) = slab.interval(nb.lo, nb.hi, 0.0, limit);
+            let hit_a = a0 <= a1;
+            let hit_b = b0 <= b1;
+            // Push the far child first, so the near one is popped next.
+            match (hit_a, hit_b) {
+                (true, true) => {
+                    let (near, far) = if b0 < a0 {
+                        ((b, b0), (a, a0))
+                    } else {
+                        ((a, a0), (b, b0))
+                    };
+                    stack[len] = far;
+                    stack[len + 1] = near;
+                    len += 2;
+                }
+                (true, false) => {
+                    stack[len] = (a, a0);
+                    len += 1;
+                }
+                (false, true) => {
+                    stack[len] = (b, b0);
+                    len += 1;
+                }
+                (false, false) => {}
+            }
+        }
     }
 
     /// Collect into `out` every sphere that meets the triangle `tri` (world space), up to

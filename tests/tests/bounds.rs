@@ -301,4 +301,4 @@ fn golden_image_hash() {
     assert_eq!(img.hash().to_hex().as_str(), GOLDEN, "the image bits changed");
 }
 
-const GOLDEN: &str = "97493ffe162b39d61907da361d407b673fbd5f88fc31f90052b54f5b356fb3f0";
+const GOLDEN: &str = "f9a4003be6933c977b3ed81a126c8c33972ac9e6f0bfafe337743422be9c0c3f";

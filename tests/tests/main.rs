@@ -14,3 +14,4 @@ mod invariants;
 mod model;
 mod scale;
 mod transfer;
+mod traversal;

@@ -6,10 +6,12 @@
 //!
 //! - [`prepare`]: the scene made ready to render.
 //! - [`integrate`]: the extended model's quadrature over one primary ray.
+//! - [`primary`]: where a primary ray may stop (opaque chord, optical depth).
 //! - here: the drivers (tiles, pixels, samples) and the primary ray's chords.
 
 mod integrate;
 pub mod prepare;
+pub mod primary;
 
 use serde::Serialize;
 
@@ -24,6 +26,7 @@ use crate::settings::{QuadratureMethod, RenderSettings};
 
 use integrate::integrate_extended;
 pub use prepare::{l_scale, length_scale, Effects, PreparedScene};
+use primary::FrontStop;
 
 /// One sample's result, in f64.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
@@ -48,8 +51,12 @@ pub struct Sample {
 #[derive(Default)]
 pub struct Scratch {
     pub(crate) chords: Vec<Chord>,
-    /// Spheres the computed primary ray just misses but the real one may cross.
+    /// Spheres the computed primary ray just misses but the real one may cross, and
+    /// where (the closest approach's parameter).
     pub(crate) near: Vec<u32>,
+    pub(crate) near_t: Vec<f64>,
+    /// The optical-depth lower bounds of [`primary::FrontStop`].
+    pub(crate) depth: Vec<(f64, f64)>,
     pub(crate) opaque: Vec<Chord>,
     pub(crate) pieces: Vec<Piece>,
     pub(crate) sweep: Sweep,
@@ -69,6 +76,9 @@ pub struct Rules {
     pub(crate) gauss_half: Option<Rule>,
     pub(crate) kronrod: KronrodPair,
     pub(crate) riemann_n: usize,
+    /// Stop primary rays early (render/primary.rs). Always on in renders; off only to
+    /// compare against the exhaustive walk (tests, benchmarks).
+    pub early_exit: bool,
 }
 
 impl Rules {
@@ -86,6 +96,7 @@ impl Rules {
                 KronrodPair::gk15()
             },
             riemann_n: n,
+            early_exit: true,
         }
     }
 }
@@ -172,21 +183,67 @@ pub fn render_sample(
 ) -> Sample {
     let spheres = &scene.spheres;
     let lam_eye = scene.camera.origin_uncertainty(ray);
-    // Collect every chord in front of the camera, and the near misses.
+    let k = settings.front_k.count();
+    let extended = !scene.lights.is_empty() && k > 0;
+    // Collect the chords in front of the camera, and the near misses, front to back
+    // until the stop point (render/primary.rs): nothing behind the first opaque chord
+    // is visible, and behind an optical depth of τ* nothing can matter within this
+    // share of the budget (docs/MODEL.md §9.7).
+    let tau_stop = if rules.early_exit {
+        primary::stop_depth(settings.effective_tolerance(), TRUNCATION_SHARE)
+    } else {
+        f64::INFINITY
+    };
+    let mut front = FrontStop::new(tau_stop, scene.max_radius, lam_eye, std::mem::take(&mut sc.depth));
     sc.chords.clear();
     sc.near.clear();
-    scene.bvh.ray_candidates(ray.origin, ray.dir, f64::INFINITY, |i| {
-        let s = &spheres[i as usize];
-        if let Some(h) = chord_hit(ray.origin, ray.dir, s.center, s.radius, lam_eye) {
-            if h.t_out + h.err > 0.0 {
-                if h.half > 0.0 && h.t_out > 0.0 {
-                    sc.chords.push(Chord::from_hit(&h, i, true));
-                } else {
-                    sc.near.push(i);
+    sc.near_t.clear();
+    scene.bvh.ray_ordered(ray.origin, ray.dir, f64::INFINITY, |prims| {
+        for &i in prims {
+            let s = &spheres[i as usize];
+            if let Some(h) = chord_hit(ray.origin, ray.dir, s.center, s.radius, lam_eye) {
+                if h.t_out + h.err > 0.0 {
+                    if h.half > 0.0 && h.t_out > 0.0 {
+                        sc.chords.push(Chord::from_hit(&h, i, true));
+                        front.add(&h, s.sigma);
+                    } else {
+                        sc.near.push(i);
+                        sc.near_t.push(h.t_in);
+                    }
                 }
             }
         }
+        front.settle();
+        if rules.early_exit {
+            front.cull_limit()
+        } else {
+            f64::INFINITY
+        }
     });
+    // Keep what starts by the keep limit: the same set whatever the tree handed over
+    // beyond it.
+    let keep = if rules.early_exit {
+        front.keep_limit()
+    } else {
+        f64::INFINITY
+    };
+    let t_stop = front.stopped_by_depth().then(|| front.stop());
+    sc.depth = front.into_scratch();
+    if keep < f64::INFINITY {
+        sc.chords.retain(|c| c.t_in <= keep);
+        let mut n = 0;
+        for m in 0..sc.near.len() {
+            if sc.near_t[m] <= keep {
+                sc.near[n] = sc.near[m];
+                n += 1;
+            }
+        }
+        sc.near.truncate(n);
+    }
+    // In (t_in, index) order, and the near misses by index: every sum below then has
+    // one order, whatever order the tree (or a packet) found them in (MODEL.md §8).
+    crate::model::sort_chords(&mut sc.chords);
+    sc.near.sort_unstable();
     // Rebase at the first entry in front of the camera (none where the camera is inside
     // a chord: the ray must start where it starts).
     let t_r = sc.chords.iter().map(|c| c.t_in).fold(f64::INFINITY, f64::min);
@@ -233,8 +290,6 @@ pub fn render_sample(
             g += (2.0 * s.sigma * h.err).min(1.0);
         }
     }
-    let k = settings.front_k.count();
-    let extended = !scene.lights.is_empty() && k > 0;
     // Front-k: rank by chord entry, unclipped, ties by index (MODEL.md §4). With k at
     // least the number of chords every chord is extended: the same path as the exact
     // model.
@@ -253,7 +308,20 @@ pub fn render_sample(
             c.ext = false;
         }
     }
-    let hit = clip_and_cut_between(&mut sc.chords, spheres, d_min, f64::INFINITY, &mut sc.opaque);
+    // Where the optical depth stopped the ray, cut it there (in the rebased frame, with
+    // a margin past the rounding of the shift) and count the rest as the tail.
+    let d_max = match t_stop {
+        Some(t) => t + d_min + 1e-12 * (t.abs() + d_min.abs() + ray.origin.abs().max_element()),
+        None => f64::INFINITY,
+    };
+    let hit = clip_and_cut_between(&mut sc.chords, spheres, d_min, d_max, &mut sc.opaque);
+    // The tail behind a depth stop: replaced by the background, and its transmittance
+    // by T(0, d_max); both within T(0, d_max) ≤ e^{−τ*} of the truth, in units of
+    // L_scale (alpha's too, docs/MODEL.md §9.7).
+    let tail = match (t_stop, hit) {
+        (Some(_), None) => truncation_error(tau_stop, scene.l_scale),
+        _ => 0.0,
+    };
     if hit.is_some() {
         // The opaque entry may be off by its chord's error: the medium in front of it
         // (at most every chord's σ) by as much.
@@ -286,11 +354,24 @@ pub fn render_sample(
         return Sample {
             rgb: r.l,
             transmittance: if hit.is_some() { 0.0 } else { r.t },
-            error: geometry + r.error(scene.range, scene.l_scale),
+            error: geometry + tail + r.error(scene.range, scene.l_scale),
             ..Sample::default()
         };
     }
     let mut out = integrate_extended(scene, rules, &ray, lam0, hit.map(|h| h.t), sc);
-    out.error += geometry;
+    out.error += geometry + tail;
     out
+}
+
+/// The share of the pixel's budget `tol · L_scale` that the truncation of a primary
+/// ray behind an optical depth of `τ*` may take (docs/MODEL.md §9.7).
+pub const TRUNCATION_SHARE: f64 = 0.01;
+
+/// What replacing the rest of a ray behind optical depth `τ*` by the background can
+/// change: the rest is `T·X` with `T ≤ e^{−τ*}` and `X` within the input bounds, and
+/// the transmittance is off by at most `T` too, so `e^{−τ*} · L_scale` bounds both the
+/// radiance (every channel differs by at most `T·range ≤ T·L_scale`) and, divided by
+/// `L_scale`, alpha; rounded up.
+pub fn truncation_error(tau_stop: f64, l_scale: f64) -> f64 {
+    libm::exp(-tau_stop) * (1.0 + 1e-9) * l_scale
 }

@@ -35,6 +35,9 @@ pub struct PreparedScene {
     /// How many particles were dropped at load for `Θ = 0`, and how many are opaque.
     pub dropped_transparent: usize,
     pub opaque_count: usize,
+    /// The largest sphere radius (0 without spheres), for the stop point's error margin
+    /// (render/primary.rs).
+    pub max_radius: f64,
     /// The power of two every length was multiplied by (docs/MODEL.md §9.5): spheres,
     /// camera, lights and tree are in these units, `world = prepared / length_scale`.
     pub length_scale: f64,
@@ -188,6 +191,7 @@ impl PreparedScene {
         );
         let l_scale = hi.iter().fold(0.0f64, |a, &b| a.max(b));
         let opaque_count = spheres.iter().filter(|s| s.is_opaque()).count();
+        let max_radius = spheres.iter().map(|s| s.radius).fold(0.0, f64::max);
         let bvh = Bvh::build(&spheres, preset);
         let grids = match bvh.bounds() {
             Some(bounds) => {
@@ -211,6 +215,7 @@ impl PreparedScene {
             range: (0..3).map(|c| hi[c] - lo[c]).fold(0.0f64, f64::max),
             dropped_transparent,
             opaque_count,
+            max_radius,
             length_scale: k,
         }
     }
