@@ -6,7 +6,9 @@ use anyhow::{bail, Result};
 use clap::{Args, Subcommand};
 use kugel_shared::settings::Accuracy;
 
-use super::{run_accuracy, run_perf, scenes, AccuracyOptions, PerfOptions};
+use kugel_shared::bvh::BvhPreset;
+
+use super::{run_accuracy, run_perf, run_primary, scenes, AccuracyOptions, PerfOptions, PrimaryOptions};
 
 #[derive(Args, Debug)]
 pub struct BenchArgs {
@@ -80,6 +82,26 @@ pub enum BenchCommand {
         /// The target's extended render covers every N-th pixel per axis (1 = whole image).
         #[arg(long, default_value_t = 8)]
         target_stride: u32,
+    },
+    /// Time SCENE's primary rays with early exit (and, with --exhaustive, without), side
+    /// by side in one run, and the tree's build.
+    Primary {
+        scene: PathBuf,
+        /// The seed's front-k (0: the closed form); default: the scene's, else all.
+        #[arg(long)]
+        front_k: Option<u64>,
+        /// Override the scene's samples per axis.
+        #[arg(long)]
+        samples_per_axis: Option<u32>,
+        /// Renders of each mode, alternating.
+        #[arg(long, default_value_t = 1)]
+        repeats: usize,
+        /// Also render with early exit off, and compare.
+        #[arg(long)]
+        exhaustive: bool,
+        /// Tree presets whose build to time (fastest,fast,medium,slow).
+        #[arg(long, value_delimiter = ',')]
+        build: Vec<BvhPreset>,
     },
     /// Redraw the plots of an accuracy report from DIR/accuracy.csv.
     Plot {
@@ -180,6 +202,24 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             };
             run_perf(&o, &mut stderr)
         }
+        BenchCommand::Primary {
+            scene,
+            front_k,
+            samples_per_axis,
+            repeats,
+            exhaustive,
+            build,
+        } => run_primary(
+            &PrimaryOptions {
+                scene: scene.clone(),
+                front_k: *front_k,
+                samples_per_axis: *samples_per_axis,
+                repeats: *repeats,
+                exhaustive: *exhaustive,
+                build_presets: build.clone(),
+            },
+            &mut stderr,
+        ),
         BenchCommand::Plot { dir, name } => {
             if !super::plots_from_csv(dir, name)? {
                 eprintln!("no TrueType font found: the plots have no text");

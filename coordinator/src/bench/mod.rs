@@ -15,6 +15,7 @@ pub mod accuracy;
 pub mod args;
 pub mod perf;
 pub mod plot;
+pub mod primary;
 pub mod scenes;
 pub mod ssim;
 pub mod table;
@@ -28,6 +29,7 @@ use rayon::prelude::*;
 
 pub use self::accuracy::{plots_from_csv, run_accuracy, AccuracyOptions};
 pub use self::perf::{candidate_stats, run_perf, CandidateStats, PerfOptions};
+pub use self::primary::{run_primary, PrimaryOptions};
 
 /// A render kept in f64: one [`Sample`] per pixel, row by row, and its wall time.
 pub struct Render {
