@@ -442,6 +442,23 @@ impl Bvh {
         }
     }
 
+    /// Call `leaf` with the spheres of every leaf whose box may meet a ball that
+    /// `accept(centre, radius)` accepts: the box's bounding ball (world space, centre
+    /// and half-diagonal, padded). Used by bundles of primary rays (render/bundle.rs),
+    /// which test each sphere exactly afterwards.
+    pub fn ball_candidates(&self, mut accept: impl FnMut(DVec3, f64) -> bool, leaf: impl FnMut(u32)) {
+        let frame = self.frame;
+        let pad = self.pad;
+        self.traverse(
+            |lo, hi| {
+                let c = (lo + hi) * 0.5 + frame;
+                let half = (hi - lo).length() * 0.5 * (1.0 + 1e-12) + pad;
+                accept(c, half)
+            },
+            leaf,
+        );
+    }
+
     /// Collect into `out` every sphere that meets the triangle `tri` (world space), up to
     /// `limit` of them; returns `false` if there are more. Each sphere is tested exactly
     /// (its distance to the triangle against its radius, padded for rounding), so the

@@ -55,6 +55,11 @@ impl Camera {
         }
     }
 
+    /// Perspective or orthographic.
+    pub fn projection(&self) -> Projection {
+        self.projection
+    }
+
     /// Samples per axis `s`: a pixel is the mean of `s²` samples.
     pub fn samples_per_axis(&self) -> u32 {
         self.samples_per_axis

@@ -5,7 +5,7 @@
 //! the images are the same bits for every tile size and thread count.
 
 use kugel_shared::image::Tile;
-use kugel_shared::render::{render_pixel, render_tiles, Rules, Sample, Scratch};
+use kugel_shared::render::{render_block, render_pixel, render_tiles, Rules, Sample, Scratch};
 use kugel_shared::scene::{Particle, Scene};
 use kugel_shared::settings::{FrontK, RenderSettings};
 use kugel_shared::PreparedScene;
@@ -284,5 +284,51 @@ fn bits_do_not_depend_on_tiles_or_threads() {
             hashes.windows(2).all(|w| w[0] == w[1]),
             "front_k {front_k:?}: {hashes:?}"
         );
+    }
+}
+
+/// Bundles of rays (render/bundle.rs) give every pixel the bits of its rays traced
+/// alone: closed form and lit, 1 and 3 samples per axis, perspective and orthographic,
+/// with and without early exit, on rectangles that do not divide into whole blocks.
+#[test]
+fn bundles_give_the_bits_of_single_rays() {
+    let mut scenes = vec![
+        kugel_coordinator::bench::scenes::mixed_scene(20_000, 23, 17),
+        thick_scene(13, 11, 3, true),
+    ];
+    let mut ortho = thick_scene(9, 7, 4, false);
+    ortho.camera = orthographic(6.0, 3.0);
+    scenes.push(ortho);
+    for (n, mut sc) in scenes.into_iter().enumerate() {
+        for spp in [1, 3] {
+            sc.image.samples_per_axis = spp;
+            let p = prepare(sc.clone());
+            for front_k in [FrontK::First(0), FrontK::All] {
+                let s = RenderSettings {
+                    front_k,
+                    ..RenderSettings::default()
+                };
+                for early in [true, false] {
+                    let mut rules = Rules::new(&s);
+                    rules.early_exit = early;
+                    let mut sc = Scratch::default();
+                    let (x0, y0, w, h) = (1, 2, p.width - 1, p.height - 3);
+                    let mut out = Vec::new();
+                    render_block(&p, &s, &rules, (x0, y0, w, h), &mut sc, &mut out);
+                    for j in 0..h {
+                        for i in 0..w {
+                            let single = render_pixel(&p, &s, &rules, x0 + i, y0 + j, &mut sc);
+                            assert_eq!(
+                                out[(j * w + i) as usize],
+                                single,
+                                "scene {n} spp {spp} {front_k:?} early {early}: pixel ({}, {})",
+                                x0 + i,
+                                y0 + j
+                            );
+                        }
+                    }
+                }
+            }
+        }
     }
 }

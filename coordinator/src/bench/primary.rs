@@ -7,7 +7,8 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use kugel_shared::bvh::{Bvh, BvhPreset};
-use kugel_shared::render::{render_pixel, PreparedScene, Rules, Sample, Scratch};
+use kugel_shared::image::Tile;
+use kugel_shared::render::{render_block, render_pixel, PreparedScene, Rules, Sample, Scratch};
 use kugel_shared::scene::Scene;
 use kugel_shared::settings::{FrontK, RenderSettings};
 use rayon::prelude::*;
@@ -21,14 +22,35 @@ pub struct PrimaryOptions {
     pub samples_per_axis: Option<u32>,
     /// Renders of each mode, alternating, to see the noise.
     pub repeats: usize,
-    /// Also render with early exit off.
+    /// Also render ray by ray with early exit off (the walk before issue 14).
     pub exhaustive: bool,
     /// Tree presets to time builds of (none: skip).
     pub build_presets: Vec<BvhPreset>,
 }
 
-fn render(p: &PreparedScene, s: &RenderSettings, rules: &Rules) -> (Vec<Sample>, f64) {
+/// Render every pixel: ray by ray with [`render_pixel`], or by bundles with
+/// [`render_block`] over 32×32 tiles.
+fn render(p: &PreparedScene, s: &RenderSettings, rules: &Rules, bundles: bool) -> (Vec<Sample>, f64) {
     let start = Instant::now();
+    if bundles {
+        let tiles = Tile::grid(p.width, p.height, 32);
+        let parts: Vec<Vec<Sample>> = tiles
+            .par_iter()
+            .map_init(Scratch::default, |sc, t| {
+                let mut out = Vec::new();
+                render_block(p, s, rules, (t.x0, t.y0, t.width, t.height), sc, &mut out);
+                out
+            })
+            .collect();
+        let mut all = vec![Sample::default(); (p.width * p.height) as usize];
+        for (t, part) in tiles.iter().zip(parts) {
+            for (k, v) in part.into_iter().enumerate() {
+                let (x, y) = (t.x0 + k as u32 % t.width, t.y0 + k as u32 / t.width);
+                all[(y * p.width + x) as usize] = v;
+            }
+        }
+        return (all, start.elapsed().as_secs_f64());
+    }
     let rows: Vec<Vec<Sample>> = (0..p.height)
         .into_par_iter()
         .map_init(Scratch::default, |sc, j| {
@@ -71,16 +93,20 @@ pub fn run_primary(o: &PrimaryOptions, log: &mut dyn std::io::Write) -> Result<(
     off.early_exit = false;
     let px = (p.width * p.height) as f64;
     let mut first: Option<Vec<Sample>> = None;
+    let mut identical = true;
     for r in 0..o.repeats.max(1) {
-        let mut modes = vec![("early-exit", &on)];
+        let mut modes = vec![("bundles", &on, true), ("single-ray", &on, false)];
         if o.exhaustive {
-            modes.push(("exhaustive", &off));
+            modes.push(("exhaustive", &off, false));
         }
-        for (name, rules) in modes {
-            let (samples, secs) = render(&p, &settings, rules);
+        for (name, rules, bundles) in modes {
+            let (samples, secs) = render(&p, &settings, rules, bundles);
             let max_err = samples.iter().map(|s| s.error).fold(0.0, f64::max);
             let mut worst = 0.0f64;
             if let Some(f) = &first {
+                if name == "single-ray" && samples != *f {
+                    identical = false;
+                }
                 for (a, b) in samples.iter().zip(f) {
                     let d = (0..3).map(|c| (a.rgb[c] - b.rgb[c]).abs()).fold(0.0, f64::max);
                     worst = worst.max(d / (a.error + b.error).max(f64::MIN_POSITIVE));
@@ -100,5 +126,6 @@ pub fn run_primary(o: &PrimaryOptions, log: &mut dyn std::io::Write) -> Result<(
             }
         }
     }
+    anyhow::ensure!(identical, "bundles and single rays gave different samples");
     Ok(())
 }

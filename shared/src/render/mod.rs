@@ -7,8 +7,10 @@
 //! - [`prepare`]: the scene made ready to render.
 //! - [`integrate`]: the extended model's quadrature over one primary ray.
 //! - [`primary`]: where a primary ray may stop (opaque chord, optical depth).
+//! - [`bundle`]: the rays of a block of pixels share one walk of the tree.
 //! - here: the drivers (tiles, pixels, samples) and the primary ray's chords.
 
+mod bundle;
 mod integrate;
 pub mod prepare;
 pub mod primary;
@@ -24,6 +26,7 @@ use crate::model::{
 use crate::quadrature::{gauss_legendre, KronrodPair, Rule};
 use crate::settings::{QuadratureMethod, RenderSettings};
 
+use bundle::{Bundle, Shape};
 use integrate::integrate_extended;
 pub use prepare::{l_scale, length_scale, Effects, PreparedScene};
 use primary::FrontStop;
@@ -65,6 +68,7 @@ pub struct Scratch {
     /// Per light, the break points of `L_j` in the current piece, sorted.
     pub(crate) breaks: Vec<Vec<f64>>,
     pub(crate) ranks: Vec<(f64, u32)>,
+    pub(crate) bundle: Bundle,
     pub(crate) taus: Vec<f64>,
 }
 
@@ -102,6 +106,9 @@ impl Rules {
 }
 
 /// Render one tile. Pure: the same inputs give the same bits.
+///
+/// Ray by ray: the bundles of [`render_block`] give the same bits but were measured
+/// slower (docs/PERFORMANCE.md, "Issue 14: primary rays").
 pub fn render_tile(scene: &PreparedScene, settings: &RenderSettings, tile: Tile) -> TileImage {
     let rules = Rules::new(settings);
     let mut scratch = Scratch::default();
@@ -113,6 +120,96 @@ pub fn render_tile(scene: &PreparedScene, settings: &RenderSettings, tile: Tile)
         }
     }
     TileImage { tile, pixels }
+}
+
+/// Block edge in pixels for `s` samples per axis: some 16 rays a bundle.
+fn block_size(s: u32) -> u32 {
+    match s {
+        1 => 2,
+        _ => 1,
+    }
+}
+
+/// The pixels of the rectangle `(x0, y0, w, h)` into `out`, row by row, the rays of
+/// each block of neighbouring pixels as one bundle (render/bundle.rs): the same bits
+/// as [`render_pixel`] for each pixel alone.
+pub fn render_block(
+    scene: &PreparedScene,
+    settings: &RenderSettings,
+    rules: &Rules,
+    rect: (u32, u32, u32, u32),
+    sc: &mut Scratch,
+    out: &mut Vec<Sample>,
+) {
+    let (x0, y0, w, h) = rect;
+    out.clear();
+    out.resize((w * h) as usize, Sample::default());
+    let s = scene.camera.samples_per_axis();
+    let b = block_size(s);
+    let cam = &scene.camera;
+    let mut bundle = std::mem::take(&mut sc.bundle);
+    for by in (0..h).step_by(b as usize) {
+        for bx in (0..w).step_by(b as usize) {
+            let (i0, j0) = (x0 + bx, y0 + by);
+            let (i1, j1) = ((i0 + b).min(x0 + w), (j0 + b).min(y0 + h));
+            let rays = (i1 - i0) * (j1 - j0) * s * s;
+            let use_bundle = rays > 1 && scene.bvh.node_count() > 1;
+            if use_bundle {
+                let corners = [
+                    cam.sample_ray(i0, j0, 0, 0),
+                    cam.sample_ray(i1 - 1, j0, s - 1, 0),
+                    cam.sample_ray(i0, j1 - 1, 0, s - 1),
+                    cam.sample_ray(i1 - 1, j1 - 1, s - 1, s - 1),
+                ];
+                let shape = Shape::around(cam.projection(), &corners);
+                let depth = bundle_depth(
+                    scene,
+                    settings,
+                    rules,
+                    &cam.sample_ray((i0 + i1) / 2, (j0 + j1) / 2, s / 2, s / 2),
+                    sc,
+                );
+                bundle.collect(scene, &shape, depth);
+            }
+            for j in j0..j1 {
+                for i in i0..i1 {
+                    let px = pixel_mean(scene, |a, b| {
+                        let ray = cam.sample_ray(i, j, a, b);
+                        render_sample_in(scene, settings, rules, &ray, use_bundle.then_some(&bundle), sc)
+                    });
+                    out[((j - y0) * w + (i - x0)) as usize] = px;
+                }
+            }
+        }
+    }
+    sc.bundle = bundle;
+}
+
+/// How deep a bundle collects: a guess from one of its rays, walked alone, at four
+/// times as far into the medium as it went (at least 64 radii). Only speed depends on
+/// it: a ray that would go deeper walks the tree alone.
+fn bundle_depth(scene: &PreparedScene, settings: &RenderSettings, rules: &Rules, ray: &Ray, sc: &mut Scratch) -> f64 {
+    let lam_eye = scene.camera.origin_uncertainty(ray);
+    let mut front = FrontStop::new(
+        tau_stop(settings, rules),
+        scene.max_radius,
+        lam_eye,
+        std::mem::take(&mut sc.depth),
+    );
+    collect_tree(scene, rules, ray, lam_eye, &mut front, sc);
+    let stop = front.cull_limit();
+    sc.depth = front.into_scratch();
+    if !stop.is_finite() {
+        return f64::INFINITY;
+    }
+    let t0 = sc
+        .chords
+        .iter()
+        .map(|c| c.t_in)
+        .fold(f64::INFINITY, f64::min)
+        .max(0.0)
+        .min(stop);
+    t0 + (4.0 * (stop - t0)).max(64.0 * scene.max_radius)
 }
 
 /// Render tiles in parallel on the current rayon pool; results in input order.
@@ -141,12 +238,20 @@ pub fn render_pixel(
     j: u32,
     scratch: &mut Scratch,
 ) -> Sample {
+    pixel_mean(scene, |a, b| {
+        let ray = scene.camera.sample_ray(i, j, a, b);
+        render_sample(scene, settings, rules, &ray, scratch)
+    })
+}
+
+/// The mean of a pixel's samples `sample(a, b)`, in the fixed order of MODEL.md §7.
+#[inline]
+fn pixel_mean(scene: &PreparedScene, mut sample: impl FnMut(u32, u32) -> Sample) -> Sample {
     let s = scene.camera.samples_per_axis();
     let mut acc = Sample::default();
     for b in 0..s {
         for a in 0..s {
-            let ray = scene.camera.sample_ray(i, j, a, b);
-            let r = render_sample(scene, settings, rules, &ray, scratch);
+            let r = sample(a, b);
             for c in 0..3 {
                 acc.rgb[c] += r.rgb[c];
             }
@@ -181,37 +286,52 @@ pub fn render_sample(
     ray: &Ray,
     sc: &mut Scratch,
 ) -> Sample {
-    let spheres = &scene.spheres;
-    let lam_eye = scene.camera.origin_uncertainty(ray);
-    let k = settings.front_k.count();
-    let extended = !scene.lights.is_empty() && k > 0;
-    // Collect the chords in front of the camera, and the near misses, front to back
-    // until the stop point (render/primary.rs): nothing behind the first opaque chord
-    // is visible, and behind an optical depth of τ* nothing can matter within this
-    // share of the budget (docs/MODEL.md §9.7).
-    let tau_stop = if rules.early_exit {
+    render_sample_in(scene, settings, rules, ray, None, sc)
+}
+
+/// `τ*` of these settings (render/primary.rs), `∞` without early exit.
+fn tau_stop(settings: &RenderSettings, rules: &Rules) -> f64 {
+    if rules.early_exit {
         primary::stop_depth(settings.effective_tolerance(), TRUNCATION_SHARE)
     } else {
         f64::INFINITY
-    };
-    let mut front = FrontStop::new(tau_stop, scene.max_radius, lam_eye, std::mem::take(&mut sc.depth));
+    }
+}
+
+/// Test sphere `i` against the ray; a chord goes to `sc.chords` (and `front`), a near
+/// miss to `sc.near`.
+#[inline(always)]
+fn test_sphere(scene: &PreparedScene, ray: &Ray, lam_eye: f64, i: u32, front: &mut FrontStop, sc: &mut Scratch) {
+    let s = &scene.spheres[i as usize];
+    if let Some(h) = chord_hit(ray.origin, ray.dir, s.center, s.radius, lam_eye) {
+        if h.t_out + h.err > 0.0 {
+            if h.half > 0.0 && h.t_out > 0.0 {
+                sc.chords.push(Chord::from_hit(&h, i, true));
+                front.add(&h, s.sigma);
+            } else {
+                sc.near.push(i);
+                sc.near_t.push(h.t_in);
+            }
+        }
+    }
+}
+
+/// Collect the ray's chords and near misses front to back through the tree, until the
+/// stop point (render/primary.rs).
+fn collect_tree(
+    scene: &PreparedScene,
+    rules: &Rules,
+    ray: &Ray,
+    lam_eye: f64,
+    front: &mut FrontStop,
+    sc: &mut Scratch,
+) {
     sc.chords.clear();
     sc.near.clear();
     sc.near_t.clear();
     scene.bvh.ray_ordered(ray.origin, ray.dir, f64::INFINITY, |prims| {
         for &i in prims {
-            let s = &spheres[i as usize];
-            if let Some(h) = chord_hit(ray.origin, ray.dir, s.center, s.radius, lam_eye) {
-                if h.t_out + h.err > 0.0 {
-                    if h.half > 0.0 && h.t_out > 0.0 {
-                        sc.chords.push(Chord::from_hit(&h, i, true));
-                        front.add(&h, s.sigma);
-                    } else {
-                        sc.near.push(i);
-                        sc.near_t.push(h.t_in);
-                    }
-                }
-            }
+            test_sphere(scene, ray, lam_eye, i, front, sc);
         }
         front.settle();
         if rules.early_exit {
@@ -220,6 +340,64 @@ pub fn render_sample(
             f64::INFINITY
         }
     });
+}
+
+/// The same from a bundle's candidates, in key order; `false` where the list ends
+/// before the ray may stop (the caller walks the tree instead).
+fn collect_bundle(
+    scene: &PreparedScene,
+    rules: &Rules,
+    ray: &Ray,
+    lam_eye: f64,
+    bundle: &Bundle,
+    front: &mut FrontStop,
+    sc: &mut Scratch,
+) -> bool {
+    sc.chords.clear();
+    sc.near.clear();
+    sc.near_t.clear();
+    let mut limit = f64::INFINITY;
+    for &(key, i) in &bundle.cands {
+        if key > limit {
+            return true;
+        }
+        test_sphere(scene, ray, lam_eye, i, front, sc);
+        front.settle();
+        if rules.early_exit {
+            limit = front.cull_limit();
+        }
+    }
+    limit <= bundle.depth
+}
+
+/// [`render_sample`], the chords taken from `bundle` where given (the same chords as
+/// the tree gives, so the same bits).
+fn render_sample_in(
+    scene: &PreparedScene,
+    settings: &RenderSettings,
+    rules: &Rules,
+    ray: &Ray,
+    bundle: Option<&Bundle>,
+    sc: &mut Scratch,
+) -> Sample {
+    let spheres = &scene.spheres;
+    let lam_eye = scene.camera.origin_uncertainty(ray);
+    let k = settings.front_k.count();
+    let extended = !scene.lights.is_empty() && k > 0;
+    // Collect the chords in front of the camera, and the near misses, front to back
+    // until the stop point (render/primary.rs): nothing behind the first opaque chord
+    // is visible, and behind an optical depth of τ* nothing can matter within this
+    // share of the budget (docs/MODEL.md §9.7).
+    let tau_stop = tau_stop(settings, rules);
+    let mut front = FrontStop::new(tau_stop, scene.max_radius, lam_eye, std::mem::take(&mut sc.depth));
+    let done = match bundle {
+        Some(b) => collect_bundle(scene, rules, ray, lam_eye, b, &mut front, sc),
+        None => false,
+    };
+    if !done {
+        front = FrontStop::new(tau_stop, scene.max_radius, lam_eye, front.into_scratch());
+        collect_tree(scene, rules, ray, lam_eye, &mut front, sc);
+    }
     // Keep what starts by the keep limit: the same set whatever the tree handed over
     // beyond it.
     let keep = if rules.early_exit {
