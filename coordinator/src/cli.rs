@@ -34,7 +34,7 @@ pub struct SettingsArgs {
     /// Normalised error target for quadrature = adaptive.
     #[arg(long)]
     pub tolerance: Option<f64>,
-    /// BVH build preset: fastest, fast, medium, slow (changes speed, never pixels).
+    /// BVH build preset: fastest, very-fast, fast, medium, slow (changes speed, never pixels).
     #[arg(long, default_value = "fast")]
     pub bvh: BvhPreset,
 }

@@ -141,8 +141,11 @@ fn settings(scene: &Scene, o: &Options<'_>) -> PyResult<(RenderSettings, BvhPres
 }
 
 fn bvh_preset(name: &str) -> PyResult<BvhPreset> {
-    name.parse()
-        .map_err(|_| PyValueError::new_err(format!("bvh must be fastest, fast, medium or slow, got {name:?}")))
+    name.parse().map_err(|_| {
+        PyValueError::new_err(format!(
+            "bvh must be fastest, very-fast, fast, medium or slow, got {name:?}"
+        ))
+    })
 }
 
 /// The prepared scene for `preset`: the kept one, or a new one (kept for next time).

@@ -31,14 +31,24 @@ pub enum BvhPreset {
     Medium,
     /// obvhs' `slow_build`: best trees, for renders that run for hours.
     Slow,
+    /// obvhs' `very_fast_build`: `fast` with a narrower PLOC search and less
+    /// reinsertion.
+    VeryFast,
 }
 
 impl BvhPreset {
-    pub const ALL: [BvhPreset; 4] = [BvhPreset::Fastest, BvhPreset::Fast, BvhPreset::Medium, BvhPreset::Slow];
+    pub const ALL: [BvhPreset; 5] = [
+        BvhPreset::Fastest,
+        BvhPreset::VeryFast,
+        BvhPreset::Fast,
+        BvhPreset::Medium,
+        BvhPreset::Slow,
+    ];
 
     fn params(self) -> BvhBuildParams {
         match self {
             BvhPreset::Fastest => BvhBuildParams::fastest_build(),
+            BvhPreset::VeryFast => BvhBuildParams::very_fast_build(),
             BvhPreset::Fast => BvhBuildParams::fast_build(),
             BvhPreset::Medium => BvhBuildParams::medium_build(),
             BvhPreset::Slow => BvhBuildParams::slow_build(),
@@ -51,10 +61,13 @@ impl std::str::FromStr for BvhPreset {
     fn from_str(s: &str) -> Result<Self, String> {
         match s {
             "fastest" => Ok(BvhPreset::Fastest),
+            "very-fast" => Ok(BvhPreset::VeryFast),
             "fast" => Ok(BvhPreset::Fast),
             "medium" => Ok(BvhPreset::Medium),
             "slow" => Ok(BvhPreset::Slow),
-            _ => Err(format!("BVH preset must be fastest, fast, medium or slow, got {s:?}")),
+            _ => Err(format!(
+                "BVH preset must be fastest, very-fast, fast, medium or slow, got {s:?}"
+            )),
         }
     }
 }

@@ -99,7 +99,8 @@ pub enum BenchCommand {
         /// Also render with early exit off, and compare.
         #[arg(long)]
         exhaustive: bool,
-        /// Tree presets whose build to time (fastest,fast,medium,slow).
+        /// Tree presets to time: build, preparation and a single-ray render with each
+        /// (fastest,very-fast,fast,medium,slow).
         #[arg(long, value_delimiter = ',')]
         build: Vec<BvhPreset>,
     },

@@ -71,23 +71,13 @@ pub fn run_primary(o: &PrimaryOptions, log: &mut dyn std::io::Write) -> Result<(
         settings.front_k = FrontK::First(k);
     }
     let t = Instant::now();
-    let p = PreparedScene::new(scene, BvhPreset::Fast);
+    let p = PreparedScene::new(scene.clone(), BvhPreset::Fast);
     writeln!(
         log,
         "prepared {} spheres in {:.3} s (tree, light grids, σ)",
         p.spheres.len(),
         t.elapsed().as_secs_f64()
     )?;
-    for &preset in &o.build_presets {
-        let t = Instant::now();
-        let bvh = Bvh::build(&p.spheres, preset);
-        writeln!(
-            log,
-            "tree {preset:?}: {:.3} s, {} nodes",
-            t.elapsed().as_secs_f64(),
-            bvh.node_count()
-        )?;
-    }
     let on = Rules::new(&settings);
     let mut off = Rules::new(&settings);
     off.early_exit = false;
@@ -125,6 +115,22 @@ pub fn run_primary(o: &PrimaryOptions, log: &mut dyn std::io::Write) -> Result<(
                 first = Some(samples);
             }
         }
+    }
+    // Each preset: the tree alone, the whole preparation, and a render with that tree.
+    drop(p);
+    for &preset in &o.build_presets {
+        let t = Instant::now();
+        let p = PreparedScene::new(scene.clone(), preset);
+        let prep = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let bvh = Bvh::build(&p.spheres, preset);
+        let build = t.elapsed().as_secs_f64();
+        let (_, secs) = render(&p, &settings, &on, false);
+        writeln!(
+            log,
+            "tree {preset:?}: build {build:.3} s, {} nodes; whole preparation {prep:.3} s; render {secs:.3} s",
+            bvh.node_count()
+        )?;
     }
     anyhow::ensure!(identical, "bundles and single rays gave different samples");
     Ok(())

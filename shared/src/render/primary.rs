@@ -199,7 +199,8 @@ mod tests {
         assert_eq!(f.stop(), 5.0);
         f.add(&hit(-1.0, 2.0), f64::INFINITY);
         assert_eq!(f.stop(), 0.0);
-        assert!(f.keep_limit() > 0.0 && f.keep_limit() < 1e-12);
+        // The margin at 0: twice the grazing-chord error of a unit sphere, about 2e-7.
+        assert!(f.keep_limit() > 0.0 && f.keep_limit() < 1e-6, "{}", f.keep_limit());
     }
 
     #[test]
@@ -220,7 +221,9 @@ mod tests {
         assert!(a.is_finite());
         assert_eq!(a, run(&rev));
         assert_eq!(a, run(&mixed));
-        // τ* = ln(1e6) ≈ 13.8 at about 0.8 per chord: the 18th chord's end.
-        assert!((a - (17.8 + 1e-14)).abs() < 1e-9, "{a}");
+        // τ* = ln(1e6) ≈ 13.8 at just under 0.8 per chord: 18 chords. The first one
+        // may start behind the camera by its error, so it does not count: the 19th
+        // chord's end.
+        assert!((a - (18.8 + 1e-14)).abs() < 1e-9, "{a}");
     }
 }
