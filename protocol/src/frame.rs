@@ -2,7 +2,7 @@
 //!
 //! One protocol message is postcard 1.x bytes `m`. Its frame is the plaintext
 //! `u32 LE len(m) ‖ m`, cut into chunks of at most [`MAX_CHUNK`] bytes; each chunk is one
-//! Noise transport message (ChaCha20-Poly1305, so at most 65535 bytes with its 16-byte
+//! Noise transport message (AES-256-GCM, so at most 65535 bytes with its 16-byte
 //! tag), sent as `u16 LE length ‖ ciphertext`. A chunk never spans two frames, and the
 //! first chunk of a frame holds at least its 4-byte length.
 //!
@@ -27,6 +27,15 @@ pub const MAX_CHUNK: usize = MAX_NOISE_MESSAGE - TAG_LEN;
 pub const MAX_HANDSHAKE_FRAME: u32 = 4096;
 /// The largest frame accepted after authentication (a scene of ~16 million particles).
 pub const MAX_FRAME: u32 = 1 << 30;
+/// Buffers of up to this many bytes are kept for the next frame: a chunk of the scene's
+/// files (4 MiB, `kugel_shared::content::CHUNK_SIZE`) then lands in pages already mapped
+/// instead of fresh ones, whose first touch costs more than the copy itself. A frame
+/// larger than [`SMALL_FRAME`] keeps its buffers only while large frames keep coming.
+const KEEP_BUFFER: usize = 8 << 20;
+/// Frames up to this size release a large buffer kept from an earlier frame.
+const SMALL_FRAME: usize = 1 << 20;
+/// Received-frame buffers given back with [`Connection::recycle`] and kept for reuse.
+const SPARE_BUFFERS: usize = 16;
 
 /// Why a connection was dropped.
 #[derive(Debug, thiserror::Error)]
@@ -74,10 +83,56 @@ pub struct Connection<S> {
     start: usize,
     /// Decrypted bytes of the frame being received (its 4-byte length first).
     plain: Vec<u8>,
+    /// Bytes of `plain` decrypted so far (beyond them, `plain` holds stale bytes: a
+    /// reused buffer is not zeroed before it is decrypted into).
+    plen: usize,
+    /// Buffers for the plaintext of the next frames received (see [`Connection::recycle`]).
+    spares: Vec<Vec<u8>>,
+    /// Encrypted bytes to send: `wbuf[..wlen]` (the rest is stale, never zeroed again).
     wbuf: Vec<u8>,
+    wlen: usize,
     /// Scratch for the plaintext of outgoing frames.
     out_plain: Vec<u8>,
     max_frame: u32,
+}
+
+/// A received frame's plaintext: one message's postcard bytes (`payload`), in a buffer
+/// that can go back to its connection ([`Connection::recycle`]) once used.
+pub struct Frame {
+    /// `buf[..len]`: the frame's 4-byte length, then its payload (stale bytes after).
+    buf: Vec<u8>,
+    len: usize,
+}
+
+impl Frame {
+    pub fn payload(&self) -> &[u8] {
+        &self.buf[4..self.len]
+    }
+
+    pub fn payload_mut(&mut self) -> &mut [u8] {
+        &mut self.buf[4..self.len]
+    }
+
+    /// Decode the payload as one message `T`, all of it.
+    pub fn decode<T: DeserializeOwned>(&self) -> Result<T, ProtocolError> {
+        match postcard::take_from_bytes::<T>(self.payload()) {
+            Err(e) => Err(ProtocolError::Decode(e.to_string())),
+            Ok((_, rest)) if !rest.is_empty() => Err(ProtocolError::Trailing(rest.len())),
+            Ok((msg, _)) => Ok(msg),
+        }
+    }
+
+    /// The buffer, for [`Connection::recycle`].
+    pub fn into_buffer(self) -> Vec<u8> {
+        self.buf
+    }
+
+    #[cfg(test)]
+    pub(crate) fn for_tests(payload: &[u8]) -> Frame {
+        let mut buf = (payload.len() as u32).to_le_bytes().to_vec();
+        buf.extend_from_slice(payload);
+        Frame { len: buf.len(), buf }
+    }
 }
 
 impl<S: AsyncRead + AsyncWrite + Unpin> Connection<S> {
@@ -90,7 +145,10 @@ impl<S: AsyncRead + AsyncWrite + Unpin> Connection<S> {
             rbuf: Vec::with_capacity(8192),
             start: 0,
             plain: Vec::new(),
+            plen: 0,
+            spares: Vec::new(),
             wbuf: Vec::with_capacity(8192),
+            wlen: 0,
             out_plain: Vec::new(),
             max_frame: MAX_HANDSHAKE_FRAME,
         }
@@ -107,9 +165,21 @@ impl<S: AsyncRead + AsyncWrite + Unpin> Connection<S> {
     /// The next message, or `None` if the peer closed the connection between frames. A
     /// close inside a frame is [`ProtocolError::Truncated`].
     pub async fn read_frame<T: DeserializeOwned>(&mut self) -> Result<Option<T>, ProtocolError> {
+        let Some(frame) = self.read_raw_frame().await? else {
+            return Ok(None);
+        };
+        let msg = frame.decode::<T>();
+        self.recycle(frame.into_buffer());
+        msg.map(Some)
+    }
+
+    /// The next frame's plaintext, undecoded (`None` as for [`Connection::read_frame`]),
+    /// for a message whose bytes the caller uses in place: a scene chunk is checked
+    /// and written from this buffer, without a copy. Cancellation safe, as `read_frame`.
+    pub async fn read_raw_frame(&mut self) -> Result<Option<Frame>, ProtocolError> {
         loop {
-            if let Some(msg) = self.parse_frame()? {
-                return Ok(Some(msg));
+            if let Some(frame) = self.parse_frame()? {
+                return Ok(Some(frame));
             }
             if self.start > 0 {
                 self.rbuf.drain(..self.start);
@@ -122,7 +192,7 @@ impl<S: AsyncRead + AsyncWrite + Unpin> Connection<S> {
             // midway (a `select!` taking another branch) loses nothing.
             let n = self.stream.read_buf(&mut self.rbuf).await?;
             if n == 0 {
-                let have = self.plain.len() + self.rbuf.len();
+                let have = self.plen + self.rbuf.len();
                 if have == 0 {
                     return Ok(None);
                 }
@@ -136,16 +206,33 @@ impl<S: AsyncRead + AsyncWrite + Unpin> Connection<S> {
 
     /// Bytes of the frame being received, as far as known (for error messages).
     fn wanted_len(&self) -> usize {
-        if self.plain.len() >= 4 {
+        if self.plen >= 4 {
             4 + u32::from_le_bytes(self.plain[..4].try_into().expect("4 bytes")) as usize
         } else {
             4
         }
     }
 
-    /// Decrypt every complete chunk in the buffer; decode and return a message once its
-    /// frame is complete.
-    fn parse_frame<T: DeserializeOwned>(&mut self) -> Result<Option<T>, ProtocolError> {
+    /// Give back a frame's buffer (from [`Frame::into_buffer`]) for the frames to come;
+    /// kept if there is room and it is not larger than a chunk frame needs.
+    pub fn recycle(&mut self, buf: Vec<u8>) {
+        // Not cleared: its length stays, so the next frame decrypts into it without
+        // zeroing it first.
+        if self.spares.len() < SPARE_BUFFERS && buf.capacity() <= KEEP_BUFFER && buf.capacity() > 0 {
+            self.spares.push(buf);
+        }
+    }
+
+    /// Drop the kept buffers (after the scene's transfer, when frames are small again).
+    pub fn release_buffers(&mut self) {
+        self.spares = Vec::new();
+        if self.plen == 0 {
+            self.plain = Vec::new();
+        }
+    }
+
+    /// Decrypt every complete chunk in the buffer; return the frame once it is complete.
+    fn parse_frame(&mut self) -> Result<Option<Frame>, ProtocolError> {
         loop {
             let avail = &self.rbuf[self.start..];
             if avail.len() < 2 {
@@ -158,8 +245,8 @@ impl<S: AsyncRead + AsyncWrite + Unpin> Connection<S> {
             if avail.len() < 2 + clen {
                 return Ok(None);
             }
-            let first = self.plain.is_empty();
-            let at = self.plain.len();
+            let first = self.plen == 0;
+            let at = self.plen;
             let n = clen - TAG_LEN;
             if first && n < 4 {
                 return Err(ProtocolError::Malformed("first chunk shorter than the frame length"));
@@ -171,13 +258,21 @@ impl<S: AsyncRead + AsyncWrite + Unpin> Connection<S> {
                     return Err(ProtocolError::Malformed("chunk runs past the end of its frame"));
                 }
             }
-            self.plain.resize(at + n, 0);
+            if first && self.plain.capacity() == 0 {
+                if let Some(b) = self.spares.pop() {
+                    self.plain = b;
+                }
+            }
+            if self.plain.len() < at + n {
+                self.plain.resize(at + n, 0);
+            }
             let cipher = &self.rbuf[self.start + 2..self.start + 2 + clen];
             let got = self
                 .noise
-                .read_message(cipher, &mut self.plain[at..])
+                .read_message(cipher, &mut self.plain[at..at + n])
                 .map_err(|e| ProtocolError::Tampered(e.to_string()))?;
             debug_assert_eq!(got, n);
+            self.plen = at + n;
             self.start += 2 + clen;
             if first {
                 let len = u32::from_le_bytes(self.plain[..4].try_into().expect("4 bytes"));
@@ -187,24 +282,17 @@ impl<S: AsyncRead + AsyncWrite + Unpin> Connection<S> {
                         limit: self.max_frame,
                     });
                 }
-                if self.plain.len() > 4 + len as usize {
+                if self.plen > 4 + len as usize {
                     return Err(ProtocolError::Malformed("chunk runs past the end of its frame"));
                 }
-                self.plain.reserve(4 + len as usize - self.plain.len());
+                self.plain.reserve((4 + len as usize).saturating_sub(self.plain.len()));
             }
-            if self.plain.len() == self.wanted_len() {
-                let payload = &self.plain[4..];
-                let decoded = postcard::take_from_bytes::<T>(payload);
-                let result = match decoded {
-                    Err(e) => Err(ProtocolError::Decode(e.to_string())),
-                    Ok((_, rest)) if !rest.is_empty() => Err(ProtocolError::Trailing(rest.len())),
-                    Ok((msg, _)) => Ok(Some(msg)),
-                };
-                self.plain.clear();
-                if self.plain.capacity() > 1 << 20 {
-                    self.plain = Vec::new(); // do not keep a scene-sized buffer around
-                }
-                return result;
+            if self.plen == self.wanted_len() {
+                let len = std::mem::replace(&mut self.plen, 0);
+                return Ok(Some(Frame {
+                    buf: std::mem::take(&mut self.plain),
+                    len,
+                }));
             }
         }
     }
@@ -220,31 +308,87 @@ impl<S: AsyncRead + AsyncWrite + Unpin> Connection<S> {
             .filter(|&l| l <= MAX_FRAME)
             .ok_or(ProtocolError::Decode("message longer than the frame limit".into()))?;
         plain[..4].copy_from_slice(&len.to_le_bytes());
+        let at = self.wlen;
         let mut result = Ok(());
         for chunk in plain.chunks(MAX_CHUNK) {
-            let at = self.wbuf.len();
-            let clen = chunk.len() + TAG_LEN;
-            self.wbuf.resize(at + 2 + clen, 0);
-            self.wbuf[at..at + 2].copy_from_slice(&(clen as u16).to_le_bytes());
-            if let Err(e) = self.noise.write_message(chunk, &mut self.wbuf[at + 2..]) {
-                self.wbuf.truncate(at);
-                result = Err(ProtocolError::Decode(format!("encryption failed: {e}")));
+            if let Err(e) = self.seal(chunk) {
+                self.wlen = at;
+                result = Err(e);
                 break;
             }
         }
+        // Keep the scratch for the next large frame (a chunk of the scene's files); a small
+        // frame after large ones releases it.
+        if plain.capacity() > KEEP_BUFFER || (plain.len() <= SMALL_FRAME && plain.capacity() > SMALL_FRAME) {
+            plain = Vec::new();
+        }
         self.out_plain = plain;
-        if self.out_plain.capacity() > 1 << 20 {
-            self.out_plain = Vec::new();
+        result
+    }
+
+    /// Encrypt a frame whose payload is `head ‖ tail` into the write buffer, as
+    /// [`Connection::write_frame`] would a message that encodes to those bytes, without
+    /// first copying `tail` (a chunk of the scene's files) into one plaintext.
+    pub fn write_frame_parts(&mut self, head: &[u8], tail: &[u8]) -> Result<(), ProtocolError> {
+        let len = u32::try_from(head.len() + tail.len())
+            .ok()
+            .filter(|&l| l <= MAX_FRAME)
+            .ok_or(ProtocolError::Decode("message longer than the frame limit".into()))?;
+        let mut pre = std::mem::take(&mut self.out_plain);
+        pre.clear();
+        pre.extend_from_slice(&len.to_le_bytes());
+        pre.extend_from_slice(head);
+        let total = pre.len() + tail.len();
+        let mut scratch = Vec::new();
+        let mut result = Ok(());
+        let mut at = 0;
+        let wstart = self.wlen;
+        while at < total {
+            let end = (at + MAX_CHUNK).min(total);
+            let plain: &[u8] = if end <= pre.len() {
+                &pre[at..end]
+            } else if at >= pre.len() {
+                &tail[at - pre.len()..end - pre.len()]
+            } else {
+                scratch.clear();
+                scratch.extend_from_slice(&pre[at..]);
+                scratch.extend_from_slice(&tail[..end - pre.len()]);
+                &scratch
+            };
+            if let Err(e) = self.seal(plain) {
+                self.wlen = wstart;
+                result = Err(e);
+                break;
+            }
+            at = end;
+        }
+        if pre.capacity() <= SMALL_FRAME {
+            self.out_plain = pre;
         }
         result
     }
 
+    /// Encrypt one chunk (at most [`MAX_CHUNK`] bytes) onto the end of the write buffer.
+    fn seal(&mut self, plain: &[u8]) -> Result<(), ProtocolError> {
+        let (w, clen) = (self.wlen, plain.len() + TAG_LEN);
+        if self.wbuf.len() < w + 2 + clen {
+            self.wbuf.resize(w + 2 + clen, 0);
+        }
+        self.wbuf[w..w + 2].copy_from_slice(&(clen as u16).to_le_bytes());
+        self.noise
+            .write_message(plain, &mut self.wbuf[w + 2..w + 2 + clen])
+            .map_err(|e| ProtocolError::Decode(format!("encryption failed: {e}")))?;
+        self.wlen = w + 2 + clen;
+        Ok(())
+    }
+
     /// Send everything written so far.
     pub async fn flush(&mut self) -> Result<(), ProtocolError> {
-        if !self.wbuf.is_empty() {
-            self.stream.write_all(&self.wbuf).await?;
-            self.wbuf.clear();
-            if self.wbuf.capacity() > 1 << 20 {
+        if self.wlen > 0 {
+            self.stream.write_all(&self.wbuf[..self.wlen]).await?;
+            let small = self.wlen <= SMALL_FRAME;
+            self.wlen = 0;
+            if self.wbuf.capacity() > 2 * KEEP_BUFFER || (small && self.wbuf.capacity() > SMALL_FRAME) {
                 self.wbuf = Vec::new();
             }
         }
@@ -260,7 +404,7 @@ impl<S: AsyncRead + AsyncWrite + Unpin> Connection<S> {
 
     /// Bytes waiting in the write buffer.
     pub fn pending_write(&self) -> usize {
-        self.wbuf.len()
+        self.wlen
     }
 }
 
@@ -364,12 +508,42 @@ mod tests {
     }
 
     #[test]
+    fn a_frame_written_in_parts_is_the_frame_of_the_whole_message() {
+        rt().block_on(async {
+            for (head_len, tail_len) in [
+                (0, 0),
+                (3, 0),
+                (0, 10),
+                (5, MAX_CHUNK - 9),
+                (5, MAX_CHUNK - 8),
+                (70_000, 200_000),
+                (9, 3 * MAX_CHUNK + 1),
+            ] {
+                let (a, b) = tokio::io::duplex(1 << 16);
+                let (mut tx, mut rx) = pair(a, b);
+                let head: Vec<u8> = (0..head_len).map(|i| (i % 13) as u8).collect();
+                let tail: Vec<u8> = (0..tail_len).map(|i| (i % 251) as u8).collect();
+                let reader = tokio::spawn(async move {
+                    let f = rx.read_raw_frame().await.unwrap().unwrap();
+                    f.payload().to_vec()
+                });
+                tx.write_frame_parts(&head, &tail).unwrap();
+                tx.flush().await.unwrap();
+                let got = reader.await.unwrap();
+                assert_eq!(got.len(), head_len + tail_len);
+                assert_eq!(&got[..head_len], &head[..]);
+                assert_eq!(&got[head_len..], &tail[..], "{head_len} + {tail_len}");
+            }
+        });
+    }
+
+    #[test]
     fn a_read_cancelled_midway_loses_no_bytes() {
         rt().block_on(async {
             let (mut a, b) = tokio::io::duplex(64);
             let (mut tx, mut rx) = pair(tokio::io::duplex(1).0, b);
             tx.write_frame(&WorkerMsg::Request { max: 3 }).unwrap();
-            let bytes = tx.wbuf.clone();
+            let bytes = tx.wbuf[..tx.wlen].to_vec();
             // Half a frame, then a read that is cancelled, then the rest.
             a.write_all(&bytes[..3]).await.unwrap();
             let r = tokio::time::timeout(std::time::Duration::from_millis(20), rx.read_frame::<WorkerMsg>()).await;
@@ -388,7 +562,7 @@ mod tests {
             let (mut a, b) = tokio::io::duplex(1 << 16);
             let (mut tx, mut rx) = pair(tokio::io::duplex(1).0, b);
             tx.write_frame(&WorkerMsg::Request { max: 3 }).unwrap();
-            let mut bytes = tx.wbuf.clone();
+            let mut bytes = tx.wbuf[..tx.wlen].to_vec();
             bytes[4] ^= 1;
             a.write_all(&bytes).await.unwrap();
             let err = rx.read_frame::<WorkerMsg>().await.unwrap_err();

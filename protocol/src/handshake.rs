@@ -1,5 +1,5 @@
 //! The handshake: the shared token, and the Noise protocol
-//! `Noise_NNpsk0_25519_ChaChaPoly_BLAKE2s` keyed with it.
+//! `Noise_NNpsk0_25519_AESGCM_BLAKE2s` keyed with it.
 //!
 //! ```text
 //! W → C: preamble  MAGIC ‖ u32 version                         (plaintext, 12 bytes)
@@ -35,8 +35,12 @@ use crate::hex::{hex, parse_hex};
 use crate::message::CoordMsg;
 use crate::message::{Role, WorkerMsg, MAGIC, PROTOCOL_VERSION};
 
-/// The Noise protocol name.
-pub const NOISE_PARAMS: &str = "Noise_NNpsk0_25519_ChaChaPoly_BLAKE2s";
+/// The Noise protocol name. AES-256-GCM rather than ChaCha20-Poly1305: with AES and
+/// carry-less multiply in hardware (x86-64 AES-NI/VAES, ARMv8 crypto), ring's AES-GCM
+/// costs a third of its ChaCha20-Poly1305 (0.24 against 0.81 CPU-s per GB sealed,
+/// `cargo run --release -p kugel-protocol --example aead_bench`), and every byte of the
+/// scene's files goes through it on both sides.
+pub const NOISE_PARAMS: &str = "Noise_NNpsk0_25519_AESGCM_BLAKE2s";
 /// The key-derivation context for the Noise pre-shared key (BLAKE3 `derive_key`).
 pub const PSK_CONTEXT: &str = "kugel 2026-12 noise psk v2";
 /// The key-derivation context for the journal's record key.

@@ -11,7 +11,7 @@
 //!
 //! ```text
 //! W: preamble             C: preamble (or a refusal)
-//! W: Noise message 1      C: Noise message 2       (Noise_NNpsk0_25519_ChaChaPoly_BLAKE2s)
+//! W: Noise message 1      C: Noise message 2       (Noise_NNpsk0_25519_AESGCM_BLAKE2s)
 //! W: Hello { role, name, threads }
 //! C: Welcome(JobInfo)
 //! W: Fetch { file, chunk } …   C: Chunk { file, chunk, bytes } …    (what W has neither
@@ -30,7 +30,7 @@ pub mod text;
 pub mod transfer;
 
 pub use canonical::tile_from_canonical;
-pub use frame::{expect_frame, Connection, ProtocolError, MAX_CHUNK, MAX_FRAME, MAX_HANDSHAKE_FRAME};
+pub use frame::{expect_frame, Connection, Frame, ProtocolError, MAX_CHUNK, MAX_FRAME, MAX_HANDSHAKE_FRAME};
 pub use handshake::{
     client_handshake, random_bytes, random_token, server_handshake, Admission, AuthKey, HandshakeError, NOISE_PARAMS,
     TOKEN_ENV,
@@ -41,4 +41,4 @@ pub use message::{
     WorkerMsg, WorkerStatus, MAGIC, PROTOCOL_VERSION,
 };
 pub use text::escape;
-pub use transfer::{ChunkData, FetchChunk};
+pub use transfer::{chunk_frame_head, ChunkData, ChunkInFrame, FetchChunk};

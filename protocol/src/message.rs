@@ -18,7 +18,7 @@ use crate::transfer::{ChunkData, FetchChunk};
 /// The first bytes of every connection (the preamble): "this is Kugel's protocol".
 pub const MAGIC: [u8; 8] = *b"KUGEL\x00D\x01";
 /// Bumped on any change to the messages below; peers of other versions are refused.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 
 /// A render job's identity: random per `kugel serve` run, kept across a resume.
 pub type JobId = [u8; 16];

@@ -19,11 +19,14 @@
 use std::collections::{BTreeMap, VecDeque};
 use std::fs::{File, OpenOptions};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use kugel_protocol::transfer::{FETCH_RETRIES, FETCH_WINDOW};
-use kugel_protocol::{coord_msg_name, hex, ChunkData, Connection, CoordMsg, FetchChunk, ProtocolError, WorkerMsg};
+use kugel_protocol::{
+    coord_msg_name, hex, ChunkInFrame, Connection, CoordMsg, FetchChunk, Frame, ProtocolError, WorkerMsg,
+};
 use kugel_shared::content::{read_chunk, FileDigest};
 use kugel_shared::scene_source::{SceneFileEntry, SceneFiles};
 use tokio::net::TcpStream;
@@ -161,9 +164,35 @@ pub async fn obtain(
 struct Partial {
     index: usize,
     entry: SceneFileEntry,
-    file: File,
+    file: Arc<File>,
     part: PathBuf,
     done: PathBuf,
+}
+
+/// Chunks waiting for the writer thread (each a frame's buffer of up to one chunk).
+const WRITE_QUEUE: usize = 6;
+/// The writer writes a chunk in pieces of this size. Measured on this project's test
+/// machine (Linux 6.18, ext4, in a VM): `write` calls of 4 MiB into a new file cost about
+/// 3 CPU-s per GB in the kernel, calls of 64 KiB 0.5 (the page cache takes large folios
+/// for large writes, and there fresh large folios are slow to fill); see
+/// docs/PERFORMANCE.md, "Scene transfer".
+const WRITE_PIECE: usize = 64 << 10;
+
+/// A received chunk for the writer thread: its bytes are `frame.payload()[bytes]`.
+struct ToWrite {
+    p: usize,
+    chunk: u32,
+    frame: Frame,
+    bytes: std::ops::Range<usize>,
+}
+
+/// What the writer did with a chunk; the frame's buffer comes back for reuse.
+struct Written {
+    p: usize,
+    chunk: u32,
+    frame: Frame,
+    /// `Ok(true)`: checked and written; `Ok(false)`: it failed its hash check.
+    outcome: std::io::Result<bool>,
 }
 
 /// The downloads of one job: the chunks still wanted, in order.
@@ -193,7 +222,8 @@ impl Download {
                 .open(&part)
                 .with_context(|| format!("cannot open {}", part.display()))?;
             let had = file.metadata()?.len();
-            file.set_len(entry.digest.len)?;
+            file.set_len(entry.digest.len)
+                .with_context(|| format!("cannot size {} to {} bytes", part.display(), entry.digest.len))?;
             // Keep the chunks an interrupted download left that check out.
             let mut buf = Vec::new();
             let mut kept = 0;
@@ -214,7 +244,7 @@ impl Download {
             partials.push(Partial {
                 index: k,
                 entry,
-                file,
+                file: Arc::new(file),
                 part,
                 done,
             });
@@ -228,8 +258,14 @@ impl Download {
         })
     }
 
-    /// Fetch every queued chunk, `FETCH_WINDOW` in flight; returns (bytes fetched, chunks
-    /// fetched again after failing their hash).
+    /// Fetch every queued chunk, `FETCH_WINDOW` requests in flight; returns (bytes
+    /// fetched, chunks fetched again after failing their hash).
+    ///
+    /// The runtime thread receives and decrypts; a writer thread checks each chunk
+    /// against its hash and writes it, from the frame's own buffer, which then goes back
+    /// to the connection for a later frame. At most [`WRITE_QUEUE`] chunks wait for the
+    /// writer; while they do, no more frames are read (TCP holds the rest), and
+    /// heartbeats go on, so a slow disk slows the download and nothing else.
     async fn run(&mut self, conn: &mut Connection<TcpStream>, heartbeat: Duration) -> Result<(u64, u64)> {
         let total: u64 = self.queue.iter().map(|&(p, c)| self.range_len(p, c)).sum();
         if self.queue.is_empty() {
@@ -241,54 +277,23 @@ impl Download {
             "fetching the scene's files from the coordinator"
         );
         let started = std::time::Instant::now();
-        let mut in_flight: BTreeMap<(u32, u32), usize> = BTreeMap::new();
-        let (mut fetched, mut refetched) = (0u64, 0u64);
-        let mut beat = tokio::time::interval(heartbeat.max(Duration::from_millis(10)));
-        beat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-        loop {
-            while in_flight.len() < FETCH_WINDOW {
-                let Some((p, c)) = self.queue.pop_front() else { break };
-                let file = self.partials[p].index as u32;
-                conn.write_frame(&WorkerMsg::Fetch(FetchChunk { file, chunk: c }))?;
-                in_flight.insert((file, c), p);
-            }
-            if in_flight.is_empty() {
-                break;
-            }
-            conn.flush().await?;
-            let msg = tokio::select! {
-                m = conn.read_frame::<CoordMsg>() => m?,
-                _ = beat.tick() => {
-                    conn.write_frame(&WorkerMsg::Heartbeat)?;
-                    continue;
-                }
-            };
-            let chunk = match msg {
-                Some(CoordMsg::Chunk(c)) => c,
-                Some(CoordMsg::Refused { reason }) => bail!("the coordinator refused us: {reason}"),
-                Some(other) => {
-                    return Err(ProtocolError::Unexpected {
-                        got: coord_msg_name(&other).into(),
-                        expected: "Chunk",
-                    }
-                    .into())
-                }
-                None => bail!("the coordinator closed the connection while we fetched the scene's files"),
-            };
-            let Some(p) = in_flight.remove(&(chunk.file, chunk.chunk)) else {
-                bail!(
-                    "the coordinator sent chunk {} of file {}, which we did not ask for",
-                    chunk.chunk,
-                    chunk.file
-                );
-            };
-            let len = self.range_len(p, chunk.chunk);
-            if self.accept(p, chunk)? {
-                fetched += len;
-            } else {
-                refetched += 1;
-            }
-        }
+        let targets: Vec<(SceneFileEntry, Arc<File>)> = self
+            .partials
+            .iter()
+            .map(|p| (p.entry.clone(), p.file.clone()))
+            .collect();
+        let (to_writer, from_main) = tokio::sync::mpsc::channel::<ToWrite>(WRITE_QUEUE);
+        let (to_main, mut written) = tokio::sync::mpsc::unbounded_channel::<Written>();
+        let writer = std::thread::Builder::new()
+            .name("kugel-fetch-writer".into())
+            .spawn(move || write_chunks(&targets, from_main, to_main))
+            .context("starting the thread that writes the scene's files")?;
+        let result = self.exchange(conn, heartbeat, to_writer, &mut written).await;
+        // `exchange` dropped its sender: the writer finishes what it holds and stops.
+        drop(written);
+        let _ = writer.join();
+        conn.release_buffers();
+        let (fetched, refetched) = result?;
         let secs = started.elapsed().as_secs_f64();
         if fetched > 0 {
             info!(
@@ -301,58 +306,191 @@ impl Download {
         Ok((fetched, refetched))
     }
 
+    async fn exchange(
+        &mut self,
+        conn: &mut Connection<TcpStream>,
+        heartbeat: Duration,
+        to_writer: tokio::sync::mpsc::Sender<ToWrite>,
+        written: &mut tokio::sync::mpsc::UnboundedReceiver<Written>,
+    ) -> Result<(u64, u64)> {
+        // Requested and not yet received.
+        let mut in_flight: BTreeMap<(u32, u32), usize> = BTreeMap::new();
+        // Received, with the writer (queued or being written).
+        let mut writing = 0usize;
+        // Received, waiting for room in the writer's queue.
+        let mut pending: Option<ToWrite> = None;
+        let (mut fetched, mut refetched) = (0u64, 0u64);
+        let mut beat = tokio::time::interval(heartbeat.max(Duration::from_millis(10)));
+        beat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            while in_flight.len() < FETCH_WINDOW {
+                let Some((p, c)) = self.queue.pop_front() else { break };
+                let file = self.partials[p].index as u32;
+                conn.write_frame(&WorkerMsg::Fetch(FetchChunk { file, chunk: c }))?;
+                in_flight.insert((file, c), p);
+            }
+            if in_flight.is_empty() && writing == 0 && pending.is_none() {
+                break;
+            }
+            if conn.pending_write() > 0 {
+                conn.flush().await?;
+            }
+            enum Event {
+                Frame(Option<Frame>),
+                Room(tokio::sync::mpsc::OwnedPermit<ToWrite>),
+                Written(Written),
+                Beat,
+            }
+            let event = tokio::select! {
+                f = conn.read_raw_frame(), if pending.is_none() && !in_flight.is_empty() => Event::Frame(f?),
+                r = to_writer.clone().reserve_owned(), if pending.is_some() => {
+                    Event::Room(r.map_err(|_| anyhow::anyhow!("the thread writing the scene's files stopped"))?)
+                }
+                w = written.recv(), if writing > 0 => match w {
+                    Some(w) => Event::Written(w),
+                    None => bail!("the thread writing the scene's files stopped"),
+                },
+                _ = beat.tick() => Event::Beat,
+            };
+            match event {
+                Event::Beat => conn.write_frame(&WorkerMsg::Heartbeat)?,
+                Event::Room(permit) => {
+                    permit.send(pending.take().expect("room is only awaited for a pending chunk"));
+                    writing += 1;
+                }
+                Event::Written(w) => {
+                    writing -= 1;
+                    let Written {
+                        p,
+                        chunk,
+                        frame,
+                        outcome,
+                    } = w;
+                    conn.recycle(frame.into_buffer());
+                    let part = &self.partials[p];
+                    match outcome.with_context(|| format!("writing {}", part.part.display()))? {
+                        true => fetched += self.range_len(p, chunk),
+                        false => {
+                            self.failed(p, chunk)?;
+                            refetched += 1;
+                        }
+                    }
+                }
+                Event::Frame(None) => {
+                    bail!("the coordinator closed the connection while we fetched the scene's files")
+                }
+                Event::Frame(Some(mut frame)) => {
+                    let c = match ChunkInFrame::find(&frame) {
+                        Some(c) => c?,
+                        None => match frame.decode::<CoordMsg>()? {
+                            CoordMsg::Refused { reason } => bail!("the coordinator refused us: {reason}"),
+                            other => {
+                                return Err(ProtocolError::Unexpected {
+                                    got: coord_msg_name(&other).into(),
+                                    expected: "Chunk",
+                                }
+                                .into())
+                            }
+                        },
+                    };
+                    let Some(p) = in_flight.remove(&(c.file, c.chunk)) else {
+                        bail!(
+                            "the coordinator sent chunk {} of file {}, which we did not ask for",
+                            c.chunk,
+                            c.file
+                        );
+                    };
+                    let n = self.received;
+                    self.received += 1;
+                    if self.corrupt_chunk == Some(n) {
+                        if let Some(b) = frame.payload_mut()[c.bytes.clone()].first_mut() {
+                            *b ^= 1;
+                            warn!(
+                                "fault injection: corrupting chunk {} of file {} on arrival",
+                                c.chunk, c.file
+                            );
+                        }
+                    }
+                    pending = Some(ToWrite {
+                        p,
+                        chunk: c.chunk,
+                        frame,
+                        bytes: c.bytes,
+                    });
+                }
+            }
+        }
+        Ok((fetched, refetched))
+    }
+
     fn range_len(&self, p: usize, c: u32) -> u64 {
         let r = self.partials[p].entry.digest.chunk_range(c as usize);
         r.end - r.start
     }
 
-    /// Check and write one chunk; `false` (and the chunk queued again) if it fails its
-    /// hash, an error once it has failed [`FETCH_RETRIES`] times.
-    fn accept(&mut self, p: usize, mut chunk: ChunkData) -> Result<bool> {
-        let n = self.received;
-        self.received += 1;
-        if self.corrupt_chunk == Some(n) {
-            if let Some(b) = chunk.bytes.0.first_mut() {
-                *b ^= 1;
-                warn!(
-                    "fault injection: corrupting chunk {} of file {} on arrival",
-                    chunk.chunk, chunk.file
-                );
-            }
-        }
+    /// A chunk failed its hash: queue it again, or give up once it has failed
+    /// [`FETCH_RETRIES`] times.
+    fn failed(&mut self, p: usize, chunk: u32) -> Result<()> {
         let part = &self.partials[p];
-        let c = chunk.chunk as usize;
-        if !part.entry.digest.chunk_matches(c, &chunk.bytes.0) {
-            let failures = self.failures.entry((chunk.file, chunk.chunk)).or_insert(0);
-            *failures += 1;
-            if *failures >= FETCH_RETRIES {
-                bail!(
-                    "chunk {c} of {} failed its BLAKE3 check {} times in a row; the network corrupts data, or the coordinator's file changes under it",
-                    part.entry.name,
-                    failures
-                );
-            }
-            warn!(file = %part.entry.name, chunk = c, "a chunk failed its BLAKE3 check on arrival; fetching it again");
-            self.queue.push_back((p, chunk.chunk));
-            return Ok(false);
+        let failures = self.failures.entry((part.index as u32, chunk)).or_insert(0);
+        *failures += 1;
+        if *failures >= FETCH_RETRIES {
+            bail!(
+                "chunk {chunk} of {} failed its BLAKE3 check {} times in a row; the network corrupts data, or the coordinator's file changes under it",
+                part.entry.name,
+                failures
+            );
         }
-        let at = part.entry.digest.chunk_range(c).start;
-        write_all_at(&part.file, &chunk.bytes.0, at).with_context(|| format!("writing {}", part.part.display()))?;
-        Ok(true)
+        warn!(file = %part.entry.name, chunk, "a chunk failed its BLAKE3 check on arrival; fetching it again");
+        self.queue.push_back((p, chunk));
+        Ok(())
     }
 
-    /// Rename every complete partial file to its final name.
+    /// Rename every complete partial file to its final name. No `fsync` first: a cached
+    /// file is hashed in full before it is used (`holds`), so one cut short by a crash is
+    /// fetched again, never trusted.
     fn finish(self) -> Result<Vec<(usize, PathBuf)>> {
         let mut out = Vec::new();
         for p in self.partials {
-            p.file
-                .sync_all()
-                .with_context(|| format!("writing {}", p.part.display()))?;
             drop(p.file);
             std::fs::rename(&p.part, &p.done).with_context(|| format!("renaming {}", p.part.display()))?;
             out.push((p.index, p.done));
         }
         Ok(out)
+    }
+}
+
+/// The writer thread: check each chunk against its hash and write it where it belongs
+/// (in [`WRITE_PIECE`]s), until the sender is dropped.
+fn write_chunks(
+    targets: &[(SceneFileEntry, Arc<File>)],
+    mut from_main: tokio::sync::mpsc::Receiver<ToWrite>,
+    to_main: tokio::sync::mpsc::UnboundedSender<Written>,
+) {
+    while let Some(job) = from_main.blocking_recv() {
+        let (entry, file) = &targets[job.p];
+        let c = job.chunk as usize;
+        let bytes = &job.frame.payload()[job.bytes.clone()];
+        let outcome = if entry.digest.chunk_matches(c, bytes) {
+            let at = entry.digest.chunk_range(c).start;
+            bytes
+                .chunks(WRITE_PIECE)
+                .enumerate()
+                .try_for_each(|(i, piece)| write_all_at(file, piece, at + (i * WRITE_PIECE) as u64))
+                .map(|()| true)
+        } else {
+            Ok(false)
+        };
+        let failed = outcome.is_err();
+        let sent = to_main.send(Written {
+            p: job.p,
+            chunk: job.chunk,
+            frame: job.frame,
+            outcome,
+        });
+        if sent.is_err() || failed {
+            return;
+        }
     }
 }
 

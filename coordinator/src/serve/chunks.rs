@@ -9,22 +9,45 @@
 
 use std::fs::File;
 use std::sync::atomic::Ordering;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::SystemTime;
 
 use anyhow::{Context, Result};
-use kugel_protocol::{Bytes, ChunkData, CoordMsg, FetchChunk};
+use kugel_protocol::{chunk_frame_head, Connection, CoordMsg, FetchChunk};
 use kugel_shared::content::read_chunk;
 use kugel_shared::scene_source::{SceneFileEntry, SceneFiles};
+use tokio::net::TcpStream;
 use tracing::error;
 
 use super::Shared;
+
+/// Read buffers kept per file for the next chunks (a reused buffer is not zeroed nor
+/// faulted in again; one per worker fetching at once is enough).
+const SPARE_BUFFERS: usize = 4;
 
 /// One of the scene's files, open for reading chunks.
 pub(super) struct ServedFile {
     entry: SceneFileEntry,
     file: File,
     modified: Option<SystemTime>,
+    spares: Mutex<Vec<Vec<u8>>>,
+}
+
+impl ServedFile {
+    fn buffer(&self) -> Vec<u8> {
+        self.spares
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .pop()
+            .unwrap_or_default()
+    }
+
+    fn give_back(&self, buf: Vec<u8>) {
+        let mut spares = self.spares.lock().unwrap_or_else(|p| p.into_inner());
+        if spares.len() < SPARE_BUFFERS && buf.capacity() <= self.entry.digest.chunk_size as usize {
+            spares.push(buf);
+        }
+    }
 }
 
 /// Open every file of the scene (they were just scanned, so they should all be there).
@@ -47,14 +70,15 @@ pub(super) fn open_files(files: &SceneFiles) -> Result<Vec<ServedFile>> {
                 entry: entry.clone(),
                 file,
                 modified: meta.modified().ok(),
+                spares: Mutex::new(Vec::new()),
             })
         })
         .collect()
 }
 
-/// Chunk `chunk` of `f`, if the file is as it was when the job started; the error names
-/// the file.
-fn read_checked(f: &ServedFile, chunk: usize) -> Result<Vec<u8>, String> {
+/// Read chunk `chunk` of `f` into `buf`, if the file is as it was when the job started;
+/// the error names the file.
+fn read_checked(f: &ServedFile, chunk: usize, buf: &mut Vec<u8>) -> Result<(), String> {
     let d = &f.entry.digest;
     let changed = || {
         format!(
@@ -70,18 +94,21 @@ fn read_checked(f: &ServedFile, chunk: usize) -> Result<Vec<u8>, String> {
     if meta.len() != d.len || meta.modified().ok() != f.modified {
         return Err(changed());
     }
-    let mut buf = Vec::new();
-    read_chunk(&f.file, d.len, d.chunk_size, chunk, &mut buf)
-        .map_err(|e| format!("cannot read {} (chunk {chunk}): {e}", f.entry.name))?;
-    Ok(buf)
+    read_chunk(&f.file, d.len, d.chunk_size, chunk, buf)
+        .map_err(|e| format!("cannot read {} (chunk {chunk}): {e}", f.entry.name))
 }
 
-/// Answer a `Fetch`: the chunk (read on a blocking thread), or a refusal naming the
-/// file if it changed. The session awaits this before it reads the worker's next
-/// message, so a worker costs the coordinator at most one chunk in memory however many
-/// requests it sends (TCP holds the rest). An index outside the job's files is the
-/// caller's error.
-pub(super) async fn fetch_chunk(shared: &Arc<Shared>, f: FetchChunk) -> Result<CoordMsg, String> {
+/// Answer a `Fetch` into `conn`'s write buffer: the chunk (read on a blocking thread
+/// into a reused buffer, encrypted from there), `Ok(Some(bytes))`; or, if the file
+/// changed, a refusal naming it, `Ok(None)` (flush and close). The session awaits this
+/// before it reads the worker's next message, so a worker costs the coordinator at most
+/// one chunk in memory however many requests it sends (TCP holds the rest). An index
+/// outside the job's files, `Err`, is the caller's to refuse.
+pub(super) async fn send_chunk(
+    shared: &Arc<Shared>,
+    conn: &mut Connection<TcpStream>,
+    f: FetchChunk,
+) -> Result<Option<u64>, String> {
     let file = shared
         .files
         .get(f.file as usize)
@@ -94,26 +121,33 @@ pub(super) async fn fetch_chunk(shared: &Arc<Shared>, f: FetchChunk) -> Result<C
             file.entry.digest.chunk_count()
         ));
     }
-    let shared = shared.clone();
-    let read = tokio::task::spawn_blocking(move || {
-        let file = &shared.files[f.file as usize];
-        let r = read_checked(file, f.chunk as usize);
-        if let Ok(bytes) = &r {
-            shared.scene_bytes_sent.fetch_add(bytes.len() as u64, Ordering::Relaxed);
+    let mut buf = file.buffer();
+    let read = {
+        let shared = shared.clone();
+        tokio::task::spawn_blocking(move || {
+            let r = read_checked(&shared.files[f.file as usize], f.chunk as usize, &mut buf);
+            (r, buf)
+        })
+        .await
+        .map_err(|e| format!("reading a chunk: {e}"))?
+    };
+    match read {
+        (Ok(()), buf) => {
+            let n = buf.len() as u64;
+            let written = conn
+                .write_frame_parts(&chunk_frame_head(f.file, f.chunk, buf.len()), &buf)
+                .map_err(|e| format!("sending chunk {} of {}: {e}", f.chunk, file.entry.name));
+            file.give_back(buf);
+            written?;
+            shared.scene_bytes_sent.fetch_add(n, Ordering::Relaxed);
+            Ok(Some(n))
         }
-        r
-    })
-    .await
-    .map_err(|e| format!("reading a chunk: {e}"))?;
-    Ok(match read {
-        Ok(bytes) => CoordMsg::Chunk(ChunkData {
-            file: f.file,
-            chunk: f.chunk,
-            bytes: Bytes(bytes),
-        }),
-        Err(reason) => {
+        (Err(reason), buf) => {
+            file.give_back(buf);
             error!("{reason}");
-            CoordMsg::Refused { reason }
+            conn.write_frame(&CoordMsg::Refused { reason })
+                .map_err(|e| format!("refusing a Fetch: {e}"))?;
+            Ok(None)
         }
-    })
+    }
 }

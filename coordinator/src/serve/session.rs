@@ -15,7 +15,7 @@ use tokio::net::TcpStream;
 use tokio::sync::mpsc;
 use tracing::{debug, info, warn};
 
-use super::chunks::fetch_chunk;
+use super::chunks::send_chunk;
 use super::status::status_session;
 use super::verdict::on_result;
 use super::{Peer, Shared};
@@ -218,17 +218,11 @@ pub(super) async fn worker_session(
         };
         match event {
             Event::Frame(None) => return Ok(()),
-            Event::Frame(Some(WorkerMsg::Fetch(f))) if !*ready => match fetch_chunk(shared, f).await {
-                Ok(reply) => {
-                    let last = matches!(reply, CoordMsg::Refused { .. });
-                    if let CoordMsg::Chunk(c) = &reply {
-                        fetched += c.bytes.0.len() as u64;
-                    }
-                    conn.write_frame(&reply)?;
-                    if last {
-                        conn.flush().await?;
-                        return Ok(());
-                    }
+            Event::Frame(Some(WorkerMsg::Fetch(f))) if !*ready => match send_chunk(shared, conn, f).await {
+                Ok(Some(bytes)) => fetched += bytes,
+                Ok(None) => {
+                    conn.flush().await?;
+                    return Ok(());
                 }
                 Err(reason) => return refuse(conn, reason).await,
             },
