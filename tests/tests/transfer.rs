@@ -172,3 +172,126 @@ fn a_file_changed_after_the_coordinator_read_it_is_refused_by_name() {
         c.proc.stderr.text()
     );
 }
+
+/// A particle file of several 4 MiB chunks (`kugel serve`'s chunk size): ~10 MB of CSV.
+fn multi_chunk_scene(dir: &Path) -> (PathBuf, PathBuf, u64) {
+    let (scene, csv) = csv_scene(dir, 250_000);
+    let len = std::fs::metadata(&csv).unwrap().len();
+    assert!(
+        len > 2 * kugel_shared::content::CHUNK_SIZE as u64,
+        "the particle file must span three chunks or more"
+    );
+    (scene, csv, len)
+}
+
+/// The number after `key=` in `line`.
+fn field(line: &str, key: &str) -> u64 {
+    let at = line
+        .find(&format!("{key}="))
+        .unwrap_or_else(|| panic!("no {key}= in {line}"))
+        + key.len()
+        + 1;
+    line[at..]
+        .split(|c: char| !c.is_ascii_digit())
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap()
+}
+
+#[test]
+fn a_worker_cut_off_mid_download_resumes_and_fetches_only_what_it_lacks() {
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, _, csv_len) = multi_chunk_scene(dir.path());
+    let cache = dir.path().join("cache");
+    let out = dir.path().join("out.exr");
+    let mut c = serve(&["serve", scene.to_str().unwrap(), "-o", out.to_str().unwrap()]);
+    let args = ["--cache-dir", cache.to_str().unwrap(), "--no-shared-paths"];
+    // The scene file (one chunk) and the particle file's first chunk are written, then
+    // the worker stops.
+    let mut cut = worker_with(&c.addr, "cut", &[("KUGEL_WORKER_FAULT", "exit-after-chunks:2")], &args);
+    assert!(!cut.wait(), "the faulty worker must fail");
+    assert!(
+        cut.stderr.text().contains("exiting after 2 chunks written"),
+        "{}",
+        cut.stderr.text()
+    );
+    let mut again = worker_with(&c.addr, "again", &[], &args);
+    assert!(c.proc.wait() && again.wait(), "{}", again.stderr.text());
+    let log = again.stderr.text();
+    let resumed = log
+        .lines()
+        .find(|l| l.contains("resuming a partial download") && l.contains("cloud.csv"))
+        .unwrap_or_else(|| panic!("the particle file's download did not resume: {log}"));
+    // What the second worker fetched: the particle file less the chunks it kept (each
+    // 4 MiB, the last one shorter), and nothing of the scene file.
+    let fetching = again.stderr.wait_for("fetching the scene's files from the coordinator");
+    let (bytes, kept) = (field(&fetching, "bytes"), field(resumed, "chunks"));
+    let chunk = kugel_shared::content::CHUNK_SIZE as u64;
+    assert!(kept >= 1, "{log}");
+    assert!(
+        csv_len - kept * chunk <= bytes && bytes < csv_len - (kept - 1) * chunk,
+        "fetched {bytes} of {csv_len} bytes with {kept} chunks kept: {log}"
+    );
+    assert_eq!(manifest_of(&out).image_hash, reference_hash(&scene));
+}
+
+#[test]
+fn a_chunk_corrupted_in_a_large_file_is_fetched_again_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, _, csv_len) = multi_chunk_scene(dir.path());
+    let scene_len = std::fs::metadata(&scene).unwrap().len();
+    let out = dir.path().join("out.exr");
+    let mut c = serve(&["serve", scene.to_str().unwrap(), "-o", out.to_str().unwrap()]);
+    // Received chunk 2 is the particle file's second (whole 4 MiB) chunk.
+    let mut w = worker_with(
+        &c.addr,
+        "corrupted",
+        &[("KUGEL_WORKER_FAULT", "corrupt-chunk:2")],
+        &["--no-shared-paths"],
+    );
+    assert!(c.proc.wait() && w.wait(), "{}", w.stderr.text());
+    let log = w.stderr.text();
+    assert_eq!(log.matches("failed its BLAKE3 check on arrival").count(), 1, "{log}");
+    // The coordinator sent every byte once, and the corrupted chunk twice.
+    let sent = c.proc.stderr.wait_for("worker fetched the scene's files");
+    assert_eq!(
+        field(&sent, "bytes"),
+        scene_len + csv_len + kugel_shared::content::CHUNK_SIZE as u64,
+        "{sent}"
+    );
+    assert_eq!(manifest_of(&out).image_hash, reference_hash(&scene));
+}
+
+#[test]
+fn a_slow_cache_disk_slows_the_download_and_nothing_else() {
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, _, _) = multi_chunk_scene(dir.path());
+    let out = dir.path().join("out.exr");
+    // Each chunk takes longer to write than the coordinator waits for a silent worker:
+    // the worker must keep heartbeating while its writer is busy.
+    let mut c = serve(&[
+        "serve",
+        scene.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--lease-timeout",
+        "1",
+        "--heartbeat",
+        "0.2",
+    ]);
+    let mut w = worker_with(
+        &c.addr,
+        "slow-disk",
+        &[("KUGEL_WORKER_FAULT", "slow-write:1500")],
+        &["--no-shared-paths"],
+    );
+    assert!(
+        c.proc.wait() && w.wait(),
+        "{}\n{}",
+        w.stderr.text(),
+        c.proc.stderr.text()
+    );
+    assert!(!c.proc.stderr.text().contains("silent"), "{}", c.proc.stderr.text());
+    assert_eq!(manifest_of(&out).image_hash, reference_hash(&scene));
+}

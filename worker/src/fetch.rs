@@ -40,6 +40,10 @@ pub struct FetchOptions {
     pub shared_paths: bool,
     /// Flip one bit of the `n`-th chunk received (0-based), as a corrupting link would.
     pub corrupt_chunk: Option<u64>,
+    /// Fail once this many chunks are written (a download cut short; tests).
+    pub exit_after_chunks: Option<u64>,
+    /// Wait this long before writing each chunk (a slow disk; tests).
+    pub slow_write: Option<Duration>,
 }
 
 /// The job's files on this machine.
@@ -143,7 +147,7 @@ pub async fn obtain(
                 p
             }
         };
-        let mut download = Download::new(files, &missing, &dir, opts.corrupt_chunk)?;
+        let mut download = Download::new(files, &missing, &dir, opts)?;
         (fetched, refetched) = download.run(conn, heartbeat).await?;
         for (k, p) in download.finish()? {
             local[k] = Some(p);
@@ -203,11 +207,14 @@ struct Download {
     /// Failures per (file, chunk).
     failures: BTreeMap<(u32, u32), u32>,
     corrupt_chunk: Option<u64>,
+    exit_after_chunks: Option<u64>,
+    slow_write: Option<Duration>,
     received: u64,
+    written: u64,
 }
 
 impl Download {
-    fn new(files: &SceneFiles, missing: &[usize], dir: &Path, corrupt_chunk: Option<u64>) -> Result<Download> {
+    fn new(files: &SceneFiles, missing: &[usize], dir: &Path, opts: &FetchOptions) -> Result<Download> {
         let mut partials = Vec::new();
         let mut queue = VecDeque::new();
         for &k in missing {
@@ -253,8 +260,11 @@ impl Download {
             partials,
             queue,
             failures: BTreeMap::new(),
-            corrupt_chunk,
+            corrupt_chunk: opts.corrupt_chunk,
+            exit_after_chunks: opts.exit_after_chunks,
+            slow_write: opts.slow_write,
             received: 0,
+            written: 0,
         })
     }
 
@@ -284,9 +294,10 @@ impl Download {
             .collect();
         let (to_writer, from_main) = tokio::sync::mpsc::channel::<ToWrite>(WRITE_QUEUE);
         let (to_main, mut written) = tokio::sync::mpsc::unbounded_channel::<Written>();
+        let slow = self.slow_write;
         let writer = std::thread::Builder::new()
             .name("kugel-fetch-writer".into())
-            .spawn(move || write_chunks(&targets, from_main, to_main))
+            .spawn(move || write_chunks(&targets, slow, from_main, to_main))
             .context("starting the thread that writes the scene's files")?;
         let result = self.exchange(conn, heartbeat, to_writer, &mut written).await;
         // `exchange` dropped its sender: the writer finishes what it holds and stops.
@@ -369,7 +380,17 @@ impl Download {
                     conn.recycle(frame.into_buffer());
                     let part = &self.partials[p];
                     match outcome.with_context(|| format!("writing {}", part.part.display()))? {
-                        true => fetched += self.range_len(p, chunk),
+                        true => {
+                            fetched += self.range_len(p, chunk);
+                            self.written += 1;
+                            if self.exit_after_chunks.is_some_and(|n| self.written >= n) {
+                                bail!(
+                                    "fault injection ({}): exiting after {} chunks written",
+                                    crate::FAULT_ENV,
+                                    self.written
+                                );
+                            }
+                        }
                         false => {
                             self.failed(p, chunk)?;
                             refetched += 1;
@@ -464,6 +485,7 @@ impl Download {
 /// (in [`WRITE_PIECE`]s), until the sender is dropped.
 fn write_chunks(
     targets: &[(SceneFileEntry, Arc<File>)],
+    slow: Option<Duration>,
     mut from_main: tokio::sync::mpsc::Receiver<ToWrite>,
     to_main: tokio::sync::mpsc::UnboundedSender<Written>,
 ) {
@@ -472,6 +494,9 @@ fn write_chunks(
         let c = job.chunk as usize;
         let bytes = &job.frame.payload()[job.bytes.clone()];
         let outcome = if entry.digest.chunk_matches(c, bytes) {
+            if let Some(d) = slow {
+                std::thread::sleep(d);
+            }
             let at = entry.digest.chunk_range(c).start;
             bytes
                 .chunks(WRITE_PIECE)

@@ -26,7 +26,9 @@ use tracing::{info, warn};
 /// quits (as a crash would: the socket closes) after sending `N` results; `hang-after:N`
 /// goes silent after `N` results, holding its leases and its connection;
 /// `corrupt-chunk:N` flips a bit of the `N`-th scene chunk received (0-based), as a
-/// corrupting link would.
+/// corrupting link would; `exit-after-chunks:N` quits after writing `N` chunks of the
+/// scene's files (a download cut short); `slow-write:MS` waits `MS` milliseconds before
+/// writing each chunk (a slow cache disk).
 ///
 /// Only builds with the cargo feature `fault-injection` (which the integration tests
 /// turn on, and release builds do not) obey it; others refuse to start while it is set.
@@ -44,6 +46,10 @@ pub enum Fault {
     HangAfter(u64),
     /// Corrupt the `n`-th chunk of the scene's files received (0-based).
     CorruptChunk(u64),
+    /// Stop with an error once this many chunks of the scene's files are written.
+    ExitAfterChunks(u64),
+    /// Wait this many milliseconds before writing each chunk of the scene's files.
+    SlowWrite(u64),
 }
 
 impl std::str::FromStr for Fault {
@@ -51,7 +57,7 @@ impl std::str::FromStr for Fault {
     fn from_str(s: &str) -> Result<Fault, String> {
         let (kind, n) = s.split_once(':').unwrap_or((s, ""));
         let bad = || {
-            format!("{FAULT_ENV} must be flip-bit:N, exit-after:N, hang-after:N or corrupt-chunk:N with N an integer, got {s:?}")
+            format!("{FAULT_ENV} must be flip-bit:N, exit-after:N, hang-after:N, corrupt-chunk:N, exit-after-chunks:N or slow-write:MS with N or MS an integer, got {s:?}")
         };
         let n: u64 = n.parse().map_err(|_| bad())?;
         match kind {
@@ -61,6 +67,8 @@ impl std::str::FromStr for Fault {
             "exit-after" => Ok(Fault::ExitAfter(n)),
             "hang-after" => Ok(Fault::HangAfter(n)),
             "corrupt-chunk" => Ok(Fault::CorruptChunk(n)),
+            "exit-after-chunks" => Ok(Fault::ExitAfterChunks(n)),
+            "slow-write" => Ok(Fault::SlowWrite(n)),
             _ => Err(bad()),
         }
     }
@@ -181,6 +189,14 @@ pub async fn run(stream: TcpStream, key: &AuthKey, opts: &WorkerOptions) -> Resu
         shared_paths: opts.shared_paths,
         corrupt_chunk: match opts.fault {
             Some(Fault::CorruptChunk(n)) => Some(n),
+            _ => None,
+        },
+        exit_after_chunks: match opts.fault {
+            Some(Fault::ExitAfterChunks(n)) => Some(n),
+            _ => None,
+        },
+        slow_write: match opts.fault {
+            Some(Fault::SlowWrite(ms)) => Some(Duration::from_millis(ms)),
             _ => None,
         },
     };
@@ -379,5 +395,8 @@ mod tests {
         assert_eq!("exit-after:3".parse::<Fault>(), Ok(Fault::ExitAfter(3)));
         assert_eq!("hang-after:0".parse::<Fault>(), Ok(Fault::HangAfter(0)));
         assert!("crash".parse::<Fault>().is_err());
+        assert_eq!("exit-after-chunks:2".parse::<Fault>(), Ok(Fault::ExitAfterChunks(2)));
+        assert_eq!("slow-write:250".parse::<Fault>(), Ok(Fault::SlowWrite(250)));
+        assert!("slow-write:".parse::<Fault>().is_err());
     }
 }
