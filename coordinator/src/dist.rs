@@ -14,9 +14,11 @@ use kugel_shared::settings::{Accuracy, RenderSettings};
 use kugel_shared::{render_tile, PreparedScene, Scene};
 use tokio::net::TcpListener;
 
+use crate::dist_frames;
 use crate::journal::Journal;
 use crate::manifest::{manifest_path, tiles_root, Manifest};
-use crate::serve::{self, Job, JobSpec, Timing};
+use crate::serve::{self, FrameOutput, Job, JobSpec, Timing};
+use kugel_shared::animation::FrameSelection;
 
 /// Set up logging to stderr (`RUST_LOG` overrides the level, default `info`).
 pub fn init_logging() {
@@ -129,6 +131,11 @@ pub struct ServeArgs {
     /// BVH build preset for the workers (changes speed, never pixels).
     #[arg(long, default_value = "fast")]
     pub bvh: BvhPreset,
+    /// Render these frames of an animation as one job of (frame, tile) work units:
+    /// A..B (B inclusive), A..B:STEP, N or all. -o needs a run of # for the frame
+    /// number (out_####.exr); each frame's EXR and PNG are written as it completes.
+    #[arg(long, conflicts_with = "resume")]
+    pub frames: Option<FrameSelection>,
     #[command(flatten)]
     pub net: NetArgs,
 }
@@ -156,6 +163,9 @@ pub fn run_serve(args: &ServeArgs) -> Result<()> {
     }
     let scene_path = args.scene.as_ref().context("a scene file is required")?;
     let output = args.output.clone().context("-o OUT.exr is required")?;
+    if let Some(sel) = args.frames {
+        return run_serve_frames(args, scene_path, &output, sel);
+    }
     // Validated and hashed streaming: the coordinator never holds the particles.
     let scene = scan(scene_path, CHUNK_SIZE).map_err(|e| anyhow!("{e}"))?;
     eprintln!(
@@ -194,6 +204,63 @@ pub fn run_serve(args: &ServeArgs) -> Result<()> {
         journal_key: key.journal_key(),
         timing: args.net.timing()?,
         max_frame: MAX_FRAME,
+        frames: Vec::new(),
+        frame_outputs: Vec::new(),
+    };
+    serve_and_write(spec, key, &args.net, args.verify_threads)
+}
+
+/// `kugel serve --frames`: the animation as one job ([`crate::dist_frames`]).
+fn run_serve_frames(args: &ServeArgs, scene_path: &Path, output: &Path, sel: FrameSelection) -> Result<()> {
+    check_output_dir(output)?;
+    let t0 = std::time::Instant::now();
+    let job = dist_frames::prepare(scene_path, dist_frames::Frames::Selection(sel), CHUNK_SIZE)?;
+    let frame_outputs = dist_frames::outputs(output, &job.plan.frames, args.net.no_png)?;
+    eprintln!(
+        "animation {}: {} frame(s) ({}), {} file(s), {:.1} MB, planned and scanned in {:.2} s, animation hash {}",
+        scene_path.display(),
+        job.frames.len(),
+        crate::journal::frames_summary(&job.plan.frames),
+        job.scan.files.files.len() - 1,
+        job.scan.files.total_bytes() as f64 / 1e6,
+        t0.elapsed().as_secs_f64(),
+        job.scan.content_hash.to_hex()
+    );
+    let mut settings = RenderSettings::from_spec(&job.scan.render);
+    if let Some(a) = args.accuracy {
+        settings.accuracy = a;
+        if job.scan.render.tolerance.is_none() {
+            settings.tolerance = a.tolerance();
+        }
+    }
+    let key = AuthKey::load(args.net.token_file.as_deref()).map_err(|e| anyhow!(e))?;
+    let journal = match (&args.journal, args.no_journal) {
+        (_, true) => None,
+        (Some(j), false) => Some(j.clone()),
+        (None, false) => Some(dist_frames::default_journal(output)),
+    };
+    let spec = JobSpec {
+        scene: job.scan,
+        scene_path: Some(std::fs::canonicalize(scene_path).unwrap_or_else(|_| scene_path.to_owned())),
+        output: std::path::absolute(output).unwrap_or_else(|_| output.to_owned()),
+        settings,
+        bvh: args.bvh,
+        tile_size: args.tile_size,
+        verify_fraction: args.verify_fraction,
+        verify_local: args.verify_local,
+        verify_seed: args.verify_seed,
+        journal,
+        journal_key: key.journal_key(),
+        timing: args.net.timing()?,
+        max_frame: MAX_FRAME,
+        frames: job.frames,
+        frame_outputs: frame_outputs
+            .into_iter()
+            .map(|o| FrameOutput {
+                exr: std::path::absolute(&o.exr).unwrap_or(o.exr),
+                png: o.png.map(|p| std::path::absolute(&p).unwrap_or(p)),
+            })
+            .collect(),
     };
     serve_and_write(spec, key, &args.net, args.verify_threads)
 }
@@ -208,6 +275,32 @@ pub fn run_resume(args: &ResumeArgs) -> Result<()> {
         .scene_path
         .clone()
         .with_context(|| format!("the journal in {} names no scene file", args.dir.display()))?;
+    if !header.frames.is_empty() {
+        // An animation: plan the journal's frames again and check they make its hash.
+        let job = dist_frames::prepare(&scene_path, dist_frames::Frames::List(&header.frames), CHUNK_SIZE)
+            .map_err(|e| anyhow!("resuming {}: {e}", args.dir.display()))?;
+        dist_frames::check_resumable(&job, &header.scene_hash, &scene_path, &args.dir)?;
+        let frame_outputs = dist_frames::outputs(&header.output, &header.frames, args.net.no_png)?;
+        let spec = JobSpec {
+            scene: job.scan,
+            scene_path: header.scene_path.clone(),
+            output: header.output.clone(),
+            settings: header.settings,
+            bvh: args.bvh,
+            tile_size: header.tile_size,
+            verify_fraction: header.verify_fraction,
+            verify_local: header.verify_local,
+            verify_seed: Some(header.verify_seed),
+            journal: Some(args.dir.clone()),
+            journal_key: key.journal_key(),
+            timing: args.net.timing()?,
+            max_frame: MAX_FRAME,
+            frames: job.frames,
+            frame_outputs,
+        };
+        check_output_dir(&spec.output)?;
+        return serve_and_write(spec, key, &args.net, 1);
+    }
     let scene = scan(&scene_path, CHUNK_SIZE).map_err(|e| anyhow!("resuming {}: {e}", args.dir.display()))?;
     if scene.content_hash.as_bytes() != &header.scene_hash {
         bail!(
@@ -232,6 +325,8 @@ pub fn run_resume(args: &ResumeArgs) -> Result<()> {
         journal_key: key.journal_key(),
         timing: args.net.timing()?,
         max_frame: MAX_FRAME,
+        frames: Vec::new(),
+        frame_outputs: Vec::new(),
     };
     check_output_dir(&spec.output)?;
     serve_and_write(spec, key, &args.net, 1)
@@ -280,13 +375,25 @@ fn serve_and_write(spec: JobSpec, key: AuthKey, net: &NetArgs, verify_threads: u
         std::sync::Arc::new(crate::progress::Reporter::stderr(Duration::from_secs(5)));
     let job = Job::open(spec)?.with_progress(progress);
     let total = job.tile_count();
+    let frames = job.frame_count();
+    let animated = job.is_animation();
     if job.resumed > 0 {
-        eprintln!(
-            "resuming job {}: {} of {} tiles are journalled",
-            hex(&job.job_id()),
-            job.resumed,
-            total
-        );
+        if animated {
+            eprintln!(
+                "resuming job {}: {} of {} work units (frame, tile) are journalled; {} of {frames} frames were complete, with their files checked and kept",
+                hex(&job.job_id()),
+                job.resumed,
+                total,
+                job.frames_kept
+            );
+        } else {
+            eprintln!(
+                "resuming job {}: {} of {} tiles are journalled",
+                hex(&job.job_id()),
+                job.resumed,
+                total
+            );
+        }
     }
     let rt = tokio::runtime::Runtime::new()?;
     let rendered = rt.block_on(async {
@@ -299,11 +406,26 @@ fn serve_and_write(spec: JobSpec, key: AuthKey, net: &NetArgs, verify_threads: u
         std::io::stdout().flush()?;
         serve::run(listener, key, job, limits, shutdown_signal()).await
     })?;
+    let mpath = manifest_path(&output);
+    if animated {
+        rendered.manifest.write(&mpath)?;
+        eprintln!(
+            "wrote {frames} frames ({}) and {}: {} work units ({} rendered in this run, {} from the journal), scene files sent {:.1} MB, frames hash {}",
+            output.display(),
+            mpath.display(),
+            total,
+            rendered.committed,
+            rendered.resumed,
+            rendered.scene_bytes_sent as f64 / 1e6,
+            rendered.manifest.image_hash
+        );
+        report_incidents(&rendered.manifest);
+        return Ok(());
+    }
     rendered.image.write_exr(&output)?;
     if !net.no_png {
         rendered.image.write_png(&output.with_extension("png"))?;
     }
-    let mpath = manifest_path(&output);
     rendered.manifest.write(&mpath)?;
     eprintln!(
         "wrote {} and {}: {} tiles ({} rendered in this run, {} from the journal), scene files sent {:.1} MB, image hash {}",
@@ -315,19 +437,24 @@ fn serve_and_write(spec: JobSpec, key: AuthKey, net: &NetArgs, verify_threads: u
         rendered.scene_bytes_sent as f64 / 1e6,
         rendered.manifest.image_hash
     );
-    for f in &rendered.manifest.faults {
+    report_incidents(&rendered.manifest);
+    Ok(())
+}
+
+/// Faults and protocol violations of a finished job, on stderr.
+fn report_incidents(m: &Manifest) {
+    for f in &m.faults {
         eprintln!(
             "faulty worker {} ({}): tile {} hashed {} where the coordinator's own render has {}; its host was excluded",
             f.worker, f.address, f.tile, f.its_hash, f.accepted_hash
         );
     }
-    for i in &rendered.manifest.incidents {
+    for i in &m.incidents {
         eprintln!(
             "protocol violation {} x{} from {} {}: {}",
             i.kind, i.count, i.address, i.worker, i.detail
         );
     }
-    Ok(())
 }
 
 /// Completes on SIGINT or SIGTERM.
@@ -410,6 +537,15 @@ pub fn run_verify(args: &VerifyArgs) -> Result<String> {
         .clone()
         .or_else(|| m.scene_path.clone())
         .context("the manifest names no scene file; pass --scene PATH")?;
+    if !m.frames.is_empty() {
+        if args.image.is_some() {
+            bail!("--image is for a still: an animation's manifest names each frame's EXR (beside the manifest)");
+        }
+        let seed = args
+            .seed
+            .unwrap_or_else(|| u64::from_le_bytes(kugel_protocol::random_bytes::<8>()));
+        return dist_frames::verify(&m, &args.manifest, &scene_path, args.sample, seed, args.threads);
+    }
     let scene = Scene::load(&scene_path).map_err(|e| anyhow!("{e}"))?;
     if scene.content_hash().to_hex().as_str() != m.scene_hash {
         bail!(

@@ -40,8 +40,9 @@ use serde::{Deserialize, Serialize};
 
 /// The journal file's name inside the journal directory.
 pub const JOURNAL_FILE: &str = "journal.kgj";
-/// Version of the record format (3: no stored scene, scene hash v2).
-pub const JOURNAL_FORMAT: u32 = 3;
+/// Version of the record format (3: no stored scene, scene hash v2; 4: the header
+/// lists an animation's frames, and a tile record's index is a work unit).
+pub const JOURNAL_FORMAT: u32 = 4;
 /// The marker that starts every record, for resynchronisation after a damaged one.
 pub const SYNC: [u8; 8] = *b"\xffKGJrec\x02";
 /// No record is larger than this (a tile of 2^26 pixels); a larger length is damage.
@@ -75,6 +76,30 @@ pub struct JobHeader {
     pub output: PathBuf,
     /// The scene file the job was started from, for the manifest and `kugel verify`.
     pub scene_path: Option<PathBuf>,
+    /// An animation's frame numbers, in render order (`kugel serve --frames`); empty
+    /// for a still. Record indices are then work units, `k * tiles + tile` for
+    /// `frames[k]`, and `scene_hash` is the animation's hash over every frame's scene.
+    pub frames: Vec<u64>,
+}
+
+/// A frame list as a person reads it: `0..99 (100 frames)`, `0, 5, 10`, or `still`.
+pub fn frames_summary(frames: &[u64]) -> String {
+    match frames {
+        [] => "still (no --frames)".into(),
+        [f] => format!("frame {f}"),
+        [a, b] if a + 1 != *b => format!("frames {a}, {b}"),
+        [first, .., last] => {
+            let step = frames[1] - frames[0];
+            let even = frames.windows(2).all(|w| w[1] == w[0] + step);
+            if even && step == 1 {
+                format!("{first}..{last} ({} frames)", frames.len())
+            } else if even {
+                format!("{first}..{last}:{step} ({} frames)", frames.len())
+            } else {
+                format!("{} frames from {first} to {last}", frames.len())
+            }
+        }
+    }
 }
 
 impl JobHeader {
@@ -83,6 +108,7 @@ impl JobHeader {
     pub fn mismatch(&self, want: &JobHeader) -> Option<(&'static str, String, String)> {
         let d = |f: &'static str, a: String, b: String| (a != b).then_some((f, a, b));
         d("format", self.format.to_string(), want.format.to_string())
+            .or_else(|| d("frames", frames_summary(&self.frames), frames_summary(&want.frames)))
             .or_else(|| d("scene hash", hex(&self.scene_hash), hex(&want.scene_hash)))
             .or_else(|| {
                 d(
@@ -447,7 +473,27 @@ mod tests {
             renderer_version: "test".into(),
             output: "out.exr".into(),
             scene_path: None,
+            frames: Vec::new(),
         }
+    }
+
+    #[test]
+    fn frame_lists_read_as_ranges() {
+        assert_eq!(frames_summary(&[]), "still (no --frames)");
+        assert_eq!(frames_summary(&[3]), "frame 3");
+        assert_eq!(frames_summary(&[0, 1, 2, 3]), "0..3 (4 frames)");
+        assert_eq!(frames_summary(&[0, 5, 10]), "0..10:5 (3 frames)");
+        assert_eq!(frames_summary(&[0, 7]), "frames 0, 7");
+        assert_eq!(frames_summary(&[0, 1, 5]), "3 frames from 0 to 5");
+        let mut a = header(&scene());
+        let mut b = a.clone();
+        a.frames = vec![0, 1, 2];
+        b.frames = vec![0, 1, 2, 3];
+        let (field, theirs, ours) = a.mismatch(&b).unwrap();
+        assert_eq!(
+            (field, theirs.as_str(), ours.as_str()),
+            ("frames", "0..2 (3 frames)", "0..3 (4 frames)")
+        );
     }
 
     fn tile_record(index: u32, v: f32) -> Record {

@@ -10,6 +10,7 @@ pub mod bench;
 pub mod cli;
 pub mod colorbar;
 pub mod dist;
+pub mod dist_frames;
 pub mod frames;
 pub mod journal;
 pub mod limits;

@@ -10,8 +10,29 @@ use kugel_shared::image::Tile;
 use kugel_shared::settings::RenderSettings;
 use serde::{Deserialize, Serialize};
 
-/// Identifies the manifest format.
-pub const MANIFEST_FORMAT: &str = "kugel-manifest-2";
+/// Identifies the manifest format (3 added `frames`; a format-2 manifest reads as a
+/// still's).
+pub const MANIFEST_FORMAT: &str = "kugel-manifest-3";
+/// The format before animations, still read.
+pub const MANIFEST_FORMAT_2: &str = "kugel-manifest-2";
+
+/// One frame of an animation's manifest.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ManifestFrame {
+    /// The frame number (as in `--frames` and the file name).
+    pub frame: u64,
+    /// The frame's EXR: relative to the manifest's folder when it is in it.
+    pub image: PathBuf,
+    /// `Scene::content_hash` of the frame's scene (hex).
+    pub scene_hash: String,
+    /// `Image::hash()` of the frame's image (hex).
+    pub image_hash: String,
+    /// [`tiles_root`] over the frame's tile hashes.
+    pub tiles_root: String,
+    /// The frame's tiles; `index` is the tile's index in the frame's grid (the work
+    /// unit is `position * tiles + index`, `position` the frame's place in `frames`).
+    pub tiles: Vec<ManifestTile>,
+}
 
 /// Who made and who checked one tile.
 #[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -91,6 +112,24 @@ pub struct Manifest {
     pub faults: Vec<FaultReport>,
     /// Protocol violations seen during this run.
     pub incidents: Vec<Incident>,
+    /// An animation's frames (`kugel serve --frames`), in render order; empty for a
+    /// still. For an animation `tiles` is empty, `tiles_root` is taken over every work
+    /// unit's hash in order, `image_hash` is [`frames_root`] and `scene_hash` the
+    /// animation's hash (`kugel_shared::animation::animation_hash`).
+    #[serde(default)]
+    pub frames: Vec<ManifestFrame>,
+}
+
+/// The root over an animation's frame image hashes, in order:
+/// BLAKE3(`"kugel-frames-v1\0"` ‖ (frame u64 LE ‖ image hash)*).
+pub fn frames_root(frames: &[(u64, [u8; 32])]) -> blake3::Hash {
+    let mut h = blake3::Hasher::new();
+    h.update(b"kugel-frames-v1\0");
+    for (f, hash) in frames {
+        h.update(&f.to_le_bytes());
+        h.update(hash);
+    }
+    h.finalize()
 }
 
 /// The root hash over tile hashes, in order.
@@ -122,6 +161,15 @@ pub fn tile_entries(tiles: &[Tile], hashes: &[[u8; 32]], provenance: &[Provenanc
         .collect()
 }
 
+/// How a manifest beside `output` names `file`: its file name when both are in one
+/// folder, else the path as it is.
+pub fn relative_to_manifest(output: &Path, file: &Path) -> PathBuf {
+    match (output.parent(), file.parent(), file.file_name()) {
+        (Some(a), Some(b), Some(name)) if a == b => PathBuf::from(name),
+        _ => file.to_owned(),
+    }
+}
+
 /// Where the manifest of image `output` goes: `render.exr` → `render.manifest.json`.
 pub fn manifest_path(output: &Path) -> PathBuf {
     output.with_extension("manifest.json")
@@ -140,7 +188,7 @@ impl Manifest {
             .map_err(|e| anyhow::anyhow!("cannot read manifest {}: {e}", path.display()))?;
         let m: Manifest = serde_json::from_str(&text)
             .map_err(|e| anyhow::anyhow!("{}: not a Kugel manifest: {e}", path.display()))?;
-        if m.format != MANIFEST_FORMAT {
+        if m.format != MANIFEST_FORMAT && m.format != MANIFEST_FORMAT_2 {
             anyhow::bail!(
                 "{}: manifest format {:?}, this kugel reads {MANIFEST_FORMAT:?}",
                 path.display(),

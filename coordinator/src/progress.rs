@@ -24,6 +24,9 @@ pub struct Progress {
     pub elapsed: Duration,
     /// Since the first worker was ready to render (the rate is measured over this).
     pub rendering: Option<Duration>,
+    /// An animation's frames, and those whose files are written (0 and 0 for a still).
+    pub frames_total: u64,
+    pub frames_done: u64,
 }
 
 impl Progress {
@@ -39,12 +42,23 @@ impl Progress {
         (rate, (rate > 0.0).then(|| left / rate))
     }
 
-    /// One line for logs: `tiles 12/40 (30.0%), 1.2e5 pixels/s, ETA 42 s, 2 worker(s), 1.9 GB sent`.
+    /// `frames 3/10, ` for an animation, nothing for a still.
+    pub fn frames_part(&self) -> String {
+        if self.frames_total == 0 {
+            String::new()
+        } else {
+            format!("frames {}/{}, ", self.frames_done, self.frames_total)
+        }
+    }
+
+    /// One line for logs: `tiles 12/40 (30.0%), 1.2e5 pixels/s, ETA 42 s, 2 worker(s), 1.9 GB sent`
+    /// (`frames 3/10, tiles ...` for an animation; the ETA is the whole animation's).
     pub fn line(&self) -> String {
         let (rate, eta) = self.rate_and_eta(0);
         let pct = 100.0 * self.pixels_done as f64 / self.pixels_total.max(1) as f64;
         format!(
-            "tiles {}/{} ({pct:.1}% of pixels), {rate:.1} pixels/s, ETA {}, {} worker(s) rendering, {} loading the scene, scene files sent {:.1} MB",
+            "{}tiles {}/{} ({pct:.1}% of pixels), {rate:.1} pixels/s, ETA {}, {} worker(s) rendering, {} loading the scene, scene files sent {:.1} MB",
+            self.frames_part(),
             self.tiles_done,
             self.tiles_total,
             eta.map(|s| format!("{s:.0} s")).unwrap_or_else(|| "unknown".into()),
@@ -114,8 +128,12 @@ impl ProgressSink for Reporter {
                 b.set_length(p.pixels_total);
                 b.set_position(p.pixels_done);
                 b.set_message(format!(
-                    "tiles {}/{}, {} worker(s) rendering, {} loading",
-                    p.tiles_done, p.tiles_total, p.workers_connected, p.workers_loading
+                    "{}tiles {}/{}, {} worker(s) rendering, {} loading",
+                    p.frames_part(),
+                    p.tiles_done,
+                    p.tiles_total,
+                    p.workers_connected,
+                    p.workers_loading
                 ));
             }
             None => {
@@ -153,6 +171,8 @@ mod tests {
             scene_bytes_sent: 2_000_000,
             elapsed: Duration::from_secs(30),
             rendering: Some(Duration::from_secs(10)),
+            frames_total: 0,
+            frames_done: 0,
         };
         let l = p.line();
         assert!(
@@ -165,7 +185,17 @@ mod tests {
         );
         assert!(l.contains("2.0 MB"), "{l}");
         assert_eq!(p.rate_and_eta(1000), (0.0, None));
-        let before = Progress { rendering: None, ..p };
+        let before = Progress {
+            rendering: None,
+            ..p.clone()
+        };
         assert_eq!(before.rate_and_eta(0), (0.0, None));
+        assert!(!l.contains("frames"), "{l}");
+        let anim = Progress {
+            frames_total: 10,
+            frames_done: 2,
+            ..p
+        };
+        assert!(anim.line().starts_with("frames 2/10, tiles 10/40"), "{}", anim.line());
     }
 }

@@ -6,6 +6,7 @@
 
 use std::fmt;
 
+use kugel_shared::animation::FrameScene;
 use kugel_shared::bvh::BvhPreset;
 use kugel_shared::image::Tile;
 use kugel_shared::scene_source::SceneFiles;
@@ -18,7 +19,7 @@ use crate::transfer::{ChunkData, FetchChunk};
 /// The first bytes of every connection (the preamble): "this is Kugel's protocol".
 pub const MAGIC: [u8; 8] = *b"KUGEL\x00D\x01";
 /// Bumped on any change to the messages below; peers of other versions are refused.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 
 /// A render job's identity: random per `kugel serve` run, kept across a resume.
 pub type JobId = [u8; 16];
@@ -68,7 +69,7 @@ pub enum WorkerMsg {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TileResult {
     pub job_id: JobId,
-    /// The tile's index in `Tile::grid(width, height, tile_size)`.
+    /// The work unit, as in [`LeasedTile::index`].
     pub index: u32,
     /// BLAKE3 of `canonical`, as computed by the worker.
     pub hash: [u8; 32],
@@ -126,13 +127,23 @@ pub struct JobInfo {
     pub bvh: BvhPreset,
     /// How often the worker must send a heartbeat while it holds leases.
     pub heartbeat_ms: u64,
+    /// An animation's frames (`kugel serve --frames`), in render order; empty for a
+    /// still. Each frame's scene is made of [`JobInfo::files`]; the worker loads a
+    /// frame when it is first leased one of its tiles, and keeps it while it holds
+    /// leases on it. `scene_hash` is then the animation's hash
+    /// (`kugel_shared::animation::animation_hash`).
+    pub frames: Vec<FrameScene>,
 }
 
-/// One tile of a lease.
+/// One tile of a lease: a work unit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct LeasedTile {
+    /// The work unit: `frame * tiles_per_frame + tile` with `tile` the tile's index in
+    /// `Tile::grid(width, height, tile_size)` (for a still, `frame` is 0).
     pub index: u32,
     pub tile: Tile,
+    /// The frame's position in [`JobInfo::frames`] (0 for a still).
+    pub frame: u32,
 }
 
 /// Messages to a worker (or a status client).

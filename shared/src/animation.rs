@@ -14,12 +14,17 @@
 //! needs one read of each animated file per frame before the first render; give
 //! `color_range` to skip it.
 
+use std::collections::BTreeMap;
 use std::fmt;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
-use crate::formats::{self, FileInfo, ParticleSetSpec};
-use crate::scene::{SceneError, SceneHead};
+use serde::{Deserialize, Serialize};
+
+use crate::content::FileDigest;
+use crate::formats::{self, BatchSink, FileInfo, FrameSeek, ParticleSetSpec};
+use crate::scene::{ContentHasher, LengthRange, SceneError, SceneHead};
+use crate::scene_source::{SceneFileEntry, SceneFiles};
 use crate::Scene;
 
 /// Which frames to render: `--frames A..B` (inclusive), `A..B:STEP`, `N`, or `all`.
@@ -189,10 +194,22 @@ impl Animation {
             }
         };
         let selection = selection.map_or("(still)".to_owned(), |s| s.to_string());
+        self.plan_frames(frames, &selection)
+    }
+
+    /// [`Animation::plan`] for a list of frames (ascending; a journal's or a manifest's),
+    /// `selection` naming it in errors. An empty list is refused.
+    pub fn plan_frames(&mut self, frames: Vec<u64>, selection: &str) -> Result<Plan, SceneError> {
+        if frames.is_empty() {
+            return Err(self.error(format!("--frames {selection}: no frames")));
+        }
+        if selection != "(still)" {
+            self.describe()?;
+        }
         if frames.len() > 10_000_000 {
             return Err(self.error(format!("--frames {selection}: {} frames is too many", frames.len())));
         }
-        let last = *frames.last().expect("a selection has at least one frame");
+        let last = *frames.iter().max().expect("checked: at least one frame");
         for (i, f) in self.files.iter().enumerate() {
             if self.is_animated(i) && last >= f.frames as u64 {
                 return Err(self.error(format!(
@@ -320,6 +337,158 @@ impl Animation {
         let mut parts = self.parts.clone();
         parts.camera = parts.camera_at(frame, &self.origin)?;
         parts.with_particles(&self.sets_at(frame, plan), &self.origin, &self.base_dir)
+    }
+}
+
+/// One frame of an animation as a distributed render ships it: the frame's still scene
+/// file ([`Animation::scene_file_at`]), where each set's frame starts in its file (so a
+/// worker does not walk the frames before it), and the frame's `Scene::content_hash`.
+/// The particle files themselves travel once for all frames ([`SceneFiles`]).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FrameScene {
+    /// The frame number (as in `--frames`, and in the output file names).
+    pub frame: u64,
+    pub scene_text: String,
+    /// Per `[[particles]]` set: `(index, byte, line)` of its [`FrameSeek`], if known.
+    pub seeks: Vec<Option<(u64, u64, u64)>>,
+    /// `Scene::content_hash` of the frame's scene.
+    pub content_hash: [u8; 32],
+}
+
+impl FrameScene {
+    /// The frame's scene, read from local copies of the job's files (`local[k]` holds
+    /// `files.files[k]`, verified by the caller). `origin` names the scene in errors.
+    pub fn load(&self, files: &SceneFiles, local: &[PathBuf]) -> Result<Scene, SceneError> {
+        let origin = PathBuf::from(format!(
+            "{} (frame {})",
+            files.files.first().map_or("scene", |f| f.name.as_str()),
+            self.frame
+        ));
+        let mut head = SceneHead::parse(&self.scene_text, &origin)?;
+        if head.sets.len() != files.sets.len()
+            || self.seeks.len() != files.sets.len()
+            || local.len() != files.files.len()
+        {
+            return Err(SceneError::Invalid {
+                path: origin,
+                message: format!(
+                    "the frame's scene names {} [[particles]] sets and {} seeks, the job's file list {} sets of {} files ({} local)",
+                    head.sets.len(),
+                    self.seeks.len(),
+                    files.sets.len(),
+                    files.files.len(),
+                    local.len()
+                ),
+            });
+        }
+        for (set, seek) in head.sets.iter_mut().zip(&self.seeks) {
+            set.seek = seek.map(|(index, byte, line)| FrameSeek {
+                index: index as usize,
+                byte: byte as usize,
+                line,
+            });
+        }
+        let paths: Vec<PathBuf> = files.sets.iter().map(|&k| local[k as usize].clone()).collect();
+        Scene::from_head(head, &origin, &paths)
+    }
+}
+
+/// BLAKE3 over the frames of an animation: `"kugel-animation-v1\0" ‖ n ‖ (frame ‖
+/// content hash)*`, u64 little-endian. Two animations with the same hash render the
+/// same frames to the same images (each frame's content hash covers its pixels).
+pub fn animation_hash(frames: &[FrameScene]) -> blake3::Hash {
+    let mut h = blake3::Hasher::new();
+    h.update(b"kugel-animation-v1\0");
+    h.update(&(frames.len() as u64).to_le_bytes());
+    for f in frames {
+        h.update(&f.frame.to_le_bytes());
+        h.update(&f.content_hash);
+    }
+    h.finalize()
+}
+
+impl Animation {
+    /// The scene file and every distinct particle file, hashed in chunks of
+    /// `chunk_size` (as `scene_source::scan` lists them), without parsing particles.
+    pub fn scene_files(&self, chunk_size: u32) -> Result<SceneFiles, SceneError> {
+        let io = |p: &Path| {
+            let p = p.to_owned();
+            move |source| SceneError::Io { path: p, source }
+        };
+        let abs = std::path::absolute(&self.origin).map_err(io(&self.origin))?;
+        let abs_base = abs.parent().unwrap_or(Path::new("/")).to_owned();
+        let mut files = vec![SceneFileEntry {
+            name: self.origin.display().to_string(),
+            path: abs,
+            digest: FileDigest::of_bytes(self.text.as_bytes(), chunk_size),
+        }];
+        let mut index: BTreeMap<PathBuf, u32> = BTreeMap::new();
+        let mut sets = Vec::with_capacity(self.sets.len());
+        for set in &self.sets {
+            let (file, abs_file) = (self.base_dir.join(&set.file), abs_base.join(&set.file));
+            let k = match index.get(&abs_file) {
+                Some(&k) => k,
+                None => {
+                    let digest = FileDigest::of_file(&file, chunk_size).map_err(|source| SceneError::Format {
+                        path: self.origin.clone(),
+                        source: formats::FormatError::Io {
+                            path: file.clone(),
+                            source,
+                        },
+                    })?;
+                    files.push(SceneFileEntry {
+                        name: file.display().to_string(),
+                        path: abs_file.clone(),
+                        digest,
+                    });
+                    index.insert(abs_file, files.len() as u32 - 1);
+                    files.len() as u32 - 1
+                }
+            };
+            sets.push(k);
+        }
+        Ok(SceneFiles { files, sets })
+    }
+
+    /// Frame `frame` as a distributed render ships it: its scene file, seeks, and its
+    /// content hash, computed by streaming its particles through the parsers (validated
+    /// as a load validates them; never held: one batch of `batch` particles at a time).
+    pub fn frame_scene(&self, frame: u64, plan: &Plan, batch: usize) -> Result<FrameScene, SceneError> {
+        let scene_text = self.scene_file_at(frame, plan)?;
+        let camera = self.parts.camera_at(frame, &self.origin)?;
+        let sets = self.sets_at(frame, plan);
+        let origin = PathBuf::from(format!("{} (frame {frame})", self.origin.display()));
+        let mut hasher = ContentHasher::new(&self.parts.image, &camera, &self.parts.lights);
+        let mut lengths = LengthRange::new(&camera, &self.parts.lights);
+        hasher.update(&self.parts.inline);
+        lengths.add(&self.parts.inline);
+        for set in &sets {
+            let mut sink = BatchSink::new(batch, |b: &[crate::scene::Particle]| {
+                hasher.update(b);
+                lengths.add(b);
+            });
+            formats::load_path_into(set, &self.base_dir.join(&set.file), &mut sink).map_err(|source| {
+                SceneError::Format {
+                    path: origin.clone(),
+                    source,
+                }
+            })?;
+        }
+        let invalid = |message| SceneError::Invalid {
+            path: origin.clone(),
+            message,
+        };
+        crate::scene_source::check_particle_count(hasher.count()).map_err(invalid)?;
+        lengths.check(&camera).map_err(invalid)?;
+        Ok(FrameScene {
+            frame,
+            scene_text,
+            seeks: sets
+                .iter()
+                .map(|s| s.seek.map(|k| (k.index as u64, k.byte as u64, k.line)))
+                .collect(),
+            content_hash: *hasher.finalize().as_bytes(),
+        })
     }
 }
 

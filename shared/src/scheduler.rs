@@ -18,6 +18,11 @@
 //!   the hosts that lost are excluded for the rest of the job, and the job never stops
 //!   for it.
 //!
+//! The scheduler's tiles are *work units*: for an animation (`kugel serve --frames`)
+//! unit `u` is tile `u % group` of frame `u / group` ([`Scheduler::with_groups`]). A
+//! worker is leased units of the frame it was last leased first (it has that frame's
+//! particles loaded), then the lowest units in the queue, so frames finish in order.
+//!
 //! A tile the scheduler accepts is `Committing` until the caller has made it durable
 //! (journalled) and calls [`Scheduler::committed`]; only then does it count as done.
 
@@ -125,6 +130,8 @@ struct WorkerState {
     /// Results it delivered on a lease (grows its cap).
     delivered: usize,
     connected: bool,
+    /// The group (frame) of the units it was last leased.
+    last_group: Option<usize>,
 }
 
 impl WorkerState {
@@ -203,6 +210,8 @@ pub struct Scheduler {
     /// Tiles given a backup lease, with the worker that had held them too long, until
     /// the caller takes them ([`Scheduler::take_backed_up`]).
     backed_up: Vec<(u32, WorkerId)>,
+    /// Units per group (an animation's tiles per frame); all units are one group by default.
+    group: usize,
 }
 
 impl Scheduler {
@@ -229,7 +238,20 @@ impl Scheduler {
             policy,
             done: 0,
             backed_up: Vec::new(),
+            group: tiles.max(1),
         }
+    }
+
+    /// Units come in groups of `group` consecutive indices (an animation's frames): a
+    /// worker is leased units of the group it was last leased first.
+    pub fn with_groups(mut self, group: usize) -> Scheduler {
+        self.group = group.max(1);
+        self
+    }
+
+    /// The group (frame) of unit `u`.
+    pub fn group_of(&self, u: u32) -> usize {
+        u as usize / self.group
     }
 
     pub fn tile_count(&self) -> usize {
@@ -284,6 +306,7 @@ impl Scheduler {
                 max_cap: max_cap.max(START_CAP),
                 delivered: 0,
                 connected: true,
+                last_group: None,
             },
         );
         true
@@ -334,6 +357,35 @@ impl Scheduler {
             .map(|s| s.host)
             .collect();
         let mut out = Vec::new();
+        // First the units of the group (frame) this worker already has.
+        let preferred = ws.last_group.filter(|_| self.group < self.slots.len());
+        if let Some(g) = preferred {
+            let mut taken = BTreeSet::new();
+            for &t in self.queue.iter() {
+                if out.len() >= max {
+                    break;
+                }
+                if t as usize / self.group != g || taken.contains(&t) {
+                    continue;
+                }
+                let slot = &mut self.slots[t as usize];
+                let lapsed_here = slot.lapsed.contains(&host) && live_hosts.iter().any(|h| !slot.lapsed.contains(h));
+                if !slot.wants_lease() || slot.voted_host(host) || lapsed_here {
+                    continue;
+                }
+                slot.leases.push(Lease {
+                    worker: w,
+                    granted: now,
+                    deadline: now + self.policy.timeout,
+                    hard_deadline: now + self.policy.max_age,
+                });
+                taken.insert(t);
+                out.push(t);
+            }
+            if !taken.is_empty() {
+                self.queue.retain(|t| !taken.contains(t));
+            }
+        }
         let mut skipped = Vec::new();
         let mut budget = self.queue.len();
         while out.len() < max && budget > 0 {
@@ -387,8 +439,12 @@ impl Scheduler {
                 }
             }
         }
+        let group = self.group;
         let ws = self.workers.get_mut(&w).expect("checked above");
         ws.leased.extend(out.iter().copied());
+        if let Some(&last) = out.last() {
+            ws.last_group = Some(last as usize / group);
+        }
         out
     }
 
@@ -886,6 +942,33 @@ mod tests {
         assert_eq!(s.local_result(0, h(3)).unwrap().losers, vec![]);
         assert!(s.local_result(0, h(3)).is_none(), "settled once");
         assert!(s.committed(0));
+    }
+
+    #[test]
+    fn workers_keep_to_their_frame_then_take_the_lowest_open_one() {
+        // Three frames of four tiles.
+        let mut s = Scheduler::new(12, |_| Check::None, POLICY).with_groups(4);
+        s.connect(A, host(1), 1);
+        s.connect(B, host(2), 1);
+        assert_eq!(s.lease(A, 0, 2), vec![0, 1]);
+        assert_eq!(s.lease(B, 0, 2), vec![2, 3]);
+        assert_eq!(s.group_of(3), 0);
+        // A's tile 1 lapses (A went quiet) and comes back to the front of the queue.
+        s.drop_lease(A, 1);
+        for t in [0, 2, 3] {
+            let w = if t == 0 { A } else { B };
+            accept_and_commit(&mut s, w, t, h(t as u8));
+        }
+        // B had frame 0: tile 1 is still its frame's, so B gets it before frame 1.
+        assert_eq!(s.lease(B, 0, 1), vec![1]);
+        // A's frame 0 has nothing open: it takes the lowest open frame (1)...
+        assert_eq!(s.lease(A, 0, 2), vec![4, 5]);
+        // ...and keeps to it, even when B moved on to frame 1 as well.
+        assert_eq!(s.lease(B, 0, 1), vec![6]);
+        accept_and_commit(&mut s, B, 1, h(1));
+        s.drop_lease(B, 6);
+        // Units of frame 2 are ahead in the queue only after frame 1's: A gets 6 and 7.
+        assert_eq!(s.lease(A, 0, 2), vec![6, 7]);
     }
 
     #[test]

@@ -172,6 +172,7 @@ fn results_without_a_lease_are_rejected_and_reported() {
                 &LeasedTile {
                     index: i as u32,
                     tile: *tile,
+                    frame: 0,
                 },
                 rgba,
             );

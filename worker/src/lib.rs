@@ -17,6 +17,8 @@ use kugel_shared::image::TileImage;
 use kugel_shared::{render_tile, PreparedScene};
 
 pub mod fetch;
+pub mod frames;
+use frames::{FrameCache, Placed};
 use tokio::net::TcpStream;
 use tokio::sync::mpsc;
 use tracing::{info, warn};
@@ -185,6 +187,22 @@ pub async fn run(stream: TcpStream, key: &AuthKey, opts: &WorkerOptions) -> Resu
         },
     };
     let files = fetch::obtain(&mut conn, &info.files, &fetch_opts, heartbeat).await?;
+    if !info.frames.is_empty() {
+        // An animation: each frame is loaded when its first tile is leased.
+        if kugel_shared::animation::animation_hash(&info.frames).as_bytes() != &info.scene_hash {
+            bail!("the job's frames do not make the job's animation hash: the coordinator sent an inconsistent job");
+        }
+        conn.send(&WorkerMsg::Ready {
+            scene_hash: info.scene_hash,
+        })
+        .await?;
+        let local = Arc::new(files.local.clone());
+        let mut report = render_loop(conn, pool, FrameCache::default(), local, &info, opts).await?;
+        drop(files._temp);
+        report.scene_bytes_fetched = files.fetched;
+        report.chunks_refetched = files.refetched;
+        return Ok(report);
+    }
     // Load and prepare on the render pool, heartbeating meanwhile (a big scene takes
     // minutes). The particles are parsed straight into the scene's array and converted
     // in place; the files' pages are released window by window.
@@ -216,7 +234,8 @@ pub async fn run(stream: TcpStream, key: &AuthKey, opts: &WorkerOptions) -> Resu
     };
     drop(files._temp);
     conn.send(&WorkerMsg::Ready { scene_hash: want }).await?;
-    let mut report = render_loop(conn, pool, Arc::new(prepared), &info, opts).await?;
+    let cache = FrameCache::still(Arc::new(prepared));
+    let mut report = render_loop(conn, pool, cache, Arc::new(Vec::new()), &info, opts).await?;
     report.scene_bytes_fetched = files.fetched;
     report.chunks_refetched = files.refetched;
     Ok(report)
@@ -254,13 +273,19 @@ fn render_and_hash(
     }
 }
 
+/// Lease, render and return tiles until the coordinator says the job is done. `cache`
+/// holds the still's scene, or starts empty for an animation, whose frames are loaded
+/// from `local` (the job's files here) as their tiles are leased.
 async fn render_loop(
     mut conn: Connection<TcpStream>,
     pool: Arc<rayon::ThreadPool>,
-    scene: Arc<PreparedScene>,
+    mut cache: FrameCache,
+    local: Arc<Vec<PathBuf>>,
     info: &JobInfo,
     opts: &WorkerOptions,
 ) -> Result<WorkerReport> {
+    let job = Arc::new(info.clone());
+    let (prep_tx, mut prep_rx) = mpsc::unbounded_channel::<(u32, Result<Box<PreparedScene>>)>();
     let threads = opts.threads.max(1);
     // Keep twice as many tiles as threads on hand, and ask for more when the queue falls
     // to the thread count, so the pool never waits for the network.
@@ -277,12 +302,14 @@ async fn render_loop(
         enum Event {
             Frame(Option<CoordMsg>),
             Rendered(TileResult),
+            Prepared(u32, Result<Box<PreparedScene>>),
             Heartbeat,
             Retry,
         }
         let event = tokio::select! {
             f = conn.read_frame::<CoordMsg>() => Event::Frame(f?),
             Some(r) = rx.recv() => Event::Rendered(r),
+            Some((k, p)) = prep_rx.recv() => Event::Prepared(k, p),
             _ = heartbeat.tick() => Event::Heartbeat,
             _ = tokio::time::sleep_until(retry_at.unwrap_or_else(tokio::time::Instant::now)), if retry_at.is_some() => Event::Retry,
         };
@@ -302,10 +329,16 @@ async fn render_loop(
                     }
                     for t in tiles {
                         in_flight += 1;
-                        let (scene, info, tx, fault) = (scene.clone(), info.clone(), tx.clone(), opts.fault);
-                        pool.spawn_fifo(move || {
-                            let _ = tx.send(render_and_hash(&scene, &info, t.index, t.tile, fault));
-                        });
+                        match cache.place(t) {
+                            Placed::Render(scene, t) => spawn_render(&pool, scene, &job, t, &tx, opts.fault),
+                            Placed::Waiting => {}
+                            Placed::Load(k) => {
+                                let (job, local, prep_tx) = (job.clone(), local.clone(), prep_tx.clone());
+                                pool.spawn(move || {
+                                    let _ = prep_tx.send((k, frames::load_frame(&job, &local, k).map(Box::new)));
+                                });
+                            }
+                        }
                     }
                 }
                 CoordMsg::Wait { retry_ms } => {
@@ -329,12 +362,21 @@ async fn render_loop(
                     .into())
                 }
             },
+            Event::Prepared(k, prepared) => {
+                let prepared = prepared?;
+                let number = job.frames.get(k as usize).map_or(0, |f| f.frame);
+                info!(frame = number, held = cache.held() + 1, "frame prepared");
+                for (scene, t) in cache.prepared(k, Arc::new(*prepared)) {
+                    spawn_render(&pool, scene, &job, t, &tx, opts.fault);
+                }
+            }
             Event::Rendered(r) => {
                 // Send every result that is ready in the same write.
                 let mut next = Some(r);
                 while let Some(r) = next.take() {
                     in_flight -= 1;
                     report.tiles_rendered += 1;
+                    cache.sent(r.index);
                     conn.write_frame(&WorkerMsg::Result(r))?;
                     if fault_due(opts.fault, report.tiles_rendered) {
                         break;
@@ -361,6 +403,21 @@ async fn render_loop(
             std::future::pending::<()>().await;
         }
     }
+}
+
+/// Render a leased tile on the pool; the result comes back on `tx`.
+fn spawn_render(
+    pool: &rayon::ThreadPool,
+    scene: Arc<PreparedScene>,
+    info: &Arc<JobInfo>,
+    t: kugel_protocol::LeasedTile,
+    tx: &mpsc::UnboundedSender<TileResult>,
+    fault: Option<Fault>,
+) {
+    let (info, tx) = (info.clone(), tx.clone());
+    pool.spawn_fifo(move || {
+        let _ = tx.send(render_and_hash(&scene, &info, t.index, t.tile, fault));
+    });
 }
 
 /// Whether an `exit-after`/`hang-after` fault should strike now.

@@ -43,8 +43,10 @@ impl Arbiter {
 }
 
 pub(super) fn arbiter_loop(shared: &Shared, bvh: BvhPreset, rx: std_mpsc::Receiver<u32>) {
-    let mut prepared: Option<PreparedScene> = None;
+    // The scene (a still's, or the animation frame of the last batch) and its frame.
+    let mut prepared: Option<(u32, PreparedScene)> = None;
     let mut pool: Option<rayon::ThreadPool> = None;
+    let per = shared.tiles.len().max(1) as u32;
     while let Ok(first) = rx.recv() {
         let mut batch = vec![first];
         while batch.len() < 256 {
@@ -67,44 +69,60 @@ pub(super) fn arbiter_loop(shared: &Shared, bvh: BvhPreset, rx: std_mpsc::Receiv
                 }
             },
         };
-        if prepared.is_none() {
-            // The coordinator holds the scene only for its own renders: loaded from the
-            // job's files, where it scanned them, and checked against the job's hash.
-            let files = &shared.info.files;
-            let paths: Vec<_> = files.files.iter().map(|f| f.path.clone()).collect();
-            let scene = match files.load(&paths) {
-                Ok(s) if s.content_hash().as_bytes() == &shared.info.scene_hash => s,
-                Ok(_) => {
-                    fatal(
-                        shared,
-                        "the scene's files changed since the job started: they no longer hash to the job's scene; restore them or start a new job".into(),
-                    );
-                    return;
-                }
-                Err(e) => {
-                    fatal(shared, format!("cannot load the job's scene for verification: {e}"));
-                    return;
-                }
-            };
-            info!("preparing the scene for the coordinator's own verification renders");
-            prepared = Some(pool.install(|| PreparedScene::new(scene, bvh)));
+        // Frame by frame, in order, so that each frame is prepared once per batch.
+        batch.sort_unstable();
+        batch.dedup();
+        for units in batch.chunk_by(|a, b| a / per == b / per) {
+            let frame = units[0] / per;
+            if prepared.as_ref().is_none_or(|(f, _)| *f != frame) {
+                drop(prepared.take()); // one scene at a time
+                let Some(scene) = load_scene(shared, frame) else { return };
+                info!("preparing the scene for the coordinator's own verification renders");
+                prepared = Some((frame, pool.install(|| PreparedScene::new(scene, bvh))));
+            }
+            let scene = &prepared.as_ref().expect("prepared above").1;
+            let settings = shared.info.settings;
+            let rendered: Vec<(u32, Vec<u8>)> = pool.install(|| {
+                use rayon::prelude::*;
+                units
+                    .par_iter()
+                    .map(|&i| {
+                        (
+                            i,
+                            render_tile(scene, &settings, shared.tiles[(i % per) as usize]).canonical_bytes(),
+                        )
+                    })
+                    .collect()
+            });
+            for (i, canonical) in rendered {
+                settle(shared, i, canonical);
+            }
         }
-        let scene = prepared.as_ref().expect("prepared above");
-        let settings = shared.info.settings;
-        let rendered: Vec<(u32, Vec<u8>)> = pool.install(|| {
-            use rayon::prelude::*;
-            batch
-                .par_iter()
-                .map(|&i| {
-                    (
-                        i,
-                        render_tile(scene, &settings, shared.tiles[i as usize]).canonical_bytes(),
-                    )
-                })
-                .collect()
-        });
-        for (i, canonical) in rendered {
-            settle(shared, i, canonical);
+    }
+}
+
+/// The coordinator holds a scene only for its own renders: loaded from the job's files,
+/// where it scanned them, and checked against the job's hash (the frame's, in an
+/// animation). `None` (and the job failed) if it cannot be.
+fn load_scene(shared: &Shared, frame: u32) -> Option<kugel_shared::Scene> {
+    let files = &shared.info.files;
+    let paths: Vec<_> = files.files.iter().map(|f| f.path.clone()).collect();
+    let (loaded, want) = match shared.info.frames.get(frame as usize) {
+        Some(f) => (f.load(files, &paths), f.content_hash),
+        None => (files.load(&paths), shared.info.scene_hash),
+    };
+    match loaded {
+        Ok(s) if s.content_hash().as_bytes() == &want => Some(s),
+        Ok(_) => {
+            fatal(
+                shared,
+                "the scene's files changed since the job started: they no longer hash to the job's scene; restore them or start a new job".into(),
+            );
+            None
+        }
+        Err(e) => {
+            fatal(shared, format!("cannot load the job's scene for verification: {e}"));
+            None
         }
     }
 }

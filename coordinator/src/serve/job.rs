@@ -5,8 +5,9 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Result};
 use kugel_protocol::{random_bytes, tile_from_canonical, JobId, MAX_FRAME};
+use kugel_shared::animation::FrameScene;
 use kugel_shared::bvh::BvhPreset;
-use kugel_shared::image::{Image, Tile};
+use kugel_shared::image::Tile;
 use kugel_shared::scene_source::SceneScan;
 use kugel_shared::scheduler::{Check, LeasePolicy, Scheduler};
 use kugel_shared::settings::RenderSettings;
@@ -16,6 +17,7 @@ use crate::journal::{JobHeader, Journal, JournalKey, JOURNAL_FORMAT};
 use crate::limits;
 use crate::manifest::Provenance;
 
+use super::frames::{by_frame, written_matches, FrameBook, FrameOutput, FrameWrite};
 use super::Timing;
 
 /// What to render and how to distribute it.
@@ -43,6 +45,11 @@ pub struct JobSpec {
     /// The largest frame the coordinator sends or accepts ([`MAX_FRAME`]; tests make it
     /// small): the scene's chunks and every tile's result must fit.
     pub max_frame: u32,
+    /// An animation's frames (`kugel serve --frames`); empty for a still. The work
+    /// units are then (frame, tile): unit `k * tiles + t` is tile `t` of `frames[k]`.
+    pub frames: Vec<FrameScene>,
+    /// Where each of `frames` goes (one per frame; written as each completes).
+    pub frame_outputs: Vec<FrameOutput>,
 }
 
 impl JobSpec {
@@ -62,6 +69,8 @@ impl JobSpec {
             journal_key,
             timing: Timing::default(),
             max_frame: MAX_FRAME,
+            frames: Vec::new(),
+            frame_outputs: Vec::new(),
         }
     }
 }
@@ -75,12 +84,17 @@ pub struct Job {
     pub(super) scene: SceneScan,
     pub(super) max_frame: u32,
     pub(super) sched: Scheduler,
-    pub(super) image: Image,
+    pub(super) book: FrameBook,
+    pub(super) frames: Vec<FrameScene>,
+    /// Frames complete in the journal whose files must be (re)written.
+    pub(super) initial_writes: Vec<FrameWrite>,
     pub(super) provenance: Vec<Provenance>,
     pub(super) journal: Option<Journal>,
     pub(super) progress: Option<std::sync::Arc<dyn crate::progress::ProgressSink>>,
-    /// Tiles restored from the journal.
+    /// Work units restored from the journal.
     pub resumed: usize,
+    /// Frames complete in the journal whose files on disk were checked and kept.
+    pub frames_kept: usize,
     /// Bytes of damaged journal records skipped on replay.
     pub discarded_bytes: u64,
 }
@@ -148,11 +162,23 @@ impl Job {
         limits::check_image_memory(w, h)?;
         limits::check_tile_frame(spec.tile_size, spec.max_frame)?;
         let tiles = Tile::grid(w, h, spec.tile_size);
-        if tiles.len() > u32::MAX as usize {
-            bail!("{} tiles is too many; use a larger --tile-size", tiles.len());
+        if spec.frames.len() != spec.frame_outputs.len() {
+            bail!(
+                "{} frames with {} output paths: one output per frame",
+                spec.frames.len(),
+                spec.frame_outputs.len()
+            );
         }
+        let n_frames = spec.frames.len().max(1);
+        let units = tiles.len().checked_mul(n_frames).filter(|&u| u <= u32::MAX as usize);
+        let Some(units) = units else {
+            bail!(
+                "{} tiles in each of {n_frames} frame(s) is too many work units (at most 2^32); use a larger --tile-size or fewer frames",
+                tiles.len()
+            );
+        };
         if let Some(dir) = &spec.journal {
-            limits::check_journal_space(dir, &tiles, spec.verify_fraction)?;
+            limits::check_journal_space(dir, &tiles.repeat(n_frames), spec.verify_fraction)?;
         }
         for f in &spec.scene.files.files {
             let chunk = f.digest.chunk_size as u64 + limits::TILE_FRAME_OVERHEAD;
@@ -181,8 +207,8 @@ impl Job {
             renderer_version: kugel_shared::RENDERER_VERSION.to_owned(),
             output: spec.output.clone(),
             scene_path: spec.scene_path.clone(),
+            frames: spec.frames.iter().map(|f| f.frame).collect(),
         };
-        let mut image = Image::new(w, h);
         let (header, journal, restored, discarded_bytes) = match &spec.journal {
             None => (want, None, BTreeMap::new(), 0),
             Some(dir) => {
@@ -219,26 +245,53 @@ impl Job {
             max_age: spec.timing.max_lease.as_millis() as u64,
         };
         let (seed, peer, local) = (header.verify_seed, header.verify_fraction, header.verify_local);
-        let mut sched = Scheduler::new(tiles.len(), |i| check_of(seed, peer, local, i), policy);
-        let mut provenance: Vec<Provenance> = (0..tiles.len() as u32)
+        let per = tiles.len() as u32;
+        let mut sched =
+            Scheduler::new(units, |i| check_of(seed, peer, local, i), policy).with_groups(tiles.len().max(1));
+        let mut provenance: Vec<Provenance> = (0..units as u32)
             .map(|i| Provenance {
                 check: check_name(check_of(seed, peer, local, i)).into(),
                 ..Provenance::default()
             })
             .collect();
-        let mut resumed = 0;
-        for (index, (hash, canonical, prov)) in restored {
-            let tile = tile_from_canonical(&canonical.0).filter(|t| {
-                tiles.get(index as usize) == Some(&t.tile) && blake3::hash(&canonical.0).as_bytes() == &hash
-            });
-            let Some(tile) = tile else {
-                warn!("journal record of tile {index} does not fit this job's grid or its hash; rendering it again");
-                continue;
-            };
-            sched.restore(index, hash);
-            image.insert(&tile);
-            provenance[index as usize] = prov;
-            resumed += 1;
+        let mut book = FrameBook::new(w, h, per, spec.frame_outputs.clone());
+        let mut initial_writes = Vec::new();
+        let (mut resumed, mut frames_kept) = (0, 0);
+        for (frame, units) in by_frame(restored, per) {
+            let mut good = Vec::with_capacity(units.len());
+            for (index, (hash, canonical, prov)) in units {
+                let tile = tile_from_canonical(&canonical.0).filter(|t| {
+                    (index as usize) < sched.tile_count()
+                        && tiles.get((index % per.max(1)) as usize) == Some(&t.tile)
+                        && blake3::hash(&canonical.0).as_bytes() == &hash
+                });
+                let Some(tile) = tile else {
+                    warn!(
+                        "journal record of tile {index} does not fit this job's grid or its hash; rendering it again"
+                    );
+                    continue;
+                };
+                sched.restore(index, hash);
+                provenance[index as usize] = prov;
+                resumed += 1;
+                good.push((index, hash, tile));
+            }
+            // A frame complete in the journal whose file holds exactly its tiles is kept
+            // as it is; otherwise its file is written from the journal.
+            if book.animated() && good.len() == per as usize {
+                let hashes: Vec<[u8; 32]> = good.iter().map(|g| g.1).collect();
+                let out = book.output(frame).expect("an output per frame").exr.clone();
+                if let Some(hash) = written_matches(&out, &tiles, &hashes, w, h) {
+                    book.restore_written(frame, hash);
+                    frames_kept += 1;
+                    continue;
+                }
+            }
+            for (index, _, tile) in &good {
+                if let Some(write) = book.insert(*index, tile) {
+                    initial_writes.push(write);
+                }
+            }
         }
         Ok(Job {
             header,
@@ -249,10 +302,13 @@ impl Job {
             max_frame: spec.max_frame,
             progress: None,
             sched,
-            image,
+            book,
+            frames: spec.frames,
+            initial_writes,
             provenance,
             journal,
             resumed,
+            frames_kept,
             discarded_bytes,
         })
     }
@@ -267,8 +323,19 @@ impl Job {
         self.header.job_id
     }
 
+    /// Work units: tiles times frames.
     pub fn tile_count(&self) -> usize {
-        self.tiles.len()
+        self.sched.tile_count()
+    }
+
+    /// Whether the job is an animation (`--frames`).
+    pub fn is_animation(&self) -> bool {
+        self.book.animated()
+    }
+
+    /// Frames of the job (1 for a still).
+    pub fn frame_count(&self) -> usize {
+        self.book.frame_count()
     }
 }
 

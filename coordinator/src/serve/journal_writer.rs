@@ -80,7 +80,11 @@ pub(super) fn journal_loop(mut journal: Journal, rx: std_mpsc::Receiver<JournalC
 
 pub(super) fn mark_committed(st: &mut State, index: u32, tile: &TileImage) {
     if st.sched.committed(index) {
-        st.image.insert(tile);
+        if let Some(write) = st.book.insert(index, tile) {
+            if let Some(tx) = &st.frame_tx {
+                let _ = tx.send(write);
+            }
+        }
         st.committed += 1;
         if st.first_commit.is_none() {
             tracing::info!("first tile committed (tile {index})");

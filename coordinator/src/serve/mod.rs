@@ -34,12 +34,15 @@ use crate::progress::{Progress, ProgressSink};
 
 mod arbiter;
 mod chunks;
+mod frames;
 mod job;
 mod journal_writer;
 mod session;
 mod status;
 mod verdict;
 
+pub use frames::FrameOutput;
+use frames::{FrameBook, FrameWrite};
 pub use job::{check_of, in_sample, Job, JobSpec};
 use journal_writer::{journal_loop, JournalCmd};
 use session::handle_peer;
@@ -96,6 +99,8 @@ impl Default for Limits {
 
 /// The result of a finished job.
 pub struct Rendered {
+    /// The still's image (for an animation, each frame's image was written to its file
+    /// as it completed, and this is empty).
     pub image: Image,
     pub manifest: Manifest,
     /// Tiles restored from the journal rather than rendered in this run.
@@ -174,7 +179,12 @@ impl RateLimit {
 /// Everything the connection tasks share.
 struct State {
     sched: Scheduler,
-    image: Image,
+    /// Per-frame progress and the images in progress.
+    book: FrameBook,
+    /// To the frame writer thread (animations).
+    frame_tx: Option<std_mpsc::Sender<FrameWrite>>,
+    /// The finished still's image, on its way out.
+    still: Option<Image>,
     peers: BTreeMap<WorkerId, Peer>,
     provenance: Vec<Provenance>,
     faults: Vec<FaultReport>,
@@ -215,6 +225,11 @@ impl State {
         e.count += 1;
     }
 
+    /// Every unit is committed and, for an animation, every frame's file written.
+    fn finished(&self) -> bool {
+        self.sched.is_complete() && (!self.book.animated() || self.book.frames_written() == self.book.frame_count())
+    }
+
     fn peer_label(&self, w: WorkerId) -> (String, String) {
         match self.peers.get(&w) {
             Some(p) => (p.name.clone(), p.address.to_string()),
@@ -231,6 +246,8 @@ struct Shared {
     left: Notify,
     key: AuthKey,
     info: JobInfo,
+    /// One frame's tile grid (a work unit `u` is tile `u % tiles.len()` of frame
+    /// `u / tiles.len()`).
     tiles: Vec<Tile>,
     /// The scene's files, open for serving chunks.
     files: Vec<chunks::ServedFile>,
@@ -279,7 +296,9 @@ pub async fn run(
         scene,
         max_frame,
         sched,
-        image,
+        book,
+        frames,
+        initial_writes,
         provenance,
         journal,
         resumed,
@@ -294,7 +313,13 @@ pub async fn run(
         settings: header.settings,
         bvh,
         heartbeat_ms: timing.heartbeat.as_millis() as u64,
+        frames,
     };
+    let animated = book.animated();
+    let (frame_tx, frame_rx) = std_mpsc::channel();
+    for w in initial_writes {
+        let _ = frame_tx.send(w);
+    }
     let journal_dir = journal.as_ref().and_then(|j| j.path().parent().map(|p| p.to_owned()));
     let (journal_tx, journal_rx) = std_mpsc::channel();
     let has_journal = journal.is_some();
@@ -302,7 +327,9 @@ pub async fn run(
     let shared = Arc::new(Shared {
         state: Mutex::new(State {
             sched,
-            image,
+            book,
+            frame_tx: animated.then_some(frame_tx),
+            still: None,
             peers: BTreeMap::new(),
             provenance,
             faults: Vec::new(),
@@ -339,6 +366,13 @@ pub async fn run(
             .spawn(move || journal_loop(j, journal_rx, &shared))
             .expect("spawning the journal thread")
     });
+    let writer_thread = animated.then(|| {
+        let shared = shared.clone();
+        std::thread::Builder::new()
+            .name("kugel-frames".into())
+            .spawn(move || frames::writer_loop(frame_rx, &shared))
+            .expect("spawning the frame writer thread")
+    });
     let arbiter_thread = {
         let shared = shared.clone();
         std::thread::Builder::new()
@@ -347,11 +381,17 @@ pub async fn run(
             .expect("spawning the verification thread")
     };
     let addr = listener.local_addr().ok();
+    let (units, frame_count) = {
+        let st = shared.lock();
+        (st.sched.tile_count(), st.book.frame_count())
+    };
     info!(
-        "job {} on {}: {} tiles, {} restored from the journal",
+        "job {} on {}: {} work units ({} tiles x {} frame(s)), {} restored from the journal",
         hex(&header.job_id),
         addr.map(|a| a.to_string()).unwrap_or_default(),
+        units,
         shared.tiles.len(),
+        frame_count,
         resumed
     );
 
@@ -362,6 +402,7 @@ pub async fn run(
     let peers: Vec<_> = {
         let mut st = shared.lock();
         st.journal_tx = None; // ends the journal thread once it has drained
+        st.frame_tx = None; // and the frame writer once it has written what it has
         st.peers
             .values()
             .filter(|p| p.connected)
@@ -389,6 +430,12 @@ pub async fn run(
             .context("joining the journal thread")?
             .map_err(|_| anyhow::anyhow!("the journal thread panicked"))?;
     }
+    if let Some(t) = writer_thread {
+        tokio::task::spawn_blocking(move || t.join())
+            .await
+            .context("joining the frame writer thread")?
+            .map_err(|_| anyhow::anyhow!("the frame writer thread panicked"))?;
+    }
     tokio::task::spawn_blocking(move || arbiter_thread.join())
         .await
         .context("joining the verification thread")?
@@ -410,6 +457,45 @@ pub async fn run(
     }
     let mut st = shared.lock();
     let hashes = st.sched.hashes().context("the job ended with tiles missing")?;
+    let per = shared.tiles.len().max(1);
+    let (tiles, image_hash, frames) = if st.book.animated() {
+        let image_hashes = st.book.hashes().context("the job ended with frames not written")?;
+        let frames: Vec<manifest::ManifestFrame> = shared
+            .info
+            .frames
+            .iter()
+            .enumerate()
+            .map(|(k, f)| {
+                let range = k * per..(k + 1) * per;
+                let exr = st.book.output(k as u32).map(|o| o.exr.clone()).unwrap_or_default();
+                manifest::ManifestFrame {
+                    frame: f.frame,
+                    image: manifest::relative_to_manifest(&header.output, &exr),
+                    scene_hash: hex(&f.content_hash),
+                    image_hash: image_hashes[k].clone(),
+                    tiles_root: manifest::tiles_root(&hashes[range.clone()]).to_hex().to_string(),
+                    tiles: manifest::tile_entries(&shared.tiles, &hashes[range.clone()], &st.provenance[range]),
+                }
+            })
+            .collect();
+        let roots: Vec<(u64, [u8; 32])> = frames
+            .iter()
+            .map(|f| {
+                let h = kugel_protocol::parse_hex::<32>(&f.image_hash).unwrap_or([0; 32]);
+                (f.frame, h)
+            })
+            .collect();
+        (Vec::new(), manifest::frames_root(&roots).to_hex().to_string(), frames)
+    } else {
+        let image = st.book.take_still();
+        let h = image.hash().to_hex().to_string();
+        st.still = Some(image);
+        (
+            manifest::tile_entries(&shared.tiles, &hashes, &st.provenance),
+            h,
+            Vec::new(),
+        )
+    };
     let manifest = Manifest {
         format: MANIFEST_FORMAT.to_owned(),
         renderer_version: header.renderer_version.clone(),
@@ -423,17 +509,18 @@ pub async fn run(
         tile_size: header.tile_size,
         verify_fraction: header.verify_fraction,
         verify_seed: header.verify_seed,
-        tiles: manifest::tile_entries(&shared.tiles, &hashes, &st.provenance),
+        tiles,
         tiles_root: manifest::tiles_root(&hashes).to_hex().to_string(),
-        image_hash: st.image.hash().to_hex().to_string(),
+        image_hash,
         verify_local: header.verify_local,
         excluded_hosts: st.sched.excluded_hosts().map(|h| h.to_string()).collect(),
         faults: st.faults.clone(),
         incidents: st.incidents.values().cloned().collect(),
+        frames,
     };
     Ok(Rendered {
         // Moved, not copied: the coordinator's memory is one image.
-        image: std::mem::replace(&mut st.image, Image::new(0, 0)),
+        image: st.still.take().unwrap_or_else(|| Image::new(0, 0)),
         manifest,
         resumed: shared.resumed,
         committed: st.committed,
@@ -444,14 +531,18 @@ pub async fn run(
 /// A snapshot of the job's progress (one short hold of the lock).
 fn progress_of(shared: &Shared) -> Progress {
     let st = shared.lock();
-    let pixels_done = (0..shared.tiles.len() as u32)
+    let per = shared.tiles.len().max(1);
+    let units = st.sched.tile_count();
+    let pixels_done = (0..units as u32)
         .filter(|&i| st.sched.is_done(i))
-        .map(|i| shared.tiles[i as usize].pixel_count() as u64)
+        .map(|i| shared.tiles[i as usize % per].pixel_count() as u64)
         .sum();
+    let frame_pixels: u64 = shared.tiles.iter().map(|t| t.pixel_count() as u64).sum();
+    let frames = st.book.frame_count() as u64;
     Progress {
-        tiles_total: shared.tiles.len() as u64,
+        tiles_total: units as u64,
         tiles_done: st.sched.done_count() as u64,
-        pixels_total: shared.tiles.iter().map(|t| t.pixel_count() as u64).sum(),
+        pixels_total: frame_pixels * frames,
         pixels_done,
         resumed_tiles: shared.resumed as u64,
         workers_connected: st.peers.values().filter(|p| p.connected).count() as u64,
@@ -459,6 +550,12 @@ fn progress_of(shared: &Shared) -> Progress {
         scene_bytes_sent: shared.scene_bytes_sent.load(Ordering::Relaxed),
         elapsed: shared.epoch.elapsed(),
         rendering: shared.first_ready.get().map(|t| t.elapsed()),
+        frames_total: if st.book.animated() { frames } else { 0 },
+        frames_done: if st.book.animated() {
+            st.book.frames_written() as u64
+        } else {
+            0
+        },
     }
 }
 
@@ -480,14 +577,14 @@ async fn serve_until_done(
             if let Some(f) = &st.fatal {
                 bail!("{f}");
             }
-            if st.sched.is_complete() {
+            if st.finished() {
                 return Ok(());
             }
         }
         tokio::select! {
             _ = &mut shutdown => {
                 // Workers may see the job complete (and exit) a moment before we do.
-                if shared.lock().sched.is_complete() {
+                if shared.lock().finished() {
                     return Ok(());
                 }
                 bail!("interrupted");

@@ -335,11 +335,13 @@ pub(super) fn on_worker_msg(shared: &Shared, id: WorkerId, m: WorkerMsg) -> Resu
                     retry_ms: WAIT_RETRY_MS,
                 }));
             }
+            let per = shared.tiles.len().max(1) as u32;
             let tiles = leased
                 .into_iter()
                 .map(|index| LeasedTile {
                     index,
-                    tile: shared.tiles[index as usize],
+                    tile: shared.tiles[(index % per) as usize],
+                    frame: index / per,
                 })
                 .collect();
             Ok(Some(CoordMsg::Lease {

@@ -32,8 +32,18 @@ pub(super) fn on_result(shared: &Shared, id: WorkerId, r: TileResult) -> Option<
         );
         return reject(&mut shared.lock(), "wrong-job", reason);
     }
-    let Some(expected) = shared.tiles.get(index as usize) else {
-        let reason = format!("unknown tile {index}: the job has {} tiles", shared.tiles.len());
+    let units = shared.lock().sched.tile_count();
+    let per = shared.tiles.len().max(1);
+    let expected = (index as usize)
+        .lt(&units)
+        .then(|| shared.tiles.get(index as usize % per))
+        .flatten();
+    let Some(expected) = expected else {
+        let reason = if units == per {
+            format!("unknown tile {index}: the job has {units} tiles")
+        } else {
+            format!("unknown tile {index}: the job has {units} work units ({per} tiles per frame)")
+        };
         return reject(&mut shared.lock(), "unknown-tile", reason);
     };
     let bytes = &r.canonical.0;
@@ -180,6 +190,7 @@ fn exclude_host(st: &mut State, host: IpAddr, w: WorkerId, tile: u32, its_hash: 
         });
     }
     for &index in &ex.revoked {
+        st.book.revoke(index);
         st.provenance[index as usize].rendered_by.clear();
         st.provenance[index as usize].confirmed_by.clear();
     }
