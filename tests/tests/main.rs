@@ -13,4 +13,5 @@ mod hard_cases;
 mod invariants;
 mod model;
 mod scale;
+mod serve_frames;
 mod transfer;
