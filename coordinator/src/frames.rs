@@ -12,6 +12,8 @@ use anyhow::{anyhow, bail, Context, Result};
 use kugel_shared::animation::{frame_path, Animation, FrameSelection, Plan};
 
 use crate::cli::{check_output_path, render_still, stage, RenderArgs, Still};
+use crate::local::{render_scene_distributed, LocalOptions};
+use crate::serve::FrameOutput;
 
 /// The animation options of `kugel render`.
 #[derive(Clone, Debug, Default, clap::Args)]
@@ -89,8 +91,19 @@ pub fn run_render_frames(args: &RenderArgs) -> Result<()> {
         write_colorbars(&animation, &plan, bar)?;
     }
     let n = plan.frames.len();
-    // An animation (frames or a moving camera) through local workers: each frame as a
-    // still scene file of its own, in a folder removed at the end.
+    if !args.in_process && fa.frames.is_some() {
+        // Through local workers: the animation is one job of (frame, tile) work units,
+        // as `kugel serve --frames` runs it; the workers load each frame once.
+        render_frames_distributed(args, &outputs, fa.frames.expect("checked"), t0)?;
+        if let Some(video) = &fa.video {
+            let pngs: Vec<&Path> = outputs.iter().filter_map(|(_, p)| p.as_deref()).collect();
+            make_video(&pngs, fa.fps, video)?;
+            eprintln!("video {} ({n} frames at {} frames/s)", video.display(), fa.fps);
+        }
+        return Ok(());
+    }
+    // An animation with a moving camera but no --frames, through local workers: the
+    // frame as a still scene file of its own, in a folder removed at the end.
     let frame_dir = if !args.in_process && (fa.frames.is_some() || animation.parts.camera_path.is_some()) {
         Some(tempfile::tempdir().context("creating a temporary folder for the frames' scene files")?)
     } else {
@@ -143,6 +156,63 @@ pub fn run_render_frames(args: &RenderArgs) -> Result<()> {
         make_video(&pngs, fa.fps, video)?;
         eprintln!("video {} ({n} frames at {} frames/s)", video.display(), fa.fps);
     }
+    Ok(())
+}
+
+/// `kugel render --frames` through local workers: one job over every frame.
+fn render_frames_distributed(
+    args: &RenderArgs,
+    outputs: &[(PathBuf, Option<PathBuf>)],
+    sel: FrameSelection,
+    t0: Instant,
+) -> Result<()> {
+    let spinner = stage("scanning every frame's particles");
+    let job = crate::dist_frames::prepare(
+        &args.scene,
+        crate::dist_frames::Frames::Selection(sel),
+        kugel_shared::content::CHUNK_SIZE,
+    );
+    spinner.finish_and_clear();
+    let job = job?;
+    let settings = args.settings.settings_for(&job.scan.render)?;
+    let n = job.frames.len();
+    eprintln!(
+        "{n} frame(s) in {} file(s) ({:.1} MB), rendering with {} local worker process(es) as one job",
+        job.scan.files.files.len() - 1,
+        job.scan.files.total_bytes() as f64 / 1e6,
+        args.workers
+    );
+    let t_plan = t0.elapsed();
+    let t = Instant::now();
+    let opts = LocalOptions {
+        workers: args.workers,
+        threads_per_worker: args.threads,
+        tile_size: args.tile_size.max(1),
+        bvh: args.settings.bvh,
+        verify_fraction: args.verify_fraction,
+        progress: true,
+        verbose: args.verbose,
+        frame_outputs: outputs
+            .iter()
+            .map(|(exr, png)| FrameOutput {
+                exr: exr.clone(),
+                png: png.clone(),
+            })
+            .collect(),
+        frames: job.frames,
+        ..LocalOptions::default()
+    };
+    let rendered = render_scene_distributed(job.scan, &args.scene, &settings, &opts)?;
+    for f in &rendered.manifest.frames {
+        eprintln!("frame {}: {} (image {})", f.frame, f.image.display(), f.image_hash);
+    }
+    let secs = t.elapsed().as_secs_f64();
+    eprintln!(
+        "rendered {n} frame(s) in {secs:.2} s ({:.3} frames/s, {:.2} s per frame; planning and scanning {:.2} s)",
+        n as f64 / secs.max(1e-9),
+        secs / n as f64,
+        t_plan.as_secs_f64(),
+    );
     Ok(())
 }
 

@@ -42,6 +42,11 @@ pub struct LocalOptions {
     pub worker_args: Vec<String>,
     /// The frame limit (tests make it small; see `JobSpec::max_frame`).
     pub max_frame: u32,
+    /// An animation's frames and where each goes (`kugel render --frames`): one job of
+    /// (frame, tile) work units, the workers loading each frame once (see
+    /// `crate::dist_frames`). Empty for a still.
+    pub frames: Vec<kugel_shared::animation::FrameScene>,
+    pub frame_outputs: Vec<serve::FrameOutput>,
 }
 
 impl Default for LocalOptions {
@@ -57,6 +62,8 @@ impl Default for LocalOptions {
             verbose: false,
             worker_args: Vec::new(),
             max_frame: kugel_protocol::MAX_FRAME,
+            frames: Vec::new(),
+            frame_outputs: Vec::new(),
         }
     }
 }
@@ -125,6 +132,8 @@ pub fn render_scene_distributed(
         verify_fraction: opts.verify_fraction,
         journal: opts.journal.clone(),
         max_frame: opts.max_frame,
+        frames: opts.frames.clone(),
+        frame_outputs: opts.frame_outputs.clone(),
         ..JobSpec::new(scene, *settings, key.journal_key())
     })?;
     if opts.progress {
