@@ -91,10 +91,10 @@ pub fn run_render_frames(args: &RenderArgs) -> Result<()> {
         write_colorbars(&animation, &plan, bar)?;
     }
     let n = plan.frames.len();
-    if !args.in_process && fa.frames.is_some() {
+    if let (false, Some(sel)) = (args.in_process, fa.frames) {
         // Through local workers: the animation is one job of (frame, tile) work units,
         // as `kugel serve --frames` runs it; the workers load each frame once.
-        render_frames_distributed(args, &outputs, fa.frames.expect("checked"), t0)?;
+        render_frames_distributed(args, &outputs, sel, t0)?;
         if let Some(video) = &fa.video {
             let pngs: Vec<&Path> = outputs.iter().filter_map(|(_, p)| p.as_deref()).collect();
             make_video(&pngs, fa.fps, video)?;
