@@ -200,7 +200,7 @@ pub fn verify(
     );
     eprintln!("verify seed: {seed} (repeat this check with --seed {seed})");
     // The sample, across frames; each sampled frame is loaded once.
-    let picks = crate::dist::sample_tiles(seed, all_hashes.len(), sample);
+    let picks = crate::verify::sample_tiles(seed, all_hashes.len(), sample);
     let numbers: Vec<u64> = m.frames.iter().map(|f| f.frame).collect();
     let prepared = prepare_plan(scene_path, &numbers)?;
     let pool = rayon::ThreadPoolBuilder::new()

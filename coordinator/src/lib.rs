@@ -18,3 +18,4 @@ pub mod local;
 pub mod manifest;
 pub mod progress;
 pub mod serve;
+pub mod verify;
