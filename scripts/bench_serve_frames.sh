@@ -20,6 +20,9 @@ t0=$(date +%s.%N)
 "$bin/kugel" serve "$scene" --frames "0..$((frames - 1))" -o "$out/f_####.exr" --no-journal --no-png \
   --listen 127.0.0.1:$port > "$out/serve.out" 2> "$out/serve.err" &
 coord=$!
+# Planning scans every frame first; the workers connect once the coordinator listens.
+until grep -q "listening on" "$out/serve.out" 2>/dev/null; do sleep 0.5; done
+t_plan=$(date +%s.%N)
 for i in 2 3; do
   "$bin/kugel-worker" --connect 127.0.0.1:$port --threads 1 --source-addr 127.0.0.$i 2> "$out/worker$i.err" &
 done
@@ -27,7 +30,7 @@ wait $coord
 t1=$(date +%s.%N)
 wait
 grep -E "^animation|^wrote" "$out/serve.err"
-echo "serve --frames 0..$((frames - 1)): $(echo "$t1 - $t0" | bc) s wall, $(echo "$frames / ($t1 - $t0)" | bc -l | cut -c1-6) frames/s"
+echo "serve --frames 0..$((frames - 1)): $(echo "$t1 - $t0" | bc) s wall ($(echo "$t_plan - $t0" | bc) s to listen), $(echo "$frames / ($t1 - $t0)" | bc -l | cut -c1-6) frames/s"
 echo "frame loads per worker: $(grep -c 'frame prepared' "$out/worker2.err"), $(grep -c 'frame prepared' "$out/worker3.err")"
 for f in "$@"; do
   still=$dir/still$f.toml
