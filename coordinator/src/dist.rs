@@ -8,15 +8,17 @@ use anyhow::{anyhow, bail, Context, Result};
 use kugel_protocol::{client_handshake, hex, AuthKey, CoordMsg, Role, WorkerMsg, MAX_FRAME};
 use kugel_shared::bvh::BvhPreset;
 use kugel_shared::content::CHUNK_SIZE;
-use kugel_shared::image::{Image, Tile};
 use kugel_shared::scene_source::scan;
 use kugel_shared::settings::{Accuracy, RenderSettings};
-use kugel_shared::{render_tile, PreparedScene, Scene};
 use tokio::net::TcpListener;
 
+pub use crate::verify::{run_verify, sample_tiles, VerifyArgs};
+
+use crate::dist_frames;
 use crate::journal::Journal;
-use crate::manifest::{manifest_path, tiles_root, Manifest};
-use crate::serve::{self, Job, JobSpec, Timing};
+use crate::manifest::{manifest_path, Manifest};
+use crate::serve::{self, FrameOutput, Job, JobSpec, Timing};
+use kugel_shared::animation::FrameSelection;
 
 /// Set up logging to stderr (`RUST_LOG` overrides the level, default `info`).
 pub fn init_logging() {
@@ -129,6 +131,11 @@ pub struct ServeArgs {
     /// BVH build preset for the workers (changes speed, never pixels).
     #[arg(long, default_value = "fast")]
     pub bvh: BvhPreset,
+    /// Render these frames of an animation as one job of (frame, tile) work units:
+    /// A..B (B inclusive), A..B:STEP, N or all. -o needs a run of # for the frame
+    /// number (out_####.exr); each frame's EXR and PNG are written as it completes.
+    #[arg(long, conflicts_with = "resume")]
+    pub frames: Option<FrameSelection>,
     #[command(flatten)]
     pub net: NetArgs,
 }
@@ -156,6 +163,9 @@ pub fn run_serve(args: &ServeArgs) -> Result<()> {
     }
     let scene_path = args.scene.as_ref().context("a scene file is required")?;
     let output = args.output.clone().context("-o OUT.exr is required")?;
+    if let Some(sel) = args.frames {
+        return run_serve_frames(args, scene_path, &output, sel);
+    }
     // Validated and hashed streaming: the coordinator never holds the particles.
     let scene = scan(scene_path, CHUNK_SIZE).map_err(|e| anyhow!("{e}"))?;
     eprintln!(
@@ -194,6 +204,63 @@ pub fn run_serve(args: &ServeArgs) -> Result<()> {
         journal_key: key.journal_key(),
         timing: args.net.timing()?,
         max_frame: MAX_FRAME,
+        frames: Vec::new(),
+        frame_outputs: Vec::new(),
+    };
+    serve_and_write(spec, key, &args.net, args.verify_threads)
+}
+
+/// `kugel serve --frames`: the animation as one job ([`crate::dist_frames`]).
+fn run_serve_frames(args: &ServeArgs, scene_path: &Path, output: &Path, sel: FrameSelection) -> Result<()> {
+    check_output_dir(output)?;
+    let t0 = std::time::Instant::now();
+    let job = dist_frames::prepare(scene_path, dist_frames::Frames::Selection(sel), CHUNK_SIZE)?;
+    let frame_outputs = dist_frames::outputs(output, &job.plan.frames, args.net.no_png)?;
+    eprintln!(
+        "animation {}: {} frame(s) ({}), {} file(s), {:.1} MB, planned and scanned in {:.2} s, animation hash {}",
+        scene_path.display(),
+        job.frames.len(),
+        crate::journal::frames_summary(&job.plan.frames),
+        job.scan.files.files.len() - 1,
+        job.scan.files.total_bytes() as f64 / 1e6,
+        t0.elapsed().as_secs_f64(),
+        job.scan.content_hash.to_hex()
+    );
+    let mut settings = RenderSettings::from_spec(&job.scan.render);
+    if let Some(a) = args.accuracy {
+        settings.accuracy = a;
+        if job.scan.render.tolerance.is_none() {
+            settings.tolerance = a.tolerance();
+        }
+    }
+    let key = AuthKey::load(args.net.token_file.as_deref()).map_err(|e| anyhow!(e))?;
+    let journal = match (&args.journal, args.no_journal) {
+        (_, true) => None,
+        (Some(j), false) => Some(j.clone()),
+        (None, false) => Some(dist_frames::default_journal(output)),
+    };
+    let spec = JobSpec {
+        scene: job.scan,
+        scene_path: Some(std::fs::canonicalize(scene_path).unwrap_or_else(|_| scene_path.to_owned())),
+        output: std::path::absolute(output).unwrap_or_else(|_| output.to_owned()),
+        settings,
+        bvh: args.bvh,
+        tile_size: args.tile_size,
+        verify_fraction: args.verify_fraction,
+        verify_local: args.verify_local,
+        verify_seed: args.verify_seed,
+        journal,
+        journal_key: key.journal_key(),
+        timing: args.net.timing()?,
+        max_frame: MAX_FRAME,
+        frames: job.frames,
+        frame_outputs: frame_outputs
+            .into_iter()
+            .map(|o| FrameOutput {
+                exr: std::path::absolute(&o.exr).unwrap_or(o.exr),
+                png: o.png.map(|p| std::path::absolute(&p).unwrap_or(p)),
+            })
+            .collect(),
     };
     serve_and_write(spec, key, &args.net, args.verify_threads)
 }
@@ -208,6 +275,32 @@ pub fn run_resume(args: &ResumeArgs) -> Result<()> {
         .scene_path
         .clone()
         .with_context(|| format!("the journal in {} names no scene file", args.dir.display()))?;
+    if !header.frames.is_empty() {
+        // An animation: plan the journal's frames again and check they make its hash.
+        let job = dist_frames::prepare(&scene_path, dist_frames::Frames::List(&header.frames), CHUNK_SIZE)
+            .map_err(|e| anyhow!("resuming {}: {e}", args.dir.display()))?;
+        dist_frames::check_resumable(&job, &header.scene_hash, &scene_path, &args.dir)?;
+        let frame_outputs = dist_frames::outputs(&header.output, &header.frames, args.net.no_png)?;
+        let spec = JobSpec {
+            scene: job.scan,
+            scene_path: header.scene_path.clone(),
+            output: header.output.clone(),
+            settings: header.settings,
+            bvh: args.bvh,
+            tile_size: header.tile_size,
+            verify_fraction: header.verify_fraction,
+            verify_local: header.verify_local,
+            verify_seed: Some(header.verify_seed),
+            journal: Some(args.dir.clone()),
+            journal_key: key.journal_key(),
+            timing: args.net.timing()?,
+            max_frame: MAX_FRAME,
+            frames: job.frames,
+            frame_outputs,
+        };
+        check_output_dir(&spec.output)?;
+        return serve_and_write(spec, key, &args.net, 1);
+    }
     let scene = scan(&scene_path, CHUNK_SIZE).map_err(|e| anyhow!("resuming {}: {e}", args.dir.display()))?;
     if scene.content_hash.as_bytes() != &header.scene_hash {
         bail!(
@@ -232,6 +325,8 @@ pub fn run_resume(args: &ResumeArgs) -> Result<()> {
         journal_key: key.journal_key(),
         timing: args.net.timing()?,
         max_frame: MAX_FRAME,
+        frames: Vec::new(),
+        frame_outputs: Vec::new(),
     };
     check_output_dir(&spec.output)?;
     serve_and_write(spec, key, &args.net, 1)
@@ -280,13 +375,25 @@ fn serve_and_write(spec: JobSpec, key: AuthKey, net: &NetArgs, verify_threads: u
         std::sync::Arc::new(crate::progress::Reporter::stderr(Duration::from_secs(5)));
     let job = Job::open(spec)?.with_progress(progress);
     let total = job.tile_count();
+    let frames = job.frame_count();
+    let animated = job.is_animation();
     if job.resumed > 0 {
-        eprintln!(
-            "resuming job {}: {} of {} tiles are journalled",
-            hex(&job.job_id()),
-            job.resumed,
-            total
-        );
+        if animated {
+            eprintln!(
+                "resuming job {}: {} of {} work units (frame, tile) are journalled; {} of {frames} frames were complete, with their files checked and kept",
+                hex(&job.job_id()),
+                job.resumed,
+                total,
+                job.frames_kept
+            );
+        } else {
+            eprintln!(
+                "resuming job {}: {} of {} tiles are journalled",
+                hex(&job.job_id()),
+                job.resumed,
+                total
+            );
+        }
     }
     let rt = tokio::runtime::Runtime::new()?;
     let rendered = rt.block_on(async {
@@ -299,11 +406,26 @@ fn serve_and_write(spec: JobSpec, key: AuthKey, net: &NetArgs, verify_threads: u
         std::io::stdout().flush()?;
         serve::run(listener, key, job, limits, shutdown_signal()).await
     })?;
+    let mpath = manifest_path(&output);
+    if animated {
+        rendered.manifest.write(&mpath)?;
+        eprintln!(
+            "wrote {frames} frames ({}) and {}: {} work units ({} rendered in this run, {} from the journal), scene files sent {:.1} MB, frames hash {}",
+            output.display(),
+            mpath.display(),
+            total,
+            rendered.committed,
+            rendered.resumed,
+            rendered.scene_bytes_sent as f64 / 1e6,
+            rendered.manifest.image_hash
+        );
+        report_incidents(&rendered.manifest);
+        return Ok(());
+    }
     rendered.image.write_exr(&output)?;
     if !net.no_png {
         rendered.image.write_png(&output.with_extension("png"))?;
     }
-    let mpath = manifest_path(&output);
     rendered.manifest.write(&mpath)?;
     eprintln!(
         "wrote {} and {}: {} tiles ({} rendered in this run, {} from the journal), scene files sent {:.1} MB, image hash {}",
@@ -315,19 +437,24 @@ fn serve_and_write(spec: JobSpec, key: AuthKey, net: &NetArgs, verify_threads: u
         rendered.scene_bytes_sent as f64 / 1e6,
         rendered.manifest.image_hash
     );
-    for f in &rendered.manifest.faults {
+    report_incidents(&rendered.manifest);
+    Ok(())
+}
+
+/// Faults and protocol violations of a finished job, on stderr.
+fn report_incidents(m: &Manifest) {
+    for f in &m.faults {
         eprintln!(
             "faulty worker {} ({}): tile {} hashed {} where the coordinator's own render has {}; its host was excluded",
             f.worker, f.address, f.tile, f.its_hash, f.accepted_hash
         );
     }
-    for i in &rendered.manifest.incidents {
+    for i in &m.incidents {
         eprintln!(
             "protocol violation {} x{} from {} {}: {}",
             i.kind, i.count, i.address, i.worker, i.detail
         );
     }
-    Ok(())
 }
 
 /// Completes on SIGINT or SIGTERM.
@@ -351,191 +478,6 @@ async fn shutdown_signal() {
     {
         let _ = ctrl_c.await;
     }
-}
-
-/// `kugel verify` arguments.
-#[derive(Clone, Debug, clap::Args)]
-pub struct VerifyArgs {
-    /// The manifest written beside the image (OUT.manifest.json).
-    pub manifest: PathBuf,
-    /// The image (default: OUT.exr beside the manifest).
-    #[arg(long)]
-    pub image: Option<PathBuf>,
-    /// How many tiles to re-render (at least 1).
-    #[arg(long, default_value_t = 8)]
-    pub sample: usize,
-    /// Seed of the sample (default: random; printed so the check can be repeated).
-    #[arg(long)]
-    pub seed: Option<u64>,
-    /// The scene file, if it moved since the render (default: the path in the manifest).
-    #[arg(long)]
-    pub scene: Option<PathBuf>,
-    /// Rendering threads; default: all cores.
-    #[arg(long)]
-    pub threads: Option<usize>,
-}
-
-/// `splitmix64`: a tiny, well-mixed generator for picking the sample.
-fn splitmix64(state: &mut u64) -> u64 {
-    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    let mut z = *state;
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
-/// `n` distinct tile indices out of `total`, chosen by `seed` (partial Fisher–Yates).
-pub fn sample_tiles(seed: u64, total: usize, n: usize) -> Vec<u32> {
-    let mut idx: Vec<u32> = (0..total as u32).collect();
-    let mut state = seed;
-    let n = n.min(total);
-    for i in 0..n {
-        let j = i + (splitmix64(&mut state) % (total - i) as u64) as usize;
-        idx.swap(i, j);
-    }
-    idx.truncate(n);
-    idx.sort_unstable();
-    idx
-}
-
-/// Re-render a seeded sample of tiles and compare with the manifest. Returns the report
-/// text; an error if any tile differs or the manifest is inconsistent.
-pub fn run_verify(args: &VerifyArgs) -> Result<String> {
-    if args.sample == 0 {
-        bail!("--sample 0 would re-render nothing and prove nothing; use --sample 1 or more");
-    }
-    let m = Manifest::read(&args.manifest)?;
-    let scene_path = args
-        .scene
-        .clone()
-        .or_else(|| m.scene_path.clone())
-        .context("the manifest names no scene file; pass --scene PATH")?;
-    let scene = Scene::load(&scene_path).map_err(|e| anyhow!("{e}"))?;
-    if scene.content_hash().to_hex().as_str() != m.scene_hash {
-        bail!(
-            "{} has scene hash {}, the manifest's is {}: the scene changed since the render (or pass the right one with --scene)",
-            scene_path.display(),
-            scene.content_hash().to_hex(),
-            m.scene_hash
-        );
-    }
-    if m.renderer_version != kugel_shared::RENDERER_VERSION {
-        eprintln!(
-            "note: rendered by renderer {}, verifying with {}",
-            m.renderer_version,
-            kugel_shared::RENDERER_VERSION
-        );
-    }
-    let grid = Tile::grid(m.width, m.height, m.tile_size);
-    let mut hashes = Vec::with_capacity(m.tiles.len());
-    for (i, (t, e)) in grid.iter().zip(&m.tiles).enumerate() {
-        let h = kugel_protocol::parse_hex::<32>(&e.hash)
-            .with_context(|| format!("manifest tile {i}: bad hash {:?}", e.hash))?;
-        if e.index as usize != i || (e.x0, e.y0, e.width, e.height) != (t.x0, t.y0, t.width, t.height) {
-            bail!(
-                "manifest tile {i} does not match the {}-pixel grid of a {}x{} image",
-                m.tile_size,
-                m.width,
-                m.height
-            );
-        }
-        hashes.push(h);
-    }
-    if hashes.len() != grid.len() {
-        bail!("the manifest lists {} tiles, the grid has {}", hashes.len(), grid.len());
-    }
-    if tiles_root(&hashes).to_hex().as_str() != m.tiles_root {
-        bail!("the manifest's tiles_root does not match its tile hashes: the manifest was edited or damaged");
-    }
-    // The image file itself: every tile's canonical bytes and the whole image's hash.
-    let image_path = match &args.image {
-        Some(p) => p.clone(),
-        None => image_beside(&args.manifest)?,
-    };
-    if !image_path.is_file() {
-        bail!(
-            "image {} is missing: the manifest describes an image that is not there (pass --image PATH if it moved)",
-            image_path.display()
-        );
-    }
-    let image = Image::read_exr(&image_path).map_err(|e| anyhow!(e))?;
-    if (image.width, image.height) != (m.width, m.height) {
-        bail!(
-            "{} is {}x{}, the manifest's image is {}x{}",
-            image_path.display(),
-            image.width,
-            image.height,
-            m.width,
-            m.height
-        );
-    }
-    let changed: Vec<u32> = grid
-        .iter()
-        .enumerate()
-        .filter(|(i, t)| image.tile(t).hash().as_bytes() != &hashes[*i])
-        .map(|(i, _)| i as u32)
-        .collect();
-    if !changed.is_empty() {
-        bail!(
-            "{}: {} tile(s) differ from the manifest's hashes: {:?}{}; the image was changed after the render",
-            image_path.display(),
-            changed.len(),
-            &changed[..changed.len().min(16)],
-            if changed.len() > 16 { " ..." } else { "" }
-        );
-    }
-    if image.hash().to_hex().as_str() != m.image_hash {
-        bail!(
-            "{}: image hash {} differs from the manifest's image_hash {}: the manifest was edited",
-            image_path.display(),
-            image.hash().to_hex(),
-            m.image_hash
-        );
-    }
-    eprintln!(
-        "{}: all {} tiles and the image hash match the manifest",
-        image_path.display(),
-        grid.len()
-    );
-    let seed = args
-        .seed
-        .unwrap_or_else(|| u64::from_le_bytes(kugel_protocol::random_bytes::<8>()));
-    eprintln!("verify seed: {seed} (repeat this check with --seed {seed})");
-    let picks = sample_tiles(seed, grid.len(), args.sample);
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(args.threads.unwrap_or(0))
-        .build()?;
-    let prepared = pool.install(|| PreparedScene::new(scene, BvhPreset::default()));
-    let results: Vec<(u32, blake3::Hash)> = pool.install(|| {
-        use rayon::prelude::*;
-        picks
-            .par_iter()
-            .map(|&i| (i, render_tile(&prepared, &m.settings, grid[i as usize]).hash()))
-            .collect()
-    });
-    let mut report = String::new();
-    let mut bad = Vec::new();
-    for (i, h) in &results {
-        let ok = h.as_bytes() == &hashes[*i as usize];
-        report.push_str(&format!("tile {i}: {}\n", if ok { "ok" } else { "MISMATCH" }));
-        if !ok {
-            bad.push(*i);
-        }
-    }
-    if !bad.is_empty() {
-        bail!(
-            "{report}{} of {} sampled tiles differ from the manifest: {:?} (seed {seed})",
-            bad.len(),
-            results.len(),
-            bad
-        );
-    }
-    report.push_str(&format!(
-        "{} of {} tiles re-rendered, all match the manifest and the image file (seed {seed})\n",
-        results.len(),
-        grid.len()
-    ));
-    Ok(report)
 }
 
 /// `kugel token` arguments.
@@ -573,21 +515,6 @@ pub fn run_token(args: &TokenArgs) -> Result<String> {
             ))
         }
     }
-}
-
-/// The image a manifest describes: `OUT.manifest.json` → `OUT.exr`.
-fn image_beside(manifest: &Path) -> Result<PathBuf> {
-    let name = manifest
-        .file_name()
-        .and_then(|n| n.to_str())
-        .and_then(|n| n.strip_suffix(".manifest.json"))
-        .with_context(|| {
-            format!(
-                "{} is not named OUT.manifest.json; pass the image with --image PATH",
-                manifest.display()
-            )
-        })?;
-    Ok(manifest.with_file_name(format!("{name}.exr")))
 }
 
 /// `kugel status` arguments.
@@ -666,21 +593,4 @@ pub fn run_status(args: &StatusArgs) -> Result<String> {
         ));
     }
     Ok(out)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn samples_are_distinct_seeded_and_bounded() {
-        let a = sample_tiles(42, 100, 10);
-        assert_eq!(a, sample_tiles(42, 100, 10));
-        assert_ne!(a, sample_tiles(43, 100, 10));
-        let mut d = a.clone();
-        d.dedup();
-        assert_eq!(d.len(), 10);
-        assert!(a.iter().all(|&i| i < 100));
-        assert_eq!(sample_tiles(1, 3, 10), vec![0, 1, 2]);
-    }
 }

@@ -13,5 +13,6 @@ mod hard_cases;
 mod invariants;
 mod model;
 mod scale;
+mod serve_frames;
 mod transfer;
 mod traversal;
