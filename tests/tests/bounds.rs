@@ -301,4 +301,4 @@ fn golden_image_hash() {
     assert_eq!(img.hash().to_hex().as_str(), GOLDEN, "the image bits changed");
 }
 
-const GOLDEN: &str = "97493ffe162b39d61907da361d407b673fbd5f88fc31f90052b54f5b356fb3f0";
+const GOLDEN: &str = "f228259e0b558ea6244579769e26d38e7452a6dfd0a027769f9017b614b0b110";

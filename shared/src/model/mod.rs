@@ -16,4 +16,4 @@ pub use candidates::{LightCandidates, GRID_CANDIDATE_LIMIT, REGION_CANDIDATE_LIM
 pub use medium::{
     clip_and_cut, clip_and_cut_between, mean_color, simple_radiance, sort_chords, Chord, OpaqueHit, Piece, Sweep,
 };
-pub use source::{LightKind, ModelLight, SourceScene, SourceScratch};
+pub use source::{LightKind, LitScratch, ModelLight, SourceScene, SourceScratch};

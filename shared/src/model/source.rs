@@ -10,6 +10,7 @@ use super::medium::{clip_and_cut_between, mean_color, Chord, Piece, Radiance, Sw
 use crate::bvh::Bvh;
 use crate::geometry::{chord_hit, Sphere, U};
 use crate::lightgrid::LightGrid;
+use crate::quadrature::{Item, Substitution, WeightedScratch};
 
 /// A light as the model uses it.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -78,6 +79,25 @@ pub struct SourceScratch {
     pub(crate) opaque: Vec<Chord>,
     pub(crate) pieces: Vec<Piece>,
     pub(crate) sweep: Sweep,
+    /// `(t_out, σ·len)` of a listed ray's chords, to find where it may stop.
+    pub(crate) depth: Vec<(f64, f64)>,
+    /// The lit integral's working storage (`render::integrate`), kept here to be reused.
+    pub(crate) lit: LitScratch,
+}
+
+/// Working storage of the weight-driven lit integral, reused across samples.
+#[derive(Default)]
+pub struct LitScratch {
+    /// The items (piece, light) and their `(piece, light)` indices.
+    pub(crate) items: Vec<Item>,
+    pub(crate) keys: Vec<(u32, u32)>,
+    /// Per item, its slot in `pool` once expanded.
+    pub(crate) slots: Vec<u32>,
+    pub(crate) pool: Vec<LightCandidates>,
+    pub(crate) used: usize,
+    pub(crate) breaks: Vec<f64>,
+    pub(crate) subs: Vec<Substitution>,
+    pub(crate) weighted: WeightedScratch,
 }
 
 impl SourceScene<'_> {
@@ -165,6 +185,8 @@ impl SourceScene<'_> {
             len = diag / 64.0;
         }
         let spheres = self.spheres;
+        let listed = cands.list().is_some();
+        let mut stop_err = 0.0f64;
         let mut acc = Radiance::default();
         let mut g = 0.0;
         let mut s_a = 0.0f64;
@@ -204,6 +226,43 @@ impl SourceScene<'_> {
                 s.chords.truncate(k);
                 (d_lo, d_hi) = (s_a - first, s_b - first);
             }
+            // A listed ray stops too, where its transmittance has fallen to walk_stop:
+            // the optical depth is the sum of σ_i times the chords' lengths inside the
+            // segment (overlaps add), so the chords that end first tell where. What lies
+            // beyond is replaced by the light (both within the bounds): at most
+            // T(x, s_stop)·range, added to this value's own bound. In a protein at van der
+            // Waals radii the ray towards the light crosses dozens of atoms, of which the
+            // first dozen decide L_j (docs/MODEL.md §9.2).
+            if listed && self.walk_stop > 0.0 && s.chords.len() > 4 {
+                let need = -libm::log(self.walk_stop);
+                s.depth.clear();
+                let mut sum = 0.0;
+                for c in &s.chords {
+                    let sp = &spheres[c.index as usize];
+                    if c.t_in >= d_lo && !sp.is_opaque() {
+                        s.depth.push((c.t_out, sp.sigma * c.len));
+                        sum += sp.sigma * c.len;
+                    }
+                }
+                if sum > need {
+                    s.depth
+                        .sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+                    let mut tau = 0.0;
+                    for &(t_out, od) in &s.depth {
+                        tau += od;
+                        if tau > need {
+                            if t_out < d_hi {
+                                d_hi = t_out;
+                                // exp(−τ) with τ's rounding and the chords' errors (g).
+                                let n = s.depth.len() as f64;
+                                stop_err =
+                                    self.range * libm::exp(-tau) * (1.0 + 2.0 * g.min(1.0) + 4.0 * (n + 4.0) * U);
+                            }
+                            break;
+                        }
+                    }
+                }
+            }
             let hit = clip_and_cut_between(&mut s.chords, spheres, d_lo, d_hi, &mut s.opaque);
             if s.chords.windows(2).all(|w| w[1].t_in >= w[0].t_out) {
                 // Chords that do not overlap are the pieces the sweep would make: the
@@ -228,7 +287,10 @@ impl SourceScene<'_> {
                 let front: f64 = s.chords.iter().map(|c| spheres[c.index as usize].sigma).sum();
                 g += (e * front).min(1.0);
                 let acc = acc.finish(mean_color(&s.opaque, spheres));
-                return (acc.l, acc.error(self.range, self.l_scale) + self.range * g.min(1.0));
+                return (
+                    acc.l,
+                    acc.error(self.range, self.l_scale) + self.range * g.min(1.0) + stop_err,
+                );
             }
             if acc.t <= self.walk_stop {
                 break;
@@ -237,7 +299,10 @@ impl SourceScene<'_> {
             len *= 2.0;
         }
         let acc = acc.finish(light.intensity);
-        (acc.l, acc.error(self.range, self.l_scale) + self.range * g.min(1.0))
+        (
+            acc.l,
+            acc.error(self.range, self.l_scale) + self.range * g.min(1.0) + stop_err,
+        )
     }
 
     /// `S(x) = (1/m) Σ_j L_j(x)` (MODEL.md §3, seed eq. 14), and a bound on its error.

@@ -5,8 +5,8 @@
 use super::{PreparedScene, Rules, Sample, Scratch};
 use crate::camera::Ray;
 use crate::geometry::U;
-use crate::model::{tangencies, LightCandidates, LightKind, Piece, SourceScene, SourceScratch};
-use crate::quadrature::{adaptive, apply_rule, Substitution};
+use crate::model::{tangencies, LightCandidates, LightKind, LitScratch, Piece, SourceScene, SourceScratch};
+use crate::quadrature::{apply_rule, weighted, Item, LazyIntegrand, Substitution};
 use crate::settings::QuadratureMethod;
 
 /// The extended model over the pieces in `sc.pieces`, with the opaque particles of
@@ -33,23 +33,10 @@ pub(super) fn integrate_extended(
     // How far the point x(t) may lie from the real one (docs/MODEL.md §9.1).
     let lam_at = |t: f64, x: glam::DVec3| lam0 + 8.0 * U * (t.abs() + x.abs().max_element());
     let mut out = Sample::default();
-    // Optical depth in front of each piece, and the weight of the extended source.
-    let mut w_sum = 0.0;
-    {
-        let mut tau = 0.0;
-        for p in &sc.pieces {
-            let od = p.sigma * p.len;
-            if p.sigma_ext > 0.0 {
-                w_sum += libm::exp(-tau) * (p.sigma_ext / p.sigma) * -libm::expm1(-od);
-            }
-            tau += od;
-        }
-    }
     // Once the transmittance left is so small that replacing the source by anything
     // within the bounds changes the result by at most a tenth of E, the rest uses the
     // simple source and that bound is added to the estimate.
     let cutoff = 0.1 * budget;
-    let density = if w_sum > 0.0 { 0.89 * budget / w_sum } else { 0.0 };
     let pieces = std::mem::take(&mut sc.pieces);
     let n = pieces.len();
     // Optical depth τ_k at each piece's start, and at the end (taus[n]).
@@ -67,6 +54,13 @@ pub(super) fn integrate_extended(
     if cut < n {
         out.error += libm::exp(-taus[cut]) * range;
     }
+    // auto/adaptive: one weight-driven budget for the whole ray (quadrature::weighted);
+    // the items (piece, light) are collected here and integrated after the loop.
+    let weighted_rule = matches!(rules.method, QuadratureMethod::Auto | QuadratureMethod::Adaptive);
+    let mut lit = std::mem::take(&mut sc.source.lit);
+    lit.items.clear();
+    lit.keys.clear();
+    let m = scene.lights.len();
     for k in 0..n {
         let p = &pieces[k];
         let (trans, theta) = (libm::exp(-taus[k]), -libm::expm1(-p.sigma * p.len));
@@ -91,6 +85,20 @@ pub(super) fn integrate_extended(
         for c in 0..3 {
             out.rgb[c] += trans * p.emit_simple[c] / p.sigma * theta;
         }
+        let frac = p.sigma_ext / p.sigma;
+        if weighted_rule {
+            // `∫ S dw = (1/m) Σ_j ∫ L_j dw` over `[w(t_k), w(t_k+1)]`: one item per light.
+            let (wa, wb) = (-libm::expm1(-taus[k]), -libm::expm1(-taus[k + 1]));
+            for j in 0..m {
+                lit.items.push(Item {
+                    scale: frac / m as f64,
+                    wa,
+                    wb,
+                });
+                lit.keys.push((k as u32, j as u32));
+            }
+            continue;
+        }
         piece_candidates(scene, &src, ray, p.t0, p.t1, sc);
         let pm = PieceMap {
             piece: p,
@@ -112,7 +120,6 @@ pub(super) fn integrate_extended(
                 rules,
                 ray,
                 &pm,
-                density,
                 range,
                 &sc.breaks,
                 &sc.cands,
@@ -120,12 +127,54 @@ pub(super) fn integrate_extended(
                 &mut out,
             )
         };
-        let frac = p.sigma_ext / p.sigma;
         for c in 0..3 {
             out.rgb[c] += frac * j[c];
         }
         out.error += frac * err;
     }
+    if !lit.items.is_empty() {
+        let items = std::mem::take(&mut lit.items);
+        let mut weighted_scratch = std::mem::take(&mut lit.weighted);
+        let mut f = LitIntegrand {
+            scene,
+            src: &src,
+            ray,
+            pieces: &pieces,
+            taus: &taus,
+            lam0,
+            walk_err,
+            lit: &mut lit,
+            items: &items,
+            source: &mut sc.source,
+            evaluations: 0,
+            walk: 0.0,
+        };
+        f.lit.slots.clear();
+        f.lit.slots.resize(items.len(), u32::MAX);
+        f.lit.used = 0;
+        // 89 % of the budget E for the quadrature (MODEL.md §6).
+        let r = weighted(
+            &rules.kronrod,
+            &items,
+            0.89 * budget,
+            scene.lo,
+            scene.hi,
+            range,
+            &mut f,
+            &mut weighted_scratch,
+        );
+        let (evaluations, walk) = (f.evaluations, f.walk);
+        for c in 0..3 {
+            out.rgb[c] += r.value[c];
+        }
+        out.error += r.err + r.eval_err + walk;
+        out.estimated |= r.estimated;
+        out.intervals += r.intervals;
+        out.evaluations += evaluations;
+        lit.items = items;
+        lit.weighted = weighted_scratch;
+    }
+    sc.source.lit = lit;
     let cut = cut < n;
     sc.taus = taus;
     sc.pieces = pieces;
@@ -186,40 +235,53 @@ pub(super) fn integrate_extended(
 /// sorted (into `sc.breaks`): the tangencies of every candidate sphere, where the list
 /// is complete, and the closest approach to a point light.
 fn piece_candidates(scene: &PreparedScene, src: &SourceScene<'_>, ray: &Ray, t0: f64, t1: f64, sc: &mut Scratch) {
-    let (a, b) = (ray.origin + t0 * ray.dir, ray.origin + t1 * ray.dir);
     let m = scene.lights.len();
     sc.cands.resize_with(m, LightCandidates::default);
     sc.breaks.resize_with(m, Vec::new);
     for j in 0..m {
-        let breaks = &mut sc.breaks[j];
-        breaks.clear();
-        src.candidates(a, b, j, &mut sc.cands[j]);
-        if let Some(ids) = sc.cands[j].list() {
-            for &i in ids {
-                let s = &scene.spheres[i as usize];
-                tangencies(
-                    ray.origin,
-                    ray.dir,
-                    &scene.lights[j].kind,
-                    s.center,
-                    s.radius,
-                    t0,
-                    t1,
-                    breaks,
-                );
-            }
-        }
-        // Where the primary ray passes closest to a point light, the length of the
-        // secondary ray has a kink (a cusp if the ray passes through the light).
-        if let LightKind::Point { position } = scene.lights[j].kind {
-            let t = (position - ray.origin).dot(ray.dir);
-            if t > t0 && t < t1 {
-                breaks.push(t);
-            }
-        }
-        breaks.sort_unstable_by(f64::total_cmp);
-        breaks.dedup();
+        light_candidates(scene, src, ray, t0, t1, j, &mut sc.cands[j], &mut sc.breaks[j]);
     }
+}
+
+/// [`piece_candidates`] for light `j` alone.
+fn light_candidates(
+    scene: &PreparedScene,
+    src: &SourceScene<'_>,
+    ray: &Ray,
+    t0: f64,
+    t1: f64,
+    j: usize,
+    cands: &mut LightCandidates,
+    breaks: &mut Vec<f64>,
+) {
+    let (a, b) = (ray.origin + t0 * ray.dir, ray.origin + t1 * ray.dir);
+    breaks.clear();
+    src.candidates(a, b, j, cands);
+    if let Some(ids) = cands.list() {
+        for &i in ids {
+            let s = &scene.spheres[i as usize];
+            tangencies(
+                ray.origin,
+                ray.dir,
+                &scene.lights[j].kind,
+                s.center,
+                s.radius,
+                t0,
+                t1,
+                breaks,
+            );
+        }
+    }
+    // Where the primary ray passes closest to a point light, the length of the
+    // secondary ray has a kink (a cusp if the ray passes through the light).
+    if let LightKind::Point { position } = scene.lights[j].kind {
+        let t = (position - ray.origin).dot(ray.dir);
+        if t > t0 && t < t1 {
+            breaks.push(t);
+        }
+    }
+    breaks.sort_unstable_by(f64::total_cmp);
+    breaks.dedup();
 }
 
 /// The seed's eq. 13 on one piece, in t: `n` equal steps, the integrand
@@ -298,7 +360,7 @@ impl PieceMap<'_> {
 }
 
 /// `J = ∫ S(x(t(w))) dw` over a piece (MODEL.md §6), and a bound on its error (largest
-/// channel). `density` is the error allowed per unit `w`.
+/// channel), by the fixed `gauss` rule between the break points.
 ///
 /// `S = (1/m) Σ_j L_j`, so `J = (1/m) Σ_j ∫ L_j dw`: each light is integrated on its own,
 /// between its own break points, within the whole allowance (the mean of the errors is
@@ -310,7 +372,6 @@ fn integrate_piece(
     rules: &Rules,
     ray: &Ray,
     map: &PieceMap<'_>,
-    density: f64,
     range: f64,
     breaks: &[Vec<f64>],
     cands: &[LightCandidates],
@@ -321,9 +382,7 @@ fn integrate_piece(
     let mut total = [0.0; 3];
     let mut err = 0.0;
     for j in 0..m {
-        let (v, e) = integrate_light(
-            src, rules, ray, map, density, range, j, &breaks[j], &cands[j], scratch, stats,
-        );
+        let (v, e) = integrate_light(src, rules, ray, map, range, j, &breaks[j], &cands[j], scratch, stats);
         for c in 0..3 {
             total[c] += v[c];
         }
@@ -339,7 +398,6 @@ fn integrate_light(
     rules: &Rules,
     ray: &Ray,
     map: &PieceMap<'_>,
-    density: f64,
     range: f64,
     j: usize,
     breaks: &[f64],
@@ -347,7 +405,6 @@ fn integrate_light(
     scratch: &mut SourceScratch,
     stats: &mut Sample,
 ) -> ([f64; 3], f64) {
-    let (t_start, t_end) = (map.piece.t0, map.piece.t1);
     let w_start = -libm::expm1(-map.tau0);
     let w_end = -libm::expm1(-map.tau1);
     let evaluations = std::cell::Cell::new(0u32);
@@ -362,57 +419,20 @@ fn integrate_light(
         eval_err.set(eval_err.get().max(e));
         v
     };
-    // Sub-intervals between the break points, in w; an end at a break point is
-    // smoothed (L_j behaves like a square root there), the piece's ends are not.
-    let lo = breaks.partition_point(|&t| t <= t_start);
-    let hi = breaks.partition_point(|&t| t < t_end);
-    let mut edges: Vec<(f64, bool)> = Vec::with_capacity(hi - lo + 2);
-    edges.push((w_start, false));
-    for &t in &breaks[lo..hi] {
-        let w = map.w_of_t(t);
-        if w > edges.last().map_or(w_start, |e| e.0) && w < w_end {
-            edges.push((w, true));
-        }
-    }
-    edges.push((w_end, false));
+    let mut subs = Vec::new();
+    sub_intervals(map, breaks, &mut subs);
     let mut total = [0.0; 3];
     let mut err = 0.0;
-    if rules.method != QuadratureMethod::Gauss {
-        let maps: Vec<Substitution> = edges
-            .windows(2)
-            .filter(|p| p[1].0 > p[0].0)
-            .map(|p| Substitution {
-                wa: p[0].0,
-                wb: p[1].0,
-                left: p[0].1,
-                right: p[1].1,
-            })
-            .collect();
-        let allowed = density * (w_end - w_start);
-        let (v, e, estimated) = adaptive(&rules.kronrod, &maps, allowed, range, &mut eval, &mut stats.intervals);
-        stats.evaluations += evaluations.get();
-        stats.estimated |= estimated;
-        return (v, e + (w_end - w_start) * eval_err.get());
-    }
-    for pair in edges.windows(2) {
-        let ((wa, sa), (wb, sb)) = (pair[0], pair[1]);
-        if wb <= wa {
-            continue;
-        }
-        let sub = Substitution {
-            wa,
-            wb,
-            left: sa,
-            right: sb,
-        };
+    for sub in &subs {
+        let (wa, wb) = (sub.wa, sub.wb);
         stats.intervals += 1;
-        let full = apply_rule(&rules.gauss.nodes, &rules.gauss.weights, 0.0, 1.0, &sub, &mut eval);
+        let full = apply_rule(&rules.gauss.nodes, &rules.gauss.weights, 0.0, 1.0, sub, &mut eval);
         // The rule's value and the exact integral both lie within the width times the
         // bounds of S: a proven cap on the estimate (docs/MODEL.md §9.6).
         let proven = (wb - wa) * range;
         let e = match &rules.gauss_half {
             Some(h) => {
-                let coarse = apply_rule(&h.nodes, &h.weights, 0.0, 1.0, &sub, &mut eval);
+                let coarse = apply_rule(&h.nodes, &h.weights, 0.0, 1.0, sub, &mut eval);
                 let est = (0..3).map(|c| (full[c] - coarse[c]).abs()).fold(0.0, f64::max);
                 if est < proven {
                     stats.estimated = true;
@@ -430,4 +450,115 @@ fn integrate_light(
     }
     stats.evaluations += evaluations.get();
     (total, err + (w_end - w_start) * eval_err.get())
+}
+
+/// The sub-intervals of a piece between the break points `breaks` (sorted, in t), in w
+/// (into `out`, cleared first), covering `[w(t_k), w(t_k+1)]` in order: an end at a break
+/// point is smoothed (`L_j` behaves like a square root there), the piece's ends are not
+/// (MODEL.md §6).
+fn sub_intervals(map: &PieceMap<'_>, breaks: &[f64], out: &mut Vec<Substitution>) {
+    out.clear();
+    let (t_start, t_end) = (map.piece.t0, map.piece.t1);
+    let w_start = -libm::expm1(-map.tau0);
+    let w_end = -libm::expm1(-map.tau1);
+    let lo = breaks.partition_point(|&t| t <= t_start);
+    let hi = breaks.partition_point(|&t| t < t_end);
+    let (mut wa, mut left) = (w_start, false);
+    for &t in &breaks[lo..hi] {
+        let w = map.w_of_t(t);
+        if w > wa && w < w_end {
+            out.push(Substitution {
+                wa,
+                wb: w,
+                left,
+                right: true,
+            });
+            (wa, left) = (w, true);
+        }
+    }
+    if w_end > wa {
+        out.push(Substitution {
+            wa,
+            wb: w_end,
+            left,
+            right: false,
+        });
+    }
+}
+
+/// The lit integral's items for [`weighted`]: item `n` is `∫ L_j dw` over piece `k`
+/// for `(k, j) = keys[n]`, split at its break points on first use.
+struct LitIntegrand<'a, 'b> {
+    scene: &'a PreparedScene,
+    src: &'a SourceScene<'b>,
+    ray: &'a Ray,
+    pieces: &'a [Piece],
+    taus: &'a [f64],
+    lam0: f64,
+    walk_err: f64,
+    lit: &'a mut LitScratch,
+    items: &'a [Item],
+    source: &'a mut SourceScratch,
+    evaluations: u32,
+    /// The stopped secondary rays' share of the bound (docs/MODEL.md §9.6).
+    walk: f64,
+}
+
+impl LitIntegrand<'_, '_> {
+    fn map(&self, k: usize) -> PieceMap<'_> {
+        PieceMap {
+            piece: &self.pieces[k],
+            tau0: self.taus[k],
+            tau1: self.taus[k + 1],
+            lam0: self.lam0,
+        }
+    }
+}
+
+impl LazyIntegrand for LitIntegrand<'_, '_> {
+    fn expand(&mut self, item: usize, maps: &mut Vec<Substitution>) {
+        let (k, j) = self.lit.keys[item];
+        let (k, j) = (k as usize, j as usize);
+        let slot = self.lit.used;
+        self.lit.used += 1;
+        if self.lit.pool.len() <= slot {
+            self.lit.pool.resize_with(slot + 1, LightCandidates::default);
+        }
+        self.lit.slots[item] = slot as u32;
+        let p = &self.pieces[k];
+        let mut breaks = std::mem::take(&mut self.lit.breaks);
+        light_candidates(
+            self.scene,
+            self.src,
+            self.ray,
+            p.t0,
+            p.t1,
+            j,
+            &mut self.lit.pool[slot],
+            &mut breaks,
+        );
+        // Secondary rays through the tree stop early, each changing L_j by at most
+        // walk_err (SourceScene::light_radiance), over the item's weight.
+        if self.lit.pool[slot].list().is_none() {
+            let it = &self.items[item];
+            self.walk += it.scale * (it.wb - it.wa) * self.walk_err;
+        }
+        let mut subs = std::mem::take(&mut self.lit.subs);
+        sub_intervals(&self.map(k), &breaks, &mut subs);
+        maps.append(&mut subs);
+        self.lit.subs = subs;
+        self.lit.breaks = breaks;
+    }
+
+    fn eval(&mut self, item: usize, w: f64) -> ([f64; 3], f64) {
+        self.evaluations += 1;
+        let (k, j) = self.lit.keys[item];
+        let slot = self.lit.slots[item] as usize;
+        let map = self.map(k as usize);
+        let t = map.t_of_w(w);
+        let x = self.ray.origin + t * self.ray.dir;
+        let lam = map.lam_at(t, x);
+        self.src
+            .light_radiance(x, lam, j as usize, &self.lit.pool[slot], None, self.source)
+    }
 }

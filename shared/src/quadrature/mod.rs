@@ -9,6 +9,10 @@
 // The tables are quoted as published, to more digits than f64 holds.
 #![allow(clippy::excessive_precision)]
 
+pub mod weighted;
+
+pub use weighted::{weighted, Item, LazyIntegrand, Outcome, WeightedScratch};
+
 /// A rule on `[0, 1]`: `∫_0^1 f ≈ Σ weights[i] · f(nodes[i])`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Rule {
