@@ -301,4 +301,4 @@ fn golden_image_hash() {
     assert_eq!(img.hash().to_hex().as_str(), GOLDEN, "the image bits changed");
 }
 
-const GOLDEN: &str = "f228259e0b558ea6244579769e26d38e7452a6dfd0a027769f9017b614b0b110";
+const GOLDEN: &str = "bf6b6e06ce5b6de8ee15c38308929183417e1b7babfe1413b4ad3ae6f30ba591";

@@ -11,6 +11,7 @@ mod distributed;
 mod formats;
 mod hard_cases;
 mod invariants;
+mod lit;
 mod model;
 mod scale;
 mod transfer;

@@ -148,7 +148,9 @@ impl SourceScene<'_> {
     /// docs/MODEL.md §9.2–8.3). An opaque particle on the way is the background instead,
     /// with its colour (§5). `lam_x` bounds how far `x` may lie from the real point.
     ///
-    /// With a candidate list (or `walk_stop = 0`) the ray is one segment. Without one it
+    /// With a candidate list (or `walk_stop = 0`) the ray is one segment, which ends where
+    /// its optical depth passes `−ln(walk_stop)` (docs/MODEL.md §9.7; the replaced rest
+    /// is in the returned bound). Without a list it
     /// walks the tree front to back in segments that double in length and stops once
     /// `T(x, s) ≤ walk_stop`: what lies beyond is then replaced by the light's intensity,
     /// which changes `L_j` by at most `walk_stop · range` (the caller counts that). In a

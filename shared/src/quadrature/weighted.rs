@@ -13,10 +13,11 @@
 //! 1. an item not yet split: splits it at its break points (the caller's
 //!    [`LazyIntegrand::expand`]: candidate lists and tangencies, no evaluation), each
 //!    sub-interval unevaluated;
-//! 2. an unevaluated interval: applies the Gauss–Kronrod pair, and keeps whichever of the
+//! 2. an unevaluated interval: applies the `first` Gauss–Kronrod pair (G3/K7: a piece of
+//!    moderate weight rarely needs more), and keeps whichever of the
 //!    rule's value (error `KRONROD_SAFETY·|K − G|`, capped by the proven `width·range`,
 //!    plus the evaluations' own error bounds) and the midpoint has the smaller bound;
-//! 3. an evaluated interval: bisects it and applies the pair to both halves.
+//! 3. an evaluated interval: bisects it and applies `pair` (the accuracy's) to both halves.
 //!
 //! Pieces of low weight thus take no evaluation (a piece whose worst case fits takes
 //! none), pieces of moderate weight one pass over the sub-intervals that matter, heavy
@@ -126,6 +127,7 @@ fn midpoint(width: f64, mid: &[f64; 3], half_range: f64) -> ([f64; 3], f64) {
 /// `Σ_items scale · ∫ f dw` within `allowed` where the budget reaches (module docs).
 /// `lo`/`hi` bound `f` per channel; `range = max_c (hi_c − lo_c)`.
 pub fn weighted(
+    first: &KronrodPair,
     pair: &KronrodPair,
     items: &[Item],
     allowed: f64,
@@ -199,7 +201,7 @@ pub fn weighted(
             }
             State::Fresh => {
                 let new = apply_pair(
-                    pair,
+                    first,
                     &s.maps[iv.map as usize],
                     &iv,
                     0.0,
@@ -380,6 +382,7 @@ mod tests {
             let mut s = WeightedScratch::default();
             let out = weighted(
                 &KronrodPair::gk15(),
+                &KronrodPair::gk15(),
                 &items,
                 allowed,
                 [0.0; 3],
@@ -411,7 +414,17 @@ mod tests {
         };
         let mut s = WeightedScratch::default();
         let c = [0.3, 0.3, 0.3];
-        let out = weighted(&KronrodPair::gk15(), &items, 1.0, c, c, 0.0, &mut f, &mut s);
+        let out = weighted(
+            &KronrodPair::gk15(),
+            &KronrodPair::gk15(),
+            &items,
+            1.0,
+            c,
+            c,
+            0.0,
+            &mut f,
+            &mut s,
+        );
         assert_eq!(f.evals, 0);
         assert_eq!(out.value, [0.5 * 0.3; 3]);
         assert_eq!(out.err, 0.0);

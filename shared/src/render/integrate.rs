@@ -6,7 +6,7 @@ use super::{PreparedScene, Rules, Sample, Scratch};
 use crate::camera::Ray;
 use crate::geometry::U;
 use crate::model::{tangencies, LightCandidates, LightKind, LitScratch, Piece, SourceScene, SourceScratch};
-use crate::quadrature::{apply_rule, weighted, Item, LazyIntegrand, Substitution};
+use crate::quadrature::{apply_rule, weighted, Item, KronrodPair, LazyIntegrand, Substitution};
 use crate::settings::QuadratureMethod;
 
 /// The extended model over the pieces in `sc.pieces`, with the opaque particles of
@@ -154,6 +154,7 @@ pub(super) fn integrate_extended(
         f.lit.used = 0;
         // 89 % of the budget E for the quadrature (MODEL.md §6).
         let r = weighted(
+            &KronrodPair::gk7(),
             &rules.kronrod,
             &items,
             0.89 * budget,
