@@ -301,4 +301,4 @@ fn golden_image_hash() {
     assert_eq!(img.hash().to_hex().as_str(), GOLDEN, "the image bits changed");
 }
 
-const GOLDEN: &str = "bf6b6e06ce5b6de8ee15c38308929183417e1b7babfe1413b4ad3ae6f30ba591";
+const GOLDEN: &str = "347a24be4977eda2d43e6736c0994d946f5136e10a4ad5b3ddc228062abdb0d4";

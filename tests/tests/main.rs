@@ -15,3 +15,4 @@ mod lit;
 mod model;
 mod scale;
 mod transfer;
+mod traversal;

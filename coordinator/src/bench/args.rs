@@ -6,7 +6,9 @@ use anyhow::{bail, Result};
 use clap::{Args, Subcommand};
 use kugel_shared::settings::Accuracy;
 
-use super::{run_accuracy, run_perf, scenes, AccuracyOptions, PerfOptions};
+use kugel_shared::bvh::BvhPreset;
+
+use super::{run_accuracy, run_perf, run_primary, scenes, AccuracyOptions, PerfOptions, PrimaryOptions};
 
 #[derive(Args, Debug)]
 pub struct BenchArgs {
@@ -81,6 +83,26 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 8)]
         target_stride: u32,
     },
+    /// Time SCENE's primary rays with early exit (and, with --exhaustive, without), side
+    /// by side in one run, and the tree's build.
+    Primary {
+        scene: PathBuf,
+        /// The seed's front-k (0: the closed form); default: the scene's, else all.
+        #[arg(long)]
+        front_k: Option<u64>,
+        /// Override the scene's samples per axis.
+        #[arg(long)]
+        samples_per_axis: Option<u32>,
+        /// Renders of each mode, alternating.
+        #[arg(long, default_value_t = 1)]
+        repeats: usize,
+        /// Also render with early exit off, and compare.
+        #[arg(long)]
+        exhaustive: bool,
+        /// Tree presets whose build to time (fastest,fast,medium,slow).
+        #[arg(long, value_delimiter = ',')]
+        build: Vec<BvhPreset>,
+    },
     /// Redraw the plots of an accuracy report from DIR/accuracy.csv.
     Plot {
         dir: PathBuf,
@@ -88,20 +110,23 @@ pub enum BenchCommand {
         #[arg(long, default_value = "dense.toml")]
         name: String,
     },
-    /// Print a generated scene file: `dense`, the accuracy report's scene, or `perf`, a
-    /// cloud of `bench perf` (with `--particles FILE` for its particles, as CSV).
+    /// Print a generated scene file: `dense`, the accuracy report's scene, `perf`, a
+    /// cloud of `bench perf`, or `mixed`, the half-opaque cloud of issue 14 (`perf` and
+    /// `mixed` with `--particles FILE` for their particles, as CSV).
     Scene {
         name: String,
-        /// `perf`: particle count.
+        /// `perf`, `mixed`: particle count.
         #[arg(long, default_value_t = 1_000_000)]
         count: usize,
         /// `perf`: light count.
         #[arg(long, default_value_t = 1)]
         lights: usize,
-        /// `perf`: image size, WxH.
-        #[arg(long, default_value = "1920x1080", value_parser = parse_size)]
-        size: (u32, u32),
-        /// `perf`: the CSV file to write the particles to; the scene file refers to it.
+        /// `perf`, `mixed`: image size, WxH (default 1920x1080 for `perf`, 640x480 for
+        /// `mixed`).
+        #[arg(long, value_parser = parse_size)]
+        size: Option<(u32, u32)>,
+        /// `perf`, `mixed`: the CSV file to write the particles to; the scene file refers
+        /// to it.
         #[arg(long)]
         particles: Option<PathBuf>,
     },
@@ -177,6 +202,24 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             };
             run_perf(&o, &mut stderr)
         }
+        BenchCommand::Primary {
+            scene,
+            front_k,
+            samples_per_axis,
+            repeats,
+            exhaustive,
+            build,
+        } => run_primary(
+            &PrimaryOptions {
+                scene: scene.clone(),
+                front_k: *front_k,
+                samples_per_axis: *samples_per_axis,
+                repeats: *repeats,
+                exhaustive: *exhaustive,
+                build_presets: build.clone(),
+            },
+            &mut stderr,
+        ),
         BenchCommand::Plot { dir, name } => {
             if !super::plots_from_csv(dir, name)? {
                 eprintln!("no TrueType font found: the plots have no text");
@@ -198,10 +241,20 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 let Some(path) = particles else {
                     bail!("the perf scene writes its particles to a file: give --particles FILE.csv");
                 };
-                print!("{}", scenes::perf_files(*count, *lights, *size, path)?);
+                print!(
+                    "{}",
+                    scenes::perf_files(*count, *lights, size.unwrap_or((1920, 1080)), path)?
+                );
                 Ok(())
             }
-            _ => bail!("unknown scene {name:?}: the generated scenes are: dense, perf"),
+            "mixed" => {
+                let Some(path) = particles else {
+                    bail!("the mixed scene writes its particles to a file: give --particles FILE.csv");
+                };
+                print!("{}", scenes::mixed_files(*count, size.unwrap_or((640, 480)), path)?);
+                Ok(())
+            }
+            _ => bail!("unknown scene {name:?}: the generated scenes are: dense, perf, mixed"),
         },
     }
 }
