@@ -301,4 +301,4 @@ fn golden_image_hash() {
     assert_eq!(img.hash().to_hex().as_str(), GOLDEN, "the image bits changed");
 }
 
-const GOLDEN: &str = "f9a4003be6933c977b3ed81a126c8c33972ac9e6f0bfafe337743422be9c0c3f";
+const GOLDEN: &str = "b372428247ecf61d536b77b9728e49653a42c5b8672847ae5f3d2ca3835d0586";

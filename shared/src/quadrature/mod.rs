@@ -9,6 +9,10 @@
 // The tables are quoted as published, to more digits than f64 holds.
 #![allow(clippy::excessive_precision)]
 
+pub mod weighted;
+
+pub use weighted::{weighted, Item, LazyIntegrand, Outcome, WeightedScratch};
+
 /// A rule on `[0, 1]`: `∫_0^1 f ≈ Σ weights[i] · f(nodes[i])`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Rule {
@@ -237,109 +241,6 @@ pub fn apply_rule(
 /// `|K − G|` at tolerance 1e-4 and 3.5 times at 1e-6. A factor of 10 keeps the reported
 /// estimate above the true error there, and so keeps `reference` within its 1e-6.
 pub const KRONROD_SAFETY: f64 = 10.0;
-
-/// One Gauss–Kronrod interval of the global adaptive rule.
-struct Interval {
-    map: usize,
-    ua: f64,
-    ub: f64,
-    value: [f64; 3],
-    err: f64,
-    /// `err` is the Kronrod estimate, not the proven cap.
-    estimated: bool,
-}
-
-/// Apply the Kronrod pair on `[ua, ub]` of substitution `map`. The error is the
-/// estimate `KRONROD_SAFETY·|K − G|`, or where that is larger, the proven
-/// `width_w · range`: the rule's value (positive weights summing to the width in `w`)
-/// and the exact integral both lie within `width_w · [lo, hi]` of the integrand.
-fn kronrod_interval(
-    pair: &KronrodPair,
-    maps: &[Substitution],
-    map: usize,
-    ua: f64,
-    ub: f64,
-    range: f64,
-    f: &mut impl FnMut(f64) -> [f64; 3],
-) -> Interval {
-    let h = ub - ua;
-    let mut k = [0.0; 3];
-    let mut g = [0.0; 3];
-    for i in 0..pair.nodes.len() {
-        let (w, dw) = maps[map].map(ua + h * pair.nodes[i]);
-        let s = f(w);
-        for c in 0..3 {
-            k[c] += pair.kronrod[i] * h * dw * s[c];
-            g[c] += pair.gauss[i] * h * dw * s[c];
-        }
-    }
-    let est = KRONROD_SAFETY * (0..3).map(|c| (k[c] - g[c]).abs()).fold(0.0, f64::max);
-    let proven = (maps[map].map(ub).0 - maps[map].map(ua).0) * range;
-    Interval {
-        map,
-        ua,
-        ub,
-        value: k,
-        err: est.min(proven),
-        estimated: est < proven,
-    }
-}
-
-/// Globally adaptive Gauss–Kronrod (QUADPACK's qag strategy) over the sub-intervals
-/// `maps`: bisect the interval with the largest `|K − G|` until the sum of the estimates
-/// is within `allowed`, or 2,000 intervals are in use. Every decision depends only on
-/// computed values (ties: the interval first in order), so the result is deterministic
-/// (MODEL.md §6). `range` bounds the integrand's spread (`hi − lo`, largest channel).
-/// Returns the sum of the Kronrod values, of the error bounds, and whether any of them
-/// is an estimate rather than the proven cap (docs/MODEL.md §9.6).
-pub fn adaptive(
-    pair: &KronrodPair,
-    maps: &[Substitution],
-    allowed: f64,
-    range: f64,
-    f: &mut impl FnMut(f64) -> [f64; 3],
-    intervals: &mut u32,
-) -> ([f64; 3], f64, bool) {
-    const MAX_INTERVALS: usize = 2000;
-    let mut list: Vec<Interval> = (0..maps.len())
-        .map(|m| kronrod_interval(pair, maps, m, 0.0, 1.0, range, f))
-        .collect();
-    loop {
-        let total_err: f64 = list.iter().map(|i| i.err).sum();
-        if total_err <= allowed || list.len() >= MAX_INTERVALS {
-            break;
-        }
-        // The worst interval; among equals the first.
-        let mut worst = 0;
-        for (n, iv) in list.iter().enumerate() {
-            if iv.err > list[worst].err {
-                worst = n;
-            }
-        }
-        let iv = &list[worst];
-        let (m, ua, ub) = (iv.map, iv.ua, iv.ub);
-        let mid = 0.5 * (ua + ub);
-        if !(mid > ua && mid < ub) {
-            break;
-        }
-        let left = kronrod_interval(pair, maps, m, ua, mid, range, f);
-        let right = kronrod_interval(pair, maps, m, mid, ub, range, f);
-        list[worst] = left;
-        list.insert(worst + 1, right);
-    }
-    *intervals += list.len() as u32;
-    let mut v = [0.0; 3];
-    let mut e = 0.0;
-    let mut estimated = false;
-    for iv in &list {
-        for c in 0..3 {
-            v[c] += iv.value[c];
-        }
-        e += iv.err;
-        estimated |= iv.estimated;
-    }
-    (v, e, estimated)
-}
 
 #[cfg(test)]
 mod tests {
