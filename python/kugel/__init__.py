@@ -453,7 +453,7 @@ def render(
             (found on ``PATH`` or through ``$KUGEL_WORKER_BIN``). Same pixels either way.
         quadrature_nodes: for ``gauss`` and ``riemann``, 1..1024.
         tolerance: for ``adaptive``, in [1e-12, 1).
-        bvh: BVH build preset: ``fastest``, ``fast``, ``medium``, ``slow`` (speed only).
+        bvh: BVH build preset: ``fastest``, ``very-fast``, ``fast``, ``medium``, ``slow`` (speed only).
         tile_size: tile size in pixels (scheduling only, never pixels).
     """
     core = _check_scene(scene)

@@ -16,7 +16,7 @@ Vec3 = Tuple[float, float, float]
 PathLike = Union[str, os.PathLike[str]]
 Accuracy = Literal["preview", "default", "reference"]
 Quadrature = Literal["auto", "adaptive", "gauss", "riemann"]
-BvhPreset = Literal["fastest", "fast", "medium", "slow"]
+BvhPreset = Literal["fastest", "very-fast", "fast", "medium", "slow"]
 FloatArray = Union[npt.NDArray[np.float64], npt.NDArray[np.float32]]
 
 class Camera:

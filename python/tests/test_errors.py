@@ -105,7 +105,7 @@ def test_orthographic_view_height_is_checked():
         ({"quadrature": "simpson"}, r"quadrature must be auto, adaptive, gauss or riemann"),
         ({"quadrature_nodes": 0}, r"quadrature_nodes must be in 1..=1024"),
         ({"tolerance": 2.0}, r"tolerance must be in \[1e-12, 1\)"),
-        ({"bvh": "best"}, r"bvh must be fastest, fast, medium or slow"),
+        ({"bvh": "best"}, r"bvh must be fastest, very-fast, fast, medium or slow, got \"best\""),
         ({"threads": 0}, r"threads must be at least 1"),
         ({"workers": 0}, r"workers must be at least 1"),
         ({"tile_size": 0}, r"tile_size must be at least 1"),
