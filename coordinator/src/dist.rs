@@ -275,42 +275,27 @@ pub fn run_resume(args: &ResumeArgs) -> Result<()> {
         .scene_path
         .clone()
         .with_context(|| format!("the journal in {} names no scene file", args.dir.display()))?;
-    if !header.frames.is_empty() {
-        // An animation: plan the journal's frames again and check they make its hash.
+    // An animation: plan the journal's frames again and check they make its hash; a
+    // still: scan the scene and check its content hash.
+    let (scene, frames, frame_outputs) = if !header.frames.is_empty() {
         let job = dist_frames::prepare(&scene_path, dist_frames::Frames::List(&header.frames), CHUNK_SIZE)
             .map_err(|e| anyhow!("resuming {}: {e}", args.dir.display()))?;
         dist_frames::check_resumable(&job, &header.scene_hash, &scene_path, &args.dir)?;
         let frame_outputs = dist_frames::outputs(&header.output, &header.frames, args.net.no_png)?;
-        let spec = JobSpec {
-            scene: job.scan,
-            scene_path: header.scene_path.clone(),
-            output: header.output.clone(),
-            settings: header.settings,
-            bvh: args.bvh,
-            tile_size: header.tile_size,
-            verify_fraction: header.verify_fraction,
-            verify_local: header.verify_local,
-            verify_seed: Some(header.verify_seed),
-            journal: Some(args.dir.clone()),
-            journal_key: key.journal_key(),
-            timing: args.net.timing()?,
-            max_frame: MAX_FRAME,
-            frames: job.frames,
-            frame_outputs,
-        };
-        check_output_dir(&spec.output)?;
-        return serve_and_write(spec, key, &args.net, 1);
-    }
-    let scene = scan(&scene_path, CHUNK_SIZE).map_err(|e| anyhow!("resuming {}: {e}", args.dir.display()))?;
-    if scene.content_hash.as_bytes() != &header.scene_hash {
-        bail!(
-            "{} (or a particle file it names) changed since the journal in {} was started: its content hash is {}, the journal's {}; restore the files, or start a new job with a new --journal directory",
-            scene_path.display(),
-            args.dir.display(),
-            scene.content_hash.to_hex(),
-            hex(&header.scene_hash)
-        );
-    }
+        (job.scan, job.frames, frame_outputs)
+    } else {
+        let scene = scan(&scene_path, CHUNK_SIZE).map_err(|e| anyhow!("resuming {}: {e}", args.dir.display()))?;
+        if scene.content_hash.as_bytes() != &header.scene_hash {
+            bail!(
+                "{} (or a particle file it names) changed since the journal in {} was started: its content hash is {}, the journal's {}; restore the files, or start a new job with a new --journal directory",
+                scene_path.display(),
+                args.dir.display(),
+                scene.content_hash.to_hex(),
+                hex(&header.scene_hash)
+            );
+        }
+        (scene, Vec::new(), Vec::new())
+    };
     let spec = JobSpec {
         scene,
         scene_path: header.scene_path.clone(),
@@ -325,8 +310,8 @@ pub fn run_resume(args: &ResumeArgs) -> Result<()> {
         journal_key: key.journal_key(),
         timing: args.net.timing()?,
         max_frame: MAX_FRAME,
-        frames: Vec::new(),
-        frame_outputs: Vec::new(),
+        frames,
+        frame_outputs,
     };
     check_output_dir(&spec.output)?;
     serve_and_write(spec, key, &args.net, 1)
