@@ -94,13 +94,7 @@ fn opaque_occluders_and_s_opaque_under_shadow_match_the_brute_force() {
 /// bound rests on the Kronrod estimate and its safety factor.
 #[test]
 fn overflowing_candidate_lists_with_grids_off_stay_within_the_bound() {
-    let mut state = 0x9e37_79b9_7f4a_7c15u64;
-    let mut next = move || {
-        state = state
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (state >> 11) as f64 / (1u64 << 53) as f64
-    };
+    let mut next = lcg(0x9e37_79b9_7f4a_7c15u64);
     let ps: Vec<Particle> = (0..120)
         .map(|_| {
             let c = [next() * 2.4 - 1.2, next() * 2.4 - 1.2, next() * 2.4 - 1.2];
@@ -176,13 +170,7 @@ fn samples_per_axis_places_samples_and_averages_them() {
 }
 
 fn lcg_scene(seed: u64, lights: usize) -> Scene {
-    let mut state = seed;
-    let mut next = move || {
-        state = state
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (state >> 11) as f64 / (1u64 << 53) as f64
-    };
+    let mut next = lcg(seed);
     let ps = (0..6)
         .map(|_| {
             let o = match (next() * 4.0) as u32 {

@@ -6,6 +6,19 @@ use kugel_shared::render::{render_pixel, PreparedScene, Rules, Sample, Scratch};
 use kugel_shared::scene::{CameraSpec, ImageSpec, Light, Particle, Projection, RenderSpec, Scene};
 use kugel_shared::settings::{Accuracy, QuadratureMethod, RenderSettings};
 
+/// A fixed linear congruential generator (Knuth's MMIX constants) for test scenes:
+/// uniform numbers in [0, 1) from the top 53 bits of the state, the same sequence for a
+/// seed on every machine.
+pub fn lcg(seed: u64) -> impl FnMut() -> f64 {
+    let mut state = seed;
+    move || {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (state >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
 pub fn particle(center: [f64; 3], radius: f64, color: [f64; 3], opacity: f64) -> Particle {
     Particle {
         center,

@@ -10,13 +10,7 @@ use crate::common::*;
 
 /// 300 overlapping spheres from a fixed LCG, some opaque, two lights.
 pub fn cloud_scene(w: u32, h: u32) -> Scene {
-    let mut state = 0x2545_f491_4f6c_dd1du64;
-    let mut next = move || {
-        state = state
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (state >> 11) as f64 / (1u64 << 53) as f64
-    };
+    let mut next = lcg(0x2545_f491_4f6c_dd1du64);
     let ps = (0..300)
         .map(|_| {
             let c = [next() * 4.0 - 2.0, next() * 4.0 - 2.0, next() * 4.0 - 2.0];

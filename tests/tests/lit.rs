@@ -41,13 +41,7 @@ fn check_every_pixel(sc: &Scene, p: &PreparedScene, s: &RenderSettings, n: usize
 /// Primary rays are cut into many short pieces of very different weight, and secondary
 /// rays towards the lights cross enough atoms to stop at the walk threshold.
 fn cluster() -> Scene {
-    let mut state = 0x9e37_79b9_7f4a_7c15u64;
-    let mut next = move || {
-        state = state
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (state >> 11) as f64 / (1u64 << 53) as f64
-    };
+    let mut next = lcg(0x9e37_79b9_7f4a_7c15u64);
     let palette = [[0.5, 0.5, 0.5], [0.9, 0.1, 0.1], [0.2, 0.3, 0.9], [0.95, 0.95, 0.95]];
     let ps: Vec<Particle> = (0..60)
         .map(|n| {

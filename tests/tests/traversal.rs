@@ -32,13 +32,7 @@ fn both(p: &PreparedScene, s: &RenderSettings) -> Vec<(Sample, Sample)> {
 /// A cube of translucent (Θ = 0.9) and some opaque spheres, dense enough that most rays
 /// pass an optical depth of 14 long before they leave it.
 fn thick_scene(w: u32, h: u32, opaque_every: usize, lights: bool) -> Scene {
-    let mut state = 0x9e37_79b9_7f4a_7c15u64;
-    let mut next = move || {
-        state = state
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (state >> 11) as f64 / (1u64 << 53) as f64
-    };
+    let mut next = lcg(0x9e37_79b9_7f4a_7c15u64);
     let ps: Vec<Particle> = (0..1500)
         .map(|k| {
             let c = [next() * 4.0 - 2.0, next() * 4.0 - 2.0, next() * 4.0 - 2.0];
