@@ -173,6 +173,40 @@ fn a_file_changed_after_the_coordinator_read_it_is_refused_by_name() {
     );
 }
 
+#[test]
+fn a_file_changed_keeping_its_size_and_time_is_refused_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, csv) = csv_scene(dir.path(), 500);
+    let out = dir.path().join("out.exr");
+    let c = serve(&["serve", scene.to_str().unwrap(), "-o", out.to_str().unwrap()]);
+    // The same size and the same modification time: only the hash can tell. The worker
+    // finds the chunk wrong on arrival and asks again; the coordinator hashes the chunk
+    // it is asked for again and refuses, naming the file.
+    let modified = std::fs::metadata(&csv).unwrap().modified().unwrap();
+    let text = std::fs::read_to_string(&csv).unwrap().replacen("0.08,", "0.09,", 1);
+    std::fs::write(&csv, text).unwrap();
+    std::fs::File::options()
+        .write(true)
+        .open(&csv)
+        .unwrap()
+        .set_modified(modified)
+        .unwrap();
+    assert_eq!(std::fs::metadata(&csv).unwrap().modified().unwrap(), modified);
+    let mut w = worker_with(&c.addr, "stale", &[], &[]);
+    assert!(!w.wait(), "the worker must not render a scene that is not the job's");
+    let log = w.stderr.text();
+    assert!(
+        log.contains("cloud.csv changed since the job started (its chunk 0 no longer matches"),
+        "{log}"
+    );
+    assert_eq!(log.matches("failed its BLAKE3 check on arrival").count(), 1, "{log}");
+    assert!(
+        c.proc.stderr.text().contains("cloud.csv changed since the job started"),
+        "{}",
+        c.proc.stderr.text()
+    );
+}
+
 /// A particle file of several 4 MiB chunks (`kugel serve`'s chunk size): ~10 MB of CSV.
 fn multi_chunk_scene(dir: &Path) -> (PathBuf, PathBuf, u64) {
     let (scene, csv) = csv_scene(dir, 250_000);
@@ -228,7 +262,10 @@ fn a_worker_cut_off_mid_download_resumes_and_fetches_only_what_it_lacks() {
     let fetching = again.stderr.wait_for("fetching the scene's files from the coordinator");
     let (bytes, kept) = (field(&fetching, "bytes"), field(resumed, "chunks"));
     let chunk = kugel_shared::content::CHUNK_SIZE as u64;
-    assert!(kept >= 1, "{log}");
+    assert_eq!(
+        kept, 1,
+        "exactly two chunks were written, the scene file and one of this: {log}"
+    );
     assert!(
         csv_len - kept * chunk <= bytes && bytes < csv_len - (kept - 1) * chunk,
         "fetched {bytes} of {csv_len} bytes with {kept} chunks kept: {log}"

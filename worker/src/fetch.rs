@@ -330,6 +330,8 @@ impl Download {
         let mut writing = 0usize;
         // Received, waiting for room in the writer's queue.
         let mut pending: Option<ToWrite> = None;
+        // Chunks handed to the writer.
+        let mut handed = 0u64;
         let (mut fetched, mut refetched) = (0u64, 0u64);
         let mut beat = tokio::time::interval(heartbeat.max(Duration::from_millis(10)));
         beat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -366,8 +368,16 @@ impl Download {
             match event {
                 Event::Beat => conn.write_frame(&WorkerMsg::Heartbeat)?,
                 Event::Room(permit) => {
-                    permit.send(pending.take().expect("room is only awaited for a pending chunk"));
-                    writing += 1;
+                    let chunk = pending.take().expect("room is only awaited for a pending chunk");
+                    // Fault injection: exactly `n` chunks reach the disk, however many
+                    // frames were already in flight when the n-th was handed over.
+                    if self.exit_after_chunks.is_some_and(|n| handed >= n) {
+                        conn.recycle(chunk.frame.into_buffer());
+                    } else {
+                        permit.send(chunk);
+                        handed += 1;
+                        writing += 1;
+                    }
                 }
                 Event::Written(w) => {
                     writing -= 1;
@@ -392,6 +402,8 @@ impl Download {
                             }
                         }
                         false => {
+                            // Not written: it no longer counts against a fault's limit.
+                            handed = handed.saturating_sub(1);
                             self.failed(p, chunk)?;
                             refetched += 1;
                         }

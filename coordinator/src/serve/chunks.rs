@@ -3,9 +3,13 @@
 //! The files are opened once when the job starts, and their size and modification time
 //! noted; a file whose size or modification time differs when a chunk is asked for
 //! (changed on disk since the job started) is refused with its name, rather than served
-//! as the job's. The coordinator does not hash what it sends: every worker checks every
-//! chunk against the job's hashes (which also catches a change that keeps the size and
-//! the time), and a second BLAKE3 pass on the coordinator would halve its send rate.
+//! as the job's. The coordinator does not hash what it sends the first time: every worker
+//! checks every chunk against the job's hashes (which also catches a change that keeps
+//! the size and the time, or one made within the file system's timestamp tick), and a
+//! second BLAKE3 pass on the coordinator would halve its send rate. A chunk a worker asks
+//! for again (it failed that check) is hashed before it is sent: if the file no longer
+//! matches the job, the worker is refused with the file's name instead of being sent the
+//! same wrong bytes until it gives up.
 
 use std::fs::File;
 use std::sync::atomic::Ordering;
@@ -77,8 +81,9 @@ pub(super) fn open_files(files: &SceneFiles) -> Result<Vec<ServedFile>> {
 }
 
 /// Read chunk `chunk` of `f` into `buf`, if the file is as it was when the job started;
-/// the error names the file.
-fn read_checked(f: &ServedFile, chunk: usize, buf: &mut Vec<u8>) -> Result<(), String> {
+/// the error names the file. With `verify` the chunk is also checked against the job's
+/// hash of it.
+fn read_checked(f: &ServedFile, chunk: usize, verify: bool, buf: &mut Vec<u8>) -> Result<(), String> {
     let d = &f.entry.digest;
     let changed = || {
         format!(
@@ -95,7 +100,15 @@ fn read_checked(f: &ServedFile, chunk: usize, buf: &mut Vec<u8>) -> Result<(), S
         return Err(changed());
     }
     read_chunk(&f.file, d.len, d.chunk_size, chunk, buf)
-        .map_err(|e| format!("cannot read {} (chunk {chunk}): {e}", f.entry.name))
+        .map_err(|e| format!("cannot read {} (chunk {chunk}): {e}", f.entry.name))?;
+    if verify && !d.chunk_matches(chunk, buf) {
+        return Err(format!(
+            "{} changed since the job started (its chunk {chunk} no longer matches the BLAKE3 taken when the job started, {}); restore the file or start a new job",
+            f.entry.name,
+            d.hash().to_hex()
+        ));
+    }
+    Ok(())
 }
 
 /// Answer a `Fetch` into `conn`'s write buffer: the chunk (read on a blocking thread
@@ -103,11 +116,13 @@ fn read_checked(f: &ServedFile, chunk: usize, buf: &mut Vec<u8>) -> Result<(), S
 /// changed, a refusal naming it, `Ok(None)` (flush and close). The session awaits this
 /// before it reads the worker's next message, so a worker costs the coordinator at most
 /// one chunk in memory however many requests it sends (TCP holds the rest). An index
-/// outside the job's files, `Err`, is the caller's to refuse.
+/// outside the job's files, `Err`, is the caller's to refuse. `again`: the worker asked for
+/// this chunk before (its copy failed the hash), so it is hashed before it is sent.
 pub(super) async fn send_chunk(
     shared: &Arc<Shared>,
     conn: &mut Connection<TcpStream>,
     f: FetchChunk,
+    again: bool,
 ) -> Result<Option<u64>, String> {
     let file = shared
         .files
@@ -125,7 +140,7 @@ pub(super) async fn send_chunk(
     let read = {
         let shared = shared.clone();
         tokio::task::spawn_blocking(move || {
-            let r = read_checked(&shared.files[f.file as usize], f.chunk as usize, &mut buf);
+            let r = read_checked(&shared.files[f.file as usize], f.chunk as usize, again, &mut buf);
             (r, buf)
         })
         .await

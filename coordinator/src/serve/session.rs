@@ -1,6 +1,7 @@
 //! One connection: admission (connection caps, excluded hosts), the Noise handshake,
 //! then a worker's session (lease requests, results, heartbeats) or a status query.
 
+use std::collections::HashSet;
 use std::net::SocketAddr;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -203,6 +204,9 @@ pub(super) async fn worker_session(
     // Until `Ready` the worker fetches what it lacks of the scene's files and loads them
     // (heartbeats keep it from looking silent); then it leases tiles.
     let mut fetched = 0u64;
+    // The chunks sent so far: one asked for again is hashed before it is sent (chunks.rs).
+    // At most one entry per chunk of the job's files, however often a peer asks.
+    let mut sent: HashSet<(u32, u32)> = HashSet::new();
     let silence = shared.timing.lease_timeout;
     loop {
         enum Event {
@@ -218,14 +222,16 @@ pub(super) async fn worker_session(
         };
         match event {
             Event::Frame(None) => return Ok(()),
-            Event::Frame(Some(WorkerMsg::Fetch(f))) if !*ready => match send_chunk(shared, conn, f).await {
-                Ok(Some(bytes)) => fetched += bytes,
-                Ok(None) => {
-                    conn.flush().await?;
-                    return Ok(());
+            Event::Frame(Some(WorkerMsg::Fetch(f))) if !*ready => {
+                match send_chunk(shared, conn, f, !sent.insert((f.file, f.chunk))).await {
+                    Ok(Some(bytes)) => fetched += bytes,
+                    Ok(None) => {
+                        conn.flush().await?;
+                        return Ok(());
+                    }
+                    Err(reason) => return refuse(conn, reason).await,
                 }
-                Err(reason) => return refuse(conn, reason).await,
-            },
+            }
             Event::Frame(Some(WorkerMsg::Heartbeat)) if !*ready => {}
             Event::Frame(Some(WorkerMsg::Ready { scene_hash })) if !*ready => {
                 if scene_hash != shared.info.scene_hash {
