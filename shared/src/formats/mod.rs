@@ -14,8 +14,9 @@
 //!
 //! [`elements`] holds the element table, `resolve` the precedence rules (file value,
 //! then `[particles.types]`, then the element table, then the set's defaults) and `text`
-//! the parallel line parser the text formats share. `docs/FORMATS.md` is the user's
-//! reference.
+//! the parallel line parser the text formats share; `spec` is the scene's table,
+//! `format` the formats and how a file's is told, `error` what can be wrong with a file,
+//! `input` its memory-mapped bytes. `docs/FORMATS.md` is the user's reference.
 //!
 //! Files are memory-mapped and parsed into a [`ParticleSink`] in file order (the order is
 //! the renderer's tie-breaker, MODEL.md §8), window by window; text formats parse line
@@ -26,12 +27,16 @@
 
 pub mod csv;
 pub mod elements;
+mod error;
+mod format;
+mod input;
 pub mod lammps;
 pub mod mmpld;
 pub mod pdb;
 pub mod ply;
 mod resolve;
 pub mod sink;
+mod spec;
 mod text;
 pub mod xyz;
 
@@ -43,413 +48,13 @@ use serde::{Deserialize, Serialize};
 
 use crate::scene::Particle;
 
+pub use error::{FormatError, Location};
+pub(crate) use format::detect;
+pub use format::Format;
+pub(crate) use input::{Input, Source, WINDOW};
 pub use resolve::{RangeProbe, DEFAULT_COLOR, DEFAULT_OPACITY};
 pub use sink::{BatchSink, ParticleSink};
-
-/// A `[[particles]]` table: one particle set read from a file.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
-#[serde(deny_unknown_fields)]
-pub struct ParticleSetSpec {
-    /// `file`: path, required; relative paths start at the scene file's folder.
-    pub file: PathBuf,
-    /// `format`: string, optional: `"xyz"`, `"lammps-dump"`, `"pdb"`, `"csv"`, `"ply"` or
-    /// `"mmpld"` (see [`Format::from_name`] for the aliases). Default: inferred from the
-    /// extension, else from the first bytes of the file.
-    #[serde(default)]
-    pub format: Option<String>,
-    /// `radius`: float `> 0`, world units, optional. Radius for particles that get none
-    /// from the file, `[particles.types]` or the element table. Limitations: a particle
-    /// with no radius from anywhere is an error.
-    #[serde(default)]
-    pub radius: Option<f64>,
-    /// `color`: `[r, g, b]`, linear RGB, each `>= 0`, default `[1, 1, 1]`.
-    #[serde(default)]
-    pub color: Option<[f64; 3]>,
-    /// `opacity`: float in `[0, 1]`, default 1. `Θ_max` for particles whose file gives no
-    /// alpha or opacity.
-    #[serde(default)]
-    pub opacity: Option<f64>,
-    /// `frame`: integer `>= 0`, default 0. Which frame of a multi-frame file (XYZ, LAMMPS,
-    /// PDB `MODEL`s, MMPLD); an error for single-frame formats unless 0.
-    #[serde(default)]
-    pub frame: Option<usize>,
-    /// `color_by`: string, optional. Colour every particle by this numeric column of the
-    /// file (a LAMMPS dump column such as `c_pe` or `vx`, an extended-XYZ property such
-    /// as `energy` or `force[2]`, a CSV column, a PLY vertex property, or `intensity` for
-    /// MMPLD lists with intensity colours) through `colormap`. Wins over every other
-    /// source of colour. Limitations: a column the file lacks is an error that lists the
-    /// columns it has (`kugel info` lists them too); PDB files offer none.
-    #[serde(default)]
-    pub color_by: Option<String>,
-    /// `colormap`: string, default `"viridis"`. One of the names in
-    /// [`crate::colormap::Colormap`]: `viridis`, `magma`, `inferno`, `plasma`, `cividis`,
-    /// `turbo`, the diverging `rd-bu`, `spectral`, `br-bg`, `pu-or`, and `greys`. Maps are
-    /// defined in sRGB and decoded to linear RGB.
-    #[serde(default)]
-    pub colormap: Option<String>,
-    /// `color_range`: `[lo, hi]`, finite, `lo <= hi`, optional. The values that get the
-    /// map's two ends; values outside get the end colours. Default: the data's range
-    /// (over all frames rendered, for `kugel render --frames`), printed by `kugel render`.
-    #[serde(default)]
-    pub color_range: Option<[f64; 2]>,
-    /// `opacity_by`: string, optional. Set `Θ_max` of every particle from this numeric
-    /// column by the linear transfer `Θ = (v − lo) / (hi − lo)` clamped to `[0, 1]`
-    /// (`opacity_range`). Wins over every other source of opacity.
-    #[serde(default)]
-    pub opacity_by: Option<String>,
-    /// `opacity_range`: `[lo, hi]`, finite, `lo <= hi`, optional. `lo` maps to `Θ = 0`,
-    /// `hi` to `Θ = 1`. Default: the data's range, as for `color_range`.
-    #[serde(default)]
-    pub opacity_range: Option<[f64; 2]>,
-    /// `[particles.types]`: per type or element overrides, keyed by the file's type
-    /// string exactly as written (`1`, `O`, `Fe`).
-    #[serde(default)]
-    pub types: BTreeMap<String, TypeOverride>,
-    /// Not a scene field: where `frame` starts in the file, when an animation knows it
-    /// ([`describe`] finds it), so that reading frame 99 does not walk frames 0 to 98.
-    /// Only used if its `index` is `frame`; particles are the same either way.
-    #[serde(skip)]
-    pub seek: Option<FrameSeek>,
-}
-
-/// Where one frame of a text trajectory (LAMMPS dump, XYZ) starts.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
-pub struct FrameSeek {
-    /// The frame's index in the file.
-    pub index: usize,
-    /// Byte offset of the frame's first line.
-    pub byte: usize,
-    /// That line's number (1-based), for error messages.
-    pub line: u64,
-}
-
-impl FrameSeek {
-    /// The starting point for reading frame `frame`: this seek if it is that frame's.
-    pub(crate) fn for_frame(seek: Option<FrameSeek>, frame: usize, len: usize) -> FrameSeek {
-        match seek {
-            Some(s) if s.index == frame && s.byte <= len => s,
-            _ => FrameSeek {
-                index: 0,
-                byte: 0,
-                line: 1,
-            },
-        }
-    }
-}
-
-impl ParticleSetSpec {
-    /// The columns `color_by` and `opacity_by` name, in that order.
-    pub fn attribute_columns(&self) -> [Option<&str>; 2] {
-        [self.color_by.as_deref(), self.opacity_by.as_deref()]
-    }
-}
-
-/// Per-type values in `[particles.types]`; each overrides the element table and the
-/// set's defaults, and is overridden by the file's per-particle value.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct TypeOverride {
-    /// `radius`: float `> 0`, world units.
-    #[serde(default)]
-    pub radius: Option<f64>,
-    /// `color`: `[r, g, b]`, linear RGB, each `>= 0`.
-    #[serde(default)]
-    pub color: Option<[f64; 3]>,
-    /// `opacity`: float in `[0, 1]`.
-    #[serde(default)]
-    pub opacity: Option<f64>,
-}
-
-/// The particle-file formats Kugel reads.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Format {
-    Xyz,
-    LammpsDump,
-    Pdb,
-    Csv,
-    Ply,
-    Mmpld,
-}
-
-impl Format {
-    pub const ALL: [Format; 6] = [
-        Format::Xyz,
-        Format::LammpsDump,
-        Format::Pdb,
-        Format::Csv,
-        Format::Ply,
-        Format::Mmpld,
-    ];
-
-    /// The canonical name, as written in `format = "..."`.
-    pub fn name(self) -> &'static str {
-        match self {
-            Format::Xyz => "xyz",
-            Format::LammpsDump => "lammps-dump",
-            Format::Pdb => "pdb",
-            Format::Csv => "csv",
-            Format::Ply => "ply",
-            Format::Mmpld => "mmpld",
-        }
-    }
-
-    /// Parse a `format` value (case-insensitive). Aliases: `extxyz`, `lammps`,
-    /// `lammpstrj`.
-    pub fn from_name(name: &str) -> Option<Format> {
-        match name.to_ascii_lowercase().as_str() {
-            "xyz" | "extxyz" => Some(Format::Xyz),
-            "lammps-dump" | "lammps" | "lammpstrj" => Some(Format::LammpsDump),
-            "pdb" => Some(Format::Pdb),
-            "csv" => Some(Format::Csv),
-            "ply" => Some(Format::Ply),
-            "mmpld" => Some(Format::Mmpld),
-            _ => None,
-        }
-    }
-
-    /// The format a file extension implies, if any.
-    pub fn from_extension(path: &Path) -> Option<Format> {
-        let ext = path.extension()?.to_str()?.to_ascii_lowercase();
-        match ext.as_str() {
-            "xyz" | "extxyz" => Some(Format::Xyz),
-            "dump" | "lammpstrj" | "lammps" => Some(Format::LammpsDump),
-            "pdb" | "ent" => Some(Format::Pdb),
-            "csv" => Some(Format::Csv),
-            "ply" => Some(Format::Ply),
-            "mmpld" => Some(Format::Mmpld),
-            _ => None,
-        }
-    }
-
-    /// Guess the format from the first bytes of a file.
-    pub fn sniff(data: &[u8]) -> Option<Format> {
-        if data.starts_with(b"MMPLD\0") {
-            return Some(Format::Mmpld);
-        }
-        if data.starts_with(b"ply\n") || data.starts_with(b"ply\r\n") {
-            return Some(Format::Ply);
-        }
-        if data.starts_with(b"ITEM:") {
-            return Some(Format::LammpsDump);
-        }
-        let first = data.split(|&b| b == b'\n').next().unwrap_or(b"");
-        let first = text::trim(first);
-        if !first.is_empty() && first.iter().all(|b| b.is_ascii_digit()) {
-            return Some(Format::Xyz);
-        }
-        for tag in [
-            &b"ATOM  "[..],
-            b"HETATM",
-            b"HEADER",
-            b"REMARK",
-            b"CRYST1",
-            b"MODEL ",
-            b"TITLE ",
-        ] {
-            if first.starts_with(tag) {
-                return Some(Format::Pdb);
-            }
-        }
-        if first.contains(&b',') {
-            return Some(Format::Csv);
-        }
-        None
-    }
-}
-
-impl fmt::Display for Format {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-/// Where in a file something went wrong.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Location {
-    /// A 1-based line number (text formats).
-    Line(u64),
-    /// A 0-based byte offset (binary formats).
-    Byte(u64),
-}
-
-impl fmt::Display for Location {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Location::Line(l) => write!(f, "line {l}"),
-            Location::Byte(b) => write!(f, "byte {b}"),
-        }
-    }
-}
-
-/// What is wrong with a particle file, and where.
-#[derive(Debug, thiserror::Error)]
-pub enum FormatError {
-    #[error("cannot read particle file {path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    /// The `format` value is unknown, or the format cannot be inferred.
-    #[error("{path}: {message}")]
-    UnknownFormat { path: PathBuf, message: String },
-    /// A `[[particles]]` value (default or `[particles.types]` entry) is out of range.
-    #[error("{path}: [[particles]] {message}")]
-    Spec { path: PathBuf, message: String },
-    /// The file ends before the format says it should.
-    #[error("{path}: {at}: file truncated: expected {expected}")]
-    Truncated {
-        path: PathBuf,
-        at: Location,
-        expected: String,
-    },
-    /// A malformed line or record: wrong column count, not a number, a bad header.
-    #[error("{path}: {at}: {message}")]
-    Syntax {
-        path: PathBuf,
-        at: Location,
-        message: String,
-    },
-    /// A particle with no radius from the file, `[particles.types]`, the element table or
-    /// the set's default.
-    #[error("{path}: {at}: {message}")]
-    MissingValue {
-        path: PathBuf,
-        at: Location,
-        message: String,
-    },
-    /// A particle whose values fail [`crate::scene::validate_particle`].
-    #[error("{path}: {at}: invalid particle: {message}")]
-    InvalidParticle {
-        path: PathBuf,
-        at: Location,
-        message: String,
-    },
-    /// `color_by` or `opacity_by` names a column the file does not have.
-    #[error("{path}: {field} = \"{column}\": the file has no such numeric column; its columns are: {}", if available.is_empty() { "(none)".to_owned() } else { available.join(", ") })]
-    NoColumn {
-        path: PathBuf,
-        field: &'static str,
-        column: String,
-        available: Vec<String>,
-    },
-    /// `frame = N` past the file's last frame.
-    #[error("{path}: frame {frame} requested, but the file has {count} frame(s) (frames count from 0)")]
-    FrameOutOfRange { path: PathBuf, frame: usize, count: usize },
-}
-
-impl FormatError {
-    pub(crate) fn syntax(path: &Path, at: Location, message: impl Into<String>) -> FormatError {
-        FormatError::Syntax {
-            path: path.to_owned(),
-            at,
-            message: message.into(),
-        }
-    }
-
-    pub(crate) fn truncated(path: &Path, at: Location, expected: impl Into<String>) -> FormatError {
-        FormatError::Truncated {
-            path: path.to_owned(),
-            at,
-            expected: expected.into(),
-        }
-    }
-}
-
-/// A particle file's bytes: memory-mapped, so that a 10 GB file costs no heap and the
-/// kernel pages it in as the parsers stream over it.
-pub(crate) struct Input {
-    map: Option<memmap2::Mmap>,
-}
-
-impl Input {
-    pub(crate) fn open(path: &Path) -> Result<Input, FormatError> {
-        let io = |source| FormatError::Io {
-            path: path.to_owned(),
-            source,
-        };
-        let file = std::fs::File::open(path).map_err(io)?;
-        let len = file.metadata().map_err(io)?.len();
-        if len == 0 {
-            return Ok(Input { map: None });
-        }
-        // SAFETY: the map is read-only and private to this load. Another process
-        // truncating the file while we read it would fault (SIGBUS); that is the usual
-        // contract of memory-mapped input and the price of not copying gigabytes.
-        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io)?;
-        #[cfg(unix)]
-        let _ = map.advise(memmap2::Advice::Sequential);
-        Ok(Input { map: Some(map) })
-    }
-
-    pub(crate) fn source(&self) -> Source<'_> {
-        self.source_probing(None)
-    }
-
-    /// The bytes, for a read that records the attribute columns' range in `probe`.
-    pub(crate) fn source_probing<'a>(&'a self, probe: Option<&'a RangeProbe>) -> Source<'a> {
-        Source {
-            data: self.map.as_deref().unwrap_or(&[]),
-            map: self.map.as_ref(),
-            probe,
-        }
-    }
-}
-
-/// The bytes a parser reads, and a way to hand back the pages it has finished with.
-///
-/// Resident pages of a memory map count towards the process's memory until unmapped;
-/// parsers work through the file in windows and release each window once its particles
-/// are in the output, so peak memory stays near the output's size plus one window.
-pub(crate) struct Source<'a> {
-    data: &'a [u8],
-    map: Option<&'a memmap2::Mmap>,
-    /// Set when this read gathers the range of `color_by` / `opacity_by`.
-    pub(crate) probe: Option<&'a RangeProbe>,
-}
-
-impl<'a> Source<'a> {
-    /// Bytes already in memory (tests): nothing to release.
-    #[cfg(test)]
-    pub(crate) fn in_memory(data: &'a [u8]) -> Source<'a> {
-        Source {
-            data,
-            map: None,
-            probe: None,
-        }
-    }
-
-    pub(crate) fn bytes(&self) -> &'a [u8] {
-        self.data
-    }
-
-    /// The parser is done with `done`, a sub-slice of [`Source::bytes`]: drop its pages
-    /// from this process (they stay in the page cache and fault back in if read again).
-    pub(crate) fn release(&self, done: &[u8]) {
-        let Some(map) = self.map else { return };
-        let offset = (done.as_ptr() as usize).wrapping_sub(self.data.as_ptr() as usize);
-        if done.is_empty() || offset >= self.data.len() || done.len() > self.data.len() - offset {
-            return;
-        }
-        #[cfg(unix)]
-        {
-            // SAFETY: the map is a read-only view of a file. MADV_DONTNEED only drops the
-            // pages from our page tables; a later read faults them in again from the
-            // file with the same bytes, so no live slice into the map changes. Failure
-            // (an unaligned kernel, say) costs memory, not correctness, so it is ignored.
-            let _ = unsafe { map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, offset, done.len()) };
-        }
-        #[cfg(not(unix))]
-        let _ = map;
-    }
-}
-
-/// Bytes per window of the windowed parsers.
-#[cfg(not(test))]
-pub(crate) const WINDOW: usize = 64 << 20;
-/// Small under test, so that the unit tests cross window boundaries.
-#[cfg(test)]
-pub(crate) const WINDOW: usize = 64 << 10;
+pub use spec::{FrameSeek, ParticleSetSpec, TypeOverride};
 
 /// Read one particle set. Every particle returned has passed
 /// [`crate::scene::validate_particle`].
@@ -548,25 +153,6 @@ fn load_path_probing(
         Format::Csv => single_frame(path, frame).and_then(|_| csv::parse(&src, path, spec, out)),
         Format::Ply => single_frame(path, frame).and_then(|_| ply::parse(&src, path, spec, out)),
         Format::Mmpld => mmpld::parse(&src, path, spec, frame, out),
-    }
-}
-
-/// The set's format: `format = "..."`, else the extension, else the first bytes.
-pub(crate) fn detect(spec: &ParticleSetSpec, path: &Path, data: &[u8]) -> Result<Format, FormatError> {
-    match &spec.format {
-        Some(name) => Format::from_name(name).ok_or_else(|| FormatError::UnknownFormat {
-            path: path.to_owned(),
-            message: format!(
-                "unknown format \"{name}\"; expected one of {}",
-                Format::ALL.map(|f| format!("\"{f}\"")).join(", ")
-            ),
-        }),
-        None => Format::from_extension(path)
-            .or_else(|| Format::sniff(data))
-            .ok_or_else(|| FormatError::UnknownFormat {
-                path: path.to_owned(),
-                message: "cannot infer the format from the extension or the content; set format = \"...\" in the [[particles]] table".into(),
-            }),
     }
 }
 
