@@ -157,7 +157,11 @@ pub fn render_still(
             let l_scale = l_scale(&scene);
             let pool = thread_pool(args.threads)?;
             let spinner = stage(&format!("building the BVH over {} particles", scene.particles.len()));
-            let prepared = pool.install(|| PreparedScene::new(scene, args.settings.bvh));
+            let prepared = pool.install(|| {
+                let p = PreparedScene::new(scene, args.settings.bvh);
+                p.ready_for(&settings);
+                p
+            });
             spinner.finish_and_clear();
             print_scene_line(&prepared);
             let image = pool.install(|| render_with_progress(&prepared, &settings, args.tile_size.max(1)));
@@ -386,6 +390,8 @@ pub fn run_info(args: &InfoArgs) -> Result<String> {
         .count();
     let total = scene.particles.len();
     let prepared = PreparedScene::new(scene, args.settings.bvh);
+    // What a render with these settings holds: the light grids only where it is lit.
+    prepared.ready_for(&settings);
     let e = prepared.effects(&settings);
     let mut out = String::new();
     use std::fmt::Write;
@@ -439,17 +445,20 @@ pub fn run_info(args: &InfoArgs) -> Result<String> {
     );
     let _ = writeln!(out, "L_scale    {}", prepared.l_scale);
     out.push_str(&crate::frames::describe_files(&args.scene)?);
-    let grids = prepared.grids.iter().flatten().count();
+    let built = prepared.built_light_grids();
+    let grids = built.unwrap_or_default().iter().flatten().count();
     let _ = writeln!(
         out,
-        "memory     {:.1} MiB (spheres, BVH of {} nodes, light grids for {} of {} lights); prepared in {:.2} s",
+        "memory     {:.1} MiB (spheres, BVH of {} nodes, {}); prepared in {:.2} s",
         prepared.memory_bytes() as f64 / (1 << 20) as f64,
         prepared.bvh.node_count(),
-        grids,
-        prepared.lights.len(),
+        match built {
+            Some(_) => format!("light grids for {grids} of {} lights", prepared.lights.len()),
+            None => "no light grids: the closed form does not use them".to_owned(),
+        },
         t0.elapsed().as_secs_f64()
     );
-    if grids < prepared.lights.len() {
+    if built.is_some() && grids < prepared.lights.len() {
         let _ = writeln!(
             out,
             "           the other lights' secondary rays walk the BVH: their grids would pass the {:.1} GiB budget",

@@ -81,7 +81,7 @@ fn opaque_occluders_and_s_opaque_under_shadow_match_the_brute_force() {
     check_every_pixel(&sc, &p, &reference(), 200);
     // With the grids off too: the tree's region queries and walks.
     let mut q = prepare(sc.clone());
-    q.grids.clear();
+    q.drop_light_grids();
     check_every_pixel(&sc, &q, &reference(), 200);
     // The closed form (no lights) with opaque particles: T(0, t_e)·C.
     let mut dark = sc;
@@ -110,7 +110,7 @@ fn overflowing_candidate_lists_with_grids_off_stay_within_the_bound() {
         ps,
     );
     let mut p = prepare(sc.clone());
-    p.grids.clear();
+    p.drop_light_grids();
     let s = RenderSettings::default();
     let estimated = (0..2)
         .flat_map(|j| (0..3).map(move |i| (i, j)))

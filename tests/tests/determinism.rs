@@ -77,3 +77,39 @@ fn bytes_do_not_depend_on_threads_tiles_order_or_bvh() {
         );
     }
 }
+
+/// The light grids are built on the first lit render only (render/prepare.rs): a
+/// closed-form render and a closed-form probe build none and hold no more memory, and a
+/// lit render gives the same bits whether the grids were built up front on this thread
+/// or lazily by the first tile on a pool's worker, while other tiles wait for them.
+#[test]
+fn light_grids_are_built_only_by_lit_renders_and_change_no_bits() {
+    let lit = RenderSettings::default();
+    let closed = RenderSettings {
+        front_k: kugel_shared::settings::FrontK::First(0),
+        ..RenderSettings::default()
+    };
+    let lazy = PreparedScene::new(cloud_scene(24, 16), BvhPreset::Fast);
+    let before = lazy.memory_bytes();
+    assert!(!lazy.uses_light_grids(&closed) && lazy.uses_light_grids(&lit));
+    let flat = render_with(&lazy, &closed, 2, 8, false);
+    kugel_shared::api::probe_record(&lazy, &closed, 12, 8).unwrap();
+    lazy.ready_for(&closed);
+    assert!(lazy.built_light_grids().is_none(), "the closed form built a light grid");
+    assert_eq!(lazy.memory_bytes(), before, "the closed form's memory grew");
+    // Lazily, inside the tiles of a two-thread pool.
+    let image = render_with(&lazy, &lit, 2, 4, false);
+    let grids = lazy.built_light_grids().expect("a lit render builds the grids");
+    assert_eq!(
+        grids.iter().flatten().count(),
+        2,
+        "both lights of the small scene get a grid"
+    );
+    assert!(lazy.memory_bytes() > before, "the grids count in the memory");
+    // Up front, then rendered on one thread.
+    let eager = PreparedScene::new(cloud_scene(24, 16), BvhPreset::Fast);
+    eager.ready_for(&lit);
+    assert_eq!(eager.memory_bytes(), lazy.memory_bytes());
+    assert_eq!(render_with(&eager, &lit, 1, 32, false).hash(), image.hash());
+    assert_ne!(flat.hash(), image.hash(), "the lit render differs from the closed form");
+}

@@ -179,8 +179,11 @@ fn reference_agrees_with_brute_force_and_bounds_its_error() {
 #[test]
 fn tree_fallback_agrees_with_brute_force_and_bounds_its_error() {
     let mut p = prepare(general_scene());
-    assert!(p.grids.iter().all(|g| g.is_some()), "the small scene has its grids");
-    p.grids.clear();
+    assert!(
+        p.light_grids().iter().all(|g| g.is_some()),
+        "the small scene has its grids"
+    );
+    p.drop_light_grids();
     check_general_scene_against_brute_force(p);
 }
 

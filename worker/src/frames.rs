@@ -120,7 +120,9 @@ pub fn load_frame(info: &JobInfo, local: &[PathBuf], k: u32) -> Result<PreparedS
             kugel_shared::RENDERER_VERSION
         );
     }
-    Ok(PreparedScene::new(scene, info.bvh))
+    let prepared = PreparedScene::new(scene, info.bvh);
+    prepared.ready_for(&info.settings);
+    Ok(prepared)
 }
 
 #[cfg(test)]

@@ -223,6 +223,7 @@ pub async fn run(stream: TcpStream, key: &AuthKey, opts: &WorkerOptions) -> Resu
     // minutes). The particles are parsed straight into the scene's array and converted
     // in place; the files' pages are released window by window.
     let (job_files, want, bvh) = (info.files.clone(), info.scene_hash, info.bvh);
+    let settings = info.settings;
     let local = files.local.clone();
     let prepare = on_pool(&pool, move || -> Result<PreparedScene> {
         let scene = job_files.load(&local).map_err(|e| anyhow!("{e}"))?;
@@ -235,7 +236,11 @@ pub async fn run(stream: TcpStream, key: &AuthKey, opts: &WorkerOptions) -> Resu
                 kugel_shared::RENDERER_VERSION
             );
         }
-        Ok(PreparedScene::new(scene, bvh))
+        // A lit job's light grids are built here, under the heartbeat, not in its
+        // first tile; a closed-form job builds none.
+        let prepared = PreparedScene::new(scene, bvh);
+        prepared.ready_for(&settings);
+        Ok(prepared)
     });
     let prepared = {
         tokio::pin!(prepare);

@@ -204,6 +204,11 @@ pub fn run_perf(opts: &PerfOptions, log: &mut dyn std::io::Write) -> Result<()> 
         let scene = scenes::perf_scene(count, lights, size.0, size.1);
         let start = Instant::now();
         let p = PreparedScene::new(scene, BvhPreset::Fast);
+        // The lit renders' grids in the build time, as before they were built lazily,
+        // not in the first timed render.
+        if lights > 0 {
+            p.light_grids();
+        }
         (p, start.elapsed().as_secs_f64())
     };
     let mut cand = Table::new(&[

@@ -62,7 +62,14 @@ fn render(p: &PreparedScene, s: &RenderSettings, rules: &Rules, bundles: bool) -
 
 /// `kugel bench primary`: one line per render and per build to `log`.
 pub fn run_primary(o: &PrimaryOptions, log: &mut dyn std::io::Write) -> Result<()> {
+    let t = Instant::now();
     let mut scene = Scene::load(&o.scene).with_context(|| format!("loading {}", o.scene.display()))?;
+    writeln!(
+        log,
+        "loaded {} particles in {:.3} s (scene file and particle files)",
+        scene.particles.len(),
+        t.elapsed().as_secs_f64()
+    )?;
     if let Some(s) = o.samples_per_axis {
         scene.image.samples_per_axis = s;
     }
@@ -72,11 +79,17 @@ pub fn run_primary(o: &PrimaryOptions, log: &mut dyn std::io::Write) -> Result<(
     }
     let t = Instant::now();
     let p = PreparedScene::new(scene.clone(), BvhPreset::Fast);
+    let prepared = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    p.ready_for(&settings);
     writeln!(
         log,
-        "prepared {} spheres in {:.3} s (tree, light grids, σ)",
+        "prepared {} spheres in {prepared:.3} s (σ, tree); light grids: {}",
         p.spheres.len(),
-        t.elapsed().as_secs_f64()
+        match p.built_light_grids() {
+            Some(g) => format!("{} in {:.3} s", g.iter().flatten().count(), t.elapsed().as_secs_f64()),
+            None => "none (the closed form does not use them)".to_owned(),
+        }
     )?;
     let on = Rules::new(&settings);
     let mut off = Rules::new(&settings);

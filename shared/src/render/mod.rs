@@ -110,6 +110,7 @@ impl Rules {
 /// Ray by ray: the bundles of [`render_block`] give the same bits but were measured
 /// slower (docs/PERFORMANCE.md, "Issue 14: primary rays").
 pub fn render_tile(scene: &PreparedScene, settings: &RenderSettings, tile: Tile) -> TileImage {
+    scene.ready_for(settings);
     let rules = Rules::new(settings);
     let mut scratch = Scratch::default();
     let mut pixels = Vec::with_capacity(tile.pixel_count());
@@ -215,6 +216,8 @@ fn bundle_depth(scene: &PreparedScene, settings: &RenderSettings, rules: &Rules,
 /// Render tiles in parallel on the current rayon pool; results in input order.
 pub fn render_tiles(scene: &PreparedScene, settings: &RenderSettings, tiles: &[Tile]) -> Vec<TileImage> {
     use rayon::prelude::*;
+    // What a lit render reads, built once on the whole pool before the tiles start.
+    scene.ready_for(settings);
     tiles.par_iter().map(|&t| render_tile(scene, settings, t)).collect()
 }
 

@@ -1,5 +1,8 @@
 //! Scene preparation (MODEL.md §1, §5, §6): spheres with `σ`, `Θ = 0` particles
-//! dropped, the tree, the light grids, the camera, `L_scale` and the input bounds.
+//! dropped, the tree, the camera, `L_scale` and the input bounds; the light grids on
+//! the first lit render that needs them.
+
+use std::sync::OnceLock;
 
 use glam::DVec3;
 use serde::Serialize;
@@ -19,8 +22,10 @@ pub struct PreparedScene {
     pub camera: Camera,
     pub lights: Vec<ModelLight>,
     /// Each light's grid of the spheres its secondary rays may cross (`lightgrid.rs`);
-    /// `None` where a grid would not fit its memory budget.
-    pub grids: Vec<Option<LightGrid>>,
+    /// `None` where a grid would not fit its memory budget. Built on first use
+    /// ([`PreparedScene::light_grids`]): only the extended model's secondary rays read
+    /// them, so a closed-form render never pays for them.
+    grids: OnceLock<Vec<Option<LightGrid>>>,
     pub background: [f64; 3],
     pub width: u32,
     pub height: u32,
@@ -193,19 +198,12 @@ impl PreparedScene {
         let opaque_count = spheres.iter().filter(|s| s.is_opaque()).count();
         let max_radius = spheres.iter().map(|s| s.radius).fold(0.0, f64::max);
         let bvh = Bvh::build(&spheres, preset);
-        let grids = match bvh.bounds() {
-            Some(bounds) => {
-                let kinds: Vec<LightKind> = lights.iter().map(|l| l.kind).collect();
-                LightGrid::build_all(&spheres, bounds, &kinds)
-            }
-            None => Vec::new(),
-        };
         PreparedScene {
             spheres,
             bvh,
             camera,
             lights,
-            grids,
+            grids: OnceLock::new(),
             background: scene.image.background,
             width: scene.image.width,
             height: scene.image.height,
@@ -242,11 +240,85 @@ impl PreparedScene {
         Effects::new(self.lights.len(), self.spheres.len(), self.opaque_count, settings)
     }
 
-    /// Bytes held by spheres, tree and light grids.
+    /// Bytes held by spheres, tree and the light grids built so far.
     pub fn memory_bytes(&self) -> usize {
         self.spheres.capacity() * std::mem::size_of::<Sphere>()
             + self.bvh.memory_bytes()
-            + self.grids.iter().flatten().map(LightGrid::memory_bytes).sum::<usize>()
+            + self
+                .built_light_grids()
+                .unwrap_or_default()
+                .iter()
+                .flatten()
+                .map(LightGrid::memory_bytes)
+                .sum::<usize>()
+    }
+
+    /// Whether a render with `settings` reads the light grids: the extended model's
+    /// secondary rays (lights, `front_k > 0` and spheres), never the closed form.
+    pub fn uses_light_grids(&self, settings: &RenderSettings) -> bool {
+        !self.lights.is_empty() && settings.front_k.count() > 0 && !self.spheres.is_empty()
+    }
+
+    /// Build now what a render with `settings` will read (the light grids of a lit
+    /// render), so that it is built once, on all of the current pool's threads, before
+    /// the render spreads over them. Without this call the first lit sample builds them.
+    pub fn ready_for(&self, settings: &RenderSettings) {
+        if self.uses_light_grids(settings) {
+            self.light_grids();
+        }
+    }
+
+    /// The light grids, one entry per light, built on the first call. Which grids exist
+    /// depends on the scene alone (the budget of [`crate::lightgrid::grids_budget_bytes`],
+    /// light by light in order), and so does each grid, whichever render or thread asks
+    /// first: the bits of a lit render never depend on when they were built.
+    pub fn light_grids(&self) -> &[Option<LightGrid>] {
+        self.grids.get_or_init(|| {
+            if rayon::current_thread_index().is_none() {
+                return self.build_light_grids();
+            }
+            // On a rayon worker, the render's other tasks (tiles) may be queued on this
+            // pool. A build on this pool would, while it waits for its own parallel
+            // parts, take up one of them on this very thread, whose first lit sample
+            // would wait for the grids this thread is building: a deadlock. So the build
+            // runs on a thread of its own with a pool of its own, as wide as this one,
+            // while this thread (and any other that asks) waits.
+            let threads = rayon::current_num_threads();
+            std::thread::scope(|s| {
+                s.spawn(|| {
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(threads)
+                        .thread_name(|i| format!("kugel-light-grid-{i}"))
+                        .build()
+                        .unwrap_or_else(|e| panic!("cannot start threads to build the light grids: {e}"));
+                    pool.install(|| self.build_light_grids())
+                })
+                .join()
+                .unwrap_or_else(|e| std::panic::resume_unwind(e))
+            })
+        })
+    }
+
+    /// The light grids if they have been built, without building them.
+    pub fn built_light_grids(&self) -> Option<&[Option<LightGrid>]> {
+        self.grids.get().map(Vec::as_slice)
+    }
+
+    /// Forget the light grids and never build them: every secondary ray then finds its
+    /// candidates through the tree (tests compare the two paths).
+    pub fn drop_light_grids(&mut self) {
+        self.grids = OnceLock::from(Vec::new());
+    }
+
+    /// The grids of MODEL.md §3's secondary rays, light by light within the budget.
+    fn build_light_grids(&self) -> Vec<Option<LightGrid>> {
+        match self.bvh.bounds() {
+            Some(bounds) => {
+                let kinds: Vec<LightKind> = self.lights.iter().map(|l| l.kind).collect();
+                LightGrid::build_all(&self.spheres, bounds, &kinds)
+            }
+            None => Vec::new(),
+        }
     }
 
     /// The scene as the source term sees it.
@@ -255,7 +327,7 @@ impl PreparedScene {
             spheres: &self.spheres,
             bvh: &self.bvh,
             lights: &self.lights,
-            grids: &self.grids,
+            grids: self.light_grids(),
             walk_stop: 0.0,
             range: self.range,
             l_scale: self.l_scale,
