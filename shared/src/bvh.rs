@@ -121,18 +121,36 @@ pub(crate) fn f32_up(x: f64) -> f32 {
 #[derive(Clone, Copy, Debug)]
 pub struct Triangle(pub DVec3, pub DVec3, pub DVec3);
 
-/// A node of the flattened tree: its box in f64 (local frame, padded), and either two
-/// children at `first` and `first + 1` (`count == 0`) or `count` primitives from
-/// `first` in the primitive list.
+/// A node of the flattened tree, 32 bytes: its box in f32 (local frame, rounded outwards
+/// by the build), and either two children at `first` and `first + 1` (`count == 0`;
+/// `first` is even, so the two share one 64-byte line) or `count` primitives from
+/// `first` in the primitive list. The walk reads both children of a node at once, so a
+/// node pair per cache line halves what a step loads from memory, which is where a walk
+/// through a million small spheres spends its time (docs/PERFORMANCE.md, issue 14).
 #[derive(Clone, Copy, Debug)]
+#[repr(C, align(32))]
 struct Node {
-    lo: DVec3,
-    hi: DVec3,
+    lo: [f32; 3],
     first: u32,
+    hi: [f32; 3],
     count: u32,
 }
 
-/// The slab test of a ray against boxes, in the tree's local frame.
+impl Node {
+    const EMPTY: Node = Node {
+        lo: [f32::INFINITY; 3],
+        first: 0,
+        hi: [f32::NEG_INFINITY; 3],
+        count: 0,
+    };
+}
+
+/// Two sibling nodes on one cache line.
+#[derive(Clone, Copy, Debug)]
+#[repr(C, align(64))]
+struct Pair([Node; 2]);
+
+/// The slab test of a ray against boxes, in the tree's local frame, in f64.
 struct Slab {
     o: DVec3,
     inv: DVec3,
@@ -152,22 +170,6 @@ impl Slab {
     /// `[t_min, t_max]`; empty where `t0 > t1`.
     #[inline(always)]
     fn interval(&self, lo: DVec3, hi: DVec3, t_min: f64, t_max: f64) -> (f64, f64) {
-        #[inline(always)]
-        fn lt_min(a: f64, b: f64) -> f64 {
-            if a < b {
-                a
-            } else {
-                b
-            }
-        }
-        #[inline(always)]
-        fn gt_max(a: f64, b: f64) -> f64 {
-            if a > b {
-                a
-            } else {
-                b
-            }
-        }
         let a = (lo - self.o) * self.inv;
         let b = (hi - self.o) * self.inv;
         let t0 = gt_max(
@@ -182,10 +184,132 @@ impl Slab {
     }
 }
 
+#[inline(always)]
+fn lt_min<T: PartialOrd>(a: T, b: T) -> T {
+    if a < b {
+        a
+    } else {
+        b
+    }
+}
+
+#[inline(always)]
+fn gt_max<T: PartialOrd>(a: T, b: T) -> T {
+    if a > b {
+        a
+    } else {
+        b
+    }
+}
+
+/// f32's unit roundoff, `2^−24`.
+const EPS32: f64 = 1.0 / (1u64 << 24) as f64;
+
+/// The slab test in f32 against the nodes' own f32 boxes, widened to stay
+/// conservative: each axis's interval is grown by `e_k = 32·ε·(|o|∞ + M)·|1/d_k|`
+/// (`ε = 2^−24`, `M` the largest coordinate of the tree's boxes), far above the rounding
+/// of the origin, the reciprocal, the difference and the product (together under
+/// `8·ε·(|o|∞ + M)·|1/d_k|`). So the interval computed contains the exact one of the
+/// box: a box the ray enters at `t` gives an entry of at most `t`.
+struct Slab32 {
+    o: [f32; 3],
+    inv: [f32; 3],
+    e: [f32; 3],
+}
+
+impl Slab32 {
+    /// `o` in the local frame; `m` the largest absolute box coordinate.
+    fn new(o: DVec3, dir: DVec3, m: f64) -> Slab32 {
+        // The same finite stand-in for 1/0 as `Slab`, small enough for f32: products of
+        // it with the frame's coordinates (a few units, the scene being scaled into
+        // [1, 2), docs/MODEL.md §9.5) stay finite, and the widening below covers it.
+        const BIG: f64 = 1e30;
+        let inv = (DVec3::ONE / dir).map(|v| {
+            if v.is_finite() && v.abs() < BIG {
+                v
+            } else {
+                BIG.copysign(v)
+            }
+        });
+        let scale = 32.0 * EPS32 * (o.abs().max_element() + m);
+        Slab32 {
+            o: [o.x as f32, o.y as f32, o.z as f32],
+            inv: [inv.x as f32, inv.y as f32, inv.z as f32],
+            e: [
+                f32_up(scale * inv.x.abs()),
+                f32_up(scale * inv.y.abs()),
+                f32_up(scale * inv.z.abs()),
+            ],
+        }
+    }
+
+    /// A parameter interval `[t0, t1]` that contains the ray's in the box, clipped to
+    /// `[t_min, t_max]`; empty where `t0 > t1`.
+    #[inline(always)]
+    fn interval(&self, n: &Node, t_min: f32, t_max: f32) -> (f32, f32) {
+        let mut t0 = t_min;
+        let mut t1 = t_max;
+        for k in 0..3 {
+            let a = (n.lo[k] - self.o[k]) * self.inv[k];
+            let b = (n.hi[k] - self.o[k]) * self.inv[k];
+            t0 = gt_max(t0, lt_min(a, b) - self.e[k]);
+            t1 = lt_min(t1, gt_max(a, b) + self.e[k]);
+        }
+        (t0, t1)
+    }
+}
+
+/// The most primitives [`Bvh::ray_ordered`] hands to its callback at once.
+const LEAF_BATCH: usize = 64;
+
+/// The coarse test of [`Bvh::ray_ordered`]: may the ray's line pass within `reach` of a
+/// sphere of `geo`? In f32, on the local frame's coordinates: the squared distance of
+/// the centre from the line, `|f − (f·d)·d|²` with `f = c − o`, against
+/// `(r + reach + s)²·(1 + 10⁻⁵)`, where the slack `s = 64·ε·(|o| + M)` (`ε = 2^−24`, `M`
+/// the largest `|c|`) is far above the rounding of `o`, `d`, `c` and of the products
+/// (under `12·ε·(|o| + M)`), and the factor above that of the squares. So a sphere the
+/// line passes within `reach` of is never rejected; the exact f64 test decides the rest.
+struct NearLine {
+    o: [f32; 3],
+    d: [f32; 3],
+    pad: f32,
+}
+
+impl NearLine {
+    fn new(o: DVec3, dir: DVec3, reach: f64, geo_m: f64) -> NearLine {
+        let slack = 64.0 * EPS32 * (o.length() + geo_m);
+        NearLine {
+            o: [o.x as f32, o.y as f32, o.z as f32],
+            d: [dir.x as f32, dir.y as f32, dir.z as f32],
+            pad: f32_up((reach + slack) * (1.0 + 1e-6)),
+        }
+    }
+
+    #[inline(always)]
+    fn may_meet(&self, g: &[f32; 4]) -> bool {
+        let f = [g[0] - self.o[0], g[1] - self.o[1], g[2] - self.o[2]];
+        let b = f[0] * self.d[0] + f[1] * self.d[1] + f[2] * self.d[2];
+        let l = [f[0] - b * self.d[0], f[1] - b * self.d[1], f[2] - b * self.d[2]];
+        let l2 = l[0] * l[0] + l[1] * l[1] + l[2] * l[2];
+        let rr = g[3] + self.pad;
+        l2 <= rr * rr * (1.0 + 1e-5)
+    }
+}
+
 /// The BVH over a scene's spheres.
 pub struct Bvh {
-    nodes: Vec<Node>,
+    /// Node `i` is `nodes[i / 2].0[i % 2]`; the root is node 0 (node 1 is unused).
+    nodes: Vec<Pair>,
+    /// How many nodes obvhs built, for reports.
+    node_count: usize,
     prims: Vec<u32>,
+    /// Per entry of `prims`, its sphere's centre in the local frame (to the nearest f32)
+    /// and radius (rounded up): a leaf's spheres side by side, so that the ray's coarse
+    /// test reads one short run of memory, not one scattered 64-byte sphere each.
+    geo: Vec<[f32; 4]>,
+    /// The largest `|centre|` of `geo`, and the largest coordinate of any box.
+    geo_m: f64,
+    box_m: f64,
     /// Enough stack for a traversal of this tree.
     stack_depth: usize,
     /// The local frame's origin: the centre of the scene's bounding box.
@@ -212,7 +336,11 @@ impl Bvh {
         if spheres.is_empty() {
             return Bvh {
                 nodes: Vec::new(),
+                node_count: 0,
                 prims: Vec::new(),
+                geo: Vec::new(),
+                geo_m: 0.0,
+                box_m: 0.0,
                 stack_depth: 0,
                 frame: DVec3::ZERO,
                 pad: 0.0,
@@ -272,39 +400,78 @@ impl Bvh {
         // The boxes already contain their spheres exactly; the padding covers the
         // rounding of the f64 slab and distance tests, which is far smaller.
         let pad = 1e-9 * extent.max(f64::MIN_POSITIVE);
-        // Flatten: each leaf lists its spheres contiguously in `prims`.
+        // Flatten depth first: node pairs in the order a walk meets them, each leaf's
+        // spheres contiguously in `prims` (and their coarse copies in `geo`).
+        let src = &bvh.nodes;
+        let mut nodes = vec![Pair([Node::EMPTY; 2])];
         let mut prims = Vec::with_capacity(spheres.len());
-        let nodes = bvh
-            .nodes
-            .iter()
-            .map(|n| {
-                let (first, count) = if n.prim_count > 0 {
-                    let start = prims.len();
-                    let ids = &bvh.primitive_indices[n.first_index as usize..(n.first_index + n.prim_count) as usize];
-                    for &c in ids {
-                        let c = c as usize * cluster;
-                        prims.extend_from_slice(&order[c..(c + cluster).min(order.len())]);
-                    }
-                    (start as u32, (prims.len() - start) as u32)
-                } else {
-                    (n.first_index, 0)
-                };
-                Node {
-                    lo: DVec3::new(n.aabb.min.x as f64, n.aabb.min.y as f64, n.aabb.min.z as f64) - pad,
-                    hi: DVec3::new(n.aabb.max.x as f64, n.aabb.max.y as f64, n.aabb.max.z as f64) + pad,
-                    first,
-                    count,
+        let mut stack: Vec<(usize, usize)> = vec![(0, 0)];
+        while let Some((from, to)) = stack.pop() {
+            let n = &src[from];
+            let (first, count) = if n.prim_count > 0 {
+                let start = prims.len();
+                let ids = &bvh.primitive_indices[n.first_index as usize..(n.first_index + n.prim_count) as usize];
+                for &c in ids {
+                    let c = c as usize * cluster;
+                    prims.extend_from_slice(&order[c..(c + cluster).min(order.len())]);
                 }
+                (start as u32, (prims.len() - start) as u32)
+            } else {
+                let pair = nodes.len();
+                nodes.push(Pair([Node::EMPTY; 2]));
+                // Left child on top: walked (and laid out) first.
+                stack.push((n.first_index as usize + 1, 2 * pair + 1));
+                stack.push((n.first_index as usize, 2 * pair));
+                ((2 * pair) as u32, 0)
+            };
+            nodes[to / 2].0[to % 2] = Node {
+                lo: n.aabb.min.to_array(),
+                first,
+                hi: n.aabb.max.to_array(),
+                count,
+            };
+        }
+        let root = &nodes[0].0[0];
+        let box_m = (0..3)
+            .map(|k| (root.lo[k].abs() as f64).max(root.hi[k].abs() as f64))
+            .fold(0.0, f64::max);
+        let geo: Vec<[f32; 4]> = prims
+            .par_iter()
+            .map(|&i| {
+                let s = &spheres[i as usize];
+                let c = s.center - frame;
+                [c.x as f32, c.y as f32, c.z as f32, f32_up(s.radius)]
             })
             .collect();
+        let geo_m = geo
+            .iter()
+            .map(|g| DVec3::new(g[0] as f64, g[1] as f64, g[2] as f64).length())
+            .fold(0.0, f64::max);
         Bvh {
             nodes,
+            node_count: src.len(),
             prims,
+            geo,
+            geo_m,
+            box_m,
             stack_depth: bvh.max_depth + 2,
             frame,
             pad,
             bounds: Some((lo, hi)),
         }
+    }
+
+    /// Node `i`.
+    #[inline(always)]
+    fn node(&self, i: u32) -> &Node {
+        &self.nodes[(i / 2) as usize].0[(i % 2) as usize]
+    }
+
+    /// Node `i`'s box in f64, padded for the f64 tests.
+    #[inline(always)]
+    fn box64(&self, n: &Node) -> (DVec3, DVec3) {
+        let v = |a: [f32; 3]| DVec3::new(a[0] as f64, a[1] as f64, a[2] as f64);
+        (v(n.lo) - self.pad, v(n.hi) + self.pad)
     }
 
     /// The bounds of all spheres, or `None` for an empty scene.
@@ -314,22 +481,25 @@ impl Bvh {
 
     /// Number of nodes, for memory reports.
     pub fn node_count(&self) -> usize {
-        self.nodes.len()
+        self.node_count
     }
 
     /// Bytes held by the tree.
     pub fn memory_bytes(&self) -> usize {
-        self.nodes.capacity() * std::mem::size_of::<Node>() + self.prims.capacity() * 4
+        self.nodes.capacity() * std::mem::size_of::<Pair>()
+            + self.prims.capacity() * 4
+            + self.geo.capacity() * std::mem::size_of::<[f32; 4]>()
     }
 
     /// Visit every node whose box the predicate accepts (children are tested before
     /// they are pushed); call `leaf` for each primitive of an accepted leaf.
     #[inline]
     fn traverse(&self, mut accept: impl FnMut(DVec3, DVec3) -> bool, mut leaf: impl FnMut(u32)) {
-        let Some(root) = self.nodes.first() else {
+        if self.nodes.is_empty() {
             return;
-        };
-        if !accept(root.lo, root.hi) {
+        }
+        let (lo, hi) = self.box64(self.node(0));
+        if !accept(lo, hi) {
             return;
         }
         // A fixed stack for the usual tree depths, a heap one for pathological trees.
@@ -345,7 +515,7 @@ impl Bvh {
         stack[0] = 0;
         while len > 0 {
             len -= 1;
-            let n = &self.nodes[stack[len] as usize];
+            let n = self.node(stack[len]);
             if n.count > 0 {
                 let first = n.first as usize;
                 for &p in &self.prims[first..first + n.count as usize] {
@@ -354,8 +524,8 @@ impl Bvh {
                 continue;
             }
             for c in [n.first + 1, n.first] {
-                let child = &self.nodes[c as usize];
-                if accept(child.lo, child.hi) {
+                let (lo, hi) = self.box64(self.node(c));
+                if accept(lo, hi) {
                     stack[len] = c;
                     len += 1;
                 }
@@ -383,51 +553,70 @@ impl Bvh {
 
     /// Front-to-back traversal of the ray `o + t·d`, `t ≥ 0`, that stops early: the
     /// near child is visited first, and a node is skipped when its box's entry `t`
-    /// exceeds the current `limit`. `leaf` gets the spheres of each leaf reached and
-    /// returns the new limit, which may only shrink.
+    /// exceeds the current `limit`. `leaf` gets the spheres of each leaf reached (in
+    /// batches of at most [`LEAF_BATCH`]) that the ray's line may pass within `reach`
+    /// of, and returns the new limit, which may only shrink.
     ///
-    /// Every sphere whose box the ray enters at some `t ≤ L` (`L` the final limit) is
-    /// passed to `leaf`: a node skipped had its entry above the limit of its time, which
-    /// is at least `L`, and the boxes contain their spheres. Which further spheres are
-    /// passed depends on the tree, so a caller must ignore those that start beyond `L`
-    /// and make the limit a function of the spheres before it (MODEL.md §8).
-    pub fn ray_ordered(&self, origin: DVec3, dir: DVec3, limit: f64, mut leaf: impl FnMut(&[u32]) -> f64) {
-        let Some(root) = self.nodes.first() else {
+    /// Every sphere whose box the ray enters at some `t ≤ L` (`L` the final limit) and
+    /// whose ball grown by `reach` the line meets is passed to `leaf`: a node skipped had
+    /// its entry above the limit of its time, which is at least `L`; the boxes contain
+    /// their spheres; and both tests here are conservative (f32, widened well beyond
+    /// their rounding: [`Slab32`], [`Bvh::near_line`]). Which further spheres are passed
+    /// depends on the tree, so a caller must ignore those that start beyond `L` and make
+    /// the limit a function of the spheres before it (MODEL.md §8).
+    pub fn ray_ordered(&self, origin: DVec3, dir: DVec3, reach: f64, limit: f64, mut leaf: impl FnMut(&[u32]) -> f64) {
+        if self.nodes.is_empty() {
             return;
-        };
-        let slab = Slab::new(origin - self.frame, dir);
+        }
+        let o = origin - self.frame;
+        let slab = Slab32::new(o, dir, self.box_m);
+        let line = NearLine::new(o, dir, reach, self.geo_m);
         let mut limit = limit;
-        let (t0, t1) = slab.interval(root.lo, root.hi, 0.0, f64::INFINITY);
-        if t0 > t1 || t0 > limit {
+        let mut lim32 = f32_up(limit);
+        let (t0, t1) = slab.interval(self.node(0), 0.0, f32::INFINITY);
+        if t0 > t1 || t0 > lim32 {
             return;
         }
         // Entries (node, entry t); the same fixed/heap stack as `traverse`.
-        let mut small = [(0u32, 0f64); 128];
+        let mut small = [(0u32, 0f32); 128];
         let mut big = Vec::new();
-        let stack: &mut [(u32, f64)] = if self.stack_depth <= small.len() {
+        let stack: &mut [(u32, f32)] = if self.stack_depth <= small.len() {
             &mut small
         } else {
             big.resize(self.stack_depth, (0, 0.0));
             &mut big
         };
+        let mut batch = [0u32; LEAF_BATCH];
         let mut len = 1;
         stack[0] = (0, t0);
         while len > 0 {
             len -= 1;
             let (id, t_entry) = stack[len];
-            if t_entry > limit {
+            if t_entry > lim32 {
                 continue;
             }
-            let n = &self.nodes[id as usize];
+            let n = self.node(id);
             if n.count > 0 {
                 let first = n.first as usize;
-                limit = leaf(&self.prims[first..first + n.count as usize]);
+                let ids = &self.prims[first..first + n.count as usize];
+                let geo = &self.geo[first..first + n.count as usize];
+                for (ids, geo) in ids.chunks(LEAF_BATCH).zip(geo.chunks(LEAF_BATCH)) {
+                    let mut k = 0;
+                    for (&i, g) in ids.iter().zip(geo) {
+                        batch[k] = i;
+                        k += line.may_meet(g) as usize;
+                    }
+                    if k > 0 {
+                        limit = leaf(&batch[..k]);
+                        lim32 = f32_up(limit);
+                    }
+                }
                 continue;
             }
+            let pair = &self.nodes[(n.first / 2) as usize].0;
+            let (a0, a1) = slab.interval(&pair[0], 0.0, lim32);
+            let (b0, b1) = slab.interval(&pair[1], 0.0, lim32);
             let (a, b) = (n.first, n.first + 1);
-            let (na, nb) = (&self.nodes[a as usize], &self.nodes[b as usize]);
-            let (a0, a1) = slab.interval(na.lo, na.hi, 0.0, limit);
-            let (b0, b1) = slab.interval(nb.lo, nb.hi, 0.0, limit);
             let hit_a = a0 <= a1;
             let hit_b = b0 <= b1;
             // Push the far child first, so the near one is popped next.

@@ -47,10 +47,12 @@ pub(crate) fn fields(line: &[u8]) -> impl Iterator<Item = &[u8]> {
     line.split(|b| b.is_ascii_whitespace()).filter(|t| !t.is_empty())
 }
 
-/// Parse a decimal number (Rust's grammar: `1`, `-2.5e3`, `inf`, `nan`). Non-finite values
+/// Parse a decimal number (Rust's grammar: `1`, `-2.5e3`, `inf`, `nan`), correctly
+/// rounded: the same bits as `str::parse::<f64>` (fast-float2 is the algorithm std uses,
+/// read from bytes; the test below holds them to the same grammar). Non-finite values
 /// parse here and are rejected by particle validation, which names the field.
 pub(crate) fn parse_f64(tok: &[u8]) -> Option<f64> {
-    std::str::from_utf8(tok).ok()?.parse().ok()
+    fast_float2::parse(tok).ok()
 }
 
 /// Show a field in an error message, shortened.
@@ -491,6 +493,56 @@ fn unquote(f: &[u8]) -> &[u8] {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn numbers_parse_as_std_parses_them() {
+        let cases = [
+            "1",
+            "-2.5e3",
+            "1.",
+            ".5",
+            "+1",
+            "-0",
+            "0.1",
+            "123.23215387115178",
+            "4.9e-324",
+            "2.5e-324",
+            "1e-400",
+            "1e400",
+            "1.7976931348623157e308",
+            "inf",
+            "-Infinity",
+            "NaN",
+            "nan",
+            "1e",
+            "e5",
+            ".",
+            "",
+            "+",
+            "-",
+            "0x10",
+            "1_0",
+            " 1",
+            "1 ",
+            "1,5",
+            "infinit",
+            "nan(1)",
+            "1.5E+3",
+            "--1",
+            "1e+-3",
+            "١",
+            "00000000000000000000000000000000001.25",
+        ];
+        for c in cases {
+            let std: Option<f64> = c.parse().ok();
+            assert_eq!(
+                parse_f64(c.as_bytes()).map(f64::to_bits),
+                std.map(f64::to_bits),
+                "{c:?}"
+            );
+        }
+        assert_eq!(parse_f64(b"\xff1"), None);
+    }
 
     #[test]
     fn parallel_lines_keep_file_order_and_line_numbers() {

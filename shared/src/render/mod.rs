@@ -332,17 +332,21 @@ fn collect_tree(
     sc.chords.clear();
     sc.near.clear();
     sc.near_t.clear();
-    scene.bvh.ray_ordered(ray.origin, ray.dir, f64::INFINITY, |prims| {
-        for &i in prims {
-            test_sphere(scene, ray, lam_eye, i, front, sc);
-        }
-        front.settle();
-        if rules.early_exit {
-            front.cull_limit()
-        } else {
-            f64::INFINITY
-        }
-    });
+    // The tree's coarse test passes every sphere the line comes within lam_eye of: all
+    // that chord_hit can report as a chord or a near miss.
+    scene
+        .bvh
+        .ray_ordered(ray.origin, ray.dir, lam_eye, f64::INFINITY, |prims| {
+            for &i in prims {
+                test_sphere(scene, ray, lam_eye, i, front, sc);
+            }
+            front.settle();
+            if rules.early_exit {
+                front.cull_limit()
+            } else {
+                f64::INFINITY
+            }
+        });
 }
 
 /// The same from a bundle's candidates, in key order; `false` where the list ends
