@@ -4,8 +4,11 @@
 //! module that imports obvhs) over f32 boxes. The boxes are built in a local frame
 //! centred on the scene, so that a scene far from the origin keeps its f32 precision,
 //! and they are rounded *outwards*, so every box contains its sphere exactly. Traversal
-//! is our own, in f64, with a further padding: a node is culled only when the ray or
-//! region certainly misses it. Which spheres are actually hit is decided afterwards by
+//! is our own, with a further padding: in f64 for region and secondary-ray queries, in
+//! f32 for the primary walk ([`Bvh::ray_ordered`], widened well past its rounding), so
+//! a node is culled only when the ray or region certainly misses it. The primary walk
+//! also tests each leaf's spheres coarsely against the ray's line, on f32 copies that
+//! lie side by side in leaf order. Which spheres are actually hit is decided afterwards by
 //! the exact f64 test of [`crate::geometry`], so pixels never depend on the tree's
 //! layout or build preset (MODEL.md §8).
 
@@ -403,7 +406,9 @@ impl Bvh {
         // Flatten depth first: node pairs in the order a walk meets them, each leaf's
         // spheres contiguously in `prims` (and their coarse copies in `geo`).
         let src = &bvh.nodes;
-        let mut nodes = vec![Pair([Node::EMPTY; 2])];
+        // One pair for the root (and the unused node 1), one per inner node.
+        let mut nodes = Vec::with_capacity(src.len() / 2 + 1);
+        nodes.push(Pair([Node::EMPTY; 2]));
         let mut prims = Vec::with_capacity(spheres.len());
         let mut stack: Vec<(usize, usize)> = vec![(0, 0)];
         while let Some((from, to)) = stack.pop() {
@@ -779,6 +784,47 @@ mod tests {
                                 "preset {preset:?} ray {k} missed sphere {i}"
                             );
                         }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The primary walk's f32 box and line tests are conservative: with no limit it
+    /// hands on every sphere the ray hits, and every near miss within `reach`, for every
+    /// preset and clustering, axis-aligned and grazing rays included.
+    #[test]
+    fn ordered_walk_hands_on_every_hit_and_near_miss() {
+        let s = spheres(500);
+        for (preset, cluster) in BvhPreset::ALL.into_iter().flat_map(|p| [(p, 1), (p, 8)]) {
+            let bvh = Bvh::build_clustered(&s, preset, cluster);
+            let mut rays: Vec<(DVec3, DVec3)> = (0..200)
+                .map(|k| {
+                    let o = DVec3::new(-1.0, (k % 20) as f64 * 0.5, (k / 20) as f64);
+                    (o, DVec3::new(1.0, 0.013 * k as f64 % 0.3, 0.02).normalize())
+                })
+                .collect();
+            // Grazing each of some spheres along an axis, just inside and just outside.
+            for sp in s.iter().step_by(25) {
+                for f in [0.999_999, 1.000_001] {
+                    rays.push((DVec3::new(-5.0, sp.center.y + f * sp.radius, sp.center.z), DVec3::X));
+                    rays.push((DVec3::new(sp.center.x, 20.0, sp.center.z - f * sp.radius), DVec3::NEG_Y));
+                }
+            }
+            for (k, &(o, d)) in rays.iter().enumerate() {
+                let reach = 1e-7;
+                let mut got = Vec::new();
+                bvh.ray_ordered(o, d, reach, f64::INFINITY, |ids| {
+                    got.extend_from_slice(ids);
+                    f64::INFINITY
+                });
+                for (i, sp) in s.iter().enumerate() {
+                    let h = crate::geometry::chord_hit(o, d, sp.center, sp.radius, reach);
+                    if h.is_some_and(|h| h.t_out + h.err > 0.0) {
+                        assert!(
+                            got.contains(&(i as u32)),
+                            "preset {preset:?}, cluster {cluster}, ray {k}: sphere {i} not handed on"
+                        );
                     }
                 }
             }
