@@ -110,6 +110,7 @@ impl Rules {
 /// Ray by ray: the bundles of [`render_block`] give the same bits but were measured
 /// slower (docs/PERFORMANCE.md, "Issue 14: primary rays").
 pub fn render_tile(scene: &PreparedScene, settings: &RenderSettings, tile: Tile) -> TileImage {
+    scene.ready_for(settings);
     let rules = Rules::new(settings);
     let mut scratch = Scratch::default();
     let mut pixels = Vec::with_capacity(tile.pixel_count());
@@ -215,6 +216,8 @@ fn bundle_depth(scene: &PreparedScene, settings: &RenderSettings, rules: &Rules,
 /// Render tiles in parallel on the current rayon pool; results in input order.
 pub fn render_tiles(scene: &PreparedScene, settings: &RenderSettings, tiles: &[Tile]) -> Vec<TileImage> {
     use rayon::prelude::*;
+    // What a lit render reads, built once on the whole pool before the tiles start.
+    scene.ready_for(settings);
     tiles.par_iter().map(|&t| render_tile(scene, settings, t)).collect()
 }
 
@@ -329,17 +332,21 @@ fn collect_tree(
     sc.chords.clear();
     sc.near.clear();
     sc.near_t.clear();
-    scene.bvh.ray_ordered(ray.origin, ray.dir, f64::INFINITY, |prims| {
-        for &i in prims {
-            test_sphere(scene, ray, lam_eye, i, front, sc);
-        }
-        front.settle();
-        if rules.early_exit {
-            front.cull_limit()
-        } else {
-            f64::INFINITY
-        }
-    });
+    // The tree's coarse test passes every sphere the line comes within lam_eye of: all
+    // that chord_hit can report as a chord or a near miss.
+    scene
+        .bvh
+        .ray_ordered(ray.origin, ray.dir, lam_eye, f64::INFINITY, |prims| {
+            for &i in prims {
+                test_sphere(scene, ray, lam_eye, i, front, sc);
+            }
+            front.settle();
+            if rules.early_exit {
+                front.cull_limit()
+            } else {
+                f64::INFINITY
+            }
+        });
 }
 
 /// The same from a bundle's candidates, in key order; `false` where the list ends
