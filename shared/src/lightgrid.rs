@@ -14,29 +14,42 @@
 //!   begins before `x`: `d_i − r_i < |x − P|`. A sphere that contains the light is met
 //!   by every secondary ray and is kept in a list of its own.
 //!
-//! Each ball `(q_i, ρ_i)` goes to the level of cells whose size is at least its diameter
-//! (levels double in size), so it meets at most two cells per axis, and a point of the
-//! view meets one cell per level. A primary-ray segment maps to a short segment (or arc)
-//! of the view, so the candidates of all its secondary rays come from a few cells,
-//! however many spheres lie between it and the light; walking the tree along every
-//! secondary ray was the renderer's hot spot (docs/PERFORMANCE.md).
+//! The cells are 2-D in both cases. A directional light's view is its plane, and a ball
+//! `(q_i, r_i)` covers the square `q_i ± r_i`. A point light's view, the unit sphere, is
+//! mapped onto the square `[-1, 1]²` by the octahedral map ([`octahedral`]), in a frame
+//! that puts the scene's centre in the middle of a face; a cap `(q_i, α_i)` covers one
+//! box per octant it meets (one, away from the octant edges), each bounded exactly up to
+//! a padding far above its rounding. (The grid was 3-D before, cells of the unit sphere's
+//! bounding cube: a ball met up to 8 of them, 4.4 on average at 1M spheres; now 2.4,
+//! docs/PERFORMANCE.md.) Each sphere goes to the level of cells whose size is at least its
+//! box's larger side (levels double in size), so each box meets at most two cells per axis,
+//! and a point of the view one cell per level. A primary-ray segment maps to a short
+//! segment (or arc) of the view, so the candidates of all its secondary rays come from a
+//! few cells, however many spheres lie between it and the light; walking the tree along
+//! every secondary ray was the renderer's hot spot (docs/PERFORMANCE.md).
 //!
 //! Like the tree, a grid only filters, and only conservatively (every test is padded well
 //! beyond its rounding): the exact chord test decides what a ray crosses and chords are
 //! sorted by `(t, index)` (MODEL.md §8). Which spheres a list holds decides only which
 //! tangencies become break points of the quadrature, and a complete list has them all;
 //! whether a list is complete (or a grid built at all) depends on the scene alone, never
-//! on threads, tiles or machine.
+//! on threads, tiles or machine. The cells only choose which entries the filter looks at:
+//! the filter itself (a distance in the 3-D view and a depth, on the same f32 entries)
+//! did not change with the octahedral cells, so a list is the same set as before wherever
+//! neither grid overflowed.
 
-use glam::DVec3;
+mod octahedral;
+
+use glam::{DVec2, DVec3};
 use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
 use crate::bvh::{distance_to_segment, f32_down, f32_up};
 use crate::geometry::Sphere;
 use crate::model::LightKind;
+use octahedral::{cap_rects, Cap, Frame, Rect, Rects};
 
-/// Bits of each cell index in a key; the level sits above three of them.
+/// Bits of each cell index in a key; the level sits above two of them.
 const AXIS_BITS: u32 = 19;
 /// The finest cells are at least the view's extent over this, so indices fit in
 /// [`AXIS_BITS`] with room for rounding.
@@ -45,12 +58,12 @@ const FINEST_DIVISIONS: f64 = (1u64 << 18) as f64;
 const MAX_QUERY_CELLS: usize = 256;
 /// Memory the grids of one scene may take: four times its spheres' own 64 bytes each,
 /// but at least 1 GiB and at most 6 GiB. A grid is built, light by light in order, only
-/// if the most it can need (its build's sort and its entries, see
-/// [`LightGrid::max_bytes`]) fits what the grids before it left; the other lights keep
-/// walking the tree. The decision depends on the scene alone. A scene of many lights
-/// thus gets grids for the first of them (about 14 directional lights at 1M spheres),
-/// and with one light the budget admits about 37 million spheres for a directional
-/// light and 18 million for a point light.
+/// if the most it can need (its build's sort and its entries, see [`Plan::max_bytes`])
+/// fits what the grids before it left; the other lights keep walking the tree. The
+/// decision depends on the scene alone. A scene of many lights thus gets grids for the
+/// first of them (about 14 directional lights at 1M spheres), and with one light the
+/// budget admits about 37 million spheres for a directional light and, at the 2.4
+/// entries per sphere of the perf cloud, about 60 million for a point light.
 pub fn grids_budget_bytes(spheres: usize) -> usize {
     spheres.saturating_mul(4 * 64).clamp(GRIDS_BUDGET_MIN, GRIDS_BUDGET_MAX)
 }
@@ -60,6 +73,9 @@ pub const GRIDS_BUDGET_MIN: usize = 1 << 30;
 pub const GRIDS_BUDGET_MAX: usize = 6 << 30;
 /// Relative and absolute padding of the filters, far above their rounding (≈ 1e-15).
 const REL_PAD: f64 = 1e-9;
+/// A point light's query region is a cap around the arc's midpoint; wider than this
+/// (radians) it would cover much of the view: the tree's job.
+const MAX_QUERY_ANGLE: f64 = 1.2;
 
 /// How one light sees the scene.
 #[derive(Clone, Copy, Debug)]
@@ -67,8 +83,9 @@ enum View {
     /// Coordinates `((x − c)·u, (x − c)·v, 0)` with `u`, `v`, `l` orthonormal; depth
     /// `(x − c)·l` grows towards the light.
     Directional { l: DVec3, u: DVec3, v: DVec3, c: DVec3 },
-    /// Unit directions from the light; depth `|x − P|`.
-    Point { p: DVec3 },
+    /// Unit directions from the light; depth `|x − P|`. Cells in the octahedral square of
+    /// the directions in `frame`.
+    Point { p: DVec3, frame: Frame },
 }
 
 impl View {
@@ -80,7 +97,7 @@ impl View {
                 let y = x - c;
                 Some(DVec3::new(y.dot(u), y.dot(v), 0.0))
             }
-            View::Point { p } => {
+            View::Point { p, .. } => {
                 let y = x - p;
                 let len = y.length();
                 (len > 0.0).then(|| y / len)
@@ -97,7 +114,7 @@ impl View {
                 let y = s.center - c;
                 Some((DVec3::new(y.dot(u), y.dot(v), 0.0), s.radius * (1.0 + REL_PAD)))
             }
-            View::Point { p } => {
+            View::Point { p, .. } => {
                 let y = s.center - p;
                 let d = y.length();
                 if !(d > s.radius * (1.0 + REL_PAD)) {
@@ -111,6 +128,42 @@ impl View {
             }
         }
     }
+
+    /// The cells' view of the ball `(q, ρ)`: its size (the level is chosen by it) and its
+    /// boxes in the square of cells, relative to `origin`. A directional light's is the
+    /// square `q ± ρ`, a point light's the octahedral boxes of the cap of chordal radius
+    /// `f32_up(ρ)` (the filter's radius, [`Entry::rho`]), padded.
+    #[inline]
+    fn footprint(&self, q: DVec3, rho: f64, origin: DVec2) -> (f64, Rects) {
+        match *self {
+            View::Directional { .. } => {
+                let x = DVec2::new(q.x - origin.x, q.y - origin.y);
+                (
+                    2.0 * rho,
+                    Rects::one(Rect {
+                        lo: x - rho,
+                        hi: x + rho,
+                    }),
+                )
+            }
+            View::Point { frame, .. } => {
+                let cap = Cap::from_chord(f32_up(rho) as f64 * (1.0 + REL_PAD) + 1e-13);
+                let rects = point_rects(&frame, q, cap, origin);
+                let size = rects.as_slice().iter().map(Rect::size).fold(0.0, f64::max);
+                (size, rects)
+            }
+        }
+    }
+}
+
+/// The octahedral boxes (relative to `origin`) of the cap `cap` around the unit vector
+/// `q` (world directions, turned into `frame`).
+#[inline]
+fn point_rects(frame: &Frame, q: DVec3, cap: Cap, origin: DVec2) -> Rects {
+    let mut rects = Rects::default();
+    cap_rects(frame.apply(q), cap, &mut rects);
+    rects.shift(-origin);
+    rects
 }
 
 /// A sphere in a cell, as the light sees it, in f32 rounded outwards: the filter reads
@@ -134,12 +187,314 @@ struct Level {
     inv_h: f64,
 }
 
+/// Everything a grid's cells need before they are made: the view, the origins and the
+/// finest cell size, and how many entries the grid will hold at most (the budget is
+/// judged before anything large is allocated).
+struct Plan {
+    view: View,
+    /// The low corner of all balls in the 3-D view (the entries' origin), and of all
+    /// boxes in the square of cells.
+    origin: DVec3,
+    origin2: DVec2,
+    h0: f64,
+    /// Padding of the depth tests (world units) and of the f32 filter (view units).
+    depth_pad: f64,
+    q_pad: f64,
+    /// The largest `f32_up(ρ_i)`, for the angular padding of a point light's query.
+    rho_max: f64,
+    /// At most this many entries; where `countable`, a budget that this bound passes
+    /// is judged on the exact count instead ([`Plan::fits`]).
+    entry_bound: usize,
+    countable: bool,
+}
+
+impl Plan {
+    /// The view of `light` over `spheres` (world bounds `bounds`), its cells' origin and
+    /// sizes, and a bound on its entries: 4 per sphere for a directional light, 9 per
+    /// box for a point light (a cap near an octant edge has boxes in several octants, so
+    /// no small bound per sphere holds; the exact count, where the budget needs it, is
+    /// one more pass, [`Plan::fits`]).
+    fn new(spheres: &[Sphere], bounds: (DVec3, DVec3), light: &LightKind) -> Plan {
+        let (lo, hi) = bounds;
+        let scale = (hi - lo)
+            .abs()
+            .max_element()
+            .max(lo.abs().max_element())
+            .max(hi.abs().max_element());
+        let view = match *light {
+            LightKind::Directional { to_light } => {
+                let l = to_light.normalize();
+                let u = l.any_orthonormal_vector();
+                let v = l.cross(u);
+                View::Directional {
+                    l,
+                    u,
+                    v,
+                    c: (lo + hi) * 0.5,
+                }
+            }
+            LightKind::Point { position } => View::Point {
+                p: position,
+                frame: Frame::towards((lo + hi) * 0.5 - position),
+            },
+        };
+        let point = matches!(view, View::Point { .. });
+        // Pass 1: the balls' bounds and the smallest diameter (the 3-D view), and the
+        // boxes' bounds and smallest size (the square of cells).
+        #[derive(Clone, Copy)]
+        struct Acc {
+            lo: DVec3,
+            hi: DVec3,
+            min_d: f64,
+            lo2: DVec2,
+            hi2: DVec2,
+            min_size: f64,
+            rho_max: f64,
+            rects: usize,
+        }
+        let empty = Acc {
+            lo: DVec3::splat(f64::INFINITY),
+            hi: DVec3::splat(f64::NEG_INFINITY),
+            min_d: f64::INFINITY,
+            lo2: DVec2::splat(f64::INFINITY),
+            hi2: DVec2::splat(f64::NEG_INFINITY),
+            min_size: f64::INFINITY,
+            rho_max: 0.0,
+            rects: 0,
+        };
+        let merge = |a: Acc, b: Acc| Acc {
+            lo: a.lo.min(b.lo),
+            hi: a.hi.max(b.hi),
+            min_d: a.min_d.min(b.min_d),
+            lo2: a.lo2.min(b.lo2),
+            hi2: a.hi2.max(b.hi2),
+            min_size: a.min_size.min(b.min_size),
+            rho_max: a.rho_max.max(b.rho_max),
+            rects: a.rects + b.rects,
+        };
+        let acc = spheres
+            .par_iter()
+            .filter_map(|s| view.ball(s))
+            .fold(
+                || empty,
+                |a, (q, r)| {
+                    let mut b = Acc {
+                        lo: q - r,
+                        hi: q + r,
+                        min_d: 2.0 * r,
+                        rho_max: f32_up(r) as f64,
+                        ..empty
+                    };
+                    if point {
+                        let (size, rects) = view.footprint(q, r, DVec2::ZERO);
+                        b.min_size = size;
+                        b.rects = rects.as_slice().len();
+                        for x in rects.as_slice() {
+                            b.lo2 = b.lo2.min(x.lo);
+                            b.hi2 = b.hi2.max(x.hi);
+                        }
+                    }
+                    merge(a, b)
+                },
+            )
+            .reduce(|| empty, merge);
+        let (blo, bhi) = (acc.lo, acc.hi);
+        let depth_pad = REL_PAD * scale.max(f64::MIN_POSITIVE);
+        let origin = if blo.x.is_finite() { blo } else { DVec3::ZERO };
+        let extent = (bhi - blo).max_element();
+        // The cells: the plane's coordinates as before for a directional light (the
+        // same cells, bit for bit), the octahedral boxes' for a point light.
+        let (origin2, extent2, min_size) = if point {
+            let o = if acc.lo2.x.is_finite() { acc.lo2 } else { DVec2::ZERO };
+            (o, (acc.hi2 - acc.lo2).max_element(), acc.min_size)
+        } else {
+            (DVec2::new(origin.x, origin.y), extent, acc.min_d)
+        };
+        let h0 = if extent2.is_finite() && extent2 > 0.0 {
+            min_size.max(extent2 / FINEST_DIVISIONS)
+        } else {
+            1.0
+        };
+        // f32 rounding of q (2^-24 relative) and of the distance test, far exceeded.
+        // Entries hold q − origin, so their rounding scales with the grid's extent, not
+        // with |q| (a far point light sees the scene in a tiny cap of directions).
+        let q_pad = 1e-6 * extent.max(0.0) + 1e-15 * (blo.abs().max(bhi.abs())).max_element() + f64::MIN_POSITIVE;
+        Plan {
+            view,
+            origin,
+            origin2,
+            h0,
+            depth_pad,
+            q_pad,
+            rho_max: acc.rho_max,
+            entry_bound: if point {
+                // A box no larger than its cells meets at most 3 of them per axis, also
+                // with rounding.
+                acc.rects.saturating_mul(9)
+            } else {
+                // A square of side 2ρ ≤ h meets at most 2×2 cells in exact arithmetic
+                // (the bound of the 3-D grid's time, kept so the budget decides as it
+                // did).
+                spheres.len().saturating_mul(4)
+            },
+            countable: point,
+        }
+    }
+
+    /// Bytes that building the grid of `entries` entries takes at most: 40 per entry
+    /// (16 while sorting, 24 kept).
+    fn bytes(entries: usize) -> usize {
+        entries.saturating_mul(16 + std::mem::size_of::<Entry>())
+    }
+
+    /// The most memory building the grid can take: from the bound of [`Plan::new`].
+    fn max_bytes(&self) -> usize {
+        Plan::bytes(self.entry_bound)
+    }
+
+    /// Whether the grid's build fits in `left` bytes: its bound does, or else (a point
+    /// light near its budget) its exact entry count, one more pass over the spheres.
+    fn fits(&self, spheres: &[Sphere], left: usize) -> bool {
+        if self.max_bytes() <= left {
+            return true;
+        }
+        if !self.countable {
+            return false;
+        }
+        let view = self.view;
+        let entries: usize = spheres
+            .par_iter()
+            .filter_map(|s| view.ball(s))
+            .map(|(q, r)| self.cells(q, r).len)
+            .sum();
+        Plan::bytes(entries) <= left
+    }
+
+    /// The level of a box of size `d`: the first whose cells are at least that large.
+    #[inline]
+    fn level_of(&self, d: f64) -> u64 {
+        let mut k = 0u64;
+        let mut h = self.h0;
+        while h < d && k < 40 {
+            h *= 2.0;
+            k += 1;
+        }
+        k
+    }
+
+    #[inline]
+    fn inv_h(&self, k: u64) -> f64 {
+        1.0 / (self.h0 * (1u64 << k) as f64)
+    }
+
+    /// The keys of the cells the ball `(q, ρ)` is entered in, sorted and unique.
+    #[inline]
+    fn cells(&self, q: DVec3, rho: f64) -> Cells {
+        let (size, rects) = self.view.footprint(q, rho, self.origin2);
+        let k = self.level_of(size);
+        let ih = self.inv_h(k);
+        let mut out = Cells::default();
+        for r in rects.as_slice() {
+            let (xs, ys) = (cell_range(r.lo.x, r.hi.x, ih), cell_range(r.lo.y, r.hi.y, ih));
+            for ix in xs.0..=xs.1 {
+                for iy in ys.0..=ys.1 {
+                    out.push(key(k, ix, iy));
+                }
+            }
+        }
+        if rects.as_slice().len() > 1 {
+            // Boxes of neighbouring octants share the cells along their common edge.
+            out.keys[..out.len].sort_unstable();
+            let mut n = 0;
+            for i in 0..out.len {
+                if n == 0 || out.keys[i] != out.keys[n - 1] {
+                    out.keys[n] = out.keys[i];
+                    n += 1;
+                }
+            }
+            out.len = n;
+        }
+        out
+    }
+
+    /// Make the grid.
+    fn build(self, spheres: &[Sphere]) -> LightGrid {
+        let view = self.view;
+        let always: Vec<u32> = (0..spheres.len() as u32)
+            .into_par_iter()
+            .filter(|&i| view.ball(&spheres[i as usize]).is_none())
+            .collect();
+        // Pass 2: (cell key, sphere) for every cell a ball's boxes meet, sorted.
+        let mut keyed: Vec<(u64, u32)> = spheres
+            .par_iter()
+            .enumerate()
+            .filter_map(|(i, s)| view.ball(s).map(|b| (i as u32, b)))
+            .flat_map_iter(|(i, (q, r))| self.cells(q, r).into_iter().map(move |c| (c, i)))
+            .collect();
+        keyed.par_sort_unstable();
+        let mut levels: Vec<Level> = Vec::new();
+        let mut cells = FxHashMap::default();
+        let mut start = 0;
+        while start < keyed.len() {
+            let c = keyed[start].0;
+            let mut end = start;
+            while end < keyed.len() && keyed[end].0 == c {
+                end += 1;
+            }
+            cells.insert(c, (start as u32, (end - start) as u32));
+            let k = c >> (2 * AXIS_BITS);
+            if levels.last().is_none_or(|l| l.k != k) {
+                levels.push(Level {
+                    k,
+                    inv_h: self.inv_h(k),
+                });
+            }
+            start = end;
+        }
+        let origin = self.origin;
+        let entries: Vec<Entry> = keyed
+            .par_iter()
+            .map(|&(_, i)| {
+                let s = &spheres[i as usize];
+                let (q, rho) = view.ball(s).expect("only spheres with a ball have cells");
+                let depth = match view {
+                    View::Directional { l, c, .. } => f32_up((s.center - c).dot(l) + s.radius),
+                    View::Point { p, .. } => f32_down((s.center - p).length() - s.radius),
+                };
+                Entry {
+                    q: {
+                        let y = q - origin;
+                        [y.x as f32, y.y as f32, y.z as f32]
+                    },
+                    rho: f32_up(rho),
+                    depth,
+                    index: i,
+                }
+            })
+            .collect();
+        drop(keyed);
+        LightGrid {
+            view,
+            origin,
+            origin2: self.origin2,
+            depth_pad: self.depth_pad,
+            levels,
+            cells,
+            entries,
+            q_pad: self.q_pad,
+            rho_max: self.rho_max,
+            always,
+        }
+    }
+}
+
 /// The grid of one light. See the module documentation.
 pub struct LightGrid {
     view: View,
-    /// Grid origin in view coordinates (the low corner of all balls) and the padding of
-    /// the depth tests, in world units.
+    /// The entries' origin in the 3-D view (the low corner of all balls), the cells'
+    /// origin in their square, and the padding of the depth tests, in world units.
     origin: DVec3,
+    origin2: DVec2,
     depth_pad: f64,
     /// Non-empty levels, finest first.
     levels: Vec<Level>,
@@ -148,6 +503,8 @@ pub struct LightGrid {
     entries: Vec<Entry>,
     /// Padding of the f32 filter in view units: above the rounding of `Entry`.
     q_pad: f64,
+    /// The largest [`Entry::rho`].
+    rho_max: f64,
     /// Spheres that contain the point light.
     always: Vec<u32>,
 }
@@ -173,176 +530,25 @@ impl LightGrid {
         lights
             .iter()
             .map(|light| {
-                if LightGrid::max_bytes(spheres.len(), light) > left {
+                let plan = Plan::new(spheres, bounds, light);
+                if !plan.fits(spheres, left) {
                     return None;
                 }
-                let grid = LightGrid::build(spheres, bounds, light);
+                let grid = plan.build(spheres);
                 left = left.saturating_sub(grid.memory_bytes());
                 Some(grid)
             })
             .collect()
     }
 
-    /// The most memory building the grid of `light` over `n` spheres can take: 40 bytes
-    /// per entry (16 while sorting, 24 kept), and 4 entries per sphere for a directional
-    /// light (2×2 cells) or 8 for a point light (2×2×2), the most in exact arithmetic.
-    pub fn max_bytes(n: usize, light: &LightKind) -> usize {
-        let per_sphere = match light {
-            LightKind::Directional { .. } => 4,
-            LightKind::Point { .. } => 8,
-        };
-        n.saturating_mul(per_sphere)
-            .saturating_mul(16 + std::mem::size_of::<Entry>())
-    }
-
     /// Build the grid of `light` over `spheres` (world bounds `bounds`).
     pub fn build(spheres: &[Sphere], bounds: (DVec3, DVec3), light: &LightKind) -> LightGrid {
-        let (lo, hi) = bounds;
-        let scale = (hi - lo)
-            .abs()
-            .max_element()
-            .max(lo.abs().max_element())
-            .max(hi.abs().max_element());
-        let view = match *light {
-            LightKind::Directional { to_light } => {
-                let l = to_light.normalize();
-                let u = l.any_orthonormal_vector();
-                let v = l.cross(u);
-                View::Directional {
-                    l,
-                    u,
-                    v,
-                    c: (lo + hi) * 0.5,
-                }
-            }
-            LightKind::Point { position } => View::Point { p: position },
-        };
-        // A point light's view is the unit sphere, in 3-D cells; a directional light's a
-        // plane, in 2-D ones.
-        let point = matches!(view, View::Point { .. });
-        // Pass 1: the balls' bounds and the smallest diameter.
-        let (blo, bhi, min_d) = spheres
-            .par_iter()
-            .filter_map(|s| view.ball(s))
-            .fold(
-                || {
-                    (
-                        DVec3::splat(f64::INFINITY),
-                        DVec3::splat(f64::NEG_INFINITY),
-                        f64::INFINITY,
-                    )
-                },
-                |(a, b, m), (q, r)| (a.min(q - r), b.max(q + r), m.min(2.0 * r)),
-            )
-            .reduce(
-                || {
-                    (
-                        DVec3::splat(f64::INFINITY),
-                        DVec3::splat(f64::NEG_INFINITY),
-                        f64::INFINITY,
-                    )
-                },
-                |x, y| (x.0.min(y.0), x.1.max(y.1), x.2.min(y.2)),
-            );
-        let always: Vec<u32> = (0..spheres.len() as u32)
-            .into_par_iter()
-            .filter(|&i| view.ball(&spheres[i as usize]).is_none())
-            .collect();
-        let depth_pad = REL_PAD * scale.max(f64::MIN_POSITIVE);
-        let origin = if blo.x.is_finite() { blo } else { DVec3::ZERO };
-        let extent = (bhi - blo).max_element();
-        let h0 = if extent.is_finite() && extent > 0.0 {
-            min_d.max(extent / FINEST_DIVISIONS)
-        } else {
-            1.0
-        };
-        let level_of = |d: f64| -> u64 {
-            let mut k = 0u64;
-            let mut h = h0;
-            while h < d && k < 40 {
-                h *= 2.0;
-                k += 1;
-            }
-            k
-        };
-        let inv_h = |k: u64| 1.0 / (h0 * (1u64 << k) as f64);
-        // Pass 2: (cell key, sphere) for every cell a ball meets, sorted.
-        let mut keyed: Vec<(u64, u32)> = spheres
-            .par_iter()
-            .enumerate()
-            .filter_map(|(i, s)| view.ball(s).map(|b| (i as u32, b)))
-            .flat_map_iter(|(i, (q, r))| {
-                let k = level_of(2.0 * r);
-                let ih = inv_h(k);
-                let mut out = Cells::default();
-                let range = |x: f64| cell_range(x - r, x + r, ih);
-                let (xs, ys) = (range(q.x - origin.x), range(q.y - origin.y));
-                let zs = if point { range(q.z - origin.z) } else { (0, 0) };
-                for ix in xs.0..=xs.1 {
-                    for iy in ys.0..=ys.1 {
-                        for iz in zs.0..=zs.1 {
-                            if point && !meets_unit_sphere([ix, iy, iz], origin, ih) {
-                                continue;
-                            }
-                            out.push(key(k, ix, iy, iz));
-                        }
-                    }
-                }
-                out.into_iter().map(move |c| (c, i))
-            })
-            .collect();
-        keyed.par_sort_unstable();
-        let mut levels: Vec<Level> = Vec::new();
-        let mut cells = FxHashMap::default();
-        let mut start = 0;
-        while start < keyed.len() {
-            let c = keyed[start].0;
-            let mut end = start;
-            while end < keyed.len() && keyed[end].0 == c {
-                end += 1;
-            }
-            cells.insert(c, (start as u32, (end - start) as u32));
-            let k = c >> (3 * AXIS_BITS);
-            if levels.last().is_none_or(|l| l.k != k) {
-                levels.push(Level { k, inv_h: inv_h(k) });
-            }
-            start = end;
-        }
-        let entries: Vec<Entry> = keyed
-            .par_iter()
-            .map(|&(_, i)| {
-                let s = &spheres[i as usize];
-                let (q, rho) = view.ball(s).expect("only spheres with a ball have cells");
-                let depth = match view {
-                    View::Directional { l, c, .. } => f32_up((s.center - c).dot(l) + s.radius),
-                    View::Point { p } => f32_down((s.center - p).length() - s.radius),
-                };
-                Entry {
-                    q: {
-                        let y = q - origin;
-                        [y.x as f32, y.y as f32, y.z as f32]
-                    },
-                    rho: f32_up(rho),
-                    depth,
-                    index: i,
-                }
-            })
-            .collect();
-        drop(keyed);
-        // f32 rounding of q (2^-24 relative) and of the distance test, far exceeded.
-        // Entries hold q − origin, so their rounding scales with the grid's extent, not
-        // with |q| (a far point light sees the scene in a tiny cap of directions).
-        let q_pad = 1e-6 * extent.max(0.0) + 1e-15 * (blo.abs().max(bhi.abs())).max_element() + f64::MIN_POSITIVE;
-        LightGrid {
-            view,
-            origin,
-            depth_pad,
-            levels,
-            cells,
-            entries,
-            q_pad,
-            always,
-        }
+        Plan::new(spheres, bounds, light).build(spheres)
+    }
+
+    /// How many (cell, sphere) entries the grid holds.
+    pub fn entry_count(&self) -> usize {
+        self.entries.len()
     }
 
     /// Bytes held by the grid.
@@ -358,16 +564,24 @@ impl LightGrid {
         let (Some(qa), Some(qb)) = (self.view.q(a), self.view.q(b)) else {
             return Err(Overflow);
         };
-        // The region of the view the segment maps to, a slack for the filter, and the
-        // depth test.
-        let (slack, depth) = match self.view {
+        // The region of the view the segment maps to (boxes in the square of cells), a
+        // slack for the filter, and the depth test.
+        let (rects, slack, depth) = match self.view {
             View::Directional { l, c, .. } => {
                 // A segment maps to a segment; depths along l are linear, the lowest at
                 // an end.
                 let low = (a - c).dot(l).min((b - c).dot(l)) - self.depth_pad;
-                (0.0, Depth::Beyond { low })
+                let (pa, pb) = (
+                    DVec2::new(qa.x - self.origin.x, qa.y - self.origin.y),
+                    DVec2::new(qb.x - self.origin.x, qb.y - self.origin.y),
+                );
+                let rect = Rect {
+                    lo: pa.min(pb),
+                    hi: pa.max(pb),
+                };
+                (Rects::one(rect), 0.0, Depth::Beyond { low })
             }
-            View::Point { p } => {
+            View::Point { p, frame } => {
                 // A segment not through P maps to the minor arc between qa and qb, which
                 // lies within the sagitta 1 − √(1 − c²/4) ≤ c²/4 of the chord.
                 if distance_to_segment(p, a, b) <= REL_PAD * (b - a).length() {
@@ -375,28 +589,43 @@ impl LightGrid {
                 }
                 let c2 = (qa - qb).length_squared();
                 let high = (a - p).length().max((b - p).length()) + self.depth_pad;
-                (c2 * 0.25 * (1.0 + REL_PAD) + 1e-12, Depth::Before { high })
+                let slack = c2 * 0.25 * (1.0 + REL_PAD) + 1e-12;
+                (
+                    self.arc_rects(&frame, qa, qb, c2, slack)?,
+                    slack,
+                    Depth::Before { high },
+                )
             }
         };
         let (qa, qb) = (qa - self.origin, qb - self.origin);
-        let lo = qa.min(qb) - slack;
-        let hi = qa.max(qb) + slack;
-        let is3 = matches!(self.view, View::Point { .. });
+        let rects = rects.as_slice();
+        let mut ranges = [((0u64, 0u64), (0u64, 0u64)); 8];
         let mut visited = 0usize;
         for lv in &self.levels {
-            let (xs, ys) = (cell_range(lo.x, hi.x, lv.inv_h), cell_range(lo.y, hi.y, lv.inv_h));
-            let zs = if is3 { cell_range(lo.z, hi.z, lv.inv_h) } else { (0, 0) };
-            visited += ((xs.1 - xs.0 + 1) * (ys.1 - ys.0 + 1) * (zs.1 - zs.0 + 1)) as usize;
-            if visited > MAX_QUERY_CELLS {
-                return Err(Overflow);
+            for (r, range) in rects.iter().zip(ranges.iter_mut()) {
+                *range = (
+                    cell_range(r.lo.x, r.hi.x, lv.inv_h),
+                    cell_range(r.lo.y, r.hi.y, lv.inv_h),
+                );
             }
-            for ix in xs.0..=xs.1 {
-                for iy in ys.0..=ys.1 {
-                    for iz in zs.0..=zs.1 {
-                        let Some(&(s0, n)) = self.cells.get(&key(lv.k, ix, iy, iz)) else {
+            let ranges = &ranges[..rects.len()];
+            for (n, &(xs, ys)) in ranges.iter().enumerate() {
+                visited += ((xs.1 - xs.0 + 1) * (ys.1 - ys.0 + 1)) as usize;
+                if visited > MAX_QUERY_CELLS {
+                    return Err(Overflow);
+                }
+                for ix in xs.0..=xs.1 {
+                    for iy in ys.0..=ys.1 {
+                        // A cell on the edge between two octants' boxes is read once.
+                        let seen =
+                            |&(x, y): &((u64, u64), (u64, u64))| x.0 <= ix && ix <= x.1 && y.0 <= iy && iy <= y.1;
+                        if ranges[..n].iter().any(seen) {
+                            continue;
+                        }
+                        let Some(&(s0, len)) = self.cells.get(&key(lv.k, ix, iy)) else {
                             continue;
                         };
-                        for e in &self.entries[s0 as usize..(s0 + n) as usize] {
+                        for e in &self.entries[s0 as usize..(s0 + len) as usize] {
                             let q = DVec3::new(e.q[0] as f64, e.q[1] as f64, e.q[2] as f64);
                             if depth.keeps(e.depth as f64)
                                 && distance_to_segment(q, qa, qb) <= e.rho as f64 + slack + self.q_pad
@@ -418,6 +647,39 @@ impl LightGrid {
             return Err(Overflow);
         }
         Ok(())
+    }
+
+    /// The boxes (relative to the cells' origin) that hold every entry the filter of a
+    /// point light's query from `qa` to `qb` (`c2 = |qa − qb|²`, the filter's `slack`)
+    /// can keep.
+    ///
+    /// The filter keeps entry `i` where the chord `[qa, qb]` passes within
+    /// `ρ_i + slack + q_pad` of its (f32) `q_i`. Every point of the chord lies within the
+    /// sagitta (`≤ slack`) of the arc, and the f32 `q_i` within `q_pad` of the exact one,
+    /// so some point `z` of the arc lies within chord `ρ_i + δ` of `q_i`, with
+    /// `δ = 2·slack + 3·q_pad` (and a margin for the distance's rounding): at an angle
+    /// `∠(q_i, z) ≤ 2 asin((ρ_i + δ)/2) ≤ α_i + Δ`, `Δ = δ/√(1 − ((ρ_max + δ)/2)²)` (the
+    /// derivative of `2 asin(x/2)` at its largest), `α_i = 2 asin(ρ_i/2)` the angle of
+    /// the cap the entry's cells cover. The cap's point nearest `z` is then within `Δ`
+    /// of the arc, so within the cap of half-angle `θ/2 + Δ` around the arc's midpoint
+    /// (`θ = 2 asin(c/2)` the arc's angle): the boxes of that cap and the entry's share
+    /// the cell of that point's image.
+    fn arc_rects(&self, frame: &Frame, qa: DVec3, qb: DVec3, c2: f64, slack: f64) -> Result<Rects, Overflow> {
+        let delta = 2.0 * slack + 3.0 * self.q_pad + 1e-12;
+        let x = 0.5 * (self.rho_max + delta);
+        if x >= 0.95 {
+            return Err(Overflow);
+        }
+        let pad = delta / ((1.0 - x) * (1.0 + x)).sqrt() * (1.0 + REL_PAD);
+        let Some(mid) = (qa + qb).try_normalize() else {
+            return Err(Overflow);
+        };
+        let half = libm::asin((0.5 * c2.sqrt()).min(1.0));
+        let alpha = half * (1.0 + REL_PAD) + pad + 1e-13;
+        if alpha >= MAX_QUERY_ANGLE {
+            return Err(Overflow);
+        }
+        Ok(point_rects(frame, mid, Cap::from_angle(alpha), self.origin2))
     }
 }
 
@@ -449,31 +711,26 @@ fn cell_range(lo: f64, hi: f64, inv_h: f64) -> (u64, u64) {
 }
 
 #[inline]
-fn key(k: u64, ix: u64, iy: u64, iz: u64) -> u64 {
-    (k << (3 * AXIS_BITS)) | (ix << (2 * AXIS_BITS)) | (iy << AXIS_BITS) | iz
+fn key(k: u64, ix: u64, iy: u64) -> u64 {
+    (k << (2 * AXIS_BITS)) | (ix << AXIS_BITS) | iy
 }
 
-/// Whether the cell `idx` of size `1/inv_h` (origin `origin`) may hold points of the
-/// unit sphere (padded): the nearest point of its box is inside and the farthest outside.
-fn meets_unit_sphere(idx: [u64; 3], origin: DVec3, inv_h: f64) -> bool {
-    let h = 1.0 / inv_h;
-    let lo = origin + DVec3::new(idx[0] as f64, idx[1] as f64, idx[2] as f64) * h;
-    let hi = lo + h;
-    let near = DVec3::ZERO.clamp(lo, hi).length();
-    let far = lo.abs().max(hi.abs()).length();
-    near <= 1.0 + 1e-6 && far >= 1.0 - 1e-6
-}
-
-/// The cells of one ball. A ball's diameter is at most its level's cell size `h`, so its
-/// extent spans `2r/h ≤ 1` cell widths, plus rounding: at most 3 cells per axis (2 in
-/// exact arithmetic), 27 in all.
-#[derive(Default)]
+/// The cells of one ball. A box's larger side is at most its level's cell size `h`, so
+/// it spans `≤ 1` cell width per axis, plus rounding: at most 3 cells per axis (2 in
+/// exact arithmetic), 9 per box, and a cap has at most one box per octant.
 struct Cells {
-    keys: [u64; 27],
+    keys: [u64; 72],
     len: usize,
 }
 
+impl Default for Cells {
+    fn default() -> Cells {
+        Cells { keys: [0; 72], len: 0 }
+    }
+}
+
 impl Cells {
+    #[inline]
     fn push(&mut self, k: u64) {
         self.keys[self.len] = k;
         self.len += 1;
@@ -489,6 +746,17 @@ impl Cells {
 mod tests {
     use super::*;
     use crate::geometry::chord;
+
+    /// A deterministic xorshift stream in `[0, 1)`.
+    pub(super) fn lcg(seed: u64) -> impl FnMut() -> f64 {
+        let mut x = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+        move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 11) as f64 / (1u64 << 53) as f64
+        }
+    }
 
     /// A deterministic cloud of spheres of mixed sizes.
     fn cloud(n: usize) -> Vec<Sphere> {
@@ -584,6 +852,170 @@ mod tests {
         check(&tiny, far, DVec3::ZERO, DVec3::new(0.01, 0.0, 0.0));
     }
 
+    /// What the filter of [`LightGrid::segment_candidates`] keeps when it reads every
+    /// entry, not only those of the cells it visits: the list a query must return.
+    fn filter_everything(grid: &LightGrid, a: DVec3, b: DVec3) -> Vec<u32> {
+        let (qa, qb) = (grid.view.q(a).unwrap(), grid.view.q(b).unwrap());
+        let View::Point { p, .. } = grid.view else {
+            panic!("a point light's grid")
+        };
+        let slack = (qa - qb).length_squared() * 0.25 * (1.0 + REL_PAD) + 1e-12;
+        let high = (a - p).length().max((b - p).length()) + grid.depth_pad;
+        let (qa, qb) = (qa - grid.origin, qb - grid.origin);
+        let mut out: Vec<u32> = grid
+            .entries
+            .iter()
+            .filter(|e| {
+                let q = DVec3::new(e.q[0] as f64, e.q[1] as f64, e.q[2] as f64);
+                (e.depth as f64) < high && distance_to_segment(q, qa, qb) <= e.rho as f64 + slack + grid.q_pad
+            })
+            .map(|e| e.index)
+            .chain(grid.always.iter().copied())
+            .collect();
+        out.sort_unstable();
+        out.dedup();
+        out
+    }
+
+    /// Spheres seen by a point light near the octahedral map's edges, vertices and
+    /// poles (in the grid's frame), where a cap falls into several octants and the lower
+    /// half's pieces lie far apart in the square: every query's list is exactly what its
+    /// filter keeps reading all entries, and holds every sphere its rays cross.
+    #[test]
+    fn point_lists_are_complete_at_octant_edges_and_poles() {
+        let mut r = lcg(21);
+        let p = DVec3::new(0.3, -0.2, 0.1);
+        // The frame the grid will choose: the scene's bounds are fixed by two far
+        // spheres, so the centre of the bounds, and the frame, are known in advance.
+        let anchors = [DVec3::splat(-3.0) + p, DVec3::splat(3.0) + p];
+        let frame = Frame::towards((anchors[0] + anchors[1]) * 0.5 - p);
+        let mut specials = Vec::new();
+        for x in [-1.0, 0.0, 1.0] {
+            for y in [-1.0, 0.0, 1.0] {
+                for z in [-1.0, 0.0, 1.0] {
+                    if x != 0.0 || y != 0.0 || z != 0.0 {
+                        specials.push(DVec3::new(x, y, z).normalize());
+                    }
+                }
+            }
+        }
+        let near = |r: &mut dyn FnMut() -> f64, k: usize, jitter: f64| -> DVec3 {
+            let j = DVec3::new(r() - 0.5, r() - 0.5, r() - 0.5) * jitter;
+            frame.unapply((specials[k % specials.len()] + j).normalize())
+        };
+        let mut spheres: Vec<Sphere> = anchors
+            .iter()
+            .map(|&c| Sphere {
+                center: c,
+                radius: 0.01,
+                sigma: 1.0,
+                color: [1.0; 3],
+            })
+            .collect();
+        for k in 0..4000 {
+            let jitter = [1e-7, 1e-4, 1e-2, 0.2][k % 4];
+            let dist = 0.2 + 2.5 * r();
+            let radius: f64 = [1e-4, 3e-3, 0.03, 0.15][(k / 4) % 4];
+            let radius = radius.min(0.9 * dist);
+            spheres.push(Sphere {
+                center: p + near(&mut r, k, jitter) * dist,
+                radius,
+                sigma: 1.0,
+                color: [1.0; 3],
+            });
+        }
+        let light = LightKind::Point { position: p };
+        let grid = LightGrid::build(&spheres, bounds(&spheres), &light);
+        assert!(matches!(grid.view, View::Point { .. }));
+        let mut ids = Vec::new();
+        let mut listed = 0;
+        for k in 0..3000 {
+            let dist = 0.3 + 2.5 * r();
+            let a = p + near(&mut r, k, [1e-8, 1e-5, 1e-3, 0.05][k % 4]) * dist;
+            let len = [0.0, 1e-4, 1e-3, 0.05][(k / 4) % 4];
+            let b = a + DVec3::new(r() - 0.5, r() - 0.5, r() - 0.5) * len;
+            if grid.segment_candidates(a, b, 100_000, &mut ids).is_ok() {
+                listed += usize::from(len <= 1e-3);
+                assert_eq!(ids, filter_everything(&grid, a, b), "query {k} from {a} to {b}");
+                if k % 20 == 0 {
+                    check(&spheres, light, a, b);
+                }
+            }
+        }
+        // Arcs of 0.05 over cells of the smallest caps' size (1e-4) pass the cells a
+        // query may visit; the shorter ones, like a primary ray's pieces, have lists.
+        assert!(listed >= 2000, "only {listed} of 2250 short queries had a list");
+    }
+
+    /// Tiny spheres (caps far below the finest cells, `extent/2^18`, so the filter's
+    /// padding is a good part of a cell) and queries just outside them, where the
+    /// filter still keeps them: the query's region must reach their cells, across
+    /// octant edges too. Without the angular padding of [`LightGrid::arc_rects`] the
+    /// queries miss spheres (the first one already, with this seed).
+    #[test]
+    fn point_queries_reach_every_sphere_their_filter_keeps() {
+        let mut r = lcg(5);
+        let p = DVec3::ZERO;
+        let mut spheres: Vec<Sphere> = [DVec3::new(-3.0, -3.0, -3.0), DVec3::new(3.0, 3.5, 3.0)]
+            .iter()
+            .map(|&c| Sphere {
+                center: c,
+                radius: 0.01,
+                sigma: 1.0,
+                color: [1.0; 3],
+            })
+            .collect();
+        let frame = Frame::towards(DVec3::new(0.0, 0.25, 0.0));
+        for k in 0..2000 {
+            // Near the frame's octant edges and vertices, or anywhere.
+            let e = [
+                DVec3::new(1.0, 0.0, 0.0),
+                DVec3::new(1.0, 1.0, 0.0),
+                DVec3::new(0.0, -1.0, 1.0),
+                DVec3::new(r() - 0.5, r() - 0.5, r() - 0.5),
+            ][k % 4];
+            let jitter = DVec3::new(r() - 0.5, r() - 0.5, r() - 0.5) * 1e-5;
+            let dir = frame.unapply((e.normalize() + jitter).normalize());
+            spheres.push(Sphere {
+                center: p + dir * (1.0 + r()),
+                radius: 1e-9,
+                sigma: 1.0,
+                color: [1.0; 3],
+            });
+        }
+        let light = LightKind::Point { position: p };
+        let grid = LightGrid::build(&spheres, bounds(&spheres), &light);
+        let View::Point { frame: grid_frame, .. } = grid.view else {
+            panic!("a point light's grid")
+        };
+        assert!((grid_frame.apply(DVec3::Y) - frame.apply(DVec3::Y)).length() < 1e-12);
+        let mut ids = Vec::new();
+        let mut tried = 0;
+        for (i, s) in spheres.iter().enumerate().skip(2) {
+            let e = grid
+                .entries
+                .iter()
+                .find(|e| e.index == i as u32)
+                .expect("every sphere has entries");
+            let qe = DVec3::new(e.q[0] as f64, e.q[1] as f64, e.q[2] as f64) + grid.origin;
+            let (u, v) = qe.normalize().any_orthonormal_pair();
+            for m in 0..4 {
+                let phi = r() * std::f64::consts::TAU;
+                let off = e.rho as f64 + [0.5, 0.8, 0.95, 0.99][m] * grid.q_pad;
+                let z = (qe + (u * phi.cos() + v * phi.sin()) * off).normalize();
+                let x = p + z * ((s.center - p).length() + 1.0);
+                if !filter_everything(&grid, x, x).contains(&(i as u32)) {
+                    continue;
+                }
+                tried += 1;
+                grid.segment_candidates(x, x, 100_000, &mut ids)
+                    .expect("a point has a list");
+                assert!(ids.contains(&(i as u32)), "sphere {i} missed from {x}");
+            }
+        }
+        assert!(tried > 4000, "only {tried} queries tested");
+    }
+
     #[test]
     fn a_sphere_around_the_light_is_always_a_candidate() {
         let mut s = cloud(200);
@@ -617,17 +1049,22 @@ mod tests {
         assert!(all.iter().all(|g| g.is_some()));
         // Room for the first directional grid only: the point light's grid would need
         // more than is left, and the lights after it are judged on what is left.
-        let first = LightGrid::max_bytes(s.len(), &lights[0]);
+        let need = |light: &LightKind| Plan::new(&s, bounds(&s), light).max_bytes();
+        let first = need(&lights[0]);
         let some = LightGrid::build_within(&s, bounds(&s), &lights, first);
         assert!(some[0].is_some() && some[1].is_none());
         let used = some[0].as_ref().unwrap().memory_bytes();
-        assert_eq!(
-            some[2].is_some(),
-            LightGrid::max_bytes(s.len(), &lights[2]) <= first - used
-        );
+        assert_eq!(some[2].is_some(), need(&lights[2]) <= first - used);
         assert!(LightGrid::build_within(&s, bounds(&s), &lights, 0)
             .iter()
             .all(|g| g.is_none()));
+        // A point light's grid, where its bound (9 entries per box) does not fit, is
+        // judged on its exact entries.
+        let point = [lights[1]];
+        let exact = Plan::bytes(LightGrid::build(&s, bounds(&s), &point[0]).entry_count());
+        assert!(exact < need(&point[0]));
+        assert!(LightGrid::build_within(&s, bounds(&s), &point, exact)[0].is_some());
+        assert!(LightGrid::build_within(&s, bounds(&s), &point, exact - 1)[0].is_none());
         // The scene's budget: four times its spheres, within [1 GiB, 6 GiB].
         assert_eq!(grids_budget_bytes(1000), GRIDS_BUDGET_MIN);
         assert_eq!(grids_budget_bytes(10_000_000), 2_560_000_000);
