@@ -20,7 +20,7 @@
 //! that puts the scene's centre in the middle of a face; a cap `(q_i, α_i)` covers one
 //! box per octant it meets (one, away from the octant edges), each bounded exactly up to
 //! a padding far above its rounding. (The grid was 3-D before, cells of the unit sphere's
-//! bounding cube: a ball met up to 8 of them, 4.4 on average at 1M spheres; now 2.4,
+//! bounding cube: a ball met up to 8 of them, 4.4 on average at 1M spheres; now 2.9,
 //! docs/PERFORMANCE.md.) Each sphere goes to the level of cells whose size is at least its
 //! box's larger side (levels double in size), so each box meets at most two cells per axis,
 //! and a point of the view one cell per level. A primary-ray segment maps to a short
@@ -58,12 +58,13 @@ const FINEST_DIVISIONS: f64 = (1u64 << 18) as f64;
 const MAX_QUERY_CELLS: usize = 256;
 /// Memory the grids of one scene may take: four times its spheres' own 64 bytes each,
 /// but at least 1 GiB and at most 6 GiB. A grid is built, light by light in order, only
-/// if the most it can need (its build's sort and its entries, see [`Plan::max_bytes`])
-/// fits what the grids before it left; the other lights keep walking the tree. The
+/// if the most it can need (its build's sort and its entries: a bound, or for a point
+/// light whose bound does not fit, its exact count; `Plan::fits`) fits what the grids
+/// before it left; the other lights keep walking the tree. The
 /// decision depends on the scene alone. A scene of many lights thus gets grids for the
 /// first of them (about 14 directional lights at 1M spheres), and with one light the
-/// budget admits about 37 million spheres for a directional light and, at the 2.4
-/// entries per sphere of the perf cloud, about 60 million for a point light.
+/// budget admits about 37 million spheres for a directional light and, at the 2.9
+/// entries per sphere of the perf cloud, about 55 million for a point light.
 pub fn grids_budget_bytes(spheres: usize) -> usize {
     spheres.saturating_mul(4 * 64).clamp(GRIDS_BUDGET_MIN, GRIDS_BUDGET_MAX)
 }
