@@ -6,9 +6,6 @@
 //! stops a ray at the first opaque particle (§5), and [`simple_radiance`] evaluates the
 //! closed form of §2 over the pieces.
 
-use std::cmp::Reverse;
-use std::collections::BinaryHeap;
-
 use crate::geometry::{Sphere, U};
 
 /// A chord of sphere `index` along a ray: `t ∈ [t_in, t_out]`.
@@ -98,6 +95,7 @@ impl ActiveSums {
         self.err = 0.0;
     }
 
+    #[inline(always)]
     fn apply(&mut self, s: &Sphere, ext: bool, sign: f64) {
         let before = self.sigma;
         self.sigma += sign * s.sigma;
@@ -114,6 +112,7 @@ impl ActiveSums {
         self.err += f64::EPSILON * before.max(self.sigma);
     }
 
+    #[inline(always)]
     fn enter(&mut self, pos: usize, s: &Sphere, ext: bool) {
         self.members.push(pos);
         self.alive[pos] = true;
@@ -121,6 +120,7 @@ impl ActiveSums {
         self.apply(s, ext, 1.0);
     }
 
+    #[inline(always)]
     fn leave(&mut self, pos: usize, s: &Sphere, ext: bool) {
         self.alive[pos] = false;
         self.alive_count -= 1;
@@ -132,6 +132,7 @@ impl ActiveSums {
     }
 
     /// The piece values, recomputing the sums if rounding may have built up.
+    #[inline(always)]
     fn piece(&mut self, t0: f64, t1: f64, chords: &[Chord], spheres: &[Sphere]) -> Piece {
         if self.err > 1e-10 * self.sigma || self.alive_count == 1 {
             let alive = &self.alive;
@@ -184,30 +185,29 @@ impl ActiveSums {
 }
 
 /// Turns chords (sorted by `(t_in, index)`, clipped to the ray's interval, none
-/// opaque) into pieces of constant medium. Reusable scratch space.
+/// opaque, as [`clip_and_cut_between`] leaves them) into pieces of constant medium.
+/// Reusable scratch space.
+///
+/// The exits are taken in the order of `(t_out, index, position)`: a chord's exit comes
+/// after its own entry (`t_out > t_in`), and every chord that ends by the current point
+/// has entered before it, so sorting all exits once gives the same events, in the same
+/// order, as a priority queue of the chords entered so far, and the same sums bit for
+/// bit, at a fraction of the cost for the few dozen chords of a secondary ray.
 #[derive(Default)]
 pub struct Sweep {
     sums: ActiveSums,
-    exits: BinaryHeap<Reverse<(OrdF64, u32, usize)>>,
-}
-
-#[derive(Clone, Copy, PartialEq)]
-struct OrdF64(f64);
-impl Eq for OrdF64 {}
-impl PartialOrd for OrdF64 {
-    fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
-        Some(self.cmp(o))
-    }
-}
-impl Ord for OrdF64 {
-    fn cmp(&self, o: &Self) -> std::cmp::Ordering {
-        self.0.total_cmp(&o.0)
-    }
+    exits: Vec<(f64, u32, u32)>,
 }
 
 impl Sweep {
     /// Append the pieces of positive length and non-zero `σ` to `out`, in order.
     pub fn pieces(&mut self, chords: &[Chord], spheres: &[Sphere], out: &mut Vec<Piece>) {
+        self.for_each_piece(chords, spheres, |p| out.push(*p));
+    }
+
+    /// Call `f` with each piece of positive length and non-zero `σ`, in order: the
+    /// pieces [`Sweep::pieces`] appends, without storing them.
+    pub fn for_each_piece(&mut self, chords: &[Chord], spheres: &[Sphere], mut f: impl FnMut(&Piece)) {
         // Chords that do not overlap are their own pieces: the common case, without the
         // event queue. The values are the ones the general sweep computes for a single
         // particle, bit for bit.
@@ -215,7 +215,7 @@ impl Sweep {
             for c in chords {
                 let s = &spheres[c.index as usize];
                 if s.sigma > 0.0 {
-                    out.push(Piece {
+                    f(&Piece {
                         t0: c.t_in,
                         t1: c.t_out,
                         sigma: s.sigma,
@@ -229,16 +229,33 @@ impl Sweep {
             }
             return;
         }
+        let Some(first) = chords.first() else {
+            return;
+        };
         self.sums.reset(chords.len());
         self.exits.clear();
-        let mut next = 0;
-        let mut t_cur = match chords.first() {
-            Some(c) => c.t_in,
-            None => return,
-        };
+        // A chord of no length (which clipping never leaves) has no piece: it is skipped,
+        // so every exit comes after its entry.
+        let real = |c: &Chord| c.t_in < c.t_out;
+        self.exits.extend(
+            chords
+                .iter()
+                .enumerate()
+                .filter(|(_, c)| real(c))
+                .map(|(pos, c)| (c.t_out, c.index, pos as u32)),
+        );
+        let key =
+            |a: &(f64, u32, u32), b: &(f64, u32, u32)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2));
+        if self.exits.len() <= 32 {
+            insertion_sort(&mut self.exits, key);
+        } else {
+            self.exits.sort_unstable_by(key);
+        }
+        let (mut next, mut gone) = (0, 0);
+        let mut t_cur = first.t_in;
         loop {
             let t_entry = chords.get(next).map(|c| c.t_in);
-            let t_exit = self.exits.peek().map(|e| e.0 .0 .0);
+            let t_exit = self.exits.get(gone).map(|e| e.0);
             let t_next = match (t_entry, t_exit) {
                 (None, None) => break,
                 (Some(a), None) => a,
@@ -248,27 +265,41 @@ impl Sweep {
             if t_next > t_cur && self.sums.alive_count > 0 {
                 let p = self.sums.piece(t_cur, t_next, chords, spheres);
                 if p.sigma > 0.0 {
-                    out.push(p);
+                    f(&p);
                 }
             }
             t_cur = t_next;
-            while let Some(Reverse((OrdF64(t), _, pos))) = self.exits.peek().copied() {
+            while let Some(&(t, _, pos)) = self.exits.get(gone) {
                 if t > t_cur {
                     break;
                 }
-                self.exits.pop();
-                let c = &chords[pos];
-                self.sums.leave(pos, &spheres[c.index as usize], c.ext);
+                gone += 1;
+                let c = &chords[pos as usize];
+                self.sums.leave(pos as usize, &spheres[c.index as usize], c.ext);
             }
             while let Some(c) = chords.get(next) {
                 if c.t_in > t_cur {
                     break;
                 }
-                self.sums.enter(next, &spheres[c.index as usize], c.ext);
-                self.exits.push(Reverse((OrdF64(c.t_out), c.index, next)));
+                if real(c) {
+                    self.sums.enter(next, &spheres[c.index as usize], c.ext);
+                }
                 next += 1;
             }
         }
+    }
+}
+
+/// Sort a short slice in place (stable; the keys here are unique anyway).
+fn insertion_sort<T: Copy>(v: &mut [T], less: impl Fn(&T, &T) -> std::cmp::Ordering) {
+    for i in 1..v.len() {
+        let x = v[i];
+        let mut j = i;
+        while j > 0 && less(&x, &v[j - 1]) == std::cmp::Ordering::Less {
+            v[j] = v[j - 1];
+            j -= 1;
+        }
+        v[j] = x;
     }
 }
 
@@ -408,25 +439,33 @@ impl Radiance {
     /// A piece of optical depth `od` and colour `color`.
     #[inline]
     pub fn add(&mut self, od: f64, color: [f64; 3]) {
+        self.add_theta(-libm::expm1(-od), color);
+    }
+
+    /// A piece of the sweep, with its sums' error: `σ_k` off by `rel_err` moves the
+    /// optical depth by `rel_err·σ_k·Δ_k`, the colour by `2·rel_err·L_scale`.
+    ///
+    /// One `expm1` per piece: the colour term's `Θ_k` is the one [`Radiance::add`] uses.
+    #[inline]
+    pub fn add_piece(&mut self, p: &Piece) {
+        let od = p.sigma * p.len;
         let theta = -libm::expm1(-od);
+        if p.rel_err > 0.0 {
+            self.g += self.t * (p.rel_err * od).min(1.0);
+            self.c += self.t * theta * 2.0 * p.rel_err;
+        }
+        self.add_theta(theta, p.color);
+    }
+
+    /// [`Radiance::add`] with `Θ = −expm1(−od)` already computed.
+    #[inline(always)]
+    fn add_theta(&mut self, theta: f64, color: [f64; 3]) {
         let w = self.t * theta;
         for c in 0..3 {
             self.l[c] += w * color[c];
         }
         self.t *= 1.0 - theta;
         self.n += 1;
-    }
-
-    /// A piece of the sweep, with its sums' error: `σ_k` off by `rel_err` moves the
-    /// optical depth by `rel_err·σ_k·Δ_k`, the colour by `2·rel_err·L_scale`.
-    #[inline]
-    pub fn add_piece(&mut self, p: &Piece) {
-        if p.rel_err > 0.0 {
-            let od = p.sigma * p.len;
-            self.g += self.t * (p.rel_err * od).min(1.0);
-            self.c += self.t * -libm::expm1(-od) * 2.0 * p.rel_err;
-        }
-        self.add(p.sigma * p.len, p.color);
     }
 
     #[inline]
@@ -507,6 +546,125 @@ mod tests {
         let mut general = Vec::new();
         Sweep::default().pieces(&all, &spheres3, &mut general);
         assert_eq!(&general[..2], &fast[..]);
+    }
+
+    /// The sweep as it was before issue 14 (a priority queue of the entered chords'
+    /// exits), kept here as the reference the sorted-exit sweep must match bit for bit.
+    fn heap_sweep(chords: &[Chord], spheres: &[Sphere]) -> Vec<Piece> {
+        use std::cmp::Reverse;
+        use std::collections::BinaryHeap;
+        let mut out = Vec::new();
+        let mut sums = ActiveSums::default();
+        sums.reset(chords.len());
+        // Every t here is ≥ 0, where the bits order as the values.
+        let key = |t: f64| t.to_bits();
+        let mut exits: BinaryHeap<Reverse<(u64, u32, usize)>> = BinaryHeap::new();
+        let mut next = 0;
+        let Some(first) = chords.first() else {
+            return out;
+        };
+        let mut t_cur = first.t_in;
+        loop {
+            let t_entry = chords.get(next).map(|c| c.t_in);
+            let t_exit = exits.peek().map(|e| chords[e.0 .2].t_out);
+            let t_next = match (t_entry, t_exit) {
+                (None, None) => break,
+                (Some(a), None) => a,
+                (None, Some(b)) => b,
+                (Some(a), Some(b)) => a.min(b),
+            };
+            if t_next > t_cur && sums.alive_count > 0 {
+                let p = sums.piece(t_cur, t_next, chords, spheres);
+                if p.sigma > 0.0 {
+                    out.push(p);
+                }
+            }
+            t_cur = t_next;
+            while let Some(Reverse((_, _, pos))) = exits.peek().copied() {
+                if chords[pos].t_out > t_cur {
+                    break;
+                }
+                exits.pop();
+                sums.leave(pos, &spheres[chords[pos].index as usize], chords[pos].ext);
+            }
+            while let Some(c) = chords.get(next) {
+                if c.t_in > t_cur {
+                    break;
+                }
+                sums.enter(next, &spheres[c.index as usize], c.ext);
+                exits.push(Reverse((key(c.t_out), c.index, next)));
+                next += 1;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn sorted_exits_give_the_heap_sweeps_pieces_bit_for_bit() {
+        // Random overlapping chords on a coarse grid of end points (so that entries and
+        // exits tie, with each other and among themselves), a few with huge σ next to small
+        // ones (the sums' recomputation), extended or not.
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = |n: u64| {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 33) % n
+        };
+        for case in 0..2000 {
+            let n = 1 + next(40) as usize;
+            let spheres: Vec<Sphere> = (0..n)
+                .map(|_| {
+                    let sigma = match next(10) {
+                        0 => 1e12,
+                        1 => 0.0,
+                        _ => 0.1 + next(1000) as f64 / 100.0,
+                    };
+                    let col = [
+                        next(256) as f64 / 255.0,
+                        next(256) as f64 / 255.0,
+                        next(256) as f64 / 255.0,
+                    ];
+                    sphere([0.0; 3], 1.0, sigma, col)
+                })
+                .collect();
+            let mut chords: Vec<Chord> = (0..n)
+                .map(|i| {
+                    let a = next(64) as f64 / 8.0;
+                    let len = (1 + next(48)) as f64 / 8.0;
+                    ch(a, a + len, i as u32, next(3) > 0)
+                })
+                .collect();
+            sort_chords(&mut chords);
+            let mut fast = Vec::new();
+            Sweep::default().pieces(&chords, &spheres, &mut fast);
+            let reference = heap_sweep(&chords, &spheres);
+            assert_eq!(fast.len(), reference.len(), "case {case}");
+            for (a, b) in fast.iter().zip(&reference) {
+                // Bit for bit (PartialEq on f64 would also accept −0 for 0).
+                let bits = |p: &Piece| {
+                    let mut v = vec![p.t0, p.t1, p.sigma, p.sigma_ext, p.len, p.rel_err];
+                    v.extend(p.emit_simple);
+                    v.extend(p.color);
+                    v.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+                };
+                assert_eq!(bits(a), bits(b), "case {case}: {a:?} vs {b:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn chords_of_no_length_are_skipped() {
+        let spheres = [
+            sphere([0.0; 3], 1.0, 1.0, [1.0; 3]),
+            sphere([0.0; 3], 1.0, 2.0, [0.5; 3]),
+        ];
+        let chords = [ch(0.0, 2.0, 0, true), ch(1.0, 1.0, 1, true)];
+        let mut out = Vec::new();
+        Sweep::default().pieces(&chords, &spheres, &mut out);
+        assert_eq!(out.len(), 2);
+        assert_eq!((out[0].t0, out[0].t1, out[1].t0, out[1].t1), (0.0, 1.0, 1.0, 2.0));
+        assert!(out.iter().all(|p| p.sigma == 1.0));
     }
 
     #[test]

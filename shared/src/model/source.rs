@@ -6,7 +6,7 @@
 use glam::DVec3;
 
 use super::candidates::LightCandidates;
-use super::medium::{clip_and_cut_between, mean_color, Chord, Piece, Radiance, Sweep};
+use super::medium::{clip_and_cut_between, mean_color, Chord, Radiance, Sweep};
 use crate::bvh::Bvh;
 use crate::geometry::{chord_hit, Sphere, U};
 use crate::lightgrid::LightGrid;
@@ -77,7 +77,6 @@ pub const REBASE_RATIO: f64 = 4096.0;
 pub struct SourceScratch {
     pub(crate) chords: Vec<Chord>,
     pub(crate) opaque: Vec<Chord>,
-    pub(crate) pieces: Vec<Piece>,
     pub(crate) sweep: Sweep,
     /// `(t_out, σ·len)` of a listed ray's chords, to find where it may stop.
     pub(crate) depth: Vec<(f64, f64)>,
@@ -276,11 +275,7 @@ impl SourceScene<'_> {
                     }
                 }
             } else {
-                s.pieces.clear();
-                s.sweep.pieces(&s.chords, spheres, &mut s.pieces);
-                for p in &s.pieces {
-                    acc.add_piece(p);
-                }
+                s.sweep.for_each_piece(&s.chords, spheres, |p| acc.add_piece(p));
             }
             if hit.is_some() {
                 // The opaque entry may be off by its chord's error: the medium in front
