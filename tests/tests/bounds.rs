@@ -289,4 +289,4 @@ fn golden_image_hash() {
     assert_eq!(img.hash().to_hex().as_str(), GOLDEN, "the image bits changed");
 }
 
-const GOLDEN: &str = "b372428247ecf61d536b77b9728e49653a42c5b8672847ae5f3d2ca3835d0586";
+const GOLDEN: &str = "09ecea6c2d1f1b471f7000f384a5792d00e79399bf3216d37dca4adde3879b23";

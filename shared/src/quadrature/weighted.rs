@@ -14,10 +14,13 @@
 //!    [`LazyIntegrand::expand`]: candidate lists and tangencies, no evaluation), each
 //!    sub-interval unevaluated;
 //! 2. an unevaluated interval: applies the `first` Gauss–Kronrod pair (G3/K7: a piece of
-//!    moderate weight rarely needs more), and keeps whichever of the
-//!    rule's value (error `KRONROD_SAFETY·|K − G|`, capped by the proven `width·range`,
-//!    plus the evaluations' own error bounds) and the midpoint has the smaller bound;
-//! 3. an evaluated interval: bisects it and applies `pair` (the accuracy's) to both halves.
+//!    moderate weight rarely needs more), or `pair` (the accuracy's) at once where its
+//!    proven error is at least [`DIRECT_SHARE`] times the whole allowance (G3/K7 would
+//!    rarely do there, and its 7 evaluations would be spent before a bisection anyway),
+//!    and keeps whichever of the rule's value (error `KRONROD_SAFETY·|K − G|`, capped by
+//!    the proven `width·range`, plus the evaluations' own error bounds) and the midpoint
+//!    has the smaller bound;
+//! 3. an evaluated interval: bisects it and applies `pair` to both halves.
 //!
 //! Pieces of low weight thus take no evaluation (a piece whose worst case fits takes
 //! none), pieces of moderate weight one pass over the sub-intervals that matter, heavy
@@ -62,6 +65,19 @@ pub struct Outcome {
 
 /// The most intervals one ray may use; past it the bound is what it is (still a bound).
 pub const MAX_INTERVALS: usize = 20_000;
+
+/// An unevaluated sub-interval whose proven (midpoint) error is at least this many times
+/// the whole allowance gets `pair` at once instead of `first`.
+///
+/// Only the choice of rule depends on it, never whether a bound holds: every rule's
+/// result goes through the same estimate, cap and comparison with the midpoint. The
+/// value is measured (docs/PERFORMANCE.md, issue 9): on the 1M one-light target, G3/K7
+/// left a fresh sub-interval to be bisected (7 + 30 evaluations) for 4 % of those at
+/// 16–32 times the allowance, 39 % at 64–128 times, 66 % at 128–256 and 83 % above,
+/// while one G7/K15 pass (15) mostly suffices there. Thresholds of 32, 64 and 128 gave
+/// 116, 112 and 120 evaluations per pixel on that target (159 without), and 52.0k,
+/// 51.5k and 52.5k secondary rays on a grid of the protein's pixels (56.7k without).
+pub const DIRECT_SHARE: f64 = 64.0;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum State {
@@ -200,8 +216,9 @@ pub fn weighted(
                 }
             }
             State::Fresh => {
+                let rule = if top.err >= DIRECT_SHARE * allowed { pair } else { first };
                 let new = apply_pair(
-                    first,
+                    rule,
                     &s.maps[iv.map as usize],
                     &iv,
                     0.0,
@@ -398,6 +415,42 @@ mod tests {
             // so at most the other two items' passes and bisections are spent.
             assert!(f.evals.is_multiple_of(15) && f.evals > 0);
         }
+    }
+
+    #[test]
+    fn a_heavy_fresh_interval_gets_the_full_pair_at_once() {
+        // One item of width 1, range 1: its midpoint error is 0.5.
+        let items = [Item {
+            scale: 1.0,
+            wa: 0.0,
+            wb: 1.0,
+        }];
+        let run = |allowed: f64| {
+            let mut f = Poly {
+                items: items.to_vec(),
+                p: 3,
+                evals: 0,
+            };
+            let mut s = WeightedScratch::default();
+            let out = weighted(
+                &KronrodPair::gk7(),
+                &KronrodPair::gk15(),
+                &items,
+                allowed,
+                [0.0; 3],
+                [1.0; 3],
+                1.0,
+                &mut f,
+                &mut s,
+            );
+            let e = (out.value[0] - exact(&items, 3)).abs();
+            assert!(e <= out.err + 1e-15, "allowed {allowed}: error {e} > bound {}", out.err);
+            f.evals
+        };
+        // 0.5 is below DIRECT_SHARE times the allowance: G3/K7 (exact for w³) suffices.
+        assert_eq!(run(0.4), 7);
+        // 0.5 is above it: one G7/K15 pass, no G3/K7 first.
+        assert_eq!(run(0.5 / DIRECT_SHARE), 15);
     }
 
     #[test]
