@@ -100,6 +100,34 @@ pub struct LitScratch {
     pub(crate) weighted: WeightedScratch,
 }
 
+/// [`SourceScene::secondary_chords`] for one candidate `i`: its chord into `out` where it
+/// meets `(s_a, s_b)`, its error (and a near miss's) into `g`.
+#[inline(always)]
+fn secondary_test(
+    spheres: &[Sphere],
+    i: u32,
+    x: DVec3,
+    l: DVec3,
+    (s_a, s_b): (f64, f64),
+    lam0: f64,
+    out: &mut Vec<Chord>,
+    g: &mut f64,
+) {
+    let s = &spheres[i as usize];
+    if let Some(h) = chord_hit(x, l, s.center, s.radius, lam0) {
+        // Moving one end by err changes the optical depth by σ·err at most; an opaque
+        // chord's entry is counted where the ray stops, its near miss as a whole range
+        // (min(1, ∞) = 1).
+        let counts = !(h.half > 0.0 && s.is_opaque());
+        if counts && h.t_out + h.err > s_a && h.t_in - h.err < s_b {
+            *g += (2.0 * s.sigma * h.err).min(1.0);
+        }
+        if h.half > 0.0 && h.t_out > s_a && h.t_in < s_b {
+            out.push(Chord::from_hit(&h, i, true));
+        }
+    }
+}
+
 impl SourceScene<'_> {
     /// Collect the chords of the secondary ray `x + s·l` that meet `s ∈ (s_a, s_b)`, a
     /// segment of its length (`0 ≤ s_a < s_b ≤ d`), from `cands` (or the tree), leaving
@@ -119,27 +147,20 @@ impl SourceScene<'_> {
     ) {
         out.clear();
         let spheres = self.spheres;
-        let mut test = |i: u32| {
-            if Some(i) == skip {
-                return;
-            }
-            let s = &spheres[i as usize];
-            if let Some(h) = chord_hit(x, l, s.center, s.radius, lam0) {
-                // Moving one end by err changes the optical depth by σ·err at most; an
-                // opaque chord's entry is counted where the ray stops, its near miss as a
-                // whole range (min(1, ∞) = 1).
-                let counts = !(h.half > 0.0 && s.is_opaque());
-                if counts && h.t_out + h.err > s_a && h.t_in - h.err < s_b {
-                    *g += (2.0 * s.sigma * h.err).min(1.0);
-                }
-                if h.half > 0.0 && h.t_out > s_a && h.t_in < s_b {
-                    out.push(Chord::from_hit(&h, i, true));
-                }
-            }
-        };
         match cands.list() {
-            Some(ids) => ids.iter().for_each(|&i| test(i)),
-            None => self.bvh.ray_candidates_between(x, l, s_a, s_b, test),
+            // The common case, a loop of its own so that the test is inlined into it.
+            Some(ids) => {
+                for &i in ids {
+                    if Some(i) != skip {
+                        secondary_test(spheres, i, x, l, (s_a, s_b), lam0, out, g);
+                    }
+                }
+            }
+            None => self.bvh.ray_candidates_between(x, l, s_a, s_b, |i| {
+                if Some(i) != skip {
+                    secondary_test(spheres, i, x, l, (s_a, s_b), lam0, out, g);
+                }
+            }),
         }
     }
 
@@ -201,12 +222,17 @@ impl SourceScene<'_> {
             // rare: one comparison otherwise.
             let (mut d_lo, mut d_hi) = (s_a, s_b);
             let first = s.chords.iter().map(|c| c.t_in).fold(f64::INFINITY, f64::min);
-            let smallest = s
-                .chords
-                .iter()
-                .map(|c| spheres[c.index as usize].radius)
-                .fold(f64::INFINITY, f64::min);
-            if first > 0.0 && first.is_finite() && first > REBASE_RATIO * smallest {
+            // The radii only where the first chord starts ahead of x (a ray from inside a
+            // sphere never rebases).
+            if first > 0.0
+                && first.is_finite()
+                && first
+                    > REBASE_RATIO
+                        * s.chords
+                            .iter()
+                            .map(|c| spheres[c.index as usize].radius)
+                            .fold(f64::INFINITY, f64::min)
+            {
                 let x2 = DVec3::new(
                     libm::fma(first, l.x, x.x),
                     libm::fma(first, l.y, x.y),
@@ -237,16 +263,19 @@ impl SourceScene<'_> {
             // first dozen decide L_j (docs/MODEL.md §9.2).
             if listed && self.walk_stop > 0.0 && s.chords.len() > 4 {
                 let need = -libm::log(self.walk_stop);
-                s.depth.clear();
-                let mut sum = 0.0;
-                for c in &s.chords {
-                    let sp = &spheres[c.index as usize];
-                    if c.t_in >= d_lo && !sp.is_opaque() {
-                        s.depth.push((c.t_out, sp.sigma * c.len));
-                        sum += sp.sigma * c.len;
-                    }
-                }
+                let counted = |c: &Chord| c.t_in >= d_lo && !spheres[c.index as usize].is_opaque();
+                let depth = |c: &Chord| spheres[c.index as usize].sigma * c.len;
+                // The whole depth first: the list by exit only where the ray may stop.
+                let sum = s
+                    .chords
+                    .iter()
+                    .filter(|c| counted(c))
+                    .map(depth)
+                    .fold(0.0, |a, b| a + b);
                 if sum > need {
+                    s.depth.clear();
+                    s.depth
+                        .extend(s.chords.iter().filter(|c| counted(c)).map(|c| (c.t_out, depth(c))));
                     s.depth
                         .sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
                     let mut tau = 0.0;
