@@ -20,8 +20,10 @@
 //!    of `(tA − B)² = sin²α |t n − e|²`, `B = e·q` (the half-spaces `(t n − e)·v ≥ 0` that
 //!    contain `C` are those whose normal is within `π/2 − α` of `q`):
 //!
-//!        t²(A² − 3s²) − 2t(AB − s² n·e) + (B² − s²) = 0,   s = sin α,
-//!        discriminant/4 = s² (|(n × e) × q|² − 2s²)        (no cancellation).
+//!    ```text
+//!    t²(A² − 3s²) − 2t(AB − s² n·e) + (B² − s²) = 0,   s = sin α,
+//!    discriminant/4 = s² (|(n × e) × q|² − 2s²)        (no cancellation).
+//!    ```
 //!
 //!    Otherwise (also for `α ≥ π/2`, where the cone is not convex) the whole quadrant
 //!    `a, b ∈ [0, 1]·sign` bounds it.
