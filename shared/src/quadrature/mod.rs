@@ -86,6 +86,13 @@ pub struct KronrodPair {
 }
 
 impl KronrodPair {
+    /// G3/K7, built once for the whole process: the lit integral asks for it on every
+    /// primary ray, and building it costs three allocations and the weights' expansion.
+    pub fn gk7_shared() -> &'static KronrodPair {
+        static PAIR: std::sync::OnceLock<KronrodPair> = std::sync::OnceLock::new();
+        PAIR.get_or_init(KronrodPair::gk7)
+    }
+
     /// G3/K7: 7 evaluations, for tolerances of 1e-5 and looser.
     pub fn gk7() -> KronrodPair {
         // The Kronrod extension of the 3-point Gauss rule on [-1, 1]: nodes ±x0, ±x1,

@@ -154,7 +154,7 @@ pub(super) fn integrate_extended(
         f.lit.used = 0;
         // 88 % of the budget E for the quadrature (MODEL.md §6; 1 % is the primary ray's early stop, §9.7).
         let r = weighted(
-            &KronrodPair::gk7(),
+            KronrodPair::gk7_shared(),
             &rules.kronrod,
             &items,
             0.88 * budget,
