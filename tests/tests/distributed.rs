@@ -713,11 +713,14 @@ fn a_faulty_worker_is_caught_by_a_worker_on_another_host_and_excluded() {
         &["--source-addr", "127.0.0.2"],
     );
     let mut g = worker_with(&c.addr, "good", &[], &["--source-addr", "127.0.0.3"]);
-    c.proc.stderr.wait_for("disagree on tile 5");
-    // The faulty host is excluded; another worker finishes its share.
+    // A third host, connected from the start: once the faulty host is excluded, the two
+    // good ones finish its share. (Started only after the disagreement, it could find the
+    // job already finished by `good` and the coordinator gone.)
     let mut g2 = worker_with(&c.addr, "good-2", &[], &["--source-addr", "127.0.0.4"]);
+    c.proc.stderr.wait_for("disagree on tile 5");
     assert!(c.proc.wait(), "{}", c.proc.stderr.text());
-    assert!(g.wait() && g2.wait());
+    assert!(g.wait(), "{}", g.stderr.text());
+    assert!(g2.wait(), "{}", g2.stderr.text());
     assert!(!f.wait(), "the faulty worker is refused");
     f.stderr.wait_for("excluded");
     let m = manifest_of(&out);

@@ -571,6 +571,8 @@ async fn serve_until_done(
     let mut progress_tick = tokio::time::interval(Duration::from_millis(200));
     progress_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut next_id: WorkerId = 1;
+    // The shutdown signal came while only the coordinator's own work was left.
+    let mut draining = false;
     loop {
         {
             let st = shared.lock();
@@ -582,12 +584,19 @@ async fn serve_until_done(
             }
         }
         tokio::select! {
-            _ = &mut shutdown => {
-                // Workers may see the job complete (and exit) a moment before we do.
-                if shared.lock().finished() {
+            _ = &mut shutdown, if !draining => {
+                // Workers see the job complete (and exit) once every tile is committed,
+                // which can be before the last frames are written (an animation): that
+                // is the coordinator's own work, so finish it rather than lose it. The
+                // ticker below wakes the loop until it is done.
+                let st = shared.lock();
+                if st.finished() {
                     return Ok(());
                 }
-                bail!("interrupted");
+                if !st.sched.is_complete() {
+                    bail!("interrupted");
+                }
+                draining = true;
             }
             _ = shared.changed.notified() => {}
             _ = progress_tick.tick(), if shared.progress.is_some() => {
