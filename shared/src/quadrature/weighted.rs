@@ -363,6 +363,28 @@ mod tests {
         }
     }
 
+    /// `Σ scale·∫ w^p` over `items` (values in [0, 1]) with `first` on fresh intervals and
+    /// G7/K15 after: the outcome and the evaluations it spent.
+    fn integrate_poly(first: &KronrodPair, items: &[Item], p: i32, allowed: f64) -> (Outcome, u32) {
+        let mut f = Poly {
+            items: items.to_vec(),
+            p,
+            evals: 0,
+        };
+        let out = weighted(
+            first,
+            &KronrodPair::gk15(),
+            items,
+            allowed,
+            [0.0; 3],
+            [1.0; 3],
+            1.0,
+            &mut f,
+            &mut WeightedScratch::default(),
+        );
+        (out, f.evals)
+    }
+
     fn exact(items: &[Item], p: i32) -> f64 {
         let q = (p + 1) as f64;
         items
@@ -391,29 +413,13 @@ mod tests {
             },
         ];
         for allowed in [1e-2, 1e-4, 1e-8] {
-            let mut f = Poly {
-                items: items.clone(),
-                p: 7,
-                evals: 0,
-            };
-            let mut s = WeightedScratch::default();
-            let out = weighted(
-                &KronrodPair::gk15(),
-                &KronrodPair::gk15(),
-                &items,
-                allowed,
-                [0.0; 3],
-                [1.0; 3],
-                1.0,
-                &mut f,
-                &mut s,
-            );
+            let (out, evals) = integrate_poly(&KronrodPair::gk15(), &items, 7, allowed);
             let e = (out.value[0] - exact(&items, 7)).abs();
             assert!(e <= out.err, "allowed {allowed}: error {e} > bound {}", out.err);
             assert!(out.err <= allowed, "allowed {allowed}: bound {}", out.err);
             // The 1e-9-wide item's worst case fits every budget here: never evaluated,
             // so at most the other two items' passes and bisections are spent.
-            assert!(f.evals.is_multiple_of(15) && f.evals > 0);
+            assert!(evals.is_multiple_of(15) && evals > 0);
         }
     }
 
@@ -426,26 +432,10 @@ mod tests {
             wb: 1.0,
         }];
         let run = |allowed: f64| {
-            let mut f = Poly {
-                items: items.to_vec(),
-                p: 3,
-                evals: 0,
-            };
-            let mut s = WeightedScratch::default();
-            let out = weighted(
-                &KronrodPair::gk7(),
-                &KronrodPair::gk15(),
-                &items,
-                allowed,
-                [0.0; 3],
-                [1.0; 3],
-                1.0,
-                &mut f,
-                &mut s,
-            );
+            let (out, evals) = integrate_poly(&KronrodPair::gk7(), &items, 3, allowed);
             let e = (out.value[0] - exact(&items, 3)).abs();
             assert!(e <= out.err + 1e-15, "allowed {allowed}: error {e} > bound {}", out.err);
-            f.evals
+            evals
         };
         // 0.5 is below DIRECT_SHARE times the allowance: G3/K7 (exact for w³) suffices.
         assert_eq!(run(0.4), 7);
