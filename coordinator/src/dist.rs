@@ -8,7 +8,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use kugel_protocol::{client_handshake, hex, AuthKey, CoordMsg, Role, WorkerMsg, MAX_FRAME};
 use kugel_shared::bvh::BvhPreset;
 use kugel_shared::content::CHUNK_SIZE;
-use kugel_shared::scene_source::scan;
+use kugel_shared::scene_source::{scan, SceneScan};
 use kugel_shared::settings::{Accuracy, RenderSettings};
 use tokio::net::TcpListener;
 
@@ -18,7 +18,7 @@ use crate::dist_frames;
 use crate::journal::Journal;
 use crate::manifest::{manifest_path, Manifest};
 use crate::serve::{self, FrameOutput, Job, JobSpec, Timing};
-use kugel_shared::animation::FrameSelection;
+use kugel_shared::animation::{FrameScene, FrameSelection};
 
 /// Set up logging to stderr (`RUST_LOG` overrides the level, default `info`).
 pub fn init_logging() {
@@ -176,6 +176,25 @@ pub fn run_serve(args: &ServeArgs) -> Result<()> {
         scene.files.total_bytes() as f64 / 1e6,
         scene.content_hash.to_hex()
     );
+    check_output_dir(&output)?;
+    let key = AuthKey::load(args.net.token_file.as_deref()).map_err(|e| anyhow!(e))?;
+    let spec = serve_spec(args, scene, scene_path, &output, &key, Vec::new(), Vec::new())?;
+    serve_and_write(spec, key, &args.net, args.verify_threads)
+}
+
+/// The job `kugel serve` runs, a still or an animation: the scene's settings with
+/// `--accuracy` over them, the journal (`--journal`, else beside the output: `OUT.journal`
+/// for a still, the animation's default; none with `--no-journal`), absolute paths, and
+/// the verification and network options.
+fn serve_spec(
+    args: &ServeArgs,
+    scene: SceneScan,
+    scene_path: &Path,
+    output: &Path,
+    key: &AuthKey,
+    frames: Vec<FrameScene>,
+    frame_outputs: Vec<FrameOutput>,
+) -> Result<JobSpec> {
     let mut settings = RenderSettings::from_spec(&scene.render);
     if let Some(a) = args.accuracy {
         settings.accuracy = a;
@@ -183,17 +202,16 @@ pub fn run_serve(args: &ServeArgs) -> Result<()> {
             settings.tolerance = a.tolerance();
         }
     }
-    check_output_dir(&output)?;
-    let key = AuthKey::load(args.net.token_file.as_deref()).map_err(|e| anyhow!(e))?;
     let journal = match (&args.journal, args.no_journal) {
         (_, true) => None,
         (Some(j), false) => Some(j.clone()),
-        (None, false) => Some(output.with_extension("journal")),
+        (None, false) if frames.is_empty() => Some(output.with_extension("journal")),
+        (None, false) => Some(dist_frames::default_journal(output)),
     };
-    let spec = JobSpec {
+    Ok(JobSpec {
         scene,
-        scene_path: Some(std::fs::canonicalize(scene_path).unwrap_or_else(|_| scene_path.clone())),
-        output: std::path::absolute(&output).unwrap_or_else(|_| output.clone()),
+        scene_path: Some(std::fs::canonicalize(scene_path).unwrap_or_else(|_| scene_path.to_owned())),
+        output: std::path::absolute(output).unwrap_or_else(|_| output.to_owned()),
         settings,
         bvh: args.bvh,
         tile_size: args.tile_size,
@@ -204,10 +222,9 @@ pub fn run_serve(args: &ServeArgs) -> Result<()> {
         journal_key: key.journal_key(),
         timing: args.net.timing()?,
         max_frame: MAX_FRAME,
-        frames: Vec::new(),
-        frame_outputs: Vec::new(),
-    };
-    serve_and_write(spec, key, &args.net, args.verify_threads)
+        frames,
+        frame_outputs,
+    })
 }
 
 /// `kugel serve --frames`: the animation as one job ([`crate::dist_frames`]).
@@ -226,42 +243,15 @@ fn run_serve_frames(args: &ServeArgs, scene_path: &Path, output: &Path, sel: Fra
         t0.elapsed().as_secs_f64(),
         job.scan.content_hash.to_hex()
     );
-    let mut settings = RenderSettings::from_spec(&job.scan.render);
-    if let Some(a) = args.accuracy {
-        settings.accuracy = a;
-        if job.scan.render.tolerance.is_none() {
-            settings.tolerance = a.tolerance();
-        }
-    }
     let key = AuthKey::load(args.net.token_file.as_deref()).map_err(|e| anyhow!(e))?;
-    let journal = match (&args.journal, args.no_journal) {
-        (_, true) => None,
-        (Some(j), false) => Some(j.clone()),
-        (None, false) => Some(dist_frames::default_journal(output)),
-    };
-    let spec = JobSpec {
-        scene: job.scan,
-        scene_path: Some(std::fs::canonicalize(scene_path).unwrap_or_else(|_| scene_path.to_owned())),
-        output: std::path::absolute(output).unwrap_or_else(|_| output.to_owned()),
-        settings,
-        bvh: args.bvh,
-        tile_size: args.tile_size,
-        verify_fraction: args.verify_fraction,
-        verify_local: args.verify_local,
-        verify_seed: args.verify_seed,
-        journal,
-        journal_key: key.journal_key(),
-        timing: args.net.timing()?,
-        max_frame: MAX_FRAME,
-        frames: job.frames,
-        frame_outputs: frame_outputs
-            .into_iter()
-            .map(|o| FrameOutput {
-                exr: std::path::absolute(&o.exr).unwrap_or(o.exr),
-                png: o.png.map(|p| std::path::absolute(&p).unwrap_or(p)),
-            })
-            .collect(),
-    };
+    let frame_outputs = frame_outputs
+        .into_iter()
+        .map(|o| FrameOutput {
+            exr: std::path::absolute(&o.exr).unwrap_or(o.exr),
+            png: o.png.map(|p| std::path::absolute(&p).unwrap_or(p)),
+        })
+        .collect();
+    let spec = serve_spec(args, job.scan, scene_path, output, &key, job.frames, frame_outputs)?;
     serve_and_write(spec, key, &args.net, args.verify_threads)
 }
 
