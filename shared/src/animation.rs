@@ -14,17 +14,15 @@
 //! needs one read of each animated file per frame before the first render; give
 //! `color_range` to skip it.
 
-use std::collections::BTreeMap;
 use std::fmt;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
-use crate::content::FileDigest;
 use crate::formats::{self, BatchSink, FileInfo, FrameSeek, ParticleSetSpec};
 use crate::scene::{ContentHasher, LengthRange, SceneError, SceneHead};
-use crate::scene_source::{SceneFileEntry, SceneFiles};
+use crate::scene_source::{FileList, SceneFiles};
 use crate::Scene;
 
 /// Which frames to render: `--frames A..B` (inclusive), `A..B:STEP`, `N`, or `all`.
@@ -417,37 +415,23 @@ impl Animation {
         };
         let abs = std::path::absolute(&self.origin).map_err(io(&self.origin))?;
         let abs_base = abs.parent().unwrap_or(Path::new("/")).to_owned();
-        let mut files = vec![SceneFileEntry {
-            name: self.origin.display().to_string(),
-            path: abs,
-            digest: FileDigest::of_bytes(self.text.as_bytes(), chunk_size),
-        }];
-        let mut index: BTreeMap<PathBuf, u32> = BTreeMap::new();
+        let mut files = FileList::new(&self.origin, abs, self.text.as_bytes(), chunk_size);
         let mut sets = Vec::with_capacity(self.sets.len());
         for set in &self.sets {
             let (file, abs_file) = (self.base_dir.join(&set.file), abs_base.join(&set.file));
-            let k = match index.get(&abs_file) {
-                Some(&k) => k,
-                None => {
-                    let digest = FileDigest::of_file(&file, chunk_size).map_err(|source| SceneError::Format {
-                        path: self.origin.clone(),
-                        source: formats::FormatError::Io {
-                            path: file.clone(),
-                            source,
-                        },
-                    })?;
-                    files.push(SceneFileEntry {
-                        name: file.display().to_string(),
-                        path: abs_file.clone(),
-                        digest,
-                    });
-                    index.insert(abs_file, files.len() as u32 - 1);
-                    files.len() as u32 - 1
-                }
-            };
+            let k = files.add(&file, abs_file).map_err(|source| SceneError::Format {
+                path: self.origin.clone(),
+                source: formats::FormatError::Io {
+                    path: file.clone(),
+                    source,
+                },
+            })?;
             sets.push(k);
         }
-        Ok(SceneFiles { files, sets })
+        Ok(SceneFiles {
+            files: files.into_entries(),
+            sets,
+        })
     }
 
     /// Frame `frame` as a distributed render ships it: its scene file, seeks, and its

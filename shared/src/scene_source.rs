@@ -37,6 +37,49 @@ pub struct SceneFileEntry {
     pub digest: FileDigest,
 }
 
+/// The files of a scene as they are listed: entry 0 is the scene file, then each distinct
+/// particle file (by absolute path) once, hashed in chunks when it is first named.
+pub(crate) struct FileList {
+    files: Vec<SceneFileEntry>,
+    index: BTreeMap<PathBuf, u32>,
+    chunk_size: u32,
+}
+
+impl FileList {
+    /// The list of the scene file `name` (at absolute `abs`, of contents `text`).
+    pub(crate) fn new(name: &Path, abs: PathBuf, text: &[u8], chunk_size: u32) -> FileList {
+        FileList {
+            files: vec![SceneFileEntry {
+                name: name.display().to_string(),
+                path: abs,
+                digest: FileDigest::of_bytes(text, chunk_size),
+            }],
+            index: BTreeMap::new(),
+            chunk_size,
+        }
+    }
+
+    /// The entry of particle file `file` (at absolute `abs`): hashed if it is new.
+    pub(crate) fn add(&mut self, file: &Path, abs: PathBuf) -> std::io::Result<u32> {
+        if let Some(&k) = self.index.get(&abs) {
+            return Ok(k);
+        }
+        let digest = FileDigest::of_file(file, self.chunk_size)?;
+        let k = self.files.len() as u32;
+        self.files.push(SceneFileEntry {
+            name: file.display().to_string(),
+            path: abs.clone(),
+            digest,
+        });
+        self.index.insert(abs, k);
+        Ok(k)
+    }
+
+    pub(crate) fn into_entries(self) -> Vec<SceneFileEntry> {
+        self.files
+    }
+}
+
 /// The files a scene is made of: entry 0 is the scene file, then each distinct particle
 /// file it names.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -189,12 +232,7 @@ pub fn scan_with_batch(path: &Path, chunk_size: u32, batch: usize) -> Result<Sce
     let base = abs.parent().unwrap_or(Path::new("/")).to_owned();
     // Parse by the path as `Scene::load` forms it, so that errors read the same.
     let rel_base = path.parent().unwrap_or(Path::new("."));
-    let mut files = vec![SceneFileEntry {
-        name: path.display().to_string(),
-        path: abs.clone(),
-        digest: FileDigest::of_bytes(text.as_bytes(), chunk_size),
-    }];
-    let mut index: BTreeMap<PathBuf, u32> = BTreeMap::new();
+    let mut files = FileList::new(path, abs.clone(), text.as_bytes(), chunk_size);
     let mut sets = Vec::with_capacity(head.sets.len());
     let mut tally = Tally {
         hasher: ContentHasher::new(&head.image, &head.camera, &head.lights),
@@ -211,24 +249,12 @@ pub fn scan_with_batch(path: &Path, chunk_size: u32, batch: usize) -> Result<Sce
             path: path.to_owned(),
             source,
         };
-        let k = match index.get(&abs_file) {
-            Some(&k) => k,
-            None => {
-                let digest = FileDigest::of_file(&file, chunk_size).map_err(|source| {
-                    format_err(formats::FormatError::Io {
-                        path: file.clone(),
-                        source,
-                    })
-                })?;
-                files.push(SceneFileEntry {
-                    name: file.display().to_string(),
-                    path: abs_file.clone(),
-                    digest,
-                });
-                index.insert(abs_file, files.len() as u32 - 1);
-                files.len() as u32 - 1
-            }
-        };
+        let k = files.add(&file, abs_file).map_err(|source| {
+            format_err(formats::FormatError::Io {
+                path: file.clone(),
+                source,
+            })
+        })?;
         sets.push(k);
         let mut sink = BatchSink::new(batch, |b: &[Particle]| tally.add(b));
         formats::load_path_into(set, &file, &mut sink).map_err(format_err)?;
@@ -237,6 +263,7 @@ pub fn scan_with_batch(path: &Path, chunk_size: u32, batch: usize) -> Result<Sce
     // A file that changed while it was parsed would make the hashes disagree with what
     // the workers load; hash the particle files again only by size here (cheap), the
     // workers check every byte.
+    let files = files.into_entries();
     for f in &files[1..] {
         let len = std::fs::metadata(&f.path).map_err(io(&f.path))?.len();
         if len != f.digest.len {
