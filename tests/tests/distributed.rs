@@ -703,13 +703,15 @@ fn a_faulty_worker_is_caught_by_a_worker_on_another_host_and_excluded() {
         "--verify-fraction",
         "1",
     ]);
-    // Every tile is confirmed by a worker on another host: the two workers connect from
-    // two loopback addresses, so each confirms the other's tiles, tile 5 included; the
-    // disagreement is settled by the coordinator's own render.
+    // Every tile is confirmed by a worker on another host (the workers connect from
+    // three loopback addresses), and the faulty one gets wrong every tile it renders:
+    // whichever tiles the scheduler hands it, the first confirmation of one of them
+    // disagrees, and the coordinator's own render settles it. (A fault on one chosen tile
+    // would be a race: with three hosts, the two good ones may render that tile both.)
     let mut f = worker_with(
         &c.addr,
         "faulty",
-        &[("KUGEL_WORKER_FAULT", "flip-bit:5")],
+        &[("KUGEL_WORKER_FAULT", "flip-bit:all")],
         &["--source-addr", "127.0.0.2"],
     );
     let mut g = worker_with(&c.addr, "good", &[], &["--source-addr", "127.0.0.3"]);
@@ -717,7 +719,6 @@ fn a_faulty_worker_is_caught_by_a_worker_on_another_host_and_excluded() {
     // good ones finish its share. (Started only after the disagreement, it could find the
     // job already finished by `good` and the coordinator gone.)
     let mut g2 = worker_with(&c.addr, "good-2", &[], &["--source-addr", "127.0.0.4"]);
-    c.proc.stderr.wait_for("disagree on tile 5");
     assert!(c.proc.wait(), "{}", c.proc.stderr.text());
     assert!(g.wait(), "{}", g.stderr.text());
     assert!(g2.wait(), "{}", g2.stderr.text());
@@ -725,13 +726,22 @@ fn a_faulty_worker_is_caught_by_a_worker_on_another_host_and_excluded() {
     f.stderr.wait_for("excluded");
     let m = manifest_of(&out);
     assert_eq!(m.image_hash, reference_hash(&scene));
-    assert_eq!(m.faults.len(), 1, "{:?}", m.faults);
-    assert_eq!((m.faults[0].worker.as_str(), m.faults[0].tile), ("faulty", 5));
+    // Renders of the faulty host still in flight when it is excluded may be caught too,
+    // each on its own tile; none of them is in the image.
+    assert!(!m.faults.is_empty(), "no fault reported");
+    for fault in &m.faults {
+        assert_eq!(fault.worker, "faulty", "{:?}", m.faults);
+        c.proc.stderr.wait_for(&format!("disagree on tile {}", fault.tile));
+        assert_eq!(
+            m.tiles[fault.tile as usize]
+                .provenance
+                .confirmed_by
+                .last()
+                .map(|s| s.as_str()),
+            Some("coordinator")
+        );
+    }
     assert_eq!(m.excluded_hosts, vec!["127.0.0.2".to_string()]);
-    assert_eq!(
-        m.tiles[5].provenance.confirmed_by.last().map(|s| s.as_str()),
-        Some("coordinator")
-    );
     for t in &m.tiles {
         assert_eq!(t.provenance.check, "peer");
         assert!(!t.provenance.confirmed_by.is_empty(), "tile {} unconfirmed", t.index);

@@ -24,7 +24,8 @@ use tokio::sync::mpsc;
 use tracing::{info, warn};
 
 /// The environment variable that makes a worker misbehave on purpose, for testing the
-/// coordinator: `flip-bit:N` flips one bit of tile `N`'s first pixel; `exit-after:N`
+/// coordinator: `flip-bit:N` flips one bit of tile `N`'s first pixel (`flip-bit:all`: of
+/// every tile's); `exit-after:N`
 /// quits (as a crash would: the socket closes) after sending `N` results; `hang-after:N`
 /// goes silent after `N` results, holding its leases and its connection;
 /// `corrupt-chunk:N` flips a bit of the `N`-th scene chunk received (0-based), as a
@@ -39,9 +40,9 @@ pub const FAULT_ENV: &str = "KUGEL_WORKER_FAULT";
 /// A deliberate fault (tests only).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Fault {
-    /// Flip the lowest bit of the red channel of the first pixel of tile `tile`, and hash
-    /// the flipped pixels, so only a second render can notice.
-    FlipBit { tile: u32 },
+    /// Flip the lowest bit of the red channel of the first pixel of tile `tile` (of every
+    /// tile if `None`), and hash the flipped pixels, so only a second render can notice.
+    FlipBit { tile: Option<u32> },
     /// Stop with an error after sending this many results.
     ExitAfter(u64),
     /// Stop all work and all messages after sending this many results, but stay connected.
@@ -59,12 +60,15 @@ impl std::str::FromStr for Fault {
     fn from_str(s: &str) -> Result<Fault, String> {
         let (kind, n) = s.split_once(':').unwrap_or((s, ""));
         let bad = || {
-            format!("{FAULT_ENV} must be flip-bit:N, exit-after:N, hang-after:N, corrupt-chunk:N, exit-after-chunks:N or slow-write:MS with N or MS an integer, got {s:?}")
+            format!("{FAULT_ENV} must be flip-bit:N, flip-bit:all, exit-after:N, hang-after:N, corrupt-chunk:N, exit-after-chunks:N or slow-write:MS with N or MS an integer, got {s:?}")
         };
+        if (kind, n) == ("flip-bit", "all") {
+            return Ok(Fault::FlipBit { tile: None });
+        }
         let n: u64 = n.parse().map_err(|_| bad())?;
         match kind {
             "flip-bit" => Ok(Fault::FlipBit {
-                tile: u32::try_from(n).map_err(|_| bad())?,
+                tile: Some(u32::try_from(n).map_err(|_| bad())?),
             }),
             "exit-after" => Ok(Fault::ExitAfter(n)),
             "hang-after" => Ok(Fault::HangAfter(n)),
@@ -280,7 +284,7 @@ fn render_and_hash(
     fault: Option<Fault>,
 ) -> TileResult {
     let mut img: TileImage = render_tile(scene, &info.settings, tile);
-    if fault == Some(Fault::FlipBit { tile: index }) {
+    if matches!(fault, Some(Fault::FlipBit { tile }) if tile.is_none_or(|t| t == index)) {
         if let Some(p) = img.pixels.first_mut() {
             p.rgba[0] = f32::from_bits(p.rgba[0].to_bits() ^ 1);
         }
@@ -452,7 +456,8 @@ mod tests {
 
     #[test]
     fn fault_spec_parses() {
-        assert_eq!("flip-bit:7".parse::<Fault>(), Ok(Fault::FlipBit { tile: 7 }));
+        assert_eq!("flip-bit:7".parse::<Fault>(), Ok(Fault::FlipBit { tile: Some(7) }));
+        assert_eq!("flip-bit:all".parse::<Fault>(), Ok(Fault::FlipBit { tile: None }));
         assert!("flip-bit:x".parse::<Fault>().is_err());
         assert_eq!("exit-after:3".parse::<Fault>(), Ok(Fault::ExitAfter(3)));
         assert_eq!("hang-after:0".parse::<Fault>(), Ok(Fault::HangAfter(0)));
