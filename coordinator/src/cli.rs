@@ -120,6 +120,23 @@ pub struct RenderArgs {
     pub frames: crate::frames::FramesArgs,
 }
 
+impl RenderArgs {
+    /// How the local coordinator and its worker processes run (a still; an animation
+    /// adds its frames).
+    pub fn local_options(&self) -> LocalOptions {
+        LocalOptions {
+            workers: self.workers,
+            threads_per_worker: self.threads,
+            tile_size: self.tile_size.max(1),
+            bvh: self.settings.bvh,
+            verify_fraction: self.verify_fraction,
+            progress: true,
+            verbose: self.verbose,
+            ..LocalOptions::default()
+        }
+    }
+}
+
 /// Render a scene on this machine and write the EXR and PNG: by default as a
 /// coordinator with local worker processes, with `--in-process` directly. With
 /// `--frames`, every frame of an animation ([`crate::frames`]).
@@ -198,17 +215,7 @@ pub fn render_still(
                 scene.files.total_bytes() as f64 / 1e6,
                 args.workers
             );
-            let opts = LocalOptions {
-                workers: args.workers,
-                threads_per_worker: args.threads,
-                tile_size: args.tile_size.max(1),
-                bvh: args.settings.bvh,
-                verify_fraction: args.verify_fraction,
-                progress: true,
-                verbose: args.verbose,
-                ..LocalOptions::default()
-            };
-            let image = render_scene_distributed(scene, &scene_path, &settings, &opts)?.image;
+            let image = render_scene_distributed(scene, &scene_path, &settings, &args.local_options())?.image;
             let how = format!("{} worker process(es)", args.workers);
             (image, how, effects, l_scale, t_scan, settings)
         }

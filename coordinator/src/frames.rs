@@ -185,13 +185,6 @@ fn render_frames_distributed(
     let t_plan = t0.elapsed();
     let t = Instant::now();
     let opts = LocalOptions {
-        workers: args.workers,
-        threads_per_worker: args.threads,
-        tile_size: args.tile_size.max(1),
-        bvh: args.settings.bvh,
-        verify_fraction: args.verify_fraction,
-        progress: true,
-        verbose: args.verbose,
         frame_outputs: outputs
             .iter()
             .map(|(exr, png)| FrameOutput {
@@ -200,7 +193,7 @@ fn render_frames_distributed(
             })
             .collect(),
         frames: job.frames,
-        ..LocalOptions::default()
+        ..args.local_options()
     };
     let rendered = render_scene_distributed(job.scan, &args.scene, &settings, &opts)?;
     for f in &rendered.manifest.frames {

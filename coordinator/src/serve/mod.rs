@@ -16,21 +16,20 @@
 
 use std::collections::BTreeMap;
 use std::future::Future;
-use std::net::{IpAddr, SocketAddr};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{mpsc as std_mpsc, Arc, Mutex, MutexGuard};
+use std::sync::{mpsc as std_mpsc, Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use kugel_protocol::{hex, AuthKey, CoordMsg, JobInfo, PROTOCOL_VERSION};
-use kugel_shared::image::{Image, Tile};
-use kugel_shared::scheduler::{Scheduler, WorkerId};
+use kugel_shared::image::Image;
+use kugel_shared::scheduler::WorkerId;
 use tokio::net::TcpListener;
-use tokio::sync::{mpsc, Notify};
+use tokio::sync::Notify;
 use tracing::{info, warn};
 
-use crate::manifest::{self, FaultReport, Incident, Manifest, Provenance, MANIFEST_FORMAT};
-use crate::progress::{Progress, ProgressSink};
+use crate::manifest::{self, Manifest, MANIFEST_FORMAT};
+use crate::progress::Progress;
 
 mod arbiter;
 mod chunks;
@@ -38,14 +37,15 @@ mod frames;
 mod job;
 mod journal_writer;
 mod session;
+mod state;
 mod status;
 mod verdict;
 
 pub use frames::FrameOutput;
-use frames::{FrameBook, FrameWrite};
 pub use job::{check_of, in_sample, Job, JobSpec};
-use journal_writer::{journal_loop, JournalCmd};
+use journal_writer::journal_loop;
 use session::handle_peer;
+use state::{Conns, Peer, RateLimit, Shared, State};
 
 /// Deadlines and intervals of the protocol.
 #[derive(Clone, Copy, Debug)]
@@ -109,173 +109,6 @@ pub struct Rendered {
     pub committed: usize,
     /// Bytes of the scene's files sent to workers (none for workers that had them).
     pub scene_bytes_sent: u64,
-}
-
-/// A worker as the coordinator sees it.
-struct Peer {
-    /// The name it gave, escaped for logs and terminals.
-    name: String,
-    address: SocketAddr,
-    threads: u32,
-    connected: bool,
-    submitted: u64,
-    excluded: bool,
-    /// Bytes of the scene's files it fetched from us.
-    fetched: u64,
-    tx: mpsc::UnboundedSender<CoordMsg>,
-}
-
-impl Peer {
-    fn label(&self) -> String {
-        format!("{}@{}", self.name, self.address)
-    }
-}
-
-/// Counts of connections per address, for the caps.
-#[derive(Default)]
-struct Conns {
-    open: BTreeMap<IpAddr, usize>,
-    preauth: BTreeMap<IpAddr, usize>,
-    preauth_total: usize,
-}
-
-/// Logs at most `burst` lines per window, then one line saying how many it held back.
-struct RateLimit {
-    window: Instant,
-    logged: u32,
-    held: u64,
-}
-
-impl RateLimit {
-    const BURST: u32 = 10;
-    const WINDOW: Duration = Duration::from_secs(10);
-
-    fn new() -> RateLimit {
-        RateLimit {
-            window: Instant::now(),
-            logged: 0,
-            held: 0,
-        }
-    }
-
-    /// Whether to log this event; `Some(n)` when `n` held-back events should be reported.
-    fn allow(&mut self) -> (bool, Option<u64>) {
-        if self.window.elapsed() >= Self::WINDOW {
-            let held = std::mem::take(&mut self.held);
-            self.window = Instant::now();
-            self.logged = 1;
-            return (true, (held > 0).then_some(held));
-        }
-        if self.logged < Self::BURST {
-            self.logged += 1;
-            (true, None)
-        } else {
-            self.held += 1;
-            (false, None)
-        }
-    }
-}
-
-/// Everything the connection tasks share.
-struct State {
-    sched: Scheduler,
-    /// Per-frame progress and the images in progress.
-    book: FrameBook,
-    /// To the frame writer thread (animations).
-    frame_tx: Option<std_mpsc::Sender<FrameWrite>>,
-    /// The finished still's image, on its way out.
-    still: Option<Image>,
-    peers: BTreeMap<WorkerId, Peer>,
-    provenance: Vec<Provenance>,
-    faults: Vec<FaultReport>,
-    /// Protocol violations by (kind, address, worker).
-    incidents: BTreeMap<(String, String, String), Incident>,
-    /// Set when the job cannot finish; `run` returns it as the error.
-    fatal: Option<String>,
-    committed: usize,
-    /// When this run committed its first tile (for the rate and ETA).
-    first_commit: Option<Instant>,
-    journal_tx: Option<std_mpsc::Sender<JournalCmd>>,
-    conns: Conns,
-    handshake_log: RateLimit,
-    violation_log: RateLimit,
-}
-
-impl State {
-    /// Record a protocol violation (and log it, rate-limited).
-    fn incident(&mut self, kind: &str, address: String, worker: String, tile: Option<u32>, detail: String) {
-        let (log, held) = self.violation_log.allow();
-        if let Some(n) = held {
-            warn!("{n} more protocol violation(s) not logged individually (see the manifest's incidents)");
-        }
-        if log {
-            warn!(peer = %address, worker = %worker, tile = ?tile, "{kind}: {detail}");
-        }
-        let e = self
-            .incidents
-            .entry((kind.to_owned(), address.clone(), worker.clone()))
-            .or_insert_with(|| Incident {
-                kind: kind.to_owned(),
-                address,
-                worker,
-                count: 0,
-                first_tile: tile,
-                detail,
-            });
-        e.count += 1;
-    }
-
-    /// Every unit is committed and, for an animation, every frame's file written.
-    fn finished(&self) -> bool {
-        self.sched.is_complete() && (!self.book.animated() || self.book.frames_written() == self.book.frame_count())
-    }
-
-    fn peer_label(&self, w: WorkerId) -> (String, String) {
-        match self.peers.get(&w) {
-            Some(p) => (p.name.clone(), p.address.to_string()),
-            None => (format!("worker {w}"), String::new()),
-        }
-    }
-}
-
-struct Shared {
-    state: Mutex<State>,
-    /// Woken when the job completes or fails.
-    changed: Notify,
-    /// Woken when a worker's connection ends.
-    left: Notify,
-    key: AuthKey,
-    info: JobInfo,
-    /// One frame's tile grid (a work unit `u` is tile `u % tiles.len()` of frame
-    /// `u / tiles.len()`).
-    tiles: Vec<Tile>,
-    /// The scene's files, open for serving chunks.
-    files: Vec<chunks::ServedFile>,
-    scene_bytes_sent: AtomicU64,
-    /// Workers between `Welcome` and `Ready` (fetching or preparing the scene).
-    loading: AtomicU64,
-    /// When the first worker became ready.
-    first_ready: std::sync::OnceLock<Instant>,
-    /// The largest frame we send or accept.
-    max_frame: u32,
-    progress: Option<Arc<dyn ProgressSink>>,
-    timing: Timing,
-    limits: Limits,
-    epoch: Instant,
-    resumed: usize,
-    arbiter: arbiter::Arbiter,
-}
-
-impl Shared {
-    fn lock(&self) -> MutexGuard<'_, State> {
-        // A panic in another task while holding the lock leaves the state as consistent
-        // as the scheduler's single-step methods make it; carry on.
-        self.state.lock().unwrap_or_else(|p| p.into_inner())
-    }
-
-    fn now(&self) -> u64 {
-        self.epoch.elapsed().as_millis() as u64
-    }
 }
 
 /// Serve `job` on `listener` until every tile is verified and committed (returning the
