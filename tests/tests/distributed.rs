@@ -225,6 +225,13 @@ pub(crate) fn serve(args: &[&str]) -> Coord {
     Coord { proc, addr }
 }
 
+/// `kugel serve SCENE -o OUT` with `extra` arguments.
+pub(crate) fn serve_to(scene: &Path, out: &Path, extra: &[&str]) -> Coord {
+    let mut args = vec!["serve", scene.to_str().unwrap(), "-o", out.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    serve(&args)
+}
+
 pub(crate) fn worker(addr: &str, name: &str, env: &[(&str, &str)]) -> Proc {
     worker_with(addr, name, env, &[])
 }
@@ -302,14 +309,7 @@ fn serve_with_three_workers_writes_image_and_manifest_and_verify_passes() {
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_scene(dir.path(), 0.0);
     let out = dir.path().join("out.exr");
-    let mut c = serve(&[
-        "serve",
-        scene.to_str().unwrap(),
-        "-o",
-        out.to_str().unwrap(),
-        "--tile-size",
-        "8",
-    ]);
+    let mut c = serve_to(&scene, &out, &["--tile-size", "8"]);
     let mut ws: Vec<Proc> = (0..3).map(|i| worker(&c.addr, &format!("w{i}"), &[])).collect();
     assert!(c.proc.wait(), "{}", c.proc.stderr.text());
     for w in &mut ws {
@@ -389,14 +389,7 @@ fn a_worker_killed_mid_render_is_replaced_and_the_image_is_identical() {
     let scene = tiny_scene(dir.path(), 0.0);
     let out = dir.path().join("out.exr");
     // A long lease timeout: recovery must come from noticing the disconnect.
-    let mut c = serve(&[
-        "serve",
-        scene.to_str().unwrap(),
-        "-o",
-        out.to_str().unwrap(),
-        "--tile-size",
-        "4",
-    ]);
+    let mut c = serve_to(&scene, &out, &["--tile-size", "4"]);
     let mut a = worker(&c.addr, "doomed", &[("KUGEL_WORKER_FAULT", "hang-after:5")]);
     a.stderr.wait_for("hanging after 5 tiles");
     // It holds leases now; kill it for real.
@@ -412,18 +405,11 @@ fn a_silent_worker_loses_its_leases_to_others() {
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_scene(dir.path(), 0.0);
     let out = dir.path().join("out.exr");
-    let mut c = serve(&[
-        "serve",
-        scene.to_str().unwrap(),
-        "-o",
-        out.to_str().unwrap(),
-        "--tile-size",
-        "8",
-        "--lease-timeout",
-        "1",
-        "--heartbeat",
-        "0.2",
-    ]);
+    let mut c = serve_to(
+        &scene,
+        &out,
+        &["--tile-size", "8", "--lease-timeout", "1", "--heartbeat", "0.2"],
+    );
     let hung = worker(&c.addr, "hung", &[("KUGEL_WORKER_FAULT", "hang-after:2")]);
     hung.stderr.wait_for("hanging after 2 tiles");
     let mut b = worker(&c.addr, "healthy", &[]);
@@ -485,16 +471,11 @@ fn a_journal_of_another_scene_or_other_settings_is_refused() {
     let other = tiny_scene(dir.path(), 0.25);
     let out = dir.path().join("out.exr");
     let journal = dir.path().join("journal");
-    let mut c = serve(&[
-        "serve",
-        scene.to_str().unwrap(),
-        "-o",
-        out.to_str().unwrap(),
-        "--tile-size",
-        "16",
-        "--journal",
-        journal.to_str().unwrap(),
-    ]);
+    let mut c = serve_to(
+        &scene,
+        &out,
+        &["--tile-size", "16", "--journal", journal.to_str().unwrap()],
+    );
     let mut w = worker(&c.addr, "w", &[]);
     assert!(c.proc.wait() && w.wait());
     let run = |scene: &Path, extra: &[&str]| {
@@ -547,14 +528,7 @@ fn wrong_tokens_and_hostile_peers_are_dropped_and_the_coordinator_carries_on() {
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_scene(dir.path(), 0.0);
     let out = dir.path().join("out.exr");
-    let mut c = serve(&[
-        "serve",
-        scene.to_str().unwrap(),
-        "-o",
-        out.to_str().unwrap(),
-        "--tile-size",
-        "16",
-    ]);
+    let mut c = serve_to(&scene, &out, &["--tile-size", "16"]);
     let addr = c.addr.clone();
     let connect = || TcpStream::connect(&addr).unwrap();
 
@@ -693,16 +667,7 @@ fn a_faulty_worker_is_caught_by_a_worker_on_another_host_and_excluded() {
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_scene(dir.path(), 0.0);
     let out = dir.path().join("out.exr");
-    let mut c = serve(&[
-        "serve",
-        scene.to_str().unwrap(),
-        "-o",
-        out.to_str().unwrap(),
-        "--tile-size",
-        "16",
-        "--verify-fraction",
-        "1",
-    ]);
+    let mut c = serve_to(&scene, &out, &["--tile-size", "16", "--verify-fraction", "1"]);
     // Every tile is confirmed by a worker on another host (the workers connect from
     // three loopback addresses), and the faulty one gets wrong every tile it renders:
     // whichever tiles the scheduler hands it, the first confirmation of one of them
@@ -757,16 +722,11 @@ fn a_damaged_or_forged_journal_keeps_every_valid_record_and_the_image_is_identic
     let scene = tiny_scene(dir.path(), 0.0);
     let out = dir.path().join("out.exr");
     let journal = dir.path().join("journal");
-    let mut c1 = serve(&[
-        "serve",
-        scene.to_str().unwrap(),
-        "-o",
-        out.to_str().unwrap(),
-        "--tile-size",
-        "8",
-        "--journal",
-        journal.to_str().unwrap(),
-    ]);
+    let mut c1 = serve_to(
+        &scene,
+        &out,
+        &["--tile-size", "8", "--journal", journal.to_str().unwrap()],
+    );
     let a = worker(&c1.addr, "first", &[("KUGEL_WORKER_FAULT", "hang-after:10")]);
     a.stderr.wait_for("hanging after 10 tiles");
     wait_tiles_done(&c1.addr, 10);

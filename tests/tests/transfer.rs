@@ -8,7 +8,7 @@ use kugel_coordinator::local::{render_distributed_full, LocalOptions};
 use kugel_shared::settings::RenderSettings;
 use kugel_shared::Scene;
 
-use super::distributed::{bins, manifest_of, reference_hash, serve, worker_with};
+use super::distributed::{bins, manifest_of, reference_hash, serve, serve_to, worker_with};
 
 /// A scene of `n` particles in a CSV file (about 40 bytes a particle) beside the scene
 /// file; the image is small, so it renders in a moment.
@@ -307,16 +307,7 @@ fn a_slow_cache_disk_slows_the_download_and_nothing_else() {
     let out = dir.path().join("out.exr");
     // Each chunk takes longer to write than the coordinator waits for a silent worker:
     // the worker must keep heartbeating while its writer is busy.
-    let mut c = serve(&[
-        "serve",
-        scene.to_str().unwrap(),
-        "-o",
-        out.to_str().unwrap(),
-        "--lease-timeout",
-        "1",
-        "--heartbeat",
-        "0.2",
-    ]);
+    let mut c = serve_to(&scene, &out, &["--lease-timeout", "1", "--heartbeat", "0.2"]);
     let mut w = worker_with(
         &c.addr,
         "slow-disk",
