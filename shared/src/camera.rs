@@ -94,21 +94,53 @@ impl Camera {
     /// A bound on how far the computed primary ray `ray` may lie from the real one of
     /// MODEL.md §7 near its origin, sideways (docs/MODEL.md §9.1): the rounding of the
     /// origin (`eye + p_x r + p_y u`) and of the frame. The direction's rounding, which
-    /// grows with the distance, is counted where chords are computed
-    /// ([`crate::geometry::chord_hit`]).
+    /// grows with the distance, is [`Camera::direction_uncertainty`].
     pub fn origin_uncertainty(&self, ray: &Ray) -> f64 {
         let u = crate::geometry::U;
         // origin = eye + p_x r + p_y u: two products and two sums per coordinate (2u of
         // each term's size), and r, u carry a few u of their own (normalize, cross), in
-        // the Euclidean norm (√3 times the largest coordinate's). Perspective rays start
-        // at the eye itself: 0.
+        // the Euclidean norm (√3 times the largest coordinate's). Only the part of the
+        // eye's rounding across the ray counts (`sideways_bound`): an eye far out on the
+        // view axis moves the ray along itself. Perspective rays start at the eye
+        // itself: 0.
         match self.projection {
             Projection::Perspective => 0.0,
             Projection::Orthographic => {
-                4.0 * u * self.eye.abs().max_element() + 16.0 * u * (ray.origin - self.eye).abs().max_element()
+                let eye = self.eye.abs();
+                4.0 * u * sideways_bound(eye, ray.dir).min(eye.max_element())
+                    + 16.0 * u * (ray.origin - self.eye).abs().max_element()
             }
         }
     }
+
+    /// A bound on how far sideways the computed direction of `ray` takes it from the
+    /// real one, per unit of distance (docs/MODEL.md §9.1). Generically `8u`: the
+    /// normalization's and the frame's rounding. An orthographic ray's direction is the
+    /// forward axis `f = (look_at − eye)/|look_at − eye|`, whose coordinates are each
+    /// within `2u|f_c|` of the real ones (one difference, the common factor `1/|v|`
+    /// along `f` itself, one product), so only their parts across the ray count:
+    /// `4u·Σ_c |f_c|·s_c` (`sideways_bound`), which vanishes on an axis.
+    pub fn direction_uncertainty(&self, ray: &Ray) -> f64 {
+        let u = crate::geometry::U;
+        match self.projection {
+            Projection::Perspective => 8.0 * u,
+            Projection::Orthographic => (4.0 * u * sideways_bound(ray.dir.abs(), ray.dir)).min(8.0 * u),
+        }
+    }
+}
+
+/// `Σ_c e_c·s_c`, rounded up: a bound on how far sideways of `dir` an error vector of
+/// coordinates at most `e_c` (`e ≥ 0`) reaches, since `|P e| ≤ Σ_c e_c |P x̂_c|` (triangle
+/// inequality) with `P = I − d̂d̂ᵀ` the projection across the ray. `s_c = |P x̂_c|` is the
+/// length of axis `c` across the ray, `√((d_a² + d_b²)/|d|²)` over the other two
+/// coordinates `a`, `b`: sums of squares with a relative rounding of a few u and no
+/// cancellation, so an axis along the ray counts exactly 0.
+pub fn sideways_bound(e: DVec3, dir: DVec3) -> f64 {
+    let u = crate::geometry::U;
+    let q = dir * dir;
+    let n2 = q.x + q.y + q.z;
+    let s = |a: f64, b: f64| ((a + b) / n2).sqrt();
+    (e.x * s(q.y, q.z) + e.y * s(q.x, q.z) + e.z * s(q.x, q.y)) * (1.0 + 16.0 * u)
 }
 
 #[cfg(test)]
@@ -159,5 +191,35 @@ mod tests {
         // Bottom right: p_x = w = 4, p_y = -h = -2.
         assert_eq!(ray.dir, DVec3::new(0.0, 0.0, -1.0));
         assert!((ray.origin - DVec3::new(4.0, -2.0, 10.0)).length() < 1e-15);
+    }
+
+    #[test]
+    fn sideways_bound_is_zero_along_an_axis_and_covers_every_error_vector() {
+        // Along the ray: nothing across it.
+        assert_eq!(sideways_bound(DVec3::new(0.0, 0.0, 3e6), DVec3::NEG_Z), 0.0);
+        assert_eq!(
+            sideways_bound(DVec3::new(1.0, 0.0, 0.0), DVec3::NEG_Z),
+            1.0 + 16.0 * crate::geometry::U
+        );
+        // Every corner of the error box, for directions all over the sphere: the part
+        // across the ray, computed directly, never exceeds the bound.
+        let mut seed = 0x2545_f491_4f6c_dd1du64;
+        let mut next = move || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        for _ in 0..2000 {
+            let d = DVec3::new(next(), next(), next()).normalize();
+            let e = DVec3::new(next().abs(), next().abs(), next().abs());
+            let bound = sideways_bound(e, d);
+            for corner in 0..8 {
+                let sign = |k: u32| if corner & (1 << k) == 0 { 1.0 } else { -1.0 };
+                let v = DVec3::new(sign(0) * e.x, sign(1) * e.y, sign(2) * e.z);
+                let across = (v - v.dot(d) * d).length();
+                assert!(across <= bound, "d {d:?} e {e:?}: {across:e} > {bound:e}");
+            }
+            // And it is never looser than the three coordinates' sum.
+            assert!(bound <= (e.x + e.y + e.z) * (1.0 + 16.0 * crate::geometry::U));
+        }
     }
 }

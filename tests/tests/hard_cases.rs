@@ -265,3 +265,92 @@ fn one_by_one_and_non_square_images() {
         img.pixels.iter().map(|p| p.rgba[3]).collect::<Vec<_>>()
     );
 }
+
+/// Issue 9's geometry: a sphere of radius 1e-6 seen from an orthographic eye 1e5 and 3e6
+/// away, closed form and lit, on the view axis and obliquely. The chord's end points near
+/// the eye's distance are known only to about `u·distance` (4.7e-10 at 3e6), a large part
+/// of a 2e-6 chord; the half-length from the discriminant and the ray rebased at the
+/// sphere keep its digits (docs/MODEL.md §9.1), and every pixel's bound covers what is
+/// left, grazing pixels included. On an axis the eye's and the direction's rounding run
+/// along the ray and cost nothing: the value is that of a near eye to the last digits and
+/// so is the bound. Obliquely the computed ray may really lie `~u·distance` sideways of
+/// the real one, and the bound says so.
+///
+/// The expected value is computed from the real ray, whose offset from the centre is
+/// the pixel's image-plane position `(p_x, p_y)` (the eye looks at the centre).
+#[test]
+fn a_tiny_sphere_far_from_the_eye_keeps_its_chord() {
+    let (r, theta) = (1e-6, 0.5_f64);
+    let (b, e, c) = ([0.05, 0.1, 0.2], [1.0, 0.9, 0.8], [0.2, 0.6, 0.9]);
+    let sigma = -(-theta).ln_1p() / (2.0 * r);
+    let (w, h) = (31u32, 23u32);
+    let view = 2.4 * r;
+    let (half_h, half_w) = (view / 2.0, view / 2.0 * w as f64 / h as f64);
+    for (axis, toward) in [(true, [0.0, 0.0, 1.0_f64]), (false, [1.0, 2.0, 2.0])] {
+        for distance in [1e5, 3e6] {
+            for lit in [false, true] {
+                let n = (toward[0] * toward[0] + toward[1] * toward[1] + toward[2] * toward[2]).sqrt();
+                let eye = toward.map(|x| x / n * distance);
+                let mut cam = orthographic(distance, view);
+                cam.eye = eye;
+                cam.up = if axis { [0.0, 1.0, 0.0] } else { [0.0, 0.0, 1.0] };
+                // Light along the view direction: the backlit closed form.
+                let lights = if lit {
+                    vec![directional(eye.map(|x| -x), e)]
+                } else {
+                    vec![]
+                };
+                let p = prepare(scene(w, h, cam, b, lights, vec![particle([0.0; 3], r, c, theta)]));
+                let s = reference();
+                for j in 0..h {
+                    for i in 0..w {
+                        let px = (2.0 * (i as f64 + 0.5) / w as f64 - 1.0) * half_w / r;
+                        let py = (1.0 - 2.0 * (j as f64 + 0.5) / h as f64) * half_h / r;
+                        let inside = px.mul_add(-px, py.mul_add(-py, 1.0));
+                        let ell = if inside > 0.0 { 2.0 * r * inside.sqrt() } else { 0.0 };
+                        let t1 = -(-sigma * ell).exp_m1();
+                        let want: [f64; 3] = if lit {
+                            [0, 1, 2].map(|k| backlit_closed_form(sigma, ell, b[k], e[k], c[k]))
+                        } else {
+                            [0, 1, 2].map(|k| b[k] * (1.0 - t1) + c[k] * t1)
+                        };
+                        // The expectation's own error: `inside` is off by a few u
+                        // (absolute), which moves `ell` by `r·(few u)/√inside` and the
+                        // value by σ times that; plus its f64 arithmetic.
+                        let slack = if inside > 0.0 {
+                            8.0 * f64::EPSILON / inside.sqrt()
+                        } else {
+                            0.0
+                        } + 1e-15;
+                        let got = pixel(&p, &s, i, j);
+                        let err = max_abs_diff(got.rgb, want);
+                        let at = format!("axis {axis}, distance {distance:e}, lit {lit}, pixel ({i}, {j})");
+                        assert!(
+                            err <= got.error + slack,
+                            "{at}: true error {err:e} above the bound {:e}",
+                            got.error
+                        );
+                        if ell > 0.0 {
+                            assert!(got.error > 0.0, "{at}: a bare 0 bound on a covered pixel");
+                        }
+                        if !lit {
+                            assert!(!got.estimated, "{at}: the closed form's bound is proven");
+                        }
+                        if axis {
+                            assert!(err <= 1e-12, "{at}: {:?} vs {want:?} (err {err:e})", got.rgb);
+                            assert!(got.error <= 1e-12, "{at}: bound {:e}", got.error);
+                        }
+                    }
+                }
+                if axis {
+                    let centre = pixel(&p, &s, w / 2, h / 2);
+                    let alpha = 1.0 - centre.transmittance;
+                    assert!(
+                        (alpha - theta).abs() < 1e-14,
+                        "distance {distance:e}, lit {lit}: centre alpha {alpha} instead of {theta}"
+                    );
+                }
+            }
+        }
+    }
+}

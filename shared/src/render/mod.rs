@@ -17,7 +17,7 @@ pub mod primary;
 
 use serde::Serialize;
 
-use crate::camera::Ray;
+use crate::camera::{sideways_bound, Ray};
 use crate::geometry::{chord_hit, U};
 use crate::image::{Image, Pixel, Tile, TileImage};
 use crate::model::{
@@ -440,7 +440,12 @@ fn render_sample_in(
             libm::fma(t_r, d.y, o.y),
             libm::fma(t_r, d.z, o.z),
         );
-        let lam = lam_eye + 8.0 * U * t_r + 2.0 * U * o2.abs().max_element();
+        // The origin's, the direction's over t_r, and the rounding of o' (u|o'_c| per
+        // coordinate, of which only the part across the ray counts).
+        let o2_abs = o2.abs();
+        let lam = lam_eye
+            + scene.camera.direction_uncertainty(ray) * t_r
+            + 2.0 * U * sideways_bound(o2_abs, d).min(o2_abs.max_element());
         let moved = Ray { origin: o2, dir: d };
         let mut k = 0;
         for n in 0..sc.chords.len() {
