@@ -252,19 +252,26 @@ pub fn render_still(
 /// Counts, bounds and memory of a prepared scene, on stderr.
 fn print_scene_line(prepared: &PreparedScene) {
     if let Some((lo, hi)) = prepared.world_bounds() {
+        let corner = |x: f64, y: f64, z: f64| format!("[{}, {}, {}]", length(x), length(y), length(z));
         eprintln!(
-            "{} particles ({} dropped with opacity 0, {} opaque), bounds [{:.4}, {:.4}, {:.4}] .. [{:.4}, {:.4}, {:.4}], {:.1} MiB",
+            "{} particles ({} dropped with opacity 0, {} opaque), bounds {} .. {}, {:.1} MiB",
             prepared.spheres.len(),
             prepared.dropped_transparent,
             prepared.opaque_count,
-            lo.x,
-            lo.y,
-            lo.z,
-            hi.x,
-            hi.y,
-            hi.z,
+            corner(lo.x, lo.y, lo.z),
+            corner(hi.x, hi.y, hi.z),
             prepared.memory_bytes() as f64 / (1 << 20) as f64,
         );
+    }
+}
+
+/// A coordinate for people: four decimals where that shows its digits, else five
+/// significant ones (a scene may be of any size, docs/MODEL.md §9.5).
+fn length(x: f64) -> String {
+    if x == 0.0 || (1e-2..1e7).contains(&x.abs()) {
+        format!("{x:.4}")
+    } else {
+        format!("{x:.4e}")
     }
 }
 
