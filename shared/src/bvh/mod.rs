@@ -1,31 +1,31 @@
 //! The bounding-volume hierarchy: a conservative filter over the spheres.
 //!
-//! The tree is built by obvhs (PLOC, Meister & Bittner 2018, with reinsertion; the only
-//! module that imports obvhs) over f32 boxes. The boxes are built in a local frame
-//! centred on the scene, so that a scene far from the origin keeps its f32 precision,
-//! and they are rounded *outwards*, so every box contains its sphere exactly. Traversal
-//! is our own, over the binary tree collapsed into a 4-wide one ([`wide`]), with a
-//! further padding: in f64 for region and secondary-ray queries, in f32 for the primary
-//! walk ([`Bvh::ray_ordered`], widened well past its rounding), so a node is culled only
-//! when the ray or region certainly misses it. The primary walk
-//! also tests each leaf's spheres coarsely against the ray's line, on f32 copies that
-//! lie side by side in leaf order. Which spheres are actually hit is decided afterwards by
-//! the exact f64 test of [`crate::geometry`], so pixels never depend on the tree's
-//! layout or build preset (MODEL.md §8).
+//! The tree is built by obvhs ([`binary`]: PLOC, Meister & Bittner 2018, with
+//! reinsertion; this is the only module that imports obvhs) over f32 boxes. The boxes
+//! are built in a local frame centred on the scene, so that a scene far from the origin
+//! keeps its f32 precision, and they are rounded *outwards*, so every box contains its
+//! sphere exactly. Traversal is our own, over the binary tree collapsed into a 4-wide one
+//! ([`wide`]), with a further padding: in f64 for region and secondary-ray queries, in
+//! f32 for the primary walk ([`Bvh::ray_ordered`], widened well past its rounding), so a
+//! node is culled only when the ray or region certainly misses it. The primary walk also
+//! tests each leaf's spheres coarsely against the ray's line, on f32 copies that lie side
+//! by side in leaf order. Which spheres are actually hit is decided afterwards by the
+//! exact f64 test of [`crate::geometry`], so pixels never depend on the tree's layout or
+//! build preset (MODEL.md §8).
 
-use glam::{DVec3, Vec3A};
-use obvhs::aabb::Aabb;
-use obvhs::bvh2::Bvh2;
-use obvhs::{Boundable, BvhBuildParams};
+use glam::DVec3;
+use obvhs::BvhBuildParams;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::Sphere;
 
+mod binary;
 #[cfg(test)]
 mod tests;
 mod wide;
 
+use binary::Binary;
 use wide::{Entry, NearLine, Node4, Slab4};
 
 /// How much effort goes into building the tree. Changes speed, never pixels.
@@ -84,28 +84,6 @@ impl std::str::FromStr for BvhPreset {
 
 /// Scenes with more spheres than this are built over clusters of 8 (see [`Bvh::build`]).
 pub const CLUSTER_ABOVE: usize = 4_000_000;
-
-/// The 63-bit Morton code of a point in the unit cube (21 bits per axis).
-fn morton(p: DVec3) -> u64 {
-    fn spread(v: f64) -> u64 {
-        let mut x = ((v.clamp(0.0, 1.0) * ((1u64 << 21) - 1) as f64) as u64) & 0x1f_ffff;
-        x = (x | x << 32) & 0x1f_0000_0000_ffff;
-        x = (x | x << 16) & 0x1f_0000_ff00_00ff;
-        x = (x | x << 8) & 0x100f_00f0_0f00_f00f;
-        x = (x | x << 4) & 0x10c3_0c30_c30c_30c3;
-        x = (x | x << 2) & 0x1249_2492_4924_9249;
-        x
-    }
-    spread(p.x) | spread(p.y) << 1 | spread(p.z) << 2
-}
-
-struct PrimBox(Aabb);
-
-impl Boundable for PrimBox {
-    fn aabb(&self) -> Aabb {
-        self.0
-    }
-}
 
 /// Round an f64 down (or up) to the nearest f32 that does not lie inside the interval.
 pub(crate) fn f32_down(x: f64) -> f32 {
@@ -216,92 +194,6 @@ pub struct Bvh {
     bounds: Option<(DVec3, DVec3)>,
 }
 
-/// obvhs's binary tree over a scene's spheres (or clusters of them), before it is
-/// collapsed into [`Bvh`]'s wide one.
-pub(crate) struct Binary {
-    pub(crate) tree: Bvh2,
-    /// The spheres in primitive order: primitive `p` is `order[p·cluster ..][..cluster]`.
-    pub(crate) order: Vec<u32>,
-    pub(crate) cluster: usize,
-    pub(crate) frame: DVec3,
-    lo: DVec3,
-    hi: DVec3,
-    extent: f64,
-}
-
-impl Binary {
-    /// Build over `spheres` (not empty) with `cluster` spheres per tree primitive.
-    pub(crate) fn build(spheres: &[Sphere], preset: BvhPreset, cluster: usize) -> Binary {
-        let mut lo = DVec3::splat(f64::INFINITY);
-        let mut hi = DVec3::splat(f64::NEG_INFINITY);
-        for s in spheres {
-            lo = lo.min(s.center - s.radius);
-            hi = hi.max(s.center + s.radius);
-        }
-        let frame = (lo + hi) * 0.5;
-        let extent = (hi - lo).max_element();
-        // Cluster the spheres: sort them along a Morton curve (ties by index) and take
-        // runs of `cluster` as the tree's primitives. The tree is then built over N/8
-        // boxes, which keeps obvhs' build memory to about 40 bytes per sphere, and its
-        // leaves hold one cluster each. With `cluster = 1` the tree is obvhs' own.
-        let cluster = cluster.max(1);
-        let order: Vec<u32> = if cluster > 1 {
-            let scale = if extent > 0.0 { 1.0 / extent } else { 0.0 };
-            let mut keyed: Vec<(u64, u32)> = spheres
-                .par_iter()
-                .enumerate()
-                .map(|(i, s)| (morton((s.center - lo) * scale), i as u32))
-                .collect();
-            keyed.par_sort_unstable();
-            keyed.iter().map(|k| k.1).collect()
-        } else {
-            (0..spheres.len() as u32).collect()
-        };
-        let local_box = |s: &Sphere| {
-            let a = s.center - frame - s.radius;
-            let b = s.center - frame + s.radius;
-            Aabb::new(
-                Vec3A::new(f32_down(a.x), f32_down(a.y), f32_down(a.z)),
-                Vec3A::new(f32_up(b.x), f32_up(b.y), f32_up(b.z)),
-            )
-        };
-        let boxes: Vec<PrimBox> = order
-            .par_chunks(cluster)
-            .map(|c| {
-                let mut bx = local_box(&spheres[c[0] as usize]);
-                for &i in &c[1..] {
-                    bx = bx.union(&local_box(&spheres[i as usize]));
-                }
-                PrimBox(bx)
-            })
-            .collect();
-        let mut params = preset.params();
-        if cluster > 1 {
-            params.max_prims_per_leaf = 1;
-        }
-        let mut build_time = std::time::Duration::ZERO;
-        let tree: Bvh2 = obvhs::bvh2::builder::build_bvh2(&boxes, params, &mut build_time);
-        Binary {
-            tree,
-            order,
-            cluster,
-            frame,
-            lo,
-            hi,
-            extent,
-        }
-    }
-
-    /// The spheres of binary leaf `n`, in order.
-    pub(crate) fn leaf_spheres(&self, n: &obvhs::bvh2::node::Bvh2Node) -> impl Iterator<Item = u32> + '_ {
-        let ids = &self.tree.primitive_indices[n.first_index as usize..(n.first_index + n.prim_count) as usize];
-        ids.iter().flat_map(move |&c| {
-            let c = c as usize * self.cluster;
-            self.order[c..(c + self.cluster).min(self.order.len())].iter().copied()
-        })
-    }
-}
-
 impl Bvh {
     /// Build over `spheres`; the primitive id of sphere `i` is `i`.
     ///
@@ -334,7 +226,7 @@ impl Bvh {
     }
 
     /// Collapse `bin` (built over `spheres`) into the wide tree.
-    pub(crate) fn from_binary(bin: &Binary, spheres: &[Sphere]) -> Bvh {
+    fn from_binary(bin: &Binary, spheres: &[Sphere]) -> Bvh {
         let frame = bin.frame;
         // The boxes already contain their spheres exactly; the padding covers the
         // rounding of the f64 slab and distance tests, which is far smaller.
