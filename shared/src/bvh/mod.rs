@@ -167,6 +167,20 @@ const EPS32: f64 = 1.0 / (1u64 << 24) as f64;
 /// The most primitives [`Bvh::ray_ordered`] hands to its callback at once.
 const LEAF_BATCH: usize = 64;
 
+/// Run `f` on a zeroed stack of at least `depth` entries: on the machine stack for the
+/// usual depths (the smaller the array, the less there is to zero for each ray), on the
+/// heap for pathological trees.
+#[inline(always)]
+fn with_stack<T: Copy + Default, R>(depth: usize, f: impl FnOnce(&mut [T]) -> R) -> R {
+    if depth <= 64 {
+        f(&mut [T::default(); 64])
+    } else if depth <= 192 {
+        f(&mut [T::default(); 192])
+    } else {
+        f(&mut vec![T::default(); depth])
+    }
+}
+
 /// The BVH over a scene's spheres.
 pub struct Bvh {
     /// The 4-wide tree ([`wide`]); the root is node 0 (none for an empty scene).
@@ -312,41 +326,34 @@ impl Bvh {
         if !accept(lo, hi) {
             return;
         }
-        // (first, count) as in `Node4`. A fixed stack for the usual tree depths, a heap
-        // one for pathological trees.
-        let mut small = [(0u32, 0u32); 192];
-        let mut big = Vec::new();
-        let stack: &mut [(u32, u32)] = if self.stack_depth <= small.len() {
-            &mut small
-        } else {
-            big.resize(self.stack_depth, (0, 0));
-            &mut big
-        };
-        let mut len = 1;
-        stack[0] = (0, 0);
-        while len > 0 {
-            len -= 1;
-            let (first, count) = stack[len];
-            if count > 0 {
-                let first = first as usize;
-                for &p in &self.prims[first..first + count as usize] {
-                    leaf(p);
-                }
-                continue;
-            }
-            let n = &self.nodes[first as usize];
-            // The last slot pushed first, so the first is popped next.
-            for c in (0..wide::WIDTH).rev() {
-                if n.count[c] == wide::EMPTY {
+        // (first, count) as in `Node4`.
+        with_stack(self.stack_depth, |stack: &mut [(u32, u32)]| {
+            let mut len = 1;
+            stack[0] = (0, 0);
+            while len > 0 {
+                len -= 1;
+                let (first, count) = stack[len];
+                if count > 0 {
+                    let first = first as usize;
+                    for &p in &self.prims[first..first + count as usize] {
+                        leaf(p);
+                    }
                     continue;
                 }
-                let (lo, hi) = self.box64(n.child_box(c));
-                if accept(lo, hi) {
-                    stack[len] = (n.first[c], n.count[c]);
-                    len += 1;
+                let n = &self.nodes[first as usize];
+                // The last slot pushed first, so the first is popped next.
+                for c in (0..wide::WIDTH).rev() {
+                    if n.count[c] == wide::EMPTY {
+                        continue;
+                    }
+                    let (lo, hi) = self.box64(n.child_box(c));
+                    if accept(lo, hi) {
+                        stack[len] = (n.first[c], n.count[c]);
+                        len += 1;
+                    }
                 }
             }
-        }
+        });
     }
 
     /// Call `f` with the id of every sphere whose box the ray segment `o + t·d`,
@@ -394,60 +401,54 @@ impl Bvh {
         if t0 > t1 || t0 > lim32 {
             return;
         }
-        // The same fixed/heap stack as `traverse`.
-        let mut small = [Entry::default(); 192];
-        let mut big = Vec::new();
-        let stack: &mut [Entry] = if self.stack_depth <= small.len() {
-            &mut small
-        } else {
-            big.resize(self.stack_depth, Entry::default());
-            &mut big
-        };
-        let mut batch = [0u32; LEAF_BATCH];
-        let mut hits = [(0f32, 0usize); wide::WIDTH];
-        let mut len = 1;
-        stack[0] = Entry {
-            first: 0,
-            count: 0,
-            t: t0,
-        };
-        while len > 0 {
-            len -= 1;
-            let e = stack[len];
-            if e.t > lim32 {
-                continue;
-            }
-            if e.count > 0 {
-                let first = e.first as usize;
-                let ids = &self.prims[first..first + e.count as usize];
-                let geo = &self.geo[first..first + e.count as usize];
-                for (ids, geo) in ids.chunks(LEAF_BATCH).zip(geo.chunks(LEAF_BATCH)) {
-                    let mut k = 0;
-                    for (&i, g) in ids.iter().zip(geo) {
-                        batch[k] = i;
-                        k += line.may_meet(g) as usize;
-                    }
-                    if k > 0 {
-                        limit = leaf(&batch[..k]);
-                        lim32 = f32_up(limit);
-                    }
+        with_stack(self.stack_depth, |stack: &mut [Entry]| {
+            let mut batch = [0u32; LEAF_BATCH];
+            let mut hits = [(0f32, 0usize); wide::WIDTH];
+            let mut len = 1;
+            stack[0] = Entry {
+                first: 0,
+                count: 0,
+                t: t0,
+            };
+            while len > 0 {
+                len -= 1;
+                let e = stack[len];
+                if e.t > lim32 {
+                    continue;
                 }
-                continue;
+                if e.count > 0 {
+                    let first = e.first as usize;
+                    let ids = &self.prims[first..first + e.count as usize];
+                    let geo = &self.geo[first..first + e.count as usize];
+                    for (ids, geo) in ids.chunks(LEAF_BATCH).zip(geo.chunks(LEAF_BATCH)) {
+                        let mut k = 0;
+                        for (&i, g) in ids.iter().zip(geo) {
+                            batch[k] = i;
+                            k += line.may_meet(g) as usize;
+                        }
+                        if k > 0 {
+                            limit = leaf(&batch[..k]);
+                            lim32 = f32_up(limit);
+                        }
+                    }
+                    continue;
+                }
+                let n = &self.nodes[e.first as usize];
+                let (t0, t1) = slab.interval(n, 0.0, lim32);
+                // Far first, so the nearest is popped next.
+                let k = wide::hits_far_first(n, &t0, &t1, &mut hits);
+                for &(t, c) in &hits[..k] {
+                    stack[len] = Entry {
+                        first: n.first[c],
+                        count: n.count[c],
+                        t,
+                    };
+                    len += 1;
+                }
             }
-            let n = &self.nodes[e.first as usize];
-            let (t0, t1) = slab.interval(n, 0.0, lim32);
-            // Far first, so the nearest is popped next.
-            let k = wide::hits_far_first(n, &t0, &t1, &mut hits);
-            for &(t, c) in &hits[..k] {
-                stack[len] = Entry {
-                    first: n.first[c],
-                    count: n.count[c],
-                    t,
-                };
-                len += 1;
-            }
-        }
+        });
     }
+
     /// Call `leaf` with the spheres of every leaf whose box may meet a ball that
     /// `accept(centre, radius)` accepts: the box's bounding ball (world space, centre
     /// and half-diagonal, padded). Used by bundles of primary rays (render/bundle.rs),

@@ -342,3 +342,30 @@ fn wide_walk_offers_every_sphere_the_binary_walk_offers() {
         }
     }
 }
+
+/// The 4-lane slab test, which picks each axis's entry plane once per ray, gives every
+/// used slot exactly the interval of the one-box test, which takes the min and max of
+/// the two planes' `t`: the same bits, so the wide walk culls what that test would.
+#[test]
+fn four_lane_slab_test_equals_the_one_box_test() {
+    for (name, s) in clouds() {
+        let bvh = Bvh::build_clustered(&s, BvhPreset::Fast, 1);
+        for (k, &(o, d)) in rays(&s).iter().enumerate() {
+            let slab = Slab4::new(o - bvh.frame, d, bvh.box_m);
+            for (i, n) in bvh.nodes.iter().enumerate() {
+                for (t_min, t_max) in [(0.0, f32::INFINITY), (0.0, 7.5)] {
+                    let (t0, t1) = slab.interval(n, t_min, t_max);
+                    for c in (0..wide::WIDTH).filter(|&c| n.count[c] != wide::EMPTY) {
+                        let (lo, hi) = n.child_box(c);
+                        let (s0, s1) = slab.box_single(&lo, &hi, t_min, t_max);
+                        assert_eq!(
+                            (t0[c].to_bits(), t1[c].to_bits()),
+                            (s0.to_bits(), s1.to_bits()),
+                            "{name}, ray {k}, node {i}, slot {c}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+}

@@ -13,7 +13,7 @@
 //! the binary tree's boxes are nested and each test here is monotone under nesting, so
 //! a ray or region the binary walk would have led to a leaf reaches it here too.
 
-use glam::DVec3;
+use glam::{DVec3, Vec4};
 use obvhs::bvh2::node::Bvh2Node;
 
 use super::{f32_up, gt_max, lt_min, EPS32};
@@ -145,6 +145,9 @@ pub(super) struct Slab4 {
     o: [f32; 3],
     inv: [f32; 3],
     e: [f32; 3],
+    /// Per axis, whether the ray runs towards −∞ (`1/d_k < 0`): its entry plane is then
+    /// the box's `hi`, its exit plane the `lo`.
+    neg: [bool; 3],
 }
 
 impl Slab4 {
@@ -172,25 +175,39 @@ impl Slab4 {
                 f32_up(scale * inv.y.abs()),
                 f32_up(scale * inv.z.abs()),
             ],
+            neg: [inv.x < 0.0, inv.y < 0.0, inv.z < 0.0],
         }
     }
 
     /// Per slot, a parameter interval `[t0, t1]` that contains the ray's in the box,
     /// clipped to `[t_min, t_max]`; empty where `t0 > t1` (or the slot is unused). One
-    /// box is `box_single`'s arithmetic exactly, lane by lane.
+    /// box gives `box_single`'s values exactly, lane by lane.
+    ///
+    /// The entry plane of each axis is chosen once per ray (`neg`), not per box by a
+    /// min and max of the two planes' `t`: rounding is monotone, so with `1/d_k > 0` the
+    /// `lo` plane's `t` is never above the `hi` plane's (and the reverse with
+    /// `1/d_k < 0`; `1/d_k` is never 0), and the choice gives the same values as the
+    /// min and max would. The four lanes are one `Vec4` (SSE on x86-64): its `max` and
+    /// `min` are `gt_max` and `lt_min` lane by lane, the same on every target here, as no
+    /// operand is NaN (the planes, `o`, `1/d` and `e` are finite or, in unused slots,
+    /// infinite with a finite factor).
     #[inline(always)]
     pub(super) fn interval(&self, n: &Node4, t_min: f32, t_max: f32) -> ([f32; WIDTH], [f32; WIDTH]) {
-        let mut t0 = [t_min; WIDTH];
-        let mut t1 = [t_max; WIDTH];
+        let mut t0 = Vec4::splat(t_min);
+        let mut t1 = Vec4::splat(t_max);
         for k in 0..3 {
-            for c in 0..WIDTH {
-                let a = (n.lo[k][c] - self.o[k]) * self.inv[k];
-                let b = (n.hi[k][c] - self.o[k]) * self.inv[k];
-                t0[c] = gt_max(t0[c], lt_min(a, b) - self.e[k]);
-                t1[c] = lt_min(t1[c], gt_max(a, b) + self.e[k]);
-            }
+            let (near, far) = if self.neg[k] {
+                (n.hi[k], n.lo[k])
+            } else {
+                (n.lo[k], n.hi[k])
+            };
+            let o = Vec4::splat(self.o[k]);
+            let inv = Vec4::splat(self.inv[k]);
+            let e = Vec4::splat(self.e[k]);
+            t0 = t0.max((Vec4::from_array(near) - o) * inv - e);
+            t1 = t1.min((Vec4::from_array(far) - o) * inv + e);
         }
-        (t0, t1)
+        (t0.to_array(), t1.to_array())
     }
 
     /// The same for one box.
