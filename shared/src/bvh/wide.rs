@@ -4,14 +4,17 @@
 //! node by pulling grandchildren up (the child of largest surface area first, so the
 //! big boxes are the ones opened), keeping the children in the binary tree's left-to-right
 //! order. A node holds its children's f32 boxes side by side per axis (SoA), so one slab
-//! test covers all four children in one pass of 4-lane arithmetic the compiler vectorises:
-//! a ray through a million small spheres tests about a third as many nodes, each in
-//! about the time of one binary pair (docs/PERFORMANCE.md, "Issue 14: a wider tree").
+//! test covers all four children in one pass of 4-lane arithmetic (a `glam::Vec4`): a
+//! primary ray through the issue's million-sphere cloud pops about 20 stack entries
+//! instead of 33, and the closed-form render runs 13 % fewer instructions
+//! (docs/PERFORMANCE.md, "Issue 14: a wider tree").
 //!
-//! The boxes are the binary tree's own (no box is grown or merged), and every walk tests
-//! a child only where the binary walk would have tested it or one of its descendants:
-//! the binary tree's boxes are nested and each test here is monotone under nesting, so
-//! a ray or region the binary walk would have led to a leaf reaches it here too.
+//! The boxes are the binary tree's own (no box is grown or merged), and a wide walk tests
+//! a subset of the boxes the binary walk tests on the way to each leaf (the binary nodes
+//! pulled up are skipped), so every leaf the binary walk reaches it reaches too, whatever
+//! the test. The f64 slab test of the ray queries is monotone under the boxes' nesting
+//! (rounding is monotone), so there the leaves reached are exactly the binary walk's, in
+//! its order (bvh/tests.rs).
 
 use glam::{DVec3, Vec4};
 use obvhs::bvh2::node::Bvh2Node;
