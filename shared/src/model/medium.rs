@@ -459,7 +459,7 @@ impl Radiance {
 
     /// [`Radiance::add`] with `Θ = −expm1(−od)` already computed.
     #[inline(always)]
-    fn add_theta(&mut self, theta: f64, color: [f64; 3]) {
+    pub(crate) fn add_theta(&mut self, theta: f64, color: [f64; 3]) {
         let w = self.t * theta;
         for c in 0..3 {
             self.l[c] += w * color[c];

@@ -4,11 +4,14 @@
 //!   the closed form of §2 (MODEL.md §1, §2, §5).
 //! - [`source`]: lights, `L_j(x)` along secondary rays, `S(x)` and `S_opaque` (§3, §5).
 //! - [`candidates`]: which spheres secondary rays from a span may cross (§3, §6).
+//! - [`shadow`]: the sweep of a secondary ray, each piece summed afresh, and its stop
+//!   (§1, §2).
 //! - [`breaks`]: the tangency break points of the source (§6).
 
 pub mod breaks;
 pub mod candidates;
 pub mod medium;
+pub mod shadow;
 pub mod source;
 
 pub use breaks::tangencies;

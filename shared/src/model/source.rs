@@ -6,7 +6,8 @@
 use glam::DVec3;
 
 use super::candidates::LightCandidates;
-use super::medium::{clip_and_cut_between, mean_color, Chord, Radiance, Sweep};
+use super::medium::{clip_and_cut_between, mean_color, Chord, Radiance};
+use super::shadow::{stop_weight, SecondarySweep};
 use crate::bvh::Bvh;
 use crate::geometry::{chord_hit, Sphere, U};
 use crate::lightgrid::LightGrid;
@@ -77,9 +78,7 @@ pub const REBASE_RATIO: f64 = 4096.0;
 pub struct SourceScratch {
     pub(crate) chords: Vec<Chord>,
     pub(crate) opaque: Vec<Chord>,
-    pub(crate) sweep: Sweep,
-    /// `(t_out, σ·len)` of a listed ray's chords, to find where it may stop.
-    pub(crate) depth: Vec<(f64, f64)>,
+    pub(crate) sweep: SecondarySweep,
     /// The lit integral's working storage (`render::integrate`), kept here to be reused.
     pub(crate) lit: LitScratch,
 }
@@ -165,12 +164,13 @@ impl SourceScene<'_> {
 
     /// `L_j(x)`: the simple model along the secondary ray from `x` to light `j`, with the
     /// light as background (MODEL.md §3), and a bound on its error (largest channel,
-    /// docs/MODEL.md §9.2–8.3). An opaque particle on the way is the background instead,
+    /// docs/MODEL.md §9.2–9.3, §9.8). An opaque particle on the way is the background instead,
     /// with its colour (§5). `lam_x` bounds how far `x` may lie from the real point.
     ///
-    /// With a candidate list (or `walk_stop = 0`) the ray is one segment, which ends where
-    /// its optical depth passes `−ln(walk_stop)` (docs/MODEL.md §9.8; the replaced rest
-    /// is in the returned bound). Without a list it
+    /// With a candidate list (or `walk_stop = 0`) the ray is one segment, swept by
+    /// [`SecondarySweep::run`], which stops after the piece at which the transmittance
+    /// falls below `walk_stop` (docs/MODEL.md §9.8; the replaced rest is in the returned
+    /// bound, [`stop_weight`]). Without a list it
     /// walks the tree front to back in segments that double in length and stops once
     /// `T(x, s) ≤ walk_stop`: what lies beyond is then replaced by the light's intensity,
     /// which changes `L_j` by at most `walk_stop · range` (the caller counts that). In a
@@ -253,66 +253,30 @@ impl SourceScene<'_> {
                 s.chords.truncate(k);
                 (d_lo, d_hi) = (s_a - first, s_b - first);
             }
-            // A listed ray stops too, where its transmittance has fallen to walk_stop:
-            // the optical depth is the sum of σ_i times the chords' lengths inside the
-            // segment (overlaps add), so the chords that end first tell where. What lies
-            // beyond is replaced by the light (both within the bounds): at most
-            // T(x, s_stop)·range, added to this value's own bound. In a protein at van der
-            // Waals radii the ray towards the light crosses dozens of atoms, of which the
-            // first dozen decide L_j (docs/MODEL.md §9.2).
-            if listed && self.walk_stop > 0.0 && s.chords.len() > 4 {
-                let need = -libm::log(self.walk_stop);
-                let counted = |c: &Chord| c.t_in >= d_lo && !spheres[c.index as usize].is_opaque();
-                let depth = |c: &Chord| spheres[c.index as usize].sigma * c.len;
-                // The whole depth first: the list by exit only where the ray may stop.
-                let sum = s
-                    .chords
-                    .iter()
-                    .filter(|c| counted(c))
-                    .map(depth)
-                    .fold(0.0, |a, b| a + b);
-                if sum > need {
-                    s.depth.clear();
-                    s.depth
-                        .extend(s.chords.iter().filter(|c| counted(c)).map(|c| (c.t_out, depth(c))));
-                    s.depth
-                        .sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
-                    let mut tau = 0.0;
-                    for &(t_out, od) in &s.depth {
-                        tau += od;
-                        if tau > need {
-                            if t_out < d_hi {
-                                d_hi = t_out;
-                                // exp(−τ) with τ's rounding and the chords' errors (g).
-                                let n = s.depth.len() as f64;
-                                stop_err =
-                                    self.range * libm::exp(-tau) * (1.0 + 2.0 * g.min(1.0) + 4.0 * (n + 4.0) * U);
-                            }
-                            break;
-                        }
-                    }
-                }
-            }
             let hit = clip_and_cut_between(&mut s.chords, spheres, d_lo, d_hi, &mut s.opaque);
-            if s.chords.windows(2).all(|w| w[1].t_in >= w[0].t_out) {
-                // Chords that do not overlap are the pieces the sweep would make: the
-                // same sums, bit for bit, without building them.
-                for c in &s.chords {
-                    let sp = &spheres[c.index as usize];
-                    if sp.sigma > 0.0 {
-                        acc.add(sp.sigma * c.len, sp.color);
-                    }
-                }
-            } else {
-                s.sweep.for_each_piece(&s.chords, spheres, |p| acc.add_piece(p));
-            }
-            if hit.is_some() {
+            // A listed ray stops too, after the piece at which its transmittance has
+            // fallen to walk_stop: what lies beyond is replaced by the background (both
+            // within the bounds), at most T(x, s_stop)·range, added to this value's own
+            // bound below. In a protein at van der Waals radii the ray towards the light
+            // crosses dozens of atoms, of which the first dozen decide L_j
+            // (docs/MODEL.md §9.8). A walking ray stops between segments instead.
+            let stop = if listed { self.walk_stop } else { 0.0 };
+            let swept = s.sweep.run(&s.chords, spheres, stop, &mut acc);
+            let background = if hit.is_some() {
                 // The opaque entry may be off by its chord's error: the medium in front
                 // of it (at most every chord's σ) by as much.
                 let e = s.opaque.iter().map(|c| c.err).fold(0.0, f64::max);
                 let front: f64 = s.chords.iter().map(|c| spheres[c.index as usize].sigma).sum();
                 g += (e * front).min(1.0);
-                let acc = acc.finish(mean_color(&s.opaque, spheres));
+                mean_color(&s.opaque, spheres)
+            } else {
+                light.intensity
+            };
+            if swept.stopped {
+                stop_err = self.range * stop_weight(&acc, g + swept.depth_err);
+            }
+            if hit.is_some() || swept.stopped {
+                let acc = acc.finish(background);
                 return (
                     acc.l,
                     acc.error(self.range, self.l_scale) + self.range * g.min(1.0) + stop_err,
