@@ -21,8 +21,19 @@ use crate::geometry::{Sphere, U};
 /// Reusable scratch space of [`SecondarySweep::run`].
 #[derive(Default)]
 pub struct SecondarySweep {
-    /// Positions (in `chords`) of the chords covering the current point, ascending.
-    active: Vec<u32>,
+    /// The chords covering the current point, in the chords' order.
+    active: Vec<Member>,
+}
+
+/// A chord covering the current point of the sweep, with what its pieces sum: `σ_i` and
+/// `σ_i C_i` (the products once per chord, the same bits as per piece).
+#[derive(Clone, Copy)]
+struct Member {
+    t_out: f64,
+    /// `[σ_i, σ_i C_i,r, σ_i C_i,g, σ_i C_i,b]`.
+    w: [f64; 4],
+    /// Its position in `chords`.
+    pos: u32,
 }
 
 /// How a [`SecondarySweep::run`] ended.
@@ -93,23 +104,52 @@ impl SecondarySweep {
         // The next event is the nearer of the next entry and the nearest exit among the
         // few chords that cover the current point (two or three on a protein), so the
         // exits need no sort of their own: the chords' sort by entry is the only one.
-        let n = chords.len();
         let active = &mut self.active;
         active.clear();
         let mut next = 0;
         let mut t_cur = chords[0].t_in;
         loop {
             // Leave the chords that end here, enter those that start here (every chord
-            // that starts here ends later: each has positive length).
-            active.retain(|&p| chords[p as usize].t_out > t_cur);
-            while next < n && chords[next].t_in <= t_cur {
-                active.push(next as u32);
+            // that starts here ends later: each has positive length), in one pass that
+            // also finds the nearest exit and sums σ_k and ε_k afresh from the members in
+            // the chords' order (those that stay, then those that enter).
+            let mut exit = f64::INFINITY;
+            let mut sum = [0.0; 4];
+            let mut kept = 0;
+            for i in 0..active.len() {
+                let m = active[i];
+                if m.t_out > t_cur {
+                    active[kept] = m;
+                    kept += 1;
+                    exit = exit.min(m.t_out);
+                    for (s, w) in sum.iter_mut().zip(m.w) {
+                        *s += w;
+                    }
+                }
+            }
+            active.truncate(kept);
+            while let Some(c) = chords.get(next) {
+                if c.t_in > t_cur {
+                    break;
+                }
+                let sp = &spheres[c.index as usize];
+                let m = Member {
+                    t_out: c.t_out,
+                    w: [
+                        sp.sigma,
+                        sp.sigma * sp.color[0],
+                        sp.sigma * sp.color[1],
+                        sp.sigma * sp.color[2],
+                    ],
+                    pos: next as u32,
+                };
+                active.push(m);
+                exit = exit.min(m.t_out);
+                for (s, w) in sum.iter_mut().zip(m.w) {
+                    *s += w;
+                }
                 next += 1;
             }
-            let exit = active
-                .iter()
-                .map(|&p| chords[p as usize].t_out)
-                .fold(f64::INFINITY, f64::min);
             let t_next = match chords.get(next) {
                 Some(c) => c.t_in.min(exit),
                 None if active.is_empty() => break,
@@ -117,7 +157,7 @@ impl SecondarySweep {
             };
             debug_assert!(t_next > t_cur, "chords of positive length, sorted by entry");
             if let [only] = active[..] {
-                let c = &chords[only as usize];
+                let c = &chords[only.pos as usize];
                 let sp = &spheres[c.index as usize];
                 if sp.sigma > 0.0 {
                     let len = if c.t_in == t_cur && c.t_out == t_next {
@@ -130,16 +170,7 @@ impl SecondarySweep {
                     end.depth_err += 2.0 * U * od;
                 }
             } else if !active.is_empty() {
-                // σ_k and ε_k afresh from the members, in the chords' order.
-                let mut sigma = 0.0;
-                let mut emit = [0.0; 3];
-                for &p in active.iter() {
-                    let sp = &spheres[chords[p as usize].index as usize];
-                    sigma += sp.sigma;
-                    for c in 0..3 {
-                        emit[c] += sp.sigma * sp.color[c];
-                    }
-                }
+                let sigma = sum[0];
                 if sigma > 0.0 {
                     let rel_err = fresh_rel_err(active.len());
                     let od = sigma * (t_next - t_cur);
@@ -148,7 +179,7 @@ impl SecondarySweep {
                     acc.c += acc.t * theta * 2.0 * rel_err;
                     end.depth_err += (rel_err + 2.0 * U) * od;
                     let inv = 1.0 / sigma;
-                    acc.add_theta(theta, [emit[0] * inv, emit[1] * inv, emit[2] * inv]);
+                    acc.add_theta(theta, [sum[1] * inv, sum[2] * inv, sum[3] * inv]);
                 }
             }
             if acc.t < stop {
