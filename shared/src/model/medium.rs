@@ -192,7 +192,8 @@ impl ActiveSums {
 /// after its own entry (`t_out > t_in`), and every chord that ends by the current point
 /// has entered before it, so sorting all exits once gives the same events, in the same
 /// order, as a priority queue of the chords entered so far, and the same sums bit for
-/// bit, at a fraction of the cost for the few dozen chords of a secondary ray.
+/// bit, at a fraction of a queue's cost. Primary rays use it; secondary rays, which need
+/// no front-k split, sum each piece afresh instead ([`super::shadow::SecondarySweep`]).
 #[derive(Default)]
 pub struct Sweep {
     sums: ActiveSums,
@@ -405,8 +406,8 @@ pub fn simple_radiance(pieces: &[Piece], background: [f64; 3]) -> Radiance {
     acc.finish(background)
 }
 
-/// The running sums of [`simple_radiance`], shared with the secondary rays' fast path
-/// so that both give the same bits, and the error terms that go with them
+/// The running sums of [`simple_radiance`], shared with the secondary rays' sweep
+/// ([`super::shadow::SecondarySweep`]) so that pieces of one particle give the same bits, and the error terms that go with them
 /// (docs/MODEL.md §9.2, §9.3).
 #[derive(Clone, Copy, Debug)]
 pub struct Radiance {
