@@ -421,8 +421,13 @@ pub fn run_info(args: &InfoArgs) -> Result<String> {
     if let Some((lo, hi)) = prepared.world_bounds() {
         let _ = writeln!(
             out,
-            "bounds     [{:.6}, {:.6}, {:.6}] .. [{:.6}, {:.6}, {:.6}]",
-            lo.x, lo.y, lo.z, hi.x, hi.y, hi.z
+            "bounds     [{}, {}, {}] .. [{}, {}, {}]",
+            length(lo.x),
+            length(lo.y),
+            length(lo.z),
+            length(hi.x),
+            length(hi.y),
+            length(hi.z)
         );
     }
     let _ = writeln!(
@@ -463,8 +468,9 @@ pub fn run_info(args: &InfoArgs) -> Result<String> {
     let grids = built.unwrap_or_default().iter().flatten().count();
     let _ = writeln!(
         out,
-        "memory     {:.1} MiB (spheres, BVH of {} nodes, {}); prepared in {:.2} s",
+        "memory     {:.1} MiB (spheres, a 4-wide BVH: {} nodes, {} in the binary build; {}); prepared in {:.2} s",
         prepared.memory_bytes() as f64 / (1 << 20) as f64,
+        prepared.bvh.wide_node_count(),
         prepared.bvh.node_count(),
         match built {
             Some(_) => format!("light grids for {grids} of {} lights", prepared.lights.len()),

@@ -125,7 +125,7 @@ pub struct ServeArgs {
     /// Seed of the verification samples (default: random, recorded in the manifest).
     #[arg(long)]
     pub verify_seed: Option<u64>,
-    /// Accuracy preset, overriding the scene's [render] table.
+    /// Accuracy preset, overriding the scene's `[render]` table.
     #[arg(long)]
     pub accuracy: Option<Accuracy>,
     /// BVH build preset for the workers (changes speed, never pixels).

@@ -16,7 +16,7 @@
 //!
 //! The cells are 2-D in both cases. A directional light's view is its plane, and a ball
 //! `(q_i, r_i)` covers the square `q_i ± r_i`. A point light's view, the unit sphere, is
-//! mapped onto the square `[-1, 1]²` by the octahedral map ([`octahedral`]), in a frame
+//! mapped onto the square `[-1, 1]²` by the octahedral map (`octahedral`), in a frame
 //! that puts the scene's centre in the middle of a face; a cap `(q_i, α_i)` covers one
 //! box per octant it meets (one, away from the octant edges), each bounded exactly up to
 //! a padding far above its rounding. (The grid was 3-D before, cells of the unit sphere's

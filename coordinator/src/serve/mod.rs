@@ -3,12 +3,12 @@
 //!
 //! [`run`] takes its listener and its shutdown future from the caller (as in tokio's
 //! mini-redis), so tests bind `127.0.0.1:0`. Each connection is a task; the tasks share
-//! one [`State`] behind a mutex that is never held across an `.await`. Journal writes
+//! one `State` behind a mutex that is never held across an `.await`. Journal writes
 //! and their fsyncs run on a dedicated thread that commits tiles in batches (group
 //! commit), so thousands of results per second cost a few fsyncs, and a tile counts as
 //! done only after its record is durable. The coordinator renders only to check: the
 //! tiles of the local sample, disputed tiles, and tiles no other host can confirm
-//! ([`arbiter`]).
+//! (`arbiter`).
 //!
 //! The threat model is in docs/DISTRIBUTED.md: every worker holds the token, so any
 //! of them may lie, and several connections may be one attacker. Results count only on

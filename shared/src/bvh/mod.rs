@@ -1,11 +1,11 @@
 //! The bounding-volume hierarchy: a conservative filter over the spheres.
 //!
-//! The tree is built by obvhs ([`binary`]: PLOC, Meister & Bittner 2018, with
+//! The tree is built by obvhs (`binary`: PLOC, Meister & Bittner 2018, with
 //! reinsertion; this is the only module that imports obvhs) over f32 boxes. The boxes
 //! are built in a local frame centred on the scene, so that a scene far from the origin
 //! keeps its f32 precision, and they are rounded *outwards*, so every box contains its
 //! sphere exactly. Traversal is our own, over the binary tree collapsed into a 4-wide one
-//! ([`wide`]), with a further padding: in f64 for region and secondary-ray queries, in
+//! (`wide`), with a further padding: in f64 for region and secondary-ray queries, in
 //! f32 for the primary walk ([`Bvh::ray_ordered`], widened well past its rounding), so a
 //! node is culled only when the ray or region certainly misses it. The primary walk also
 //! tests each leaf's spheres coarsely against the ray's line, on f32 copies that lie side
@@ -377,14 +377,14 @@ impl Bvh {
     /// Front-to-back traversal of the ray `o + t·d`, `t ≥ 0`, that stops early: a node's
     /// children are visited nearest entry first, and a child is skipped when its box's
     /// entry `t` exceeds the current `limit`. `leaf` gets the spheres of each leaf reached
-    /// (in batches of at most [`LEAF_BATCH`]) that the ray's line may pass within `reach`
+    /// (in batches of at most `LEAF_BATCH`) that the ray's line may pass within `reach`
     /// of, and returns the new limit, which may only shrink.
     ///
     /// Every sphere whose box the ray enters at some `t ≤ L` (`L` the final limit) and
     /// whose ball grown by `reach` the line meets is passed to `leaf`: a child skipped had
     /// its entry above the limit of its time, which is at least `L`; the boxes contain
     /// their spheres and their children's boxes; and both tests here are conservative
-    /// (f32, widened well beyond their rounding: [`wide::Slab4`], [`wide::NearLine`]).
+    /// (f32, widened well beyond their rounding: `wide::Slab4`, `wide::NearLine`).
     /// Which further spheres are passed depends on the tree, so a caller must ignore
     /// those that start beyond `L` and make the limit a function of the spheres before it
     /// (MODEL.md §8).

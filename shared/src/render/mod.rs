@@ -5,9 +5,9 @@
 //! ([`render_tiles`] uses rayon over tiles); a pixel never depends on it (MODEL.md §8).
 //!
 //! - [`prepare`]: the scene made ready to render.
-//! - [`integrate`]: the extended model's quadrature over one primary ray.
+//! - `integrate`: the extended model's quadrature over one primary ray.
 //! - [`primary`]: where a primary ray may stop (opaque chord, optical depth).
-//! - [`bundle`]: the rays of a block of pixels share one walk of the tree.
+//! - `bundle`: the rays of a block of pixels share one walk of the tree.
 //! - here: the drivers (tiles, pixels, samples) and the primary ray's chords.
 
 mod bundle;
