@@ -486,11 +486,12 @@ impl Radiance {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use glam::DVec3;
 
-    fn ch(t_in: f64, t_out: f64, index: u32, ext: bool) -> Chord {
+    /// A chord of exact end points (no error), for tests.
+    pub(crate) fn ch(t_in: f64, t_out: f64, index: u32, ext: bool) -> Chord {
         Chord {
             t_in,
             t_out,

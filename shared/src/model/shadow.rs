@@ -207,14 +207,7 @@ mod tests {
     }
 
     fn ch(t_in: f64, t_out: f64, index: u32) -> Chord {
-        Chord {
-            t_in,
-            t_out,
-            len: t_out - t_in,
-            err: 0.0,
-            index,
-            ext: true,
-        }
+        crate::model::medium::tests::ch(t_in, t_out, index, true)
     }
 
     /// Double-double arithmetic (Dekker/Knuth two-sum and two-product): about 106 bits,
