@@ -195,6 +195,24 @@ impl Proc {
         }
     }
 
+    /// [`Proc::wait`], with `other`'s log (the coordinator's) in the message where this
+    /// process does not exit in time: a worker that never joined says nothing itself.
+    pub(crate) fn wait_beside(&mut self, other: &Proc) -> bool {
+        let deadline = Instant::now() + LIMIT;
+        loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                return s.success();
+            }
+            assert!(
+                Instant::now() < deadline,
+                "process did not exit in time; stderr:\n{}\nthe other process's stderr:\n{}",
+                self.stderr.text(),
+                other.stderr.text()
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
     pub(crate) fn sigkill(&mut self) {
         self.child.kill().unwrap();
         self.child.wait().unwrap();

@@ -159,8 +159,13 @@ fn a_file_changed_after_the_coordinator_read_it_is_refused_by_name() {
     // The coordinator has scanned the scene; now the particle file changes (same size).
     let text = std::fs::read_to_string(&csv).unwrap().replacen("0.08,", "0.09,", 1);
     std::fs::write(&csv, text).unwrap();
-    let mut w = worker_with(&c.addr, "stale", &[], &[]);
-    assert!(!w.wait(), "the worker must not render a scene that is not the job's");
+    // A connect timeout well inside the test's limit: a worker that cannot reach the
+    // coordinator says so instead of retrying silently past it.
+    let mut w = worker_with(&c.addr, "stale", &[], &["--connect-timeout", "20"]);
+    assert!(
+        !w.wait_beside(&c.proc),
+        "the worker must not render a scene that is not the job's"
+    );
     let log = w.stderr.text();
     assert!(
         log.contains("cloud.csv") && log.contains("changed since the job started"),
