@@ -181,23 +181,16 @@ impl Drop for Proc {
 impl Proc {
     /// Wait for the process to exit; its success.
     pub(crate) fn wait(&mut self) -> bool {
-        let deadline = Instant::now() + LIMIT;
-        loop {
-            if let Some(s) = self.child.try_wait().unwrap() {
-                return s.success();
-            }
-            assert!(
-                Instant::now() < deadline,
-                "process did not exit in time; stderr:\n{}",
-                self.stderr.text()
-            );
-            std::thread::sleep(Duration::from_millis(10));
-        }
+        self.wait_with(None)
     }
 
     /// [`Proc::wait`], with `other`'s log (the coordinator's) in the message where this
     /// process does not exit in time: a worker that never joined says nothing itself.
     pub(crate) fn wait_beside(&mut self, other: &Proc) -> bool {
+        self.wait_with(Some(other))
+    }
+
+    fn wait_with(&mut self, other: Option<&Proc>) -> bool {
         let deadline = Instant::now() + LIMIT;
         loop {
             if let Some(s) = self.child.try_wait().unwrap() {
@@ -205,9 +198,12 @@ impl Proc {
             }
             assert!(
                 Instant::now() < deadline,
-                "process did not exit in time; stderr:\n{}\nthe other process's stderr:\n{}",
+                "process did not exit in time; stderr:\n{}{}",
                 self.stderr.text(),
-                other.stderr.text()
+                other.map_or(String::new(), |o| format!(
+                    "\nthe other process's stderr:\n{}",
+                    o.stderr.text()
+                ))
             );
             std::thread::sleep(Duration::from_millis(10));
         }
