@@ -27,6 +27,10 @@ pub struct Camera {
     width: f64,
     height: f64,
     samples_per_axis: u32,
+    /// The eye's share of [`Camera::origin_uncertainty`] and
+    /// [`Camera::direction_uncertainty`]: the same for every ray of the camera.
+    eye_sideways: f64,
+    kappa: f64,
 }
 
 impl Camera {
@@ -41,6 +45,27 @@ impl Camera {
             Projection::Orthographic => spec.view_height.unwrap_or(1.0) / 2.0,
         };
         let half_w = half_h * image.width as f64 / image.height as f64;
+        // Every orthographic ray runs along f: the parts of the eye's and of f's rounding
+        // across it (docs/MODEL.md §9.1). Perspective rays start at the eye itself.
+        let roundoff = crate::geometry::U;
+        let (eye_sideways, kappa) = match spec.projection {
+            Projection::Perspective => (0.0, 8.0 * roundoff),
+            Projection::Orthographic => {
+                // origin = eye + p_x r + p_y u: two products and two sums per
+                // coordinate (2u of each term's size), in the Euclidean norm (√3 times
+                // the largest coordinate's); only the part across the ray counts
+                // (`sideways_bound`): an eye far out on the view axis moves the ray
+                // along itself. f's coordinates are each within 2u|f_c| of the real
+                // ones (one difference, the common factor 1/|v| along f itself, one
+                // product), so only their parts across the ray count too, which
+                // vanish on an axis.
+                let e = eye.abs();
+                (
+                    4.0 * roundoff * sideways_bound(e, f).min(e.max_element()),
+                    (4.0 * roundoff * sideways_bound(f.abs(), f)).min(8.0 * roundoff),
+                )
+            }
+        };
         Camera {
             projection: spec.projection,
             eye,
@@ -52,6 +77,8 @@ impl Camera {
             width: image.width as f64,
             height: image.height as f64,
             samples_per_axis: image.samples_per_axis,
+            eye_sideways,
+            kappa,
         }
     }
 
@@ -96,36 +123,23 @@ impl Camera {
     /// origin (`eye + p_x r + p_y u`) and of the frame. The direction's rounding, which
     /// grows with the distance, is [`Camera::direction_uncertainty`].
     pub fn origin_uncertainty(&self, ray: &Ray) -> f64 {
-        let u = crate::geometry::U;
-        // origin = eye + p_x r + p_y u: two products and two sums per coordinate (2u of
-        // each term's size), and r, u carry a few u of their own (normalize, cross), in
-        // the Euclidean norm (√3 times the largest coordinate's). Only the part of the
-        // eye's rounding across the ray counts (`sideways_bound`): an eye far out on the
-        // view axis moves the ray along itself. Perspective rays start at the eye
-        // itself: 0.
         match self.projection {
             Projection::Perspective => 0.0,
+            // The eye's part (`Camera::new`), and the offsets' and the frame's (r, u
+            // carry a few u of their own: normalize, cross).
             Projection::Orthographic => {
-                let eye = self.eye.abs();
-                4.0 * u * sideways_bound(eye, ray.dir).min(eye.max_element())
-                    + 16.0 * u * (ray.origin - self.eye).abs().max_element()
+                self.eye_sideways + 16.0 * crate::geometry::U * (ray.origin - self.eye).abs().max_element()
             }
         }
     }
 
-    /// A bound on how far sideways the computed direction of `ray` takes it from the
-    /// real one, per unit of distance (docs/MODEL.md §9.1). Generically `8u`: the
-    /// normalization's and the frame's rounding. An orthographic ray's direction is the
-    /// forward axis `f = (look_at − eye)/|look_at − eye|`, whose coordinates are each
-    /// within `2u|f_c|` of the real ones (one difference, the common factor `1/|v|`
-    /// along `f` itself, one product), so only their parts across the ray count:
-    /// `4u·Σ_c |f_c|·s_c` (`sideways_bound`), which vanishes on an axis.
-    pub fn direction_uncertainty(&self, ray: &Ray) -> f64 {
-        let u = crate::geometry::U;
-        match self.projection {
-            Projection::Perspective => 8.0 * u,
-            Projection::Orthographic => (4.0 * u * sideways_bound(ray.dir.abs(), ray.dir)).min(8.0 * u),
-        }
+    /// A bound on how far sideways the computed direction of a primary ray takes it
+    /// from the real one, per unit of distance (docs/MODEL.md §9.1). Generically `8u`:
+    /// the normalization's and the frame's rounding. An orthographic ray's direction is
+    /// the forward axis `f`, and only the parts of its rounding across the ray count:
+    /// `min(8u, 4u·Σ_c |f_c|·s_c)` (`sideways_bound`), which vanishes on an axis.
+    pub fn direction_uncertainty(&self) -> f64 {
+        self.kappa
     }
 }
 

@@ -444,7 +444,7 @@ fn render_sample_in(
         // coordinate, of which only the part across the ray counts).
         let o2_abs = o2.abs();
         let lam = lam_eye
-            + scene.camera.direction_uncertainty(ray) * t_r
+            + scene.camera.direction_uncertainty() * t_r
             + 2.0 * U * sideways_bound(o2_abs, d).min(o2_abs.max_element());
         let moved = Ray { origin: o2, dir: d };
         let mut k = 0;
