@@ -252,17 +252,21 @@ pub fn render_still(
 /// Counts, bounds and memory of a prepared scene, on stderr.
 fn print_scene_line(prepared: &PreparedScene) {
     if let Some((lo, hi)) = prepared.world_bounds() {
-        let corner = |x: f64, y: f64, z: f64| format!("[{}, {}, {}]", length(x), length(y), length(z));
         eprintln!(
             "{} particles ({} dropped with opacity 0, {} opaque), bounds {} .. {}, {:.1} MiB",
             prepared.spheres.len(),
             prepared.dropped_transparent,
             prepared.opaque_count,
-            corner(lo.x, lo.y, lo.z),
-            corner(hi.x, hi.y, hi.z),
+            corner([lo.x, lo.y, lo.z]),
+            corner([hi.x, hi.y, hi.z]),
             prepared.memory_bytes() as f64 / (1 << 20) as f64,
         );
     }
+}
+
+/// A point for people, `[x, y, z]`, each coordinate as [`length`] writes it.
+fn corner(p: [f64; 3]) -> String {
+    format!("[{}, {}, {}]", length(p[0]), length(p[1]), length(p[2]))
 }
 
 /// A coordinate for people: four decimals where that shows its digits, else five
@@ -421,13 +425,9 @@ pub fn run_info(args: &InfoArgs) -> Result<String> {
     if let Some((lo, hi)) = prepared.world_bounds() {
         let _ = writeln!(
             out,
-            "bounds     [{}, {}, {}] .. [{}, {}, {}]",
-            length(lo.x),
-            length(lo.y),
-            length(lo.z),
-            length(hi.x),
-            length(hi.y),
-            length(hi.z)
+            "bounds     {} .. {}",
+            corner([lo.x, lo.y, lo.z]),
+            corner([hi.x, hi.y, hi.z])
         );
     }
     let _ = writeln!(
