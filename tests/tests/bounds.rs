@@ -289,4 +289,4 @@ fn golden_image_hash() {
     assert_eq!(img.hash().to_hex().as_str(), GOLDEN, "the image bits changed");
 }
 
-const GOLDEN: &str = "09ecea6c2d1f1b471f7000f384a5792d00e79399bf3216d37dca4adde3879b23";
+const GOLDEN: &str = "85e6e2414ac5be8c0e211ebb0359aa577e820ccbd5812e78fc625398feef6aa7";

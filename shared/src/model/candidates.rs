@@ -7,6 +7,7 @@ use glam::DVec3;
 
 use super::source::{LightKind, SourceScene};
 use crate::bvh::Triangle;
+use crate::geometry::Sphere;
 
 /// How the spheres that secondary rays from one primary-ray span may cross are found:
 /// a short list from the light's grid or a region query, or the BVH when the list would
@@ -14,14 +15,92 @@ use crate::bvh::Triangle;
 #[derive(Clone, Debug, Default)]
 pub struct LightCandidates {
     ids: Vec<u32>,
+    /// Per listed sphere where the list holds an opaque one, in the list's order
+    /// (ascending): its *entry key* `k_i`. The
+    /// sphere's chord along the secondary ray from any `x` starts at or after
+    /// `entry_base(x) + k_i` ([`entry_base`]), so a secondary ray can stop testing the
+    /// list once that lies beyond what it still needs (`SourceScene::secondary_chords`).
+    keys: Vec<f64>,
+    /// The largest `|coordinate| + radius` of a listed sphere (and `|P|` of a point
+    /// light): the scale of the keys' and bases' rounding.
+    scale: f64,
+    /// Scratch of the sort by key.
+    order: Vec<(f64, u32)>,
+    /// Whether `ids` holds an opaque sphere (then it is ordered by `keys`).
+    opaque: bool,
     listed: bool,
 }
 
 impl LightCandidates {
-    /// The candidates (sorted, unique), or `None`: every secondary ray walks the tree.
+    /// The candidates (unique; in order of entry key where one is opaque, else by
+    /// index), or `None`: every secondary ray walks the tree.
     #[inline]
     pub fn list(&self) -> Option<&[u32]> {
         self.listed.then_some(&self.ids[..])
+    }
+
+    /// The entry keys of [`LightCandidates::list`], in its order, and their scale.
+    #[inline]
+    pub(crate) fn keys(&self) -> (&[f64], f64) {
+        (&self.keys, self.scale)
+    }
+
+    /// Whether the list holds an opaque sphere; only then is it in order of entry key.
+    #[inline]
+    pub(crate) fn opaque(&self) -> bool {
+        self.listed && self.opaque
+    }
+
+    /// Where the list holds an opaque sphere, order it by entry key (ties: by index), so
+    /// that secondary rays meet its spheres roughly front to back and stop testing them
+    /// once they lie beyond an opaque entry (docs/MODEL.md §9.8). A list of translucent
+    /// spheres keeps its order: every chord on it is needed.
+    ///
+    /// A point `y` of sphere `i` on the secondary ray `x + s·l` has
+    /// - towards a directional light (`l` fixed): `s = (y − x)·l ≥ c_i·l − r_i − x·l`;
+    /// - towards a point light `P` at distance `D`: `|y − P| = D − s ≤ |c_i − P| + r_i`,
+    ///   so `s ≥ D − (|c_i − P| + r_i)`.
+    ///
+    /// So `k_i = c_i·l − r_i` with base `−x·l`, or `k_i = −(|c_i − P| + r_i)` with base `D`.
+    fn order_by_entry(&mut self, spheres: &[Sphere], kind: &LightKind) {
+        self.keys.clear();
+        self.opaque = self.ids.iter().any(|&i| spheres[i as usize].is_opaque());
+        if !self.opaque {
+            return;
+        }
+        self.order.clear();
+        let mut scale = 0.0f64;
+        for &i in &self.ids {
+            let s = &spheres[i as usize];
+            let key = match *kind {
+                LightKind::Directional { to_light } => s.center.dot(to_light) - s.radius,
+                LightKind::Point { position } => -((s.center - position).length() + s.radius),
+            };
+            scale = scale.max(s.center.abs().max_element() + s.radius);
+            self.order.push((key, i));
+        }
+        if let LightKind::Point { position } = *kind {
+            scale += position.abs().max_element();
+        }
+        self.order
+            .sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        self.ids.clear();
+        for &(k, i) in &self.order {
+            self.ids.push(i);
+            self.keys.push(k);
+        }
+        self.scale = scale;
+    }
+}
+
+/// The base of the entry keys for the secondary ray from `x` (unit direction `l`, length
+/// `d` to a point light): `−x·l` towards a directional light, `d` towards a point light
+/// ([`LightCandidates::order_by_entry`]).
+#[inline]
+pub(crate) fn entry_base(kind: &LightKind, x: DVec3, l: DVec3, d: f64) -> f64 {
+    match kind {
+        LightKind::Directional { .. } => -x.dot(l),
+        LightKind::Point { .. } => d,
     }
 }
 
@@ -46,6 +125,9 @@ impl SourceScene<'_> {
             out.listed = grid
                 .segment_candidates(a, b, GRID_CANDIDATE_LIMIT, &mut out.ids)
                 .is_ok();
+            if out.listed {
+                out.order_by_entry(self.spheres, &self.lights[j].kind);
+            }
             return;
         }
         let limit = REGION_CANDIDATE_LIMIT;
@@ -59,6 +141,7 @@ impl SourceScene<'_> {
             LightKind::Directional { to_light } => {
                 let Some((lo, hi)) = self.bvh.bounds() else {
                     out.listed = true;
+                    out.opaque = false;
                     return;
                 };
                 // Long enough that a + len·l and b + len·l are beyond the scene.
@@ -76,5 +159,144 @@ impl SourceScene<'_> {
         ids.sort_unstable();
         ids.dedup();
         out.listed = ok && ids.len() <= limit;
+        if out.listed {
+            out.order_by_entry(self.spheres, &self.lights[j].kind);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bvh::{Bvh, BvhPreset};
+    use crate::lightgrid::LightGrid;
+    use crate::model::source::{ModelLight, SourceScratch, Trim};
+
+    /// A deterministic xorshift stream in `[0, 1)`.
+    fn stream(seed: u64) -> impl FnMut() -> f64 {
+        let mut x = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+        move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 11) as f64 / (1u64 << 53) as f64
+        }
+    }
+
+    /// A cloud of overlapping spheres, every third opaque, the rest of various σ.
+    fn cloud(n: usize) -> Vec<Sphere> {
+        let mut next = stream(7);
+        (0..n)
+            .map(|i| Sphere {
+                center: DVec3::new(next() * 4.0 - 2.0, next() * 4.0 - 2.0, next() * 4.0 - 2.0),
+                radius: 0.1 + 0.25 * next(),
+                sigma: if i % 3 == 0 { f64::INFINITY } else { 0.2 + 3.0 * next() },
+                color: [next(), next(), next()],
+            })
+            .collect()
+    }
+
+    /// A list with an opaque sphere is in order of entry key, every key is a lower bound
+    /// on where its sphere's chord starts, and a secondary ray that stops testing it
+    /// beyond an opaque entry gives the value of the whole list, bit for bit, with a bound
+    /// no larger (the chords left out add no error terms).
+    #[test]
+    fn a_ray_that_stops_at_an_opaque_entry_keeps_the_whole_lists_value() {
+        let spheres = cloud(400);
+        let bounds = spheres.iter().fold(
+            (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
+            |(a, b), s| (a.min(s.center - s.radius), b.max(s.center + s.radius)),
+        );
+        let kinds = [
+            LightKind::Directional {
+                to_light: DVec3::new(0.3, -0.5, 0.8).normalize(),
+            },
+            LightKind::Point {
+                position: DVec3::new(2.5, 3.0, -2.8),
+            },
+        ];
+        let lights: Vec<ModelLight> = kinds
+            .iter()
+            .map(|&kind| ModelLight {
+                kind,
+                intensity: [1.0, 0.9, 0.8],
+            })
+            .collect();
+        let grids: Vec<Option<LightGrid>> = kinds
+            .iter()
+            .map(|k| Some(LightGrid::build(&spheres, bounds, k)))
+            .collect();
+        let bvh = Bvh::build(&spheres, BvhPreset::default());
+        let src = SourceScene {
+            spheres: &spheres,
+            bvh: &bvh,
+            lights: &lights,
+            grids: &grids,
+            walk_stop: 1e-6,
+            range: 1.0,
+            l_scale: 1.0,
+        };
+        let mut next = stream(11);
+        let mut scratch = SourceScratch::default();
+        let (mut compared, mut stopped, mut left_out) = (0, 0, 0);
+        for _ in 0..300 {
+            let a = DVec3::new(next() * 3.0 - 1.5, next() * 3.0 - 1.5, next() * 3.0 - 1.5);
+            let b = a + DVec3::new(next() - 0.5, next() - 0.5, next() - 0.5) * 0.3;
+            for j in 0..lights.len() {
+                let mut cands = LightCandidates::default();
+                src.candidates(a, b, j, &mut cands);
+                if !cands.opaque() {
+                    continue;
+                }
+                let (keys, _) = cands.keys();
+                assert!(keys.windows(2).all(|w| w[0] <= w[1]), "keys in order");
+                let mut whole = cands.clone();
+                whole.opaque = false;
+                for n in 0..=4 {
+                    let x = a + (b - a) * (n as f64 / 4.0);
+                    let (l, d) = lights[j].secondary(x).unwrap();
+                    let base = entry_base(&kinds[j], x, l, d);
+                    // Every chord starts at or after its key's bound.
+                    let mut chords = Vec::new();
+                    let mut g = 0.0;
+                    src.secondary_chords(x, l, (0.0, d), &whole, None, 0.0, None, &mut chords, &mut g);
+                    for c in &chords {
+                        let k = cands.ids.iter().position(|&i| i == c.index).unwrap();
+                        assert!(c.t_in >= base + keys[k] - 1e-12, "chord of {} before its key", c.index);
+                    }
+                    let trim = Trim {
+                        base,
+                        margin: 1e-9 * 8.0,
+                    };
+                    let mut g2 = 0.0;
+                    let mut part = Vec::new();
+                    if src
+                        .secondary_chords(x, l, (0.0, d), &cands, None, 0.0, Some(trim), &mut part, &mut g2)
+                        .is_some()
+                    {
+                        // What was left out starts beyond an opaque entry collected.
+                        let entry = part
+                            .iter()
+                            .filter(|c| spheres[c.index as usize].is_opaque())
+                            .map(|c| c.t_in)
+                            .fold(f64::INFINITY, f64::min);
+                        for c in chords.iter().filter(|c| !part.iter().any(|p| p.index == c.index)) {
+                            assert!(c.t_in > entry, "chord of {} left out before the opaque entry", c.index);
+                            left_out += 1;
+                        }
+                        stopped += 1;
+                    }
+                    let (v_trim, e_trim) = src.light_radiance(x, 0.0, j, &cands, None, &mut scratch);
+                    let (v_whole, e_whole) = src.light_radiance(x, 0.0, j, &whole, None, &mut scratch);
+                    assert_eq!(v_trim, v_whole, "value at {x} towards light {j}");
+                    assert!(e_trim <= e_whole, "bound {e_trim} above the whole list's {e_whole}");
+                    compared += 1;
+                }
+            }
+        }
+        assert!(
+            compared > 200 && stopped > 50 && left_out > 50,
+            "{compared} compared, {stopped} stopped early, {left_out} chords left out"
+        );
     }
 }

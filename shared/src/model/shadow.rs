@@ -45,6 +45,8 @@ pub struct SweepEnd {
     /// `Σ_k (rel_err_k + 2u)·σ_k Δ_k` over the pieces added: how far the sums' and the
     /// lengths' rounding may have moved the optical depth (docs/MODEL.md §9.8).
     pub depth_err: f64,
+    /// Where the last piece added ends (meaningful where `stopped`).
+    pub at: f64,
 }
 
 /// The relative error bound of a piece summed afresh from `k ≥ 2` members (module docs).
@@ -95,6 +97,7 @@ impl SecondarySweep {
                     end.depth_err += 2.0 * U * od;
                     if acc.t < stop {
                         end.stopped = true;
+                        end.at = c.t_out;
                         return end;
                     }
                 }
@@ -184,6 +187,7 @@ impl SecondarySweep {
             }
             if acc.t < stop {
                 end.stopped = true;
+                end.at = t_next;
                 return end;
             }
             t_cur = t_next;

@@ -5,7 +5,7 @@
 
 use glam::DVec3;
 
-use super::candidates::LightCandidates;
+use super::candidates::{entry_base, LightCandidates};
 use super::medium::{clip_and_cut_between, mean_color, Chord, Radiance};
 use super::shadow::{stop_weight, SecondarySweep};
 use crate::bvh::Bvh;
@@ -126,12 +126,29 @@ fn secondary_test(
     }
 }
 
+/// Where a listed secondary ray may stop collecting chords (docs/MODEL.md §9.8): the list
+/// is in order of entry key, so once the lower bound `base + k_n − margin` on where
+/// candidate `n` (and every later one) may start lies beyond an opaque entry found, the
+/// rest cannot change the value.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Trim {
+    /// [`entry_base`] of this ray.
+    pub base: f64,
+    /// Covers the rounding of the keys and the base, and the ray's lateral uncertainty.
+    pub margin: f64,
+}
+
 impl SourceScene<'_> {
     /// Collect the chords of the secondary ray `x + s·l` that meet `s ∈ (s_a, s_b)`, a
     /// segment of its length (`0 ≤ s_a < s_b ≤ d`), from `cands` (or the tree), leaving
     /// out sphere `skip`. `lam0` is the ray's lateral uncertainty at `x`; the chords' own
     /// errors and those of near misses go into `g` (weights on the range, docs/MODEL.md
     /// §9.2), opaque spheres' near misses as a whole range.
+    ///
+    /// With `trim` (a listed ray) the list is tested in its order of entry key and the
+    /// collection may end early: `Some(limit)` says that every chord not collected starts
+    /// after `limit` (the caller checks that the ray ended before it, or collects again
+    /// without `trim`); `None`: every chord was collected.
     pub(crate) fn secondary_chords(
         &self,
         x: DVec3,
@@ -140,25 +157,52 @@ impl SourceScene<'_> {
         cands: &LightCandidates,
         skip: Option<u32>,
         lam0: f64,
+        trim: Option<Trim>,
         out: &mut Vec<Chord>,
         g: &mut f64,
-    ) {
+    ) -> Option<f64> {
         out.clear();
         let spheres = self.spheres;
-        match cands.list() {
+        match (cands.list(), trim) {
+            (Some(ids), Some(tr)) => {
+                let (keys, _) = cands.keys();
+                // The nearest opaque entry collected, plus its error.
+                let mut opaque = f64::INFINITY;
+                for (n, &i) in ids.iter().enumerate() {
+                    let limit = tr.base + keys[n] - tr.margin;
+                    if limit > opaque {
+                        return Some(limit);
+                    }
+                    if Some(i) == skip {
+                        continue;
+                    }
+                    let before = out.len();
+                    secondary_test(spheres, i, x, l, (s_a, s_b), lam0, out, g);
+                    if let Some(c) = out.get(before) {
+                        if spheres[i as usize].is_opaque() {
+                            opaque = opaque.min(c.t_in + c.err);
+                        }
+                    }
+                }
+                None
+            }
             // The common case, a loop of its own so that the test is inlined into it.
-            Some(ids) => {
+            (Some(ids), None) => {
                 for &i in ids {
                     if Some(i) != skip {
                         secondary_test(spheres, i, x, l, (s_a, s_b), lam0, out, g);
                     }
                 }
+                None
             }
-            None => self.bvh.ray_candidates_between(x, l, s_a, s_b, |i| {
-                if Some(i) != skip {
-                    secondary_test(spheres, i, x, l, (s_a, s_b), lam0, out, g);
-                }
-            }),
+            (None, _) => {
+                self.bvh.ray_candidates_between(x, l, s_a, s_b, |i| {
+                    if Some(i) != skip {
+                        secondary_test(spheres, i, x, l, (s_a, s_b), lam0, out, g);
+                    }
+                });
+                None
+            }
         }
     }
 
@@ -170,7 +214,8 @@ impl SourceScene<'_> {
     /// With a candidate list (or `walk_stop = 0`) the ray is one segment, swept by
     /// [`SecondarySweep::run`], which stops after the piece at which the transmittance
     /// falls below `walk_stop` (docs/MODEL.md §9.8; the replaced rest is in the returned
-    /// bound, [`stop_weight`]). Without a list it
+    /// bound, [`stop_weight`]). Its chords are collected in order of entry key only as far
+    /// as they can matter ([`Trim`]). Without a list it
     /// walks the tree front to back in segments that double in length and stops once
     /// `T(x, s) ≤ walk_stop`: what lies beyond is then replaced by the light's intensity,
     /// which changes `L_j` by at most `walk_stop · range` (the caller counts that). In a
@@ -208,18 +253,29 @@ impl SourceScene<'_> {
         }
         let spheres = self.spheres;
         let listed = cands.list().is_some();
+        // A listed ray that may meet an opaque particle collects its chords only as far as
+        // they matter. The keys and the base are each within a few u of their scale; the
+        // margin is far above that, and takes in how far x may lie from the real point.
+        let mut trim = cands.opaque().then(|| {
+            let (_, scale) = cands.keys();
+            Trim {
+                base: entry_base(&light.kind, x, l, d),
+                margin: lam0 + 1e-9 * (scale + 2.0 * x.abs().max_element() + if d.is_finite() { d } else { 0.0 }),
+            }
+        });
         let mut stop_err = 0.0f64;
         let mut acc = Radiance::default();
         let mut g = 0.0;
         let mut s_a = 0.0f64;
         while s_a < end {
             let s_b = if s_a + len >= end { end } else { s_a + len };
-            self.secondary_chords(x, l, (s_a, s_b), cands, skip, lam0, &mut s.chords, &mut g);
+            let collected = self.secondary_chords(x, l, (s_a, s_b), cands, skip, lam0, trim, &mut s.chords, &mut g);
             // Chords far from x next to their length (a small sphere near a far point
             // light): rebase this segment at its first chord, as primary rays are
             // (docs/MODEL.md §9.1), so their lengths keep their digits. Scale-free, and
             // rare: one comparison otherwise.
             let (mut d_lo, mut d_hi) = (s_a, s_b);
+            let mut shift = 0.0;
             let first = s.chords.iter().map(|c| c.t_in).fold(f64::INFINITY, f64::min);
             // The radii only where the first chord starts ahead of x (a ray from inside a
             // sphere never rebases).
@@ -251,31 +307,49 @@ impl SourceScene<'_> {
                     }
                 }
                 s.chords.truncate(k);
-                (d_lo, d_hi) = (s_a - first, s_b - first);
+                (d_lo, d_hi, shift) = (s_a - first, s_b - first, first);
             }
             let hit = clip_and_cut_between(&mut s.chords, spheres, d_lo, d_hi, &mut s.opaque);
             // A listed ray stops too, after the piece at which its transmittance has
-            // fallen to walk_stop: what lies beyond is replaced by the background (both
-            // within the bounds), at most T(x, s_stop)·range, added to this value's own
+            // fallen to walk_stop: what lies beyond is replaced by the light (within the
+            // bounds), at most T(x, s_stop)·range, added to this value's own
             // bound below. In a protein at van der Waals radii the ray towards the light
             // crosses dozens of atoms, of which the first dozen decide L_j
             // (docs/MODEL.md §9.8). A walking ray stops between segments instead.
             let stop = if listed { self.walk_stop } else { 0.0 };
             let swept = s.sweep.run(&s.chords, spheres, stop, &mut acc);
-            let background = if hit.is_some() {
+            if let Some(limit) = collected {
+                // The chords not collected start after `limit`: the value is that of the
+                // whole list where the ray ended before it, at an opaque entry or at the
+                // stop. Otherwise (rare) collect the whole list and sweep again.
+                let ended = match hit {
+                    _ if swept.stopped => swept.at + shift <= limit,
+                    Some(h) => h.t + shift < limit,
+                    None => false,
+                };
+                if !ended {
+                    trim = None;
+                    acc = Radiance::default();
+                    g = 0.0;
+                    continue;
+                }
+            }
+            if hit.is_some() {
                 // The opaque entry may be off by its chord's error: the medium in front
                 // of it (at most every chord's σ) by as much.
                 let e = s.opaque.iter().map(|c| c.err).fold(0.0, f64::max);
                 let front: f64 = s.chords.iter().map(|c| spheres[c.index as usize].sigma).sum();
                 g += (e * front).min(1.0);
-                mean_color(&s.opaque, spheres)
-            } else {
-                light.intensity
-            };
-            if swept.stopped {
-                stop_err = self.range * stop_weight(&acc, g + swept.depth_err);
             }
-            if hit.is_some() || swept.stopped {
+            if swept.stopped || hit.is_some() {
+                // A stopped ray's rest, opaque particle or not, is the light's (within
+                // the bounds, docs/MODEL.md §9.8).
+                let background = if swept.stopped {
+                    stop_err = self.range * stop_weight(&acc, g + swept.depth_err);
+                    light.intensity
+                } else {
+                    mean_color(&s.opaque, spheres)
+                };
                 let acc = acc.finish(background);
                 return (
                     acc.l,
