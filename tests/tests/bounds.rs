@@ -289,4 +289,4 @@ fn golden_image_hash() {
     assert_eq!(img.hash().to_hex().as_str(), GOLDEN, "the image bits changed");
 }
 
-const GOLDEN: &str = "85e6e2414ac5be8c0e211ebb0359aa577e820ccbd5812e78fc625398feef6aa7";
+const GOLDEN: &str = "b617ce887ca8b6469f3fa1dae658e7d92eb9c7ad52fb1e6aa64dd65c92ddc96c";

@@ -32,8 +32,8 @@ pub struct LightCandidates {
 }
 
 impl LightCandidates {
-    /// The candidates (unique; in order of entry key where one is opaque, else by
-    /// index), or `None`: every secondary ray walks the tree.
+    /// The candidates (unique; in order of entry key where one is opaque and the list is
+    /// a segment's, else by index), or `None`: every secondary ray walks the tree.
     #[inline]
     pub fn list(&self) -> Option<&[u32]> {
         self.listed.then_some(&self.ids[..])
@@ -45,7 +45,8 @@ impl LightCandidates {
         (&self.keys, self.scale)
     }
 
-    /// Whether the list holds an opaque sphere; only then is it in order of entry key.
+    /// Whether the list holds an opaque sphere and is in order of entry key
+    /// ([`LightCandidates::order_by_entry`]).
     #[inline]
     pub(crate) fn opaque(&self) -> bool {
         self.listed && self.opaque
@@ -62,9 +63,12 @@ impl LightCandidates {
     ///   so `s ≥ D − (|c_i − P| + r_i)`.
     ///
     /// So `k_i = c_i·l − r_i` with base `−x·l`, or `k_i = −(|c_i − P| + r_i)` with base `D`.
-    fn order_by_entry(&mut self, spheres: &[Sphere], kind: &LightKind) {
+    ///
+    /// The list of a single point (`point`: an opaque particle's entry, one secondary ray
+    /// per light) keeps its order too: sorting it would cost more than testing it whole.
+    fn order_by_entry(&mut self, spheres: &[Sphere], kind: &LightKind, point: bool) {
         self.keys.clear();
-        self.opaque = self.ids.iter().any(|&i| spheres[i as usize].is_opaque());
+        self.opaque = self.listed && !point && self.ids.iter().any(|&i| spheres[i as usize].is_opaque());
         if !self.opaque {
             return;
         }
@@ -125,9 +129,7 @@ impl SourceScene<'_> {
             out.listed = grid
                 .segment_candidates(a, b, GRID_CANDIDATE_LIMIT, &mut out.ids)
                 .is_ok();
-            if out.listed {
-                out.order_by_entry(self.spheres, &self.lights[j].kind);
-            }
+            out.order_by_entry(self.spheres, &self.lights[j].kind, a == b);
             return;
         }
         let limit = REGION_CANDIDATE_LIMIT;
@@ -159,9 +161,7 @@ impl SourceScene<'_> {
         ids.sort_unstable();
         ids.dedup();
         out.listed = ok && ids.len() <= limit;
-        if out.listed {
-            out.order_by_entry(self.spheres, &self.lights[j].kind);
-        }
+        out.order_by_entry(self.spheres, &self.lights[j].kind, a == b);
     }
 }
 
