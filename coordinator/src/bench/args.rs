@@ -112,22 +112,23 @@ pub enum BenchCommand {
         name: String,
     },
     /// Print a generated scene file: `dense`, the accuracy report's scene, `perf`, a
-    /// cloud of `bench perf`, or `mixed`, the half-opaque cloud of issue 14 (`perf` and
-    /// `mixed` with `--particles FILE` for their particles, as CSV).
+    /// cloud of `bench perf`, `mixed`, the half-opaque cloud of issue 14, or `granular`,
+    /// a packing of opaque spheres (`perf`, `mixed` and `granular` with `--particles
+    /// FILE` for their particles, as CSV).
     Scene {
         name: String,
-        /// `perf`, `mixed`: particle count.
+        /// `perf`, `mixed`, `granular`: particle count.
         #[arg(long, default_value_t = 1_000_000)]
         count: usize,
         /// `perf`: light count.
         #[arg(long, default_value_t = 1)]
         lights: usize,
-        /// `perf`, `mixed`: image size, WxH (default 1920x1080 for `perf`, 640x480 for
-        /// `mixed`).
+        /// `perf`, `mixed`, `granular`: image size, WxH (default 1920x1080 for `perf`,
+        /// 640x480 for the others).
         #[arg(long, value_parser = parse_size)]
         size: Option<(u32, u32)>,
-        /// `perf`, `mixed`: the CSV file to write the particles to; the scene file refers
-        /// to it.
+        /// `perf`, `mixed`, `granular`: the CSV file to write the particles to; the scene
+        /// file refers to it.
         #[arg(long)]
         particles: Option<PathBuf>,
     },
@@ -255,7 +256,14 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 print!("{}", scenes::mixed_files(*count, size.unwrap_or((640, 480)), path)?);
                 Ok(())
             }
-            _ => bail!("unknown scene {name:?}: the generated scenes are: dense, perf, mixed"),
+            "granular" => {
+                let Some(path) = particles else {
+                    bail!("the granular scene writes its particles to a file: give --particles FILE.csv");
+                };
+                print!("{}", scenes::granular_files(*count, size.unwrap_or((640, 480)), path)?);
+                Ok(())
+            }
+            _ => bail!("unknown scene {name:?}: the generated scenes are: dense, perf, mixed, granular"),
         },
     }
 }
