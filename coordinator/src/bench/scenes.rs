@@ -375,7 +375,7 @@ pub fn mixed_scene(count: usize, width: u32, height: u32) -> Scene {
 /// case where every secondary ray ends at the first sphere it meets. Seed fixed.
 pub fn granular_scene(count: usize, width: u32, height: u32) -> Scene {
     const SPACING: f64 = 1.05;
-    let mut rng = SplitMix64::new(0x6772_616e_14 ^ count as u64);
+    let mut rng = SplitMix64::new(0x0067_7261_6e14 ^ count as u64);
     let n = (1..).find(|&n: &usize| n.pow(3) >= count).unwrap_or(1);
     let particles = (0..count)
         .map(|i| {
