@@ -15,8 +15,8 @@ use crate::geometry::Sphere;
 #[derive(Clone, Debug, Default)]
 pub struct LightCandidates {
     ids: Vec<u32>,
-    /// Per listed sphere where the list holds an opaque one, in the list's order
-    /// (ascending): its *entry key* `k_i`. The
+    /// Where the list is ordered by entry key ([`LightCandidates::order_by_entry`]): per
+    /// listed sphere, in the list's order (ascending), its *entry key* `k_i`. The
     /// sphere's chord along the secondary ray from any `x` starts at or after
     /// `entry_base(x) + k_i` ([`entry_base`]), so a secondary ray can stop testing the
     /// list once that lies beyond what it still needs (`SourceScene::secondary_chords`).
@@ -26,7 +26,7 @@ pub struct LightCandidates {
     scale: f64,
     /// Scratch of the sort by key.
     order: Vec<(f64, u32)>,
-    /// Whether `ids` holds an opaque sphere (then it is ordered by `keys`).
+    /// Whether `ids` is ordered by `keys`: it holds an opaque sphere and is a segment's.
     opaque: bool,
     listed: bool,
 }
@@ -54,8 +54,7 @@ impl LightCandidates {
 
     /// Where the list holds an opaque sphere, order it by entry key (ties: by index), so
     /// that secondary rays meet its spheres roughly front to back and stop testing them
-    /// once they lie beyond an opaque entry (docs/MODEL.md §9.8). A list of translucent
-    /// spheres keeps its order: every chord on it is needed.
+    /// once they lie beyond an opaque entry (docs/MODEL.md §9.8).
     ///
     /// A point `y` of sphere `i` on the secondary ray `x + s·l` has
     /// - towards a directional light (`l` fixed): `s = (y − x)·l ≥ c_i·l − r_i − x·l`;
@@ -64,8 +63,9 @@ impl LightCandidates {
     ///
     /// So `k_i = c_i·l − r_i` with base `−x·l`, or `k_i = −(|c_i − P| + r_i)` with base `D`.
     ///
-    /// The list of a single point (`point`: an opaque particle's entry, one secondary ray
-    /// per light) keeps its order too: sorting it would cost more than testing it whole.
+    /// Other lists keep their order (by index): every chord on a list of translucent
+    /// spheres is needed, and the list of a single point (`point`: an opaque particle's
+    /// entry, one secondary ray per light) would cost more to sort than to test whole.
     fn order_by_entry(&mut self, spheres: &[Sphere], kind: &LightKind, point: bool) {
         self.keys.clear();
         self.opaque = self.listed && !point && self.ids.iter().any(|&i| spheres[i as usize].is_opaque());
