@@ -2,12 +2,23 @@
 //! the tree [`super::wide::collapse`] makes the wide one of. Built by PLOC (Meister &
 //! Bittner 2018, with reinsertion) over f32 boxes in a local frame centred on the scene,
 //! rounded outwards so that every box contains its spheres exactly.
+//!
+//! obvhs's last step, the SAH leaf collapse, merges sibling leaves into their parent
+//! where that is cheaper. Its implementation walks two million nodes up from the leaves
+//! with atomic counters and then copies the whole tree; for a million spheres that was
+//! about as long as PLOC itself (docs/PERFORMANCE.md, "Issue 14: loading and the tree
+//! build"). Where nothing runs after it (the presets without post-collapse reinsertion)
+//! we make the same decisions ourselves, in one post-order pass that only records, per
+//! node, how many primitives it holds if it is a leaf of the collapsed tree
+//! ([`Binary::leaf_count`]); the wide collapse then stops there. The collapsed tree is
+//! obvhs's, node for node and primitive for primitive (bvh/tests.rs compares them).
 
 use glam::{DVec3, Vec3A};
 use obvhs::aabb::Aabb;
-use obvhs::bvh2::node::Bvh2Node;
+use obvhs::bvh2::reinsertion::ReinsertionOptimizer;
 use obvhs::bvh2::Bvh2;
-use obvhs::Boundable;
+use obvhs::ploc::PlocBuilder;
+use obvhs::{Boundable, BvhBuildParams};
 use rayon::prelude::*;
 
 use super::{f32_down, f32_up, BvhPreset};
@@ -39,6 +50,9 @@ impl Boundable for PrimBox {
 /// collapsed into [`Bvh`]'s wide one.
 pub(super) struct Binary {
     pub(super) tree: Bvh2,
+    /// Per node of `tree`, its primitive count if it is a leaf of the collapsed tree, else
+    /// 0: the collapsed tree is the part of `tree` above and at these leaves.
+    leaves: Vec<u32>,
     /// The spheres in primitive order: primitive `p` is `order[p·cluster ..][..cluster]`.
     pub(super) order: Vec<u32>,
     pub(super) cluster: usize,
@@ -51,6 +65,12 @@ pub(super) struct Binary {
 impl Binary {
     /// Build over `spheres` (not empty) with `cluster` spheres per tree primitive.
     pub(super) fn build(spheres: &[Sphere], preset: BvhPreset, cluster: usize) -> Binary {
+        Binary::build_with(spheres, preset, cluster, true)
+    }
+
+    /// [`Binary::build`]; with `fuse` false, obvhs collapses the leaves itself (tests
+    /// compare the two).
+    pub(super) fn build_with(spheres: &[Sphere], preset: BvhPreset, cluster: usize, fuse: bool) -> Binary {
         let mut lo = DVec3::splat(f64::INFINITY);
         let mut hi = DVec3::splat(f64::NEG_INFINITY);
         for s in spheres {
@@ -98,10 +118,30 @@ impl Binary {
         if cluster > 1 {
             params.max_prims_per_leaf = 1;
         }
-        let mut build_time = std::time::Duration::ZERO;
-        let tree: Bvh2 = obvhs::bvh2::builder::build_bvh2(&boxes, params, &mut build_time);
+        // obvhs's `build_bvh2` is PLOC, reinsertion, the leaf collapse and a second
+        // reinsertion (none for the presets with a multiplier of 0).
+        let fuse =
+            fuse && params.reinsertion_batch_ratio * params.post_collapse_reinsertion_batch_ratio_multiplier <= 0.0;
+        let (tree, leaves) = if fuse {
+            let mut tree = PlocBuilder::with_capacity(boxes.len()).build(
+                params.ploc_search_distance,
+                &boxes,
+                (0..boxes.len() as u32).collect::<Vec<_>>(),
+                params.sort_precision,
+                params.search_depth_threshold,
+            );
+            ReinsertionOptimizer::default().run(&mut tree, params.reinsertion_batch_ratio, None);
+            let leaves = collapsed_leaves(&tree, &params);
+            (tree, leaves)
+        } else {
+            let mut build_time = std::time::Duration::ZERO;
+            let tree = obvhs::bvh2::builder::build_bvh2(&boxes, params, &mut build_time);
+            let leaves = tree.nodes.iter().map(|n| n.prim_count).collect();
+            (tree, leaves)
+        };
         Binary {
             tree,
+            leaves,
             order,
             cluster,
             frame,
@@ -111,12 +151,76 @@ impl Binary {
         }
     }
 
-    /// The spheres of binary leaf `n`, in order.
-    pub(super) fn leaf_spheres(&self, n: &Bvh2Node) -> impl Iterator<Item = u32> + '_ {
-        let ids = &self.tree.primitive_indices[n.first_index as usize..(n.first_index + n.prim_count) as usize];
-        ids.iter().flat_map(move |&c| {
-            let c = c as usize * self.cluster;
-            self.order[c..(c + self.cluster).min(self.order.len())].iter().copied()
-        })
+    /// Node `i`'s primitive count if it is a leaf of the collapsed tree, else 0.
+    pub(super) fn leaf_count(&self, i: usize) -> u32 {
+        self.leaves[i]
     }
+
+    /// Append the spheres of collapsed leaf `i` to `out`, in order: its binary leaves'
+    /// left to right, as obvhs's collapse lays them out.
+    pub(super) fn leaf_spheres(&self, i: usize, out: &mut Vec<u32>) {
+        let n = &self.tree.nodes[i];
+        if n.prim_count == 0 {
+            self.leaf_spheres(n.first_index as usize, out);
+            self.leaf_spheres(n.first_index as usize + 1, out);
+            return;
+        }
+        let ids = &self.tree.primitive_indices[n.first_index as usize..(n.first_index + n.prim_count) as usize];
+        if self.cluster == 1 {
+            out.extend_from_slice(ids);
+            return;
+        }
+        for &c in ids {
+            let c = c as usize * self.cluster;
+            out.extend_from_slice(&self.order[c..(c + self.cluster).min(self.order.len())]);
+        }
+    }
+}
+
+/// The leaves obvhs's `leaf_collapser::collapse(tree, max_prims_per_leaf,
+/// collapse_traversal_cost)` would make (see [`Binary::leaves`]), by its rule: children
+/// before parents, a node whose two children are leaves of `l + r <= max` primitives in
+/// all becomes one leaf if `A·(l + r − c) <= A_l·l + A_r·r` (`A` the half areas, `c` the
+/// traversal cost; the same f32 expression). Its early exits too: then the leaves are
+/// the tree's own.
+fn collapsed_leaves(tree: &Bvh2, params: &BvhBuildParams) -> Vec<u32> {
+    let nodes = &tree.nodes;
+    let mut leaves: Vec<u32> = nodes.iter().map(|n| n.prim_count).collect();
+    let max = params.max_prims_per_leaf.clamp(1, 255);
+    let cost = params.collapse_traversal_cost;
+    if max <= 1
+        || nodes.len() as u32 <= max * 2 + 1
+        || (!tree.primitive_indices.is_empty() && tree.primitive_indices.len() as u32 <= max)
+        || nodes.is_empty()
+        || nodes[0].is_leaf()
+    {
+        return leaves;
+    }
+    // Post order with an explicit stack: (node, children done).
+    let mut stack = vec![(0usize, false)];
+    while let Some((i, done)) = stack.pop() {
+        let n = &nodes[i];
+        if n.is_leaf() {
+            continue;
+        }
+        let f = n.first_index as usize;
+        if !done {
+            stack.extend([(i, true), (f + 1, false), (f, false)]);
+            continue;
+        }
+        let (l, r) = (leaves[f], leaves[f + 1]);
+        let total = l + r;
+        if l > 0 && r > 0 && total <= max {
+            let (left, right) = (&nodes[f], &nodes[f + 1]);
+            let collapse_cost = n.aabb().half_area() * (total as f32 - cost);
+            let base_cost = left.aabb().half_area() * l as f32 + right.aabb().half_area() * r as f32;
+            let same_prim = left.first_index == right.first_index && total == 2;
+            if collapse_cost <= base_cost || same_prim {
+                leaves[i] = total;
+                leaves[f] = 0;
+                leaves[f + 1] = 0;
+            }
+        }
+    }
+    leaves
 }

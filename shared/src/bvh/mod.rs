@@ -248,11 +248,17 @@ impl Bvh {
         // Nodes depth first, in the order a walk meets them; each leaf's spheres
         // contiguously in `prims` (and their coarse copies in `geo`).
         let mut prims = Vec::with_capacity(spheres.len());
-        let (nodes, depth) = wide::collapse(&bin.tree.nodes, |n| {
-            let start = prims.len();
-            prims.extend(bin.leaf_spheres(n));
-            (start as u32, (prims.len() - start) as u32)
-        });
+        let mut leaves = 0;
+        let (nodes, depth) = wide::collapse(
+            &bin.tree.nodes,
+            |i| bin.leaf_count(i),
+            |i| {
+                let start = prims.len();
+                bin.leaf_spheres(i, &mut prims);
+                leaves += 1;
+                (start as u32, (prims.len() - start) as u32)
+            },
+        );
         let root = &bin.tree.nodes[0].aabb;
         let root_box = (root.min.to_array(), root.max.to_array());
         let box_m = (0..3)
@@ -273,7 +279,8 @@ impl Bvh {
         Bvh {
             nodes,
             root_box,
-            node_count: bin.tree.nodes.len(),
+            // The collapsed binary tree's: a full binary tree of `leaves` leaves.
+            node_count: 2 * leaves - 1,
             prims,
             geo,
             geo_m,

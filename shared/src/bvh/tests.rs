@@ -248,8 +248,10 @@ fn binary_offers(bin: &Binary, bvh: &Bvh, s: &[Sphere], o: DVec3, d: DVec3, reac
         if t0 > t1 || t0 > lim32 {
             continue;
         }
-        if n.prim_count > 0 {
-            for p in bin.leaf_spheres(n) {
+        if bin.leaf_count(i) > 0 {
+            let mut ids = Vec::new();
+            bin.leaf_spheres(i, &mut ids);
+            for p in ids {
                 let sp = &s[p as usize];
                 let c = sp.center - bin.frame;
                 if line.may_meet(&[c.x as f32, c.y as f32, c.z as f32, f32_up(sp.radius)]) {
@@ -276,8 +278,8 @@ fn binary_candidates(bin: &Binary, bvh: &Bvh, o: DVec3, d: DVec3, t_max: f64) ->
         if t0 > t1 {
             continue;
         }
-        if n.prim_count > 0 {
-            out.extend(bin.leaf_spheres(n));
+        if bin.leaf_count(i) > 0 {
+            bin.leaf_spheres(i, &mut out);
         } else {
             stack.push(n.first_index as usize + 1);
             stack.push(n.first_index as usize);
@@ -365,6 +367,32 @@ fn four_lane_slab_test_equals_the_one_box_test() {
                         );
                     }
                 }
+            }
+        }
+    }
+}
+
+/// Our leaf collapse (binary.rs) makes obvhs's tree: the same wide nodes, bit for bit, the
+/// same primitive order and the same node count, for every preset and clustering.
+#[test]
+fn fused_leaf_collapse_makes_obvhs_tree() {
+    let mut all = clouds();
+    all.push(("scatter of 20000", spheres(20_000)));
+    for (name, s) in all {
+        for (preset, cluster) in BvhPreset::ALL.into_iter().flat_map(|p| [(p, 1), (p, 8), (p, 3)]) {
+            let what = format!("{name}, preset {preset:?}, cluster {cluster}");
+            let ours = Bvh::from_binary(&Binary::build_with(&s, preset, cluster, true), &s);
+            let theirs = Bvh::from_binary(&Binary::build_with(&s, preset, cluster, false), &s);
+            assert_eq!(ours.prims, theirs.prims, "{what}: primitive order");
+            assert_eq!(ours.node_count, theirs.node_count, "{what}: binary nodes");
+            assert_eq!(ours.stack_depth, theirs.stack_depth, "{what}: depth");
+            assert_eq!(ours.nodes.len(), theirs.nodes.len(), "{what}: wide nodes");
+            let bits = |n: &Node4| {
+                let b = |a: &[[f32; wide::WIDTH]; 3]| a.map(|r| r.map(f32::to_bits));
+                (b(&n.lo), b(&n.hi), n.first, n.count)
+            };
+            for (k, (a, b)) in ours.nodes.iter().zip(&theirs.nodes).enumerate() {
+                assert_eq!(bits(a), bits(b), "{what}: wide node {k}");
             }
         }
     }

@@ -58,11 +58,17 @@ impl Node4 {
     }
 }
 
-/// The 4-wide tree of obvhs's binary `src` (root at 0), and its depth in nodes.
-/// `add_leaf` lays out a binary leaf's primitives and returns where (`first`, `count`).
+/// The 4-wide tree of obvhs's binary `src` (root at 0), and its depth in nodes. The
+/// binary tree's leaves are the nodes `i` with `leaf(i) > 0` (it stops there: see
+/// `binary.rs` on the leaf collapse); `add_leaf(i)` lays out leaf `i`'s primitives and
+/// returns where (`first`, `count`).
 /// Nodes are numbered depth first, the root 0; a binary tree that is one leaf becomes a
 /// root with one child.
-pub(super) fn collapse(src: &[Bvh2Node], mut add_leaf: impl FnMut(&Bvh2Node) -> (u32, u32)) -> (Vec<Node4>, usize) {
+pub(super) fn collapse(
+    src: &[Bvh2Node],
+    leaf: impl Fn(usize) -> u32,
+    mut add_leaf: impl FnMut(usize) -> (u32, u32),
+) -> (Vec<Node4>, usize) {
     let mut out: Vec<Node4> = Vec::with_capacity(src.len() / 3 + 1);
     let mut depth = 0;
     // A binary inner node to make a wide node of, and where that goes: the parent's
@@ -87,7 +93,7 @@ pub(super) fn collapse(src: &[Bvh2Node], mut add_leaf: impl FnMut(&Bvh2Node) -> 
         let mut kids = [0usize; WIDTH];
         let mut k = 1;
         kids[0] = b;
-        if src[b].prim_count == 0 {
+        if leaf(b) == 0 {
             let f = src[b].first_index as usize;
             kids[..2].copy_from_slice(&[f, f + 1]);
             k = 2;
@@ -98,7 +104,7 @@ pub(super) fn collapse(src: &[Bvh2Node], mut add_leaf: impl FnMut(&Bvh2Node) -> 
                 let mut best: Option<(usize, f32)> = None;
                 for (j, &c) in kids[..k].iter().enumerate() {
                     let n = &src[c];
-                    if n.prim_count == 0 && best.is_none_or(|(_, a)| n.aabb.half_area() > a) {
+                    if leaf(c) == 0 && best.is_none_or(|(_, a)| n.aabb.half_area() > a) {
                         best = Some((j, n.aabb.half_area()));
                     }
                 }
@@ -119,8 +125,8 @@ pub(super) fn collapse(src: &[Bvh2Node], mut add_leaf: impl FnMut(&Bvh2Node) -> 
                 node.lo[a][slot] = lo[a];
                 node.hi[a][slot] = hi[a];
             }
-            if n.prim_count > 0 {
-                let (first, count) = add_leaf(n);
+            if leaf(c) > 0 {
+                let (first, count) = add_leaf(c);
                 node.first[slot] = first;
                 node.count[slot] = count;
             } else {
