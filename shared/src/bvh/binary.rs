@@ -15,6 +15,7 @@
 
 use glam::{DVec3, Vec3A};
 use obvhs::aabb::Aabb;
+use obvhs::bvh2::node::Bvh2Node;
 use obvhs::bvh2::reinsertion::ReinsertionOptimizer;
 use obvhs::bvh2::Bvh2;
 use obvhs::ploc::PlocBuilder;
@@ -71,12 +72,15 @@ impl Binary {
     /// [`Binary::build`]; with `fuse` false, obvhs collapses the leaves itself (tests
     /// compare the two).
     pub(super) fn build_with(spheres: &[Sphere], preset: BvhPreset, cluster: usize, fuse: bool) -> Binary {
-        let mut lo = DVec3::splat(f64::INFINITY);
-        let mut hi = DVec3::splat(f64::NEG_INFINITY);
-        for s in spheres {
-            lo = lo.min(s.center - s.radius);
-            hi = hi.max(s.center + s.radius);
-        }
+        // The bounds, on all threads: min and max are exact, so any grouping gives the
+        // same bits.
+        let empty = || (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
+        let (lo, hi) = spheres
+            .par_iter()
+            .fold(empty, |(lo, hi), s| {
+                (lo.min(s.center - s.radius), hi.max(s.center + s.radius))
+            })
+            .reduce(empty, |(a, b), (c, d)| (a.min(c), b.max(d)));
         let frame = (lo + hi) * 0.5;
         let extent = (hi - lo).max_element();
         // Cluster the spheres: sort them along a Morton curve (ties by index) and take
@@ -182,45 +186,99 @@ impl Binary {
 /// before parents, a node whose two children are leaves of `l + r <= max` primitives in
 /// all becomes one leaf if `A·(l + r − c) <= A_l·l + A_r·r` (`A` the half areas, `c` the
 /// traversal cost; the same f32 expression). Its early exits too: then the leaves are
-/// the tree's own.
+/// the tree's own. obvhs also zeroes the children of a merged node; a decision reads only
+/// a node's own children, so that changes none, and the walks stop at the first leaf
+/// from the root: nodes below a leaf keep their counts here, never read.
 fn collapsed_leaves(tree: &Bvh2, params: &BvhBuildParams) -> Vec<u32> {
     let nodes = &tree.nodes;
-    let mut leaves: Vec<u32> = nodes.iter().map(|n| n.prim_count).collect();
     let max = params.max_prims_per_leaf.clamp(1, 255);
-    let cost = params.collapse_traversal_cost;
     if max <= 1
         || nodes.len() as u32 <= max * 2 + 1
         || (!tree.primitive_indices.is_empty() && tree.primitive_indices.len() as u32 <= max)
         || nodes.is_empty()
         || nodes[0].is_leaf()
     {
-        return leaves;
+        return nodes.iter().map(|n| n.prim_count).collect();
     }
-    // Post order with an explicit stack: (node, children done).
+    let cost = params.collapse_traversal_cost;
+    // Children before parents: PLOC lays every inner node's children out after it, so
+    // one sweep from the last node to the first sees them first, except where the
+    // reinsertion moved a subtree. There a child is still `UNKNOWN` and so stays its
+    // parent (and each ancestor); a post-order walk from the root through the `UNKNOWN`
+    // nodes finishes them.
+    const UNKNOWN: u32 = u32::MAX;
+    let mut leaves: Vec<u32> = nodes
+        .iter()
+        .map(|n| if n.is_leaf() { n.prim_count } else { UNKNOWN })
+        .collect();
+    for (i, n) in nodes.iter().enumerate().rev() {
+        let f = n.first_index as usize;
+        if !n.is_leaf() && leaves[f] != UNKNOWN && leaves[f + 1] != UNKNOWN {
+            leaves[i] = merged(nodes, n, leaves[f], leaves[f + 1], max, cost);
+        }
+    }
+    // (node, children done)
     let mut stack = vec![(0usize, false)];
     while let Some((i, done)) = stack.pop() {
-        let n = &nodes[i];
-        if n.is_leaf() {
+        if leaves[i] != UNKNOWN {
             continue;
         }
-        let f = n.first_index as usize;
-        if !done {
+        let f = nodes[i].first_index as usize;
+        if done {
+            leaves[i] = merged(nodes, &nodes[i], leaves[f], leaves[f + 1], max, cost);
+        } else {
             stack.extend([(i, true), (f + 1, false), (f, false)]);
-            continue;
-        }
-        let (l, r) = (leaves[f], leaves[f + 1]);
-        let total = l + r;
-        if l > 0 && r > 0 && total <= max {
-            let (left, right) = (&nodes[f], &nodes[f + 1]);
-            let collapse_cost = n.aabb().half_area() * (total as f32 - cost);
-            let base_cost = left.aabb().half_area() * l as f32 + right.aabb().half_area() * r as f32;
-            let same_prim = left.first_index == right.first_index && total == 2;
-            if collapse_cost <= base_cost || same_prim {
-                leaves[i] = total;
-                leaves[f] = 0;
-                leaves[f + 1] = 0;
-            }
         }
     }
     leaves
+}
+
+/// Inner node `n`'s count given its children's (`l`, `r`): `l + r` if it becomes a leaf.
+#[inline]
+fn merged(nodes: &[Bvh2Node], n: &Bvh2Node, l: u32, r: u32, max: u32, cost: f32) -> u32 {
+    let total = l + r;
+    if l > 0 && r > 0 && total <= max {
+        let f = n.first_index as usize;
+        let (left, right) = (&nodes[f], &nodes[f + 1]);
+        let collapse_cost = n.aabb().half_area() * (total as f32 - cost);
+        let base_cost = left.aabb().half_area() * l as f32 + right.aabb().half_area() * r as f32;
+        let same_prim = left.first_index == right.first_index && total == 2;
+        if collapse_cost <= base_cost || same_prim {
+            return total;
+        }
+    }
+    0
+}
+
+#[cfg(test)]
+pub(super) mod tests {
+    use super::*;
+
+    /// The leaves of [`collapsed_leaves`] by a plain post-order walk over every node, and
+    /// whether the sweep there found every node's children first (for the caller's
+    /// statistics: the trees of the tests should exercise both ways).
+    pub(in crate::bvh) fn post_order_leaves(bin: &Binary, preset: BvhPreset) -> (Vec<u32>, bool) {
+        let p = preset.params();
+        let max = p.max_prims_per_leaf.clamp(1, 255);
+        let nodes = &bin.tree.nodes;
+        let mut leaves: Vec<u32> = nodes.iter().map(|n| n.prim_count).collect();
+        let mut stack = vec![(0usize, false)];
+        while let Some((i, done)) = stack.pop() {
+            let n = &nodes[i];
+            if n.is_leaf() {
+                continue;
+            }
+            let f = n.first_index as usize;
+            if done {
+                leaves[i] = merged(nodes, n, leaves[f], leaves[f + 1], max, p.collapse_traversal_cost);
+            } else {
+                stack.extend([(i, true), (f + 1, false), (f, false)]);
+            }
+        }
+        let ordered = nodes
+            .iter()
+            .enumerate()
+            .all(|(i, n)| n.is_leaf() || n.first_index as usize > i);
+        (leaves, ordered)
+    }
 }

@@ -272,10 +272,11 @@ impl Bvh {
                 [c.x as f32, c.y as f32, c.z as f32, f32_up(s.radius)]
             })
             .collect();
+        // (The largest of exact values: the same bits in any grouping.)
         let geo_m = geo
-            .iter()
+            .par_iter()
             .map(|g| DVec3::new(g[0] as f64, g[1] as f64, g[2] as f64).length())
-            .fold(0.0, f64::max);
+            .reduce(|| 0.0, f64::max);
         Bvh {
             nodes,
             root_box,

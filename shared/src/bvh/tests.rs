@@ -378,10 +378,28 @@ fn four_lane_slab_test_equals_the_one_box_test() {
 fn fused_leaf_collapse_makes_obvhs_tree() {
     let mut all = clouds();
     all.push(("scatter of 20000", spheres(20_000)));
+    let (mut swept, mut tried) = (0, 0);
     for (name, s) in all {
         for (preset, cluster) in BvhPreset::ALL.into_iter().flat_map(|p| [(p, 1), (p, 8), (p, 3)]) {
             let what = format!("{name}, preset {preset:?}, cluster {cluster}");
-            let ours = Bvh::from_binary(&Binary::build_with(&s, preset, cluster, true), &s);
+            let bin = Binary::build_with(&s, preset, cluster, true);
+            let p = preset.params();
+            // (Clusters are built with one per leaf: nothing to collapse.)
+            if cluster == 1
+                && p.max_prims_per_leaf > 1
+                && p.reinsertion_batch_ratio * p.post_collapse_reinsertion_batch_ratio_multiplier <= 0.0
+            {
+                // The collapse is ours: the same leaves as a plain post-order walk.
+                let (want, ordered) = binary::tests::post_order_leaves(&bin, preset);
+                assert_eq!(
+                    (0..want.len()).map(|i| bin.leaf_count(i)).collect::<Vec<_>>(),
+                    want,
+                    "{what}"
+                );
+                tried += 1;
+                swept += ordered as usize;
+            }
+            let ours = Bvh::from_binary(&bin, &s);
             let theirs = Bvh::from_binary(&Binary::build_with(&s, preset, cluster, false), &s);
             assert_eq!(ours.prims, theirs.prims, "{what}: primitive order");
             assert_eq!(ours.node_count, theirs.node_count, "{what}: binary nodes");
@@ -396,4 +414,6 @@ fn fused_leaf_collapse_makes_obvhs_tree() {
             }
         }
     }
+    // Some trees keep PLOC's order (children after parents), some do not (reinsertion).
+    assert!(swept > 0 && swept < tried, "{swept} of {tried} trees in PLOC's order");
 }

@@ -116,7 +116,8 @@ pub(super) fn collapse(
                 k += 1;
             }
         }
-        let mut inner = Vec::new();
+        let mut inner: [Option<Pending>; WIDTH] = Default::default();
+        let mut inners = 0;
         for (slot, &c) in kids[..k].iter().enumerate() {
             let n = &src[c];
             let (lo, hi) = (n.aabb.min.to_array(), n.aabb.max.to_array());
@@ -131,16 +132,19 @@ pub(super) fn collapse(
                 node.count[slot] = count;
             } else {
                 node.count[slot] = 0;
-                inner.push(Pending {
+                inner[inners] = Some(Pending {
                     b: c,
                     parent: Some((id, slot)),
                     d: d + 1,
                 });
+                inners += 1;
             }
         }
         // The first inner child on top: walked (and laid out) first.
-        stack.extend(inner.into_iter().rev());
+        stack.extend(inner[..inners].iter_mut().rev().filter_map(Option::take));
     }
+    // Reserved for the binary tree's size; the wide one is smaller.
+    out.shrink_to_fit();
     (out, depth)
 }
 
