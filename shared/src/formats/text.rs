@@ -42,6 +42,21 @@ fn strip_cr(line: &[u8]) -> &[u8] {
     line.strip_suffix(b"\r").unwrap_or(line)
 }
 
+/// The lines of `data`, each with its `\n` (the last one may lack it): what
+/// `data.split_inclusive(|&b| b == b'\n')` yields, found with memchr's vector search.
+fn lines_inclusive(data: &[u8]) -> impl Iterator<Item = &[u8]> {
+    let mut rest = data;
+    std::iter::from_fn(move || {
+        if rest.is_empty() {
+            return None;
+        }
+        let end = memchr::memchr(b'\n', rest).map_or(rest.len(), |i| i + 1);
+        let (line, tail) = rest.split_at(end);
+        rest = tail;
+        Some(line)
+    })
+}
+
 /// Whitespace-separated fields.
 pub(crate) fn fields(line: &[u8]) -> impl Iterator<Item = &[u8]> {
     line.split(|b| b.is_ascii_whitespace()).filter(|t| !t.is_empty())
@@ -194,7 +209,7 @@ where
         .map(|c| {
             let mut lines = 0u64;
             let mut records = 0usize;
-            for line in c.split_inclusive(|&b| b == b'\n') {
+            for line in lines_inclusive(c) {
                 lines += 1;
                 if is_record(strip_cr(line.strip_suffix(b"\n").unwrap_or(line))) {
                     records += 1;
@@ -235,7 +250,7 @@ where
         .map(|((chunk, slots), &start)| {
             let mut state = S::default();
             let mut k = 0;
-            for (i, line) in chunk.split_inclusive(|&b| b == b'\n').enumerate() {
+            for (i, line) in lines_inclusive(chunk).enumerate() {
                 let line = strip_cr(line.strip_suffix(b"\n").unwrap_or(line));
                 if !is_record(line) {
                     continue;
@@ -470,7 +485,10 @@ where
         is_record,
         |line, at, cache: &mut TypeCache| {
             let row = if comma {
-                layout.parse_row(line.split(|&b| b == b',').map(|f| unquote(trim(f))))
+                match layout.parse_csv_row_fast(line) {
+                    Some(row) => Ok(row),
+                    None => layout.parse_row(line.split(|&b| b == b',').map(|f| unquote(trim(f)))),
+                }
             } else {
                 layout.parse_row(fields(line))
             }
@@ -486,7 +504,7 @@ where
 }
 
 /// Strip one pair of surrounding double quotes.
-fn unquote(f: &[u8]) -> &[u8] {
+pub(crate) fn unquote(f: &[u8]) -> &[u8] {
     f.strip_prefix(b"\"").and_then(|f| f.strip_suffix(b"\"")).unwrap_or(f)
 }
 
