@@ -5,6 +5,7 @@
 use std::sync::OnceLock;
 
 use glam::DVec3;
+use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::bvh::{Bvh, BvhPreset};
@@ -52,12 +53,13 @@ pub struct PreparedScene {
 /// or view height) into `[1, 2)` (docs/MODEL.md §9.5). Scaling a scene by `2^k` shifts
 /// `e` by `k`, so the prepared scene, and with it the image, is the same bits.
 pub fn length_scale(scene: &Scene) -> f64 {
-    let mut m = 0.0f64;
+    // The largest of exact values, on all threads: the same in any grouping.
+    let mut m = scene
+        .particles
+        .par_iter()
+        .map(|p| p.center.iter().fold(p.radius.abs(), |m, &x| m.max(x.abs())))
+        .reduce(|| 0.0f64, f64::max);
     let mut see = |v: f64| m = m.max(v.abs());
-    for p in &scene.particles {
-        p.center.iter().for_each(|&x| see(x));
-        see(p.radius);
-    }
     let c = &scene.camera;
     c.eye.iter().chain(&c.look_at).for_each(|&x| see(x));
     if let Some(h) = c.view_height {
@@ -119,8 +121,11 @@ impl Effects {
 
     /// The effects of a scene before it is prepared.
     pub fn of_scene(scene: &Scene, settings: &RenderSettings) -> Effects {
-        let visible = scene.particles.iter().filter(|p| p.opacity > 0.0).count();
-        let opaque = scene.particles.iter().filter(|p| p.opacity == 1.0).count();
+        let (visible, opaque) = scene
+            .particles
+            .par_iter()
+            .map(|p| ((p.opacity > 0.0) as usize, (p.opacity == 1.0) as usize))
+            .reduce(|| (0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
         Effects::new(scene.lights.len(), visible, opaque, settings)
     }
 }
@@ -128,24 +133,35 @@ impl Effects {
 /// `L_scale` of MODEL.md §6: the largest channel value among `I_B`, `C_i`, `E_j`
 /// (particles with `Θ = 0` are left out, as they are at load).
 pub fn l_scale(scene: &Scene) -> f64 {
-    let colors = scene.particles.iter().filter(|p| p.opacity > 0.0).map(|p| p.color);
+    let colors = scene.particles.par_iter().filter(|p| p.opacity > 0.0).map(|p| p.color);
     let (_, hi) = input_bounds(
         scene.image.background,
-        colors.chain(scene.lights.iter().map(|l| l.intensity())),
+        colors,
+        scene.lights.iter().map(|l| l.intensity()),
     );
     hi.iter().fold(0.0f64, |a, &b| a.max(b))
 }
 
-/// Per channel, the smallest and largest value among the background and `colors`.
-fn input_bounds(background: [f64; 3], colors: impl Iterator<Item = [f64; 3]>) -> ([f64; 3], [f64; 3]) {
-    let (mut lo, mut hi) = (background, background);
-    for c in colors {
+/// Per channel, the smallest and largest value among the background, the particles'
+/// `colors` (on all threads: min and max are exact, so any grouping gives the same) and
+/// the lights' `intensities`.
+fn input_bounds(
+    background: [f64; 3],
+    colors: impl ParallelIterator<Item = [f64; 3]>,
+    intensities: impl Iterator<Item = [f64; 3]>,
+) -> ([f64; 3], [f64; 3]) {
+    let widen = |(mut lo, mut hi): ([f64; 3], [f64; 3]), c: [f64; 3]| {
         for k in 0..3 {
             lo[k] = lo[k].min(c[k]);
             hi[k] = hi[k].max(c[k]);
         }
-    }
-    (lo, hi)
+        (lo, hi)
+    };
+    let start = (background, background);
+    let particles = colors
+        .fold(|| start, widen)
+        .reduce(|| start, |a, b| widen(widen(a, b.0), b.1));
+    intensities.fold(particles, widen)
 }
 
 impl PreparedScene {
@@ -157,7 +173,9 @@ impl PreparedScene {
         scale_lengths(&mut scene, k);
         let camera = Camera::new(&scene.camera, &scene.image);
         let total = scene.particles.len();
-        // Convert in place where the allocation allows: Particle and Sphere are the same size.
+        // Convert in place where the allocation allows: Particle and Sphere are the same
+        // size (so no second array, which would raise the peak memory of a clustered
+        // build, see `Bvh::build`).
         let spheres: Vec<Sphere> = scene
             .particles
             .into_iter()
@@ -189,14 +207,12 @@ impl PreparedScene {
             .collect();
         let (lo, hi) = input_bounds(
             scene.image.background,
-            spheres
-                .iter()
-                .map(|s| s.color)
-                .chain(lights.iter().map(|l| l.intensity)),
+            spheres.par_iter().map(|s| s.color),
+            lights.iter().map(|l| l.intensity),
         );
         let l_scale = hi.iter().fold(0.0f64, |a, &b| a.max(b));
-        let opaque_count = spheres.iter().filter(|s| s.is_opaque()).count();
-        let max_radius = spheres.iter().map(|s| s.radius).fold(0.0, f64::max);
+        let opaque_count = spheres.par_iter().filter(|s| s.is_opaque()).count();
+        let max_radius = spheres.par_iter().map(|s| s.radius).reduce(|| 0.0, f64::max);
         let bvh = Bvh::build(&spheres, preset);
         PreparedScene {
             spheres,
