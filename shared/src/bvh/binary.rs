@@ -206,44 +206,47 @@ fn collapsed_leaves(tree: &Bvh2, params: &BvhBuildParams) -> Vec<u32> {
     // reinsertion moved a subtree. There a child is still `UNKNOWN` and so stays its
     // parent (and each ancestor); a post-order walk from the root through the `UNKNOWN`
     // nodes finishes them.
+    // Per node its count and half area side by side, so that a decision reads its two
+    // children in one place (the nodes themselves lie far apart: the sweep's time was
+    // cache misses).
     const UNKNOWN: u32 = u32::MAX;
-    let mut leaves: Vec<u32> = nodes
-        .iter()
-        .map(|n| if n.is_leaf() { n.prim_count } else { UNKNOWN })
+    let mut info: Vec<(u32, f32)> = nodes
+        .par_iter()
+        .map(|n| (if n.is_leaf() { n.prim_count } else { UNKNOWN }, n.aabb().half_area()))
         .collect();
-    for (i, n) in nodes.iter().enumerate().rev() {
-        let f = n.first_index as usize;
-        if !n.is_leaf() && leaves[f] != UNKNOWN && leaves[f + 1] != UNKNOWN {
-            leaves[i] = merged(nodes, n, leaves[f], leaves[f + 1], max, cost);
+    for i in (0..nodes.len()).rev() {
+        let f = nodes[i].first_index as usize;
+        if !nodes[i].is_leaf() && info[f].0 != UNKNOWN && info[f + 1].0 != UNKNOWN {
+            info[i].0 = merged(nodes, &info, i, max, cost);
         }
     }
     // (node, children done)
     let mut stack = vec![(0usize, false)];
     while let Some((i, done)) = stack.pop() {
-        if leaves[i] != UNKNOWN {
+        if info[i].0 != UNKNOWN {
             continue;
         }
         let f = nodes[i].first_index as usize;
         if done {
-            leaves[i] = merged(nodes, &nodes[i], leaves[f], leaves[f + 1], max, cost);
+            info[i].0 = merged(nodes, &info, i, max, cost);
         } else {
             stack.extend([(i, true), (f + 1, false), (f, false)]);
         }
     }
-    leaves
+    info.par_iter().map(|x| x.0).collect()
 }
 
-/// Inner node `n`'s count given its children's (`l`, `r`): `l + r` if it becomes a leaf.
+/// Inner node `i`'s count given its children's in `info` (count, half area): their sum
+/// if it becomes a leaf, else 0.
 #[inline]
-fn merged(nodes: &[Bvh2Node], n: &Bvh2Node, l: u32, r: u32, max: u32, cost: f32) -> u32 {
+fn merged(nodes: &[Bvh2Node], info: &[(u32, f32)], i: usize, max: u32, cost: f32) -> u32 {
+    let f = nodes[i].first_index as usize;
+    let ((l, area_l), (r, area_r)) = (info[f], info[f + 1]);
     let total = l + r;
     if l > 0 && r > 0 && total <= max {
-        let f = n.first_index as usize;
-        let (left, right) = (&nodes[f], &nodes[f + 1]);
-        let collapse_cost = n.aabb().half_area() * (total as f32 - cost);
-        let base_cost = left.aabb().half_area() * l as f32 + right.aabb().half_area() * r as f32;
-        let same_prim = left.first_index == right.first_index && total == 2;
-        if collapse_cost <= base_cost || same_prim {
+        let collapse_cost = info[i].1 * (total as f32 - cost);
+        let base_cost = area_l * l as f32 + area_r * r as f32;
+        if collapse_cost <= base_cost || (total == 2 && nodes[f].first_index == nodes[f + 1].first_index) {
             return total;
         }
     }
@@ -261,7 +264,7 @@ pub(super) mod tests {
         let p = preset.params();
         let max = p.max_prims_per_leaf.clamp(1, 255);
         let nodes = &bin.tree.nodes;
-        let mut leaves: Vec<u32> = nodes.iter().map(|n| n.prim_count).collect();
+        let mut info: Vec<(u32, f32)> = nodes.iter().map(|n| (n.prim_count, n.aabb().half_area())).collect();
         let mut stack = vec![(0usize, false)];
         while let Some((i, done)) = stack.pop() {
             let n = &nodes[i];
@@ -270,7 +273,7 @@ pub(super) mod tests {
             }
             let f = n.first_index as usize;
             if done {
-                leaves[i] = merged(nodes, n, leaves[f], leaves[f + 1], max, p.collapse_traversal_cost);
+                info[i].0 = merged(nodes, &info, i, max, p.collapse_traversal_cost);
             } else {
                 stack.extend([(i, true), (f + 1, false), (f, false)]);
             }
@@ -279,6 +282,6 @@ pub(super) mod tests {
             .iter()
             .enumerate()
             .all(|(i, n)| n.is_leaf() || n.first_index as usize > i);
-        (leaves, ordered)
+        (info.into_iter().map(|x| x.0).collect(), ordered)
     }
 }
