@@ -1,6 +1,6 @@
 //! `kugel bench primary`: what the primary rays cost on a scene file, with and without
 //! early exit (render/primary.rs), side by side in one run, and what the tree costs to
-//! build (docs/PERFORMANCE.md, "Issue 14: primary rays").
+//! build (docs/PERFORMANCE-14.md, "Issue 14: primary rays").
 
 use std::path::PathBuf;
 use std::time::Instant;

@@ -6,7 +6,7 @@
 //! obvhs's last step, the SAH leaf collapse, merges sibling leaves into their parent
 //! where that is cheaper. Its implementation walks two million nodes up from the leaves
 //! with atomic counters and then copies the whole tree; for a million spheres that was
-//! about as long as PLOC itself (docs/PERFORMANCE.md, "Issue 14: loading and the tree
+//! about as long as PLOC itself (docs/PERFORMANCE-14.md, "Issue 14: loading and the tree
 //! build"). Where nothing runs after it (the presets without post-collapse reinsertion)
 //! we make the same decisions ourselves, in one post-order pass that only records, per
 //! node, how many primitives it holds if it is a leaf of the collapsed tree

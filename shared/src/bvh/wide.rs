@@ -7,7 +7,7 @@
 //! test covers all four children in one pass of 4-lane arithmetic (a `glam::Vec4`): a
 //! primary ray through the issue's million-sphere cloud pops about 20 stack entries
 //! instead of 33, and the closed-form render runs 13 % fewer instructions
-//! (docs/PERFORMANCE.md, "Issue 14: a wider tree").
+//! (docs/PERFORMANCE-14.md, "Issue 14: a wider tree").
 //!
 //! The boxes are the binary tree's own (no box is grown or merged), and a wide walk tests
 //! a subset of the boxes the binary walk tests on the way to each leaf (the binary nodes

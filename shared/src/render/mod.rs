@@ -108,7 +108,7 @@ impl Rules {
 /// Render one tile. Pure: the same inputs give the same bits.
 ///
 /// Ray by ray: the bundles of [`render_block`] give the same bits but were measured
-/// slower (docs/PERFORMANCE.md, "Issue 14: primary rays").
+/// slower (docs/PERFORMANCE-14.md, "Issue 14: primary rays").
 pub fn render_tile(scene: &PreparedScene, settings: &RenderSettings, tile: Tile) -> TileImage {
     scene.ready_for(settings);
     let rules = Rules::new(settings);
