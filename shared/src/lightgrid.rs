@@ -445,4 +445,4 @@ impl Cells {
 }
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;

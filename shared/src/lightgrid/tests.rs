@@ -5,7 +5,7 @@ use super::*;
 use crate::geometry::chord;
 
 /// A deterministic xorshift stream in `[0, 1)`.
-pub(super) fn lcg(seed: u64) -> impl FnMut() -> f64 {
+pub(crate) fn lcg(seed: u64) -> impl FnMut() -> f64 {
     let mut x = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
     move || {
         x ^= x << 13;

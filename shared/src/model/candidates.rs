@@ -169,23 +169,13 @@ impl SourceScene<'_> {
 mod tests {
     use super::*;
     use crate::bvh::{Bvh, BvhPreset};
+    use crate::lightgrid::tests::lcg;
     use crate::lightgrid::LightGrid;
     use crate::model::source::{ModelLight, SourceScratch, Trim};
 
-    /// A deterministic xorshift stream in `[0, 1)`.
-    fn stream(seed: u64) -> impl FnMut() -> f64 {
-        let mut x = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
-        move || {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            (x >> 11) as f64 / (1u64 << 53) as f64
-        }
-    }
-
     /// A cloud of overlapping spheres, every third opaque, the rest of various σ.
     fn cloud(n: usize) -> Vec<Sphere> {
-        let mut next = stream(7);
+        let mut next = lcg(7);
         (0..n)
             .map(|i| Sphere {
                 center: DVec3::new(next() * 4.0 - 2.0, next() * 4.0 - 2.0, next() * 4.0 - 2.0),
@@ -236,7 +226,7 @@ mod tests {
             range: 1.0,
             l_scale: 1.0,
         };
-        let mut next = stream(11);
+        let mut next = lcg(11);
         let mut scratch = SourceScratch::default();
         let (mut compared, mut stopped, mut left_out) = (0, 0, 0);
         for _ in 0..300 {
