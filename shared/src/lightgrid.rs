@@ -21,7 +21,7 @@
 //! box per octant it meets (one, away from the octant edges), each bounded exactly up to
 //! a padding far above its rounding. (The grid was 3-D before, cells of the unit sphere's
 //! bounding cube: a ball met up to 8 of them, 4.4 on average at 1M spheres; now 2.9,
-//! docs/PERFORMANCE-14.md.) Each sphere goes to the level of cells whose size is at least its
+//! docs/PERFORMANCE-14-LIT.md.) Each sphere goes to the level of cells whose size is at least its
 //! box's larger side (levels double in size), so each box meets at most two cells per axis,
 //! and a point of the view one cell per level. A primary-ray segment maps to a short
 //! segment (or arc) of the view, so the candidates of all its secondary rays come from a
