@@ -193,10 +193,9 @@ mod tests {
     #[test]
     fn a_ray_that_stops_at_an_opaque_entry_keeps_the_whole_lists_value() {
         let spheres = cloud(400);
-        let bounds = spheres.iter().fold(
-            (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
-            |(a, b), s| (a.min(s.center - s.radius), b.max(s.center + s.radius)),
-        );
+        let bvh = Bvh::build(&spheres, BvhPreset::default());
+        // The grids over the tree's bounds, as the renderer builds them.
+        let bounds = bvh.bounds().unwrap();
         let kinds = [
             LightKind::Directional {
                 to_light: DVec3::new(0.3, -0.5, 0.8).normalize(),
@@ -216,7 +215,6 @@ mod tests {
             .iter()
             .map(|k| Some(LightGrid::build(&spheres, bounds, k)))
             .collect();
-        let bvh = Bvh::build(&spheres, BvhPreset::default());
         let src = SourceScene {
             spheres: &spheres,
             bvh: &bvh,
@@ -254,10 +252,7 @@ mod tests {
                         let k = cands.ids.iter().position(|&i| i == c.index).unwrap();
                         assert!(c.t_in >= base + keys[k] - 1e-12, "chord of {} before its key", c.index);
                     }
-                    let trim = Trim {
-                        base,
-                        margin: 1e-9 * 8.0,
-                    };
+                    let trim = Trim::new(&cands, &kinds[j], x, l, d, 0.0);
                     let mut g2 = 0.0;
                     let mut part = Vec::new();
                     if src

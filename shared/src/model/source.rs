@@ -138,6 +138,21 @@ pub(crate) struct Trim {
     pub margin: f64,
 }
 
+impl Trim {
+    /// For the secondary ray from `x` (direction `l`, length `d`, lateral uncertainty
+    /// `lam0`) over the ordered list `cands`. The keys and the base are each within a few
+    /// u of their scale; the margin is far above that, and takes in how far `x` may lie
+    /// from the real point.
+    pub(crate) fn new(cands: &LightCandidates, kind: &LightKind, x: DVec3, l: DVec3, d: f64, lam0: f64) -> Trim {
+        let (_, scale) = cands.keys();
+        let reach = if d.is_finite() { d } else { 0.0 };
+        Trim {
+            base: entry_base(kind, x, l, d),
+            margin: lam0 + 1e-9 * (scale + 2.0 * x.abs().max_element() + reach),
+        }
+    }
+}
+
 impl SourceScene<'_> {
     /// Collect the chords of the secondary ray `x + s·l` that meet `s ∈ (s_a, s_b)`, a
     /// segment of its length (`0 ≤ s_a < s_b ≤ d`), from `cands` (or the tree), leaving
@@ -254,16 +269,17 @@ impl SourceScene<'_> {
         let spheres = self.spheres;
         let listed = cands.list().is_some();
         // A listed ray that may meet an opaque particle collects its chords only as far as
-        // they matter. The keys and the base are each within a few u of their scale; the
-        // margin is far above that, and takes in how far x may lie from the real point.
-        let mut trim = cands.opaque().then(|| {
-            let (_, scale) = cands.keys();
-            Trim {
-                base: entry_base(&light.kind, x, l, d),
-                margin: lam0 + 1e-9 * (scale + 2.0 * x.abs().max_element() + if d.is_finite() { d } else { 0.0 }),
-            }
-        });
-        let mut stop_err = 0.0f64;
+        // they matter.
+        let mut trim = cands.opaque().then(|| Trim::new(cands, &light.kind, x, l, d, lam0));
+        // The value with `background` behind it, and its bound: the arithmetic's, the
+        // chords' (`g`) and a stop's (`extra`).
+        let finish = |acc: Radiance, background: [f64; 3], g: f64, extra: f64| {
+            let acc = acc.finish(background);
+            (
+                acc.l,
+                acc.error(self.range, self.l_scale) + self.range * g.min(1.0) + extra,
+            )
+        };
         let mut acc = Radiance::default();
         let mut g = 0.0;
         let mut s_a = 0.0f64;
@@ -344,17 +360,12 @@ impl SourceScene<'_> {
             if swept.stopped || hit.is_some() {
                 // A stopped ray's rest, opaque particle or not, is the light's (within
                 // the bounds, docs/MODEL.md §9.8).
-                let background = if swept.stopped {
-                    stop_err = self.range * stop_weight(&acc, g + swept.depth_err);
-                    light.intensity
+                let (background, stop_err) = if swept.stopped {
+                    (light.intensity, self.range * stop_weight(&acc, g + swept.depth_err))
                 } else {
-                    mean_color(&s.opaque, spheres)
+                    (mean_color(&s.opaque, spheres), 0.0)
                 };
-                let acc = acc.finish(background);
-                return (
-                    acc.l,
-                    acc.error(self.range, self.l_scale) + self.range * g.min(1.0) + stop_err,
-                );
+                return finish(acc, background, g, stop_err);
             }
             if acc.t <= self.walk_stop {
                 break;
@@ -362,11 +373,7 @@ impl SourceScene<'_> {
             s_a = s_b;
             len *= 2.0;
         }
-        let acc = acc.finish(light.intensity);
-        (
-            acc.l,
-            acc.error(self.range, self.l_scale) + self.range * g.min(1.0) + stop_err,
-        )
+        finish(acc, light.intensity, g, 0.0)
     }
 
     /// `S(x) = (1/m) Σ_j L_j(x)` (MODEL.md §3, seed eq. 14), and a bound on its error.
