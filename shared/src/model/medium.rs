@@ -203,12 +203,6 @@ pub struct Sweep {
 impl Sweep {
     /// Append the pieces of positive length and non-zero `σ` to `out`, in order.
     pub fn pieces(&mut self, chords: &[Chord], spheres: &[Sphere], out: &mut Vec<Piece>) {
-        self.for_each_piece(chords, spheres, |p| out.push(*p));
-    }
-
-    /// Call `f` with each piece of positive length and non-zero `σ`, in order: the
-    /// pieces [`Sweep::pieces`] appends, without storing them.
-    pub fn for_each_piece(&mut self, chords: &[Chord], spheres: &[Sphere], mut f: impl FnMut(&Piece)) {
         // Chords that do not overlap are their own pieces: the common case, without the
         // event queue. The values are the ones the general sweep computes for a single
         // particle, bit for bit.
@@ -216,7 +210,7 @@ impl Sweep {
             for c in chords {
                 let s = &spheres[c.index as usize];
                 if s.sigma > 0.0 {
-                    f(&Piece {
+                    out.push(Piece {
                         t0: c.t_in,
                         t1: c.t_out,
                         sigma: s.sigma,
@@ -266,7 +260,7 @@ impl Sweep {
             if t_next > t_cur && self.sums.alive_count > 0 {
                 let p = self.sums.piece(t_cur, t_next, chords, spheres);
                 if p.sigma > 0.0 {
-                    f(&p);
+                    out.push(p);
                 }
             }
             t_cur = t_next;

@@ -374,8 +374,12 @@ mod tests {
     /// The running-sum sweep of every other ray (`Sweep`, whose pieces `Radiance::add_piece`
     /// adds): what the secondary rays used before issue 14's fresh sums.
     fn running_sums(chords: &[Chord], spheres: &[Sphere]) -> Radiance {
+        let mut pieces = Vec::new();
+        super::super::Sweep::default().pieces(chords, spheres, &mut pieces);
         let mut acc = Radiance::default();
-        super::super::Sweep::default().for_each_piece(chords, spheres, |p| acc.add_piece(p));
+        for p in &pieces {
+            acc.add_piece(p);
+        }
         acc
     }
 
