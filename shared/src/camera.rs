@@ -217,11 +217,8 @@ mod tests {
         );
         // Every corner of the error box, for directions all over the sphere: the part
         // across the ray, computed directly, never exceeds the bound.
-        let mut seed = 0x2545_f491_4f6c_dd1du64;
-        let mut next = move || {
-            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (seed >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
-        };
+        let mut unit = crate::lightgrid::tests::lcg(0x2545_f491_4f6c_dd1d);
+        let mut next = move || unit() * 2.0 - 1.0;
         for _ in 0..2000 {
             let d = DVec3::new(next(), next(), next()).normalize();
             let e = DVec3::new(next().abs(), next().abs(), next().abs());
