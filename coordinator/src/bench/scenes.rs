@@ -342,6 +342,17 @@ pub fn mixed_scene(count: usize, width: u32, height: u32) -> Scene {
             }
         })
         .collect();
+    let lights = vec![Light::Directional {
+        direction: [-0.4, 0.3, -0.87],
+        intensity: [1.0, 1.0, 1.0],
+    }];
+    cube_scene(side, width, height, lights, particles)
+}
+
+/// The view of issue 14's scenes on particles in the cube `[0, side]³`: a white
+/// background, one sample per pixel, the camera at `(1.9, −1.3, 1.6)·side` looking at
+/// the cube's centre, up `+z`, 35° field of view.
+fn cube_scene(side: f64, width: u32, height: u32, lights: Vec<Light>, particles: Vec<Particle>) -> Scene {
     let half = side / 2.0;
     Scene {
         image: ImageSpec {
@@ -358,10 +369,7 @@ pub fn mixed_scene(count: usize, width: u32, height: u32) -> Scene {
             fov_y_deg: 35.0,
             view_height: None,
         },
-        lights: vec![Light::Directional {
-            direction: [-0.4, 0.3, -0.87],
-            intensity: [1.0, 1.0, 1.0],
-        }],
+        lights,
         particles,
         render: RenderSpec::default(),
     }
@@ -370,8 +378,8 @@ pub fn mixed_scene(count: usize, width: u32, height: u32) -> Scene {
 /// The granular packing of issue 14: `count` opaque spheres of radius 0.5 on a jittered
 /// cubic lattice of spacing 1.05 (each centre moved by at most 0.02 per axis, so none
 /// overlap; volume fraction ≈ 0.45), filling `n³` sites row by row with
-/// `n = ⌈count^(1/3)⌉`, random colours in `[0, 1)³`, a white background, the camera of
-/// [`mixed_scene`] for a cube of side `L = 1.05·n`, a directional and a point light: the
+/// `n = ⌈count^(1/3)⌉`, random colours in `[0, 1)³`, the view of [`mixed_scene`] for a
+/// cube of side `L = 1.05·n`, a directional and a point light: the
 /// case where every secondary ray ends at the first sphere it meets. Seed fixed.
 pub fn granular_scene(count: usize, width: u32, height: u32) -> Scene {
     const SPACING: f64 = 1.05;
@@ -390,11 +398,7 @@ pub fn granular_scene(count: usize, width: u32, height: u32) -> Scene {
         })
         .collect();
     let side = SPACING * n as f64;
-    let mut scene = mixed_scene(0, width, height);
-    let half = side / 2.0;
-    scene.camera.eye = [1.9 * side, -1.3 * side, 1.6 * side];
-    scene.camera.look_at = [half, half, half];
-    scene.lights = vec![
+    let lights = vec![
         Light::Directional {
             direction: [-0.4, 0.3, -0.87],
             intensity: [1.0, 1.0, 1.0],
@@ -404,8 +408,7 @@ pub fn granular_scene(count: usize, width: u32, height: u32) -> Scene {
             intensity: [1.0, 0.9, 0.8],
         },
     ];
-    scene.particles = particles;
-    scene
+    cube_scene(side, width, height, lights, particles)
 }
 
 /// The granular packing as files, as [`perf_files`] does for the perf cloud.
