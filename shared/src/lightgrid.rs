@@ -327,11 +327,14 @@ impl LightGrid {
                         let Some(&(s0, len)) = self.cells.get(&key(lv.k, ix, iy)) else {
                             continue;
                         };
+                        // A cell's entries come in the order the depth test keeps them
+                        // (`build::scan_key`): the first it refuses ends the cell.
                         for e in &self.entries[s0 as usize..(s0 + len) as usize] {
+                            if !depth.keeps(e.depth as f64) {
+                                break;
+                            }
                             let q = DVec3::new(e.q[0] as f64, e.q[1] as f64, e.q[2] as f64);
-                            if depth.keeps(e.depth as f64)
-                                && distance_to_segment(q, qa, qb) <= e.rho as f64 + slack + self.q_pad
-                            {
+                            if distance_to_segment(q, qa, qb) <= e.rho as f64 + slack + self.q_pad {
                                 if out.len() >= 4 * limit {
                                     return Err(Overflow);
                                 }

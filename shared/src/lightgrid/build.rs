@@ -241,12 +241,14 @@ impl Plan {
             .into_par_iter()
             .filter(|&i| view.ball(&spheres[i as usize]).is_none())
             .collect();
-        // Pass 2: (cell key, sphere) for every cell a ball's boxes meet, sorted.
-        let mut keyed: Vec<(u64, u32)> = spheres
+        // Pass 2: (cell key, scan key, sphere) for every cell a ball's boxes meet, sorted:
+        // within a cell in the order a query's depth test scans them, so that it stops at
+        // the first entry the test refuses (`LightGrid::segment_candidates`).
+        let mut keyed: Vec<(u64, u32, u32)> = spheres
             .par_iter()
             .enumerate()
-            .filter_map(|(i, s)| view.ball(s).map(|b| (i as u32, b)))
-            .flat_map_iter(|(i, (q, r))| self.cells(q, r).into_iter().map(move |c| (c, i)))
+            .filter_map(|(i, s)| view.ball(s).map(|b| (i as u32, b, scan_key(&view, depth(&view, s)))))
+            .flat_map_iter(|(i, (q, r), k)| self.cells(q, r).into_iter().map(move |c| (c, k, i)))
             .collect();
         keyed.par_sort_unstable();
         let mut levels: Vec<Level> = Vec::new();
@@ -271,13 +273,10 @@ impl Plan {
         let origin = self.origin;
         let entries: Vec<Entry> = keyed
             .par_iter()
-            .map(|&(_, i)| {
+            .map(|&(_, _, i)| {
                 let s = &spheres[i as usize];
                 let (q, rho) = view.ball(s).expect("only spheres with a ball have cells");
-                let depth = match view {
-                    View::Directional { l, c, .. } => f32_up((s.center - c).dot(l) + s.radius),
-                    View::Point { p, .. } => f32_down((s.center - p).length() - s.radius),
-                };
+                let depth = depth(&view, s);
                 Entry {
                     q: {
                         let y = q - origin;
@@ -302,5 +301,29 @@ impl Plan {
             rho_max: self.rho_max,
             always,
         }
+    }
+}
+
+/// An entry's depth ([`Entry::depth`]): directional, `(M_i − c)·l + r_i`, how far towards
+/// the light the sphere reaches, rounded up; point, `d_i − r_i`, where it begins, rounded
+/// down.
+fn depth(view: &View, s: &Sphere) -> f32 {
+    match *view {
+        View::Directional { l, c, .. } => f32_up((s.center - c).dot(l) + s.radius),
+        View::Point { p, .. } => f32_down((s.center - p).length() - s.radius),
+    }
+}
+
+/// The order of a cell's entries: the ones a query's depth test keeps first. A
+/// directional query keeps depths above its lowest point (`Depth::Beyond`), so the
+/// deepest come first; a point query keeps depths below its farthest (`Depth::Before`),
+/// so the nearest come first. The key is `depth`'s total order as an integer (finite
+/// depths: every sphere is finite after validation), inverted for the directional view.
+fn scan_key(view: &View, depth: f32) -> u32 {
+    let bits = depth.to_bits();
+    let ascending = if bits >> 31 == 1 { !bits } else { bits | (1 << 31) };
+    match view {
+        View::Directional { .. } => !ascending,
+        View::Point { .. } => ascending,
     }
 }

@@ -339,3 +339,38 @@ fn long_regions_overflow() {
         Err(Overflow)
     );
 }
+
+/// Within every cell the entries come in the order a query's depth test keeps them
+/// (directional: deepest towards the light first; point: nearest the light first), ties
+/// by sphere index, so that a query may stop at the first entry the test refuses.
+#[test]
+fn a_cells_entries_come_in_the_order_the_depth_test_keeps_them() {
+    let s = cloud(3000);
+    for light in [
+        LightKind::Directional {
+            to_light: DVec3::new(0.3, 0.8, -0.5).normalize(),
+        },
+        LightKind::Point {
+            position: DVec3::new(0.1, 0.2, 0.3),
+        },
+    ] {
+        let grid = LightGrid::build(&s, bounds(&s), &light);
+        let directional = matches!(light, LightKind::Directional { .. });
+        let mut checked = 0;
+        for &(s0, len) in grid.cells.values() {
+            let cell = &grid.entries[s0 as usize..(s0 + len) as usize];
+            for w in cell.windows(2) {
+                let (a, b) = (w[0].depth, w[1].depth);
+                let in_order = if directional { a > b } else { a < b };
+                assert!(
+                    in_order || (a == b && w[0].index < w[1].index),
+                    "entries {} ({a}) and {} ({b}) out of scan order",
+                    w[0].index,
+                    w[1].index
+                );
+                checked += 1;
+            }
+        }
+        assert!(checked > 1000, "only {checked} neighbouring entries compared");
+    }
+}
