@@ -283,7 +283,8 @@ fn bits_do_not_depend_on_tiles_or_threads() {
 
 /// Bundles of rays (render/bundle.rs) give every pixel the bits of its rays traced
 /// alone: closed form and lit, 1 and 3 samples per axis, perspective and orthographic,
-/// with and without early exit, on rectangles that do not divide into whole blocks.
+/// the eye outside and inside the particles, with and without early exit, on
+/// rectangles that do not divide into whole blocks.
 #[test]
 fn bundles_give_the_bits_of_single_rays() {
     let mut scenes = vec![
@@ -293,6 +294,11 @@ fn bundles_give_the_bits_of_single_rays() {
     let mut ortho = thick_scene(9, 7, 4, false);
     ortho.camera = orthographic(6.0, 3.0);
     scenes.push(ortho);
+    // The eye inside the cube, within some of its spheres (rays that start inside a
+    // chord, and inside an opaque sphere).
+    let mut inside = thick_scene(19, 10, 5, true);
+    inside.camera = perspective([0.1, 0.2, 0.3], 70.0);
+    scenes.push(inside);
     for (n, mut sc) in scenes.into_iter().enumerate() {
         for spp in [1, 3] {
             sc.image.samples_per_axis = spp;

@@ -18,7 +18,7 @@ use obvhs::BvhBuildParams;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::geometry::Sphere;
+use crate::geometry::{Sphere, U};
 
 mod binary;
 #[cfg(test)]
@@ -326,7 +326,13 @@ impl Bvh {
     /// they are pushed); call `leaf` for each primitive of an accepted leaf, leaves in
     /// the binary tree's left-to-right order.
     #[inline]
-    fn traverse(&self, mut accept: impl FnMut(DVec3, DVec3) -> bool, mut leaf: impl FnMut(u32)) {
+    fn traverse(&self, accept: impl FnMut(DVec3, DVec3) -> bool, mut leaf: impl FnMut(u32)) {
+        self.traverse_slots(accept, |k| leaf(self.prims[k]));
+    }
+
+    /// [`Bvh::traverse`], `leaf` called with each primitive's slot in `prims` (and `geo`).
+    #[inline]
+    fn traverse_slots(&self, mut accept: impl FnMut(DVec3, DVec3) -> bool, mut leaf: impl FnMut(usize)) {
         if self.nodes.is_empty() {
             return;
         }
@@ -343,8 +349,8 @@ impl Bvh {
                 let (first, count) = stack[len];
                 if count > 0 {
                     let first = first as usize;
-                    for &p in &self.prims[first..first + count as usize] {
-                        leaf(p);
+                    for k in first..first + count as usize {
+                        leaf(k);
                     }
                     continue;
                 }
@@ -474,6 +480,43 @@ impl Bvh {
         );
     }
 
+    /// [`Bvh::ball_candidates`] for bundles of primary rays: `leaf` gets each sphere's id
+    /// and its coarse copy ([`GeoBall`]), read from the tree's own contiguous copies
+    /// instead of the scattered spheres.
+    pub fn ball_candidates_geo(&self, mut accept: impl FnMut(DVec3, f64) -> bool, mut leaf: impl FnMut(u32, GeoBall)) {
+        let frame = self.frame;
+        let pad = self.pad;
+        // The coarse copy's centre is within ε/2·|c| ≤ ε/2·geo_m of the local centre, and
+        // adding the frame back rounds by u·(|c| + |frame|): padded far above both.
+        let ball_pad = 4.0 * EPS32 * self.geo_m + 8.0 * U * (frame.abs().max_element() + self.geo_m);
+        self.traverse_slots(
+            |lo, hi| {
+                let c = (lo + hi) * 0.5 + frame;
+                let half = (hi - lo).length() * 0.5 * (1.0 + 1e-12) + pad;
+                accept(c, half)
+            },
+            |k| {
+                let g = self.geo[k];
+                let centre = DVec3::new(g[0] as f64, g[1] as f64, g[2] as f64) + frame;
+                leaf(
+                    self.prims[k],
+                    GeoBall {
+                        centre,
+                        radius: g[3] as f64 + ball_pad,
+                        geo: g,
+                    },
+                );
+            },
+        );
+    }
+
+    /// The coarse test of the primary walk for one ray, to filter a bundle's candidates
+    /// ([`GeoBall::geo`]) as the walk filters a leaf's: a sphere the ray's line passes
+    /// within `reach` of is never rejected.
+    pub fn line_filter(&self, origin: DVec3, dir: DVec3, reach: f64) -> LineFilter {
+        LineFilter(NearLine::new(origin - self.frame, dir, reach, self.geo_m))
+    }
+
     /// Collect into `out` every sphere that meets the triangle `tri` (world space), up to
     /// `limit` of them; returns `false` if there are more. Each sphere is tested exactly
     /// (its distance to the triangle against its radius, padded for rounding), so the
@@ -511,6 +554,27 @@ impl Bvh {
     /// The world-space frame origin, for callers that need local coordinates.
     pub fn frame(&self) -> DVec3 {
         self.frame
+    }
+}
+
+/// A sphere as the tree's coarse copy holds it: a ball in world space that contains the
+/// sphere (the copy's centre, its radius rounded up and padded for the copy's rounding),
+/// and the copy itself for [`LineFilter::may_meet`].
+#[derive(Clone, Copy, Debug)]
+pub struct GeoBall {
+    pub centre: DVec3,
+    pub radius: f64,
+    pub geo: [f32; 4],
+}
+
+/// See [`Bvh::line_filter`].
+pub struct LineFilter(NearLine);
+
+impl LineFilter {
+    /// May the ray's line pass within its reach of the sphere of coarse copy `geo`?
+    #[inline(always)]
+    pub fn may_meet(&self, geo: &[f32; 4]) -> bool {
+        self.0.may_meet(geo)
     }
 }
 

@@ -24,8 +24,14 @@ use super::PreparedScene;
 pub struct Bundle {
     /// `(key, sphere)`, sorted.
     pub(crate) cands: Vec<(f64, u32)>,
+    /// The tree's coarse copy of each candidate, in the order of `cands`: each ray
+    /// filters them as the tree's walk filters a leaf ([`crate::bvh::LineFilter`]), from
+    /// one short run of memory.
+    pub(crate) geo: Vec<[f32; 4]>,
     /// Every sphere whose key is at most this is in `cands`.
     pub(crate) depth: f64,
+    /// `(key, sphere, coarse copy)` while collecting.
+    collected: Vec<(f64, u32, [f32; 4])>,
 }
 
 /// The cone (or cylinder) around a block's rays.
@@ -122,26 +128,32 @@ impl Shape {
 
 impl Bundle {
     /// Collect the candidates of `shape` with key at most `depth`.
+    ///
+    /// Each sphere is judged by the tree's coarse copy of it, a ball that contains it
+    /// ([`crate::bvh::GeoBall`]): the shape test and the key only accept more, and a
+    /// lower key only tests a sphere earlier, so each ray still gets every chord the
+    /// single-ray walk gives it.
     pub(crate) fn collect(&mut self, scene: &PreparedScene, shape: &Shape, depth: f64) {
-        self.cands.clear();
         self.depth = depth;
-        let spheres = &scene.spheres;
-        let cands = &mut self.cands;
-        scene.bvh.ball_candidates(
+        let collected = &mut self.collected;
+        collected.clear();
+        scene.bvh.ball_candidates_geo(
             |c, r| shape.meets(c, r) && shape.key(c, r) <= depth,
-            |i| {
-                let s = &spheres[i as usize];
+            |i, b| {
                 // Padded for the near misses (a ray within λ of the ball, λ ≪ the pad).
-                let r = s.radius * (1.0 + 1e-9) + 16.0 * U * (s.center - shape.origin).abs().max_element();
-                if shape.meets(s.center, r) {
-                    let key = shape.key(s.center, s.radius);
+                let r = b.radius * (1.0 + 1e-9) + 16.0 * U * (b.centre - shape.origin).abs().max_element();
+                if shape.meets(b.centre, r) {
+                    let key = shape.key(b.centre, b.radius);
                     if key <= depth {
-                        cands.push((key, i));
+                        collected.push((key, i, b.geo));
                     }
                 }
             },
         );
-        self.cands
-            .sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        collected.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        self.cands.clear();
+        self.geo.clear();
+        self.cands.extend(collected.iter().map(|&(k, i, _)| (k, i)));
+        self.geo.extend(collected.iter().map(|&(_, _, g)| g));
     }
 }

@@ -107,28 +107,37 @@ impl Rules {
 
 /// Render one tile. Pure: the same inputs give the same bits.
 ///
-/// Ray by ray: the bundles of [`render_block`] give the same bits but were measured
-/// slower (docs/PERFORMANCE-14.md, "Issue 14: primary rays").
+/// By bundles of rays ([`render_block`]), which give every pixel the bits of
+/// [`render_pixel`] (docs/PERFORMANCE-14.md, "Issue 14: bundles of primary rays").
 pub fn render_tile(scene: &PreparedScene, settings: &RenderSettings, tile: Tile) -> TileImage {
     scene.ready_for(settings);
     let rules = Rules::new(settings);
     let mut scratch = Scratch::default();
-    let mut pixels = Vec::with_capacity(tile.pixel_count());
-    for j in tile.y0..tile.y0 + tile.height {
-        for i in tile.x0..tile.x0 + tile.width {
-            let p = render_pixel(scene, settings, &rules, i, j, &mut scratch);
-            pixels.push(Pixel::from_f64(p.rgb, 1.0 - p.transmittance, p.error, p.estimated));
-        }
-    }
+    let mut samples = Vec::with_capacity(tile.pixel_count());
+    render_block(
+        scene,
+        settings,
+        &rules,
+        (tile.x0, tile.y0, tile.width, tile.height),
+        &mut scratch,
+        &mut samples,
+    );
+    let pixels = samples
+        .iter()
+        .map(|p| Pixel::from_f64(p.rgb, 1.0 - p.transmittance, p.error, p.estimated))
+        .collect();
     TileImage { tile, pixels }
 }
 
-/// Block edge in pixels for `s` samples per axis: some 16 rays a bundle.
+/// Block edge in pixels for `s` samples per axis: some 8×8 rays a bundle.
+///
+/// Measured (docs/PERFORMANCE-14.md, "Issue 14: bundles of primary rays"): on the 1080p
+/// perf cloud, edges of 4, 6, 8 and 16 rays took 1.65, 1.61, 0.95 and 1.27 s against
+/// 2.0–2.1 s ray by ray; on the dense mixed cloud 8 is level with single rays. Smaller
+/// blocks pay their cone walk and reference ray over too few rays, larger ones test
+/// every ray against too many candidates.
 fn block_size(s: u32) -> u32 {
-    match s {
-        1 => 2,
-        _ => 1,
-    }
+    (8 / s.max(1)).max(1)
 }
 
 /// The pixels of the rectangle `(x0, y0, w, h)` into `out`, row by row, the rays of
@@ -364,9 +373,14 @@ fn collect_bundle(
     sc.near.clear();
     sc.near_t.clear();
     let mut limit = f64::INFINITY;
-    for &(key, i) in &bundle.cands {
+    // The tree walk's coarse test first, as for a leaf's spheres (collect_tree).
+    let line = scene.bvh.line_filter(ray.origin, ray.dir, lam_eye);
+    for (&(key, i), geo) in bundle.cands.iter().zip(&bundle.geo) {
         if key > limit {
             return true;
+        }
+        if !line.may_meet(geo) {
+            continue;
         }
         test_sphere(scene, ray, lam_eye, i, front, sc);
         front.settle();
