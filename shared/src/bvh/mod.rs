@@ -463,30 +463,15 @@ impl Bvh {
         });
     }
 
-    /// Call `leaf` with the spheres of every leaf whose box may meet a ball that
-    /// `accept(centre, radius)` accepts: the box's bounding ball (world space, centre
-    /// and half-diagonal, padded). Used by bundles of primary rays (render/bundle.rs),
-    /// which test each sphere exactly afterwards.
-    pub fn ball_candidates(&self, mut accept: impl FnMut(DVec3, f64) -> bool, leaf: impl FnMut(u32)) {
+    /// Call `leaf` with every sphere of every leaf whose box may meet a ball that
+    /// `accept(centre, radius)` accepts: the box's bounding ball (world space, centre and
+    /// half-diagonal, padded). For bundles of primary rays (render/bundle.rs): `leaf` gets
+    /// each sphere's id and its coarse copy ([`GeoBall`]), read from the tree's own
+    /// contiguous copies instead of the scattered spheres.
+    pub fn ball_candidates(&self, mut accept: impl FnMut(DVec3, f64) -> bool, mut leaf: impl FnMut(u32, GeoBall)) {
         let frame = self.frame;
         let pad = self.pad;
-        self.traverse(
-            |lo, hi| {
-                let c = (lo + hi) * 0.5 + frame;
-                let half = (hi - lo).length() * 0.5 * (1.0 + 1e-12) + pad;
-                accept(c, half)
-            },
-            leaf,
-        );
-    }
-
-    /// [`Bvh::ball_candidates`] for bundles of primary rays: `leaf` gets each sphere's id
-    /// and its coarse copy ([`GeoBall`]), read from the tree's own contiguous copies
-    /// instead of the scattered spheres.
-    pub fn ball_candidates_geo(&self, mut accept: impl FnMut(DVec3, f64) -> bool, mut leaf: impl FnMut(u32, GeoBall)) {
-        let frame = self.frame;
-        let pad = self.pad;
-        // The coarse copy's centre is within ε/2·|c| ≤ ε/2·geo_m of the local centre, and
+        // The coarse copy's centre is within ε·|c| ≤ ε·geo_m of the local centre (ε = 2⁻²⁴), and
         // adding the frame back rounds by u·(|c| + |frame|): padded far above both.
         let ball_pad = 4.0 * EPS32 * self.geo_m + 8.0 * U * (frame.abs().max_element() + self.geo_m);
         self.traverse_slots(

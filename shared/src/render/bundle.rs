@@ -10,6 +10,13 @@
 //! (render/primary.rs): every sphere the single-ray walk of the tree would keep has its
 //! key below that limit, so each ray gets the same chords, and the same bits, as alone.
 //! A ray whose cull limit is still beyond `D` when the list ends walks the tree alone.
+//!
+//! Both steps read the tree's contiguous f32 copies of the spheres, not the scattered
+//! spheres: the walk judges each by a ball that contains it ([`crate::bvh::GeoBall`]),
+//! and each ray filters the candidates with the tree walk's own line test
+//! ([`crate::bvh::LineFilter`]) before the exact chord test. Tiles are rendered this way
+//! (`render_tile`), some 8×8 rays a block (docs/PERFORMANCE-14.md, "Issue 14: bundles of
+//! primary rays").
 
 use glam::DVec3;
 
@@ -137,8 +144,9 @@ impl Bundle {
         self.depth = depth;
         let collected = &mut self.collected;
         collected.clear();
-        scene.bvh.ball_candidates_geo(
-            |c, r| shape.meets(c, r) && shape.key(c, r) <= depth,
+        scene.bvh.ball_candidates(
+            // (Without a depth, as in a cloud no ray stops in, the key is not needed.)
+            |c, r| shape.meets(c, r) && (depth == f64::INFINITY || shape.key(c, r) <= depth),
             |i, b| {
                 // Padded for the near misses (a ray within λ of the ball, λ ≪ the pad).
                 let r = b.radius * (1.0 + 1e-9) + 16.0 * U * (b.centre - shape.origin).abs().max_element();
