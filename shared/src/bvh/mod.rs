@@ -544,7 +544,7 @@ impl Bvh {
 
 /// A sphere as the tree's coarse copy holds it: a ball in world space that contains the
 /// sphere (the copy's centre, its radius rounded up and padded for the copy's rounding),
-/// and the copy itself for [`LineFilter::may_meet`].
+/// and the copy itself for [`LineFilter::may_meet4`].
 #[derive(Clone, Copy, Debug)]
 pub struct GeoBall {
     pub centre: DVec3,
@@ -556,10 +556,13 @@ pub struct GeoBall {
 pub struct LineFilter(NearLine);
 
 impl LineFilter {
-    /// May the ray's line pass within its reach of the sphere of coarse copy `geo`?
+    /// May the ray's line pass within its reach of four spheres, their coarse copies
+    /// side by side (`[x, y, z, r]`, four lanes each)? Bit `k` set where the `k`-th may
+    /// be met, as the tree walk's one-sphere test decides; a lane with a NaN centre never
+    /// is.
     #[inline(always)]
-    pub fn may_meet(&self, geo: &[f32; 4]) -> bool {
-        self.0.may_meet(geo)
+    pub fn may_meet4(&self, geo: &[[f32; 4]; 4]) -> u32 {
+        self.0.may_meet4(geo)
     }
 }
 

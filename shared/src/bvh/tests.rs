@@ -372,6 +372,36 @@ fn four_lane_slab_test_equals_the_one_box_test() {
     }
 }
 
+/// The four-lane line test gives, lane by lane, the one-sphere test's answer (both ways,
+/// over every sphere of every cloud and ray), and never passes a NaN lane.
+#[test]
+fn four_lane_line_test_equals_the_one_sphere_test() {
+    for (name, s) in clouds() {
+        let bvh = Bvh::build_clustered(&s, BvhPreset::Fast, 1);
+        let mut met = 0;
+        for (k, &(o, d)) in rays(&s).iter().enumerate() {
+            for reach in [0.0, 1e-3] {
+                let line = bvh.line_filter(o, d, reach);
+                for (n, group) in bvh.geo.chunks(4).enumerate() {
+                    let mut g4 = [[f32::NAN; 4]; 4];
+                    for (lane, g) in group.iter().enumerate() {
+                        for axis in 0..4 {
+                            g4[axis][lane] = g[axis];
+                        }
+                    }
+                    let mask = line.may_meet4(&g4);
+                    for lane in 0..4 {
+                        let one = group.get(lane).is_some_and(|g| line.0.may_meet(g));
+                        assert_eq!(mask >> lane & 1 == 1, one, "{name}, ray {k}, group {n}, lane {lane}");
+                        met += one as usize;
+                    }
+                }
+            }
+        }
+        assert!(met > 0, "{name}: no sphere near any ray");
+    }
+}
+
 /// Our leaf collapse (binary.rs) makes obvhs's tree: the same wide nodes, bit for bit, the
 /// same primitive order and the same node count, for every preset and clustering.
 #[test]

@@ -270,6 +270,20 @@ impl NearLine {
         let rr = g[3] + self.pad;
         l2 <= rr * rr * (1.0 + 1e-5)
     }
+
+    /// [`NearLine::may_meet`] for four spheres at once, `[x, y, z, r]` each four lanes
+    /// wide, in the same operations lane by lane: bit `k` set where sphere `k` may be
+    /// met. A lane whose centre is NaN is never set.
+    #[inline(always)]
+    pub(super) fn may_meet4(&self, g: &[[f32; 4]; 4]) -> u32 {
+        let (x, y, z, r) = (Vec4::from(g[0]), Vec4::from(g[1]), Vec4::from(g[2]), Vec4::from(g[3]));
+        let f = [x - self.o[0], y - self.o[1], z - self.o[2]];
+        let b = f[0] * self.d[0] + f[1] * self.d[1] + f[2] * self.d[2];
+        let l = [f[0] - b * self.d[0], f[1] - b * self.d[1], f[2] - b * self.d[2]];
+        let l2 = l[0] * l[0] + l[1] * l[1] + l[2] * l[2];
+        let rr = r + self.pad;
+        l2.cmple(rr * rr * (1.0 + 1e-5)).bitmask()
+    }
 }
 
 /// An entry of the primary walk's stack: a child (node or leaf, as in [`Node4`]) and

@@ -31,10 +31,11 @@ use super::PreparedScene;
 pub struct Bundle {
     /// `(key, sphere)`, sorted.
     pub(crate) cands: Vec<(f64, u32)>,
-    /// The tree's coarse copy of each candidate, in the order of `cands`: each ray
-    /// filters them as the tree's walk filters a leaf ([`crate::bvh::LineFilter`]), from
-    /// one short run of memory.
-    pub(crate) geo: Vec<[f32; 4]>,
+    /// The tree's coarse copies of the candidates, four at a time in the order of
+    /// `cands` (`[x, y, z, r]`, four lanes each; the last group padded with NaN centres):
+    /// each ray filters them as the tree's walk filters a leaf
+    /// ([`crate::bvh::LineFilter::may_meet4`]), from one short run of memory.
+    pub(crate) geo4: Vec<[[f32; 4]; 4]>,
     /// Every sphere whose key is at most this is in `cands`.
     pub(crate) depth: f64,
     /// `(key, sphere, coarse copy)` while collecting.
@@ -160,8 +161,16 @@ impl Bundle {
         );
         collected.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         self.cands.clear();
-        self.geo.clear();
         self.cands.extend(collected.iter().map(|&(k, i, _)| (k, i)));
-        self.geo.extend(collected.iter().map(|&(_, _, g)| g));
+        self.geo4.clear();
+        for group in collected.chunks(4) {
+            let mut g4 = [[f32::NAN; 4]; 4];
+            for (lane, &(_, _, g)) in group.iter().enumerate() {
+                for axis in 0..4 {
+                    g4[axis][lane] = g[axis];
+                }
+            }
+            self.geo4.push(g4);
+        }
     }
 }

@@ -373,19 +373,26 @@ fn collect_bundle(
     sc.near.clear();
     sc.near_t.clear();
     let mut limit = f64::INFINITY;
-    // The tree walk's coarse test first, as for a leaf's spheres (collect_tree).
+    // The tree walk's coarse test first, as for a leaf's spheres (collect_tree), four
+    // candidates at a time. The keys are sorted: once one passes the limit, every later
+    // one does.
     let line = scene.bvh.line_filter(ray.origin, ray.dir, lam_eye);
-    for (&(key, i), geo) in bundle.cands.iter().zip(&bundle.geo) {
-        if key > limit {
+    for (group, g4) in bundle.cands.chunks(4).zip(&bundle.geo4) {
+        if group[0].0 > limit {
             return true;
         }
-        if !line.may_meet(geo) {
-            continue;
-        }
-        test_sphere(scene, ray, lam_eye, i, front, sc);
-        front.settle();
-        if rules.early_exit {
-            limit = front.cull_limit();
+        let mut mask = line.may_meet4(g4);
+        while mask != 0 {
+            let (key, i) = group[mask.trailing_zeros() as usize];
+            mask &= mask - 1;
+            if key > limit {
+                return true;
+            }
+            test_sphere(scene, ray, lam_eye, i, front, sc);
+            front.settle();
+            if rules.early_exit {
+                limit = front.cull_limit();
+            }
         }
     }
     limit <= bundle.depth
