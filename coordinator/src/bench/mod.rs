@@ -5,11 +5,12 @@
 //! converged reference render of the same scene (MODEL.md §6). The performance report
 //! renders procedural clouds of 1k to 1M particles and reports pixels/s and rays/s.
 //!
-//! Every render here goes through [`render_pixel`], the renderer's own per-pixel entry
-//! point, on rayon's pool (rows in parallel), and keeps each pixel's [`Sample`] in f64:
-//! the errors are computed from f64 values, not from the f32 image a normal render
-//! stores. Wall time covers building the quadrature rules and rendering, not loading
-//! the scene or building the tree (reported separately).
+//! A whole image is rendered as `kugel render`'s tiles are, by bundles of rays
+//! ([`render_block`] on 32×32 tiles, in parallel); a strided sample of pixels through
+//! [`render_pixel`], the renderer's per-pixel entry point (the same bits). Each pixel's
+//! [`Sample`] is kept in f64: the errors are computed from f64 values, not from the f32
+//! image a normal render stores. Wall time covers building the quadrature rules and
+//! rendering, not loading the scene or building the tree (reported separately).
 
 pub mod accuracy;
 pub mod args;
@@ -22,8 +23,8 @@ pub mod table;
 
 use std::time::Instant;
 
-use kugel_shared::image::{Image, Pixel};
-use kugel_shared::render::{render_pixel, PreparedScene, Rules, Sample, Scratch};
+use kugel_shared::image::{Image, Pixel, Tile};
+use kugel_shared::render::{render_block, render_pixel, PreparedScene, Rules, Sample, Scratch};
 use kugel_shared::settings::RenderSettings;
 use rayon::prelude::*;
 
@@ -39,26 +40,39 @@ pub struct Render {
     pub seconds: f64,
 }
 
-/// Render every pixel with [`render_pixel`] on the current rayon pool, timed.
+/// Render every pixel as `kugel render` does, timed: [`render_blocks`].
 pub fn render_samples(scene: &PreparedScene, settings: &RenderSettings) -> Render {
-    let (w, h) = (scene.width, scene.height);
     let start = Instant::now();
     let rules = Rules::new(settings);
-    let rows: Vec<Vec<Sample>> = (0..h)
-        .into_par_iter()
-        .map_init(Scratch::default, |sc, j| {
-            (0..w)
-                .map(|i| render_pixel(scene, settings, &rules, i, j, sc))
-                .collect()
+    let samples = render_blocks(scene, settings, &rules);
+    Render {
+        width: scene.width,
+        height: scene.height,
+        samples,
+        seconds: start.elapsed().as_secs_f64(),
+    }
+}
+
+/// Every pixel, row by row, rendered by [`render_block`] on 32×32 tiles in parallel on
+/// the current rayon pool, as `kugel render`'s tiles are (`render_tile`).
+pub fn render_blocks(scene: &PreparedScene, settings: &RenderSettings, rules: &Rules) -> Vec<Sample> {
+    let tiles = Tile::grid(scene.width, scene.height, 32);
+    let parts: Vec<Vec<Sample>> = tiles
+        .par_iter()
+        .map_init(Scratch::default, |sc, t| {
+            let mut out = Vec::new();
+            render_block(scene, settings, rules, (t.x0, t.y0, t.width, t.height), sc, &mut out);
+            out
         })
         .collect();
-    let seconds = start.elapsed().as_secs_f64();
-    Render {
-        width: w,
-        height: h,
-        samples: rows.into_iter().flatten().collect(),
-        seconds,
+    let mut all = vec![Sample::default(); (scene.width * scene.height) as usize];
+    for (t, part) in tiles.iter().zip(parts) {
+        for (k, v) in part.into_iter().enumerate() {
+            let (x, y) = (t.x0 + k as u32 % t.width, t.y0 + k as u32 / t.width);
+            all[(y * scene.width + x) as usize] = v;
+        }
     }
+    all
 }
 
 /// Render only every `stride`-th pixel in each axis (the pixel at offset `stride / 2`

@@ -7,8 +7,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use kugel_shared::bvh::{Bvh, BvhPreset};
-use kugel_shared::image::Tile;
-use kugel_shared::render::{render_block, render_pixel, PreparedScene, Rules, Sample, Scratch};
+use kugel_shared::render::{render_pixel, PreparedScene, Rules, Sample, Scratch};
 use kugel_shared::scene::Scene;
 use kugel_shared::settings::{FrontK, RenderSettings};
 use rayon::prelude::*;
@@ -28,27 +27,12 @@ pub struct PrimaryOptions {
     pub build_presets: Vec<BvhPreset>,
 }
 
-/// Render every pixel: ray by ray with [`render_pixel`], or by bundles with
-/// [`render_block`] over 32×32 tiles.
+/// Render every pixel: ray by ray with [`render_pixel`], or by bundles as `kugel
+/// render` does ([`super::render_blocks`]).
 fn render(p: &PreparedScene, s: &RenderSettings, rules: &Rules, bundles: bool) -> (Vec<Sample>, f64) {
     let start = Instant::now();
     if bundles {
-        let tiles = Tile::grid(p.width, p.height, 32);
-        let parts: Vec<Vec<Sample>> = tiles
-            .par_iter()
-            .map_init(Scratch::default, |sc, t| {
-                let mut out = Vec::new();
-                render_block(p, s, rules, (t.x0, t.y0, t.width, t.height), sc, &mut out);
-                out
-            })
-            .collect();
-        let mut all = vec![Sample::default(); (p.width * p.height) as usize];
-        for (t, part) in tiles.iter().zip(parts) {
-            for (k, v) in part.into_iter().enumerate() {
-                let (x, y) = (t.x0 + k as u32 % t.width, t.y0 + k as u32 / t.width);
-                all[(y * p.width + x) as usize] = v;
-            }
-        }
+        let all = super::render_blocks(p, s, rules);
         return (all, start.elapsed().as_secs_f64());
     }
     let rows: Vec<Vec<Sample>> = (0..p.height)
