@@ -77,9 +77,13 @@ pub fn render_blocks(scene: &PreparedScene, settings: &RenderSettings, rules: &R
 
 /// Render only every `stride`-th pixel in each axis (the pixel at offset `stride / 2`
 /// of each `stride × stride` block), timed: a uniform sample of a large image's pixels
-/// whose cost, times `stride²`, estimates the full render's.
+/// whose cost, times `stride²`, estimates the full render's. Stride 1 is the whole
+/// image, rendered as [`render_samples`] renders it.
 pub fn render_strided(scene: &PreparedScene, settings: &RenderSettings, stride: u32) -> Render {
     let stride = stride.max(1);
+    if stride == 1 {
+        return render_samples(scene, settings);
+    }
     let xs: Vec<u32> = (stride / 2..scene.width).step_by(stride as usize).collect();
     let ys: Vec<u32> = (stride / 2..scene.height).step_by(stride as usize).collect();
     let start = Instant::now();
