@@ -29,8 +29,8 @@ use super::PreparedScene;
 /// The candidates of a block of rays.
 #[derive(Default)]
 pub struct Bundle {
-    /// `(key, sphere)`, sorted.
-    pub(crate) cands: Vec<(f64, u32)>,
+    /// `(key, sphere, the tree's coarse copy of it)`, sorted by `(key, sphere)`.
+    pub(crate) cands: Vec<(f64, u32, [f32; 4])>,
     /// The tree's coarse copies of the candidates, four at a time in the order of
     /// `cands` (`[x, y, z, r]`, four lanes each; the last group padded with NaN centres):
     /// each ray filters them as the tree's walk filters a leaf
@@ -38,8 +38,6 @@ pub struct Bundle {
     pub(crate) geo4: Vec<[[f32; 4]; 4]>,
     /// Every sphere whose key is at most this is in `cands`.
     pub(crate) depth: f64,
-    /// `(key, sphere, coarse copy)` while collecting.
-    collected: Vec<(f64, u32, [f32; 4])>,
 }
 
 /// The cone (or cylinder) around a block's rays.
@@ -143,8 +141,8 @@ impl Bundle {
     /// single-ray walk gives it.
     pub(crate) fn collect(&mut self, scene: &PreparedScene, shape: &Shape, depth: f64) {
         self.depth = depth;
-        let collected = &mut self.collected;
-        collected.clear();
+        let cands = &mut self.cands;
+        cands.clear();
         scene.bvh.ball_candidates(
             // (Without a depth, as in a cloud no ray stops in, the key is not needed.)
             |c, r| shape.meets(c, r) && (depth == f64::INFINITY || shape.key(c, r) <= depth),
@@ -154,16 +152,14 @@ impl Bundle {
                 if shape.meets(b.centre, r) {
                     let key = shape.key(b.centre, b.radius);
                     if key <= depth {
-                        collected.push((key, i, b.geo));
+                        cands.push((key, i, b.geo));
                     }
                 }
             },
         );
-        collected.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        self.cands.clear();
-        self.cands.extend(collected.iter().map(|&(k, i, _)| (k, i)));
+        cands.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         self.geo4.clear();
-        for group in collected.chunks(4) {
+        for group in cands.chunks(4) {
             let mut g4 = [[f32::NAN; 4]; 4];
             for (lane, &(_, _, g)) in group.iter().enumerate() {
                 for axis in 0..4 {

@@ -383,7 +383,7 @@ fn collect_bundle(
         }
         let mut mask = line.may_meet4(g4);
         while mask != 0 {
-            let (key, i) = group[mask.trailing_zeros() as usize];
+            let (key, i, _) = group[mask.trailing_zeros() as usize];
             mask &= mask - 1;
             if key > limit {
                 return true;
