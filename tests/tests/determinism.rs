@@ -68,13 +68,16 @@ fn bytes_do_not_depend_on_threads_tiles_order_or_bvh() {
             want.hash(),
             "BVH preset {preset:?}"
         );
-        // The clustered tree that scenes of millions of particles get.
-        p.bvh = Bvh::build_clustered(&p.spheres, preset, 8);
-        assert_eq!(
-            render_with(&p, &s, 2, 8, false).hash(),
-            want.hash(),
-            "clustered BVH, preset {preset:?}"
-        );
+        // The clustered trees that scenes of a hundred thousand (4) and of millions (8)
+        // of particles get.
+        for cluster in [4, 8] {
+            p.bvh = Bvh::build_clustered(&p.spheres, preset, cluster);
+            assert_eq!(
+                render_with(&p, &s, 2, 8, false).hash(),
+                want.hash(),
+                "BVH over clusters of {cluster}, preset {preset:?}"
+            );
+        }
     }
 }
 

@@ -84,9 +84,10 @@ impl Binary {
         let frame = (lo + hi) * 0.5;
         let extent = (hi - lo).max_element();
         // Cluster the spheres: sort them along a Morton curve (ties by index) and take
-        // runs of `cluster` as the tree's primitives. The tree is then built over N/8
-        // boxes, which keeps obvhs' build memory to about 40 bytes per sphere, and its
-        // leaves hold one cluster each. With `cluster = 1` the tree is obvhs' own.
+        // runs of `cluster` as the tree's primitives. The tree is then built over
+        // N/cluster boxes (clusters of 8 keep obvhs' build memory to about 40 bytes per
+        // sphere), and its leaves hold up to [`leaf_params`]'s clusters each. With
+        // `cluster = 1` the tree is obvhs' own.
         let cluster = cluster.max(1);
         let order: Vec<u32> = if cluster > 1 {
             let scale = if extent > 0.0 { 1.0 / extent } else { 0.0 };
@@ -118,10 +119,7 @@ impl Binary {
                 PrimBox(bx)
             })
             .collect();
-        let mut params = preset.params();
-        if cluster > 1 {
-            params.max_prims_per_leaf = 1;
-        }
+        let params = leaf_params(preset, cluster);
         // obvhs's `build_bvh2` is PLOC, reinsertion, the leaf collapse and a second
         // reinsertion (none for the presets with a multiplier of 0).
         let fuse =
@@ -179,6 +177,18 @@ impl Binary {
             out.extend_from_slice(&self.order[c..(c + self.cluster).min(self.order.len())]);
         }
     }
+}
+
+/// The preset's build parameters for primitives of `cluster` spheres: a leaf holds at
+/// most as many spheres as the preset's leaves (8 for the SAH presets), so at most
+/// `max_prims_per_leaf / cluster` clusters, and one where that is below one (clusters of
+/// 8). The collapse's SAH rule is otherwise the preset's.
+pub(super) fn leaf_params(preset: BvhPreset, cluster: usize) -> BvhBuildParams {
+    let mut params = preset.params();
+    if cluster > 1 {
+        params.max_prims_per_leaf = (params.max_prims_per_leaf as usize / cluster).max(1) as u32;
+    }
+    params
 }
 
 /// The leaves obvhs's `leaf_collapser::collapse(tree, max_prims_per_leaf,
@@ -261,7 +271,7 @@ pub(super) mod tests {
     /// whether the sweep there found every node's children first (for the caller's
     /// statistics: the trees of the tests should exercise both ways).
     pub(in crate::bvh) fn post_order_leaves(bin: &Binary, preset: BvhPreset) -> (Vec<u32>, bool) {
-        let p = preset.params();
+        let p = leaf_params(preset, bin.cluster);
         let max = p.max_prims_per_leaf.clamp(1, 255);
         let nodes = &bin.tree.nodes;
         let mut info: Vec<(u32, f32)> = nodes.iter().map(|n| (n.prim_count, n.aabb().half_area())).collect();

@@ -82,8 +82,22 @@ impl std::str::FromStr for BvhPreset {
     }
 }
 
+/// Scenes with more spheres than this are built over clusters of 4 (see [`Bvh::build`]).
+pub const CLUSTER_4_ABOVE: usize = 65_536;
+
 /// Scenes with more spheres than this are built over clusters of 8 (see [`Bvh::build`]).
-pub const CLUSTER_ABOVE: usize = 4_000_000;
+pub const CLUSTER_8_ABOVE: usize = 4_000_000;
+
+/// The spheres per tree primitive for a scene of `n` spheres (see [`Bvh::build`]).
+pub fn cluster_for(n: usize) -> usize {
+    if n > CLUSTER_8_ABOVE {
+        8
+    } else if n > CLUSTER_4_ABOVE {
+        4
+    } else {
+        1
+    }
+}
 
 /// Round an f64 down (or up) to the nearest f32 that does not lie inside the interval.
 pub(crate) fn f32_down(x: f64) -> f32 {
@@ -211,12 +225,16 @@ pub struct Bvh {
 impl Bvh {
     /// Build over `spheres`; the primitive id of sphere `i` is `i`.
     ///
-    /// Scenes of more than [`CLUSTER_ABOVE`] spheres are built over clusters of 8 (see
-    /// below): obvhs' build needs some 300 bytes per primitive, which 100 million
-    /// spheres could not afford, while clusters cost about a third more traversal work.
+    /// Scenes of more than [`CLUSTER_4_ABOVE`] spheres are built over Morton-ordered
+    /// clusters of 4, and above [`CLUSTER_8_ABOVE`] of 8 ([`cluster_for`]). PLOC is most
+    /// of the build, and its time goes with the number of primitives: clusters of 4,
+    /// collapsed into leaves of up to two (8 spheres, as the unclustered tree's), build a
+    /// million spheres in half the time with the same render cost
+    /// (docs/PERFORMANCE-14-TREE.md). Clusters of 8 (one per leaf) keep obvhs'
+    /// build memory, some 300 bytes per primitive, affordable for 100 million spheres, at
+    /// about a third more traversal work. The image is the same with any clustering.
     pub fn build(spheres: &[Sphere], preset: BvhPreset) -> Bvh {
-        let cluster = if spheres.len() > CLUSTER_ABOVE { 8 } else { 1 };
-        Bvh::build_clustered(spheres, preset, cluster)
+        Bvh::build_clustered(spheres, preset, cluster_for(spheres.len()))
     }
 
     /// Build with `cluster` spheres per tree primitive.

@@ -19,10 +19,18 @@ fn spheres(n: usize) -> Vec<Sphere> {
         .collect()
 }
 
+/// Every preset with every clustering the tests try: none, the scenes' 4 and 8, and 3
+/// (a last cluster that is not full).
+fn builds() -> impl Iterator<Item = (BvhPreset, usize)> {
+    BvhPreset::ALL
+        .into_iter()
+        .flat_map(|p| [(p, 1), (p, 8), (p, 4), (p, 3)])
+}
+
 #[test]
 fn ray_candidates_include_every_hit() {
     let s = spheres(500);
-    for (preset, cluster) in BvhPreset::ALL.into_iter().flat_map(|p| [(p, 1), (p, 8), (p, 3)]) {
+    for (preset, cluster) in builds() {
         let bvh = Bvh::build_clustered(&s, preset, cluster);
         for k in 0..200 {
             let o = DVec3::new(-1.0, (k % 20) as f64 * 0.5, (k / 20) as f64);
@@ -49,7 +57,7 @@ fn ray_candidates_include_every_hit() {
 #[test]
 fn ordered_walk_hands_on_every_hit_and_near_miss() {
     let s = spheres(500);
-    for (preset, cluster) in BvhPreset::ALL.into_iter().flat_map(|p| [(p, 1), (p, 8)]) {
+    for (preset, cluster) in BvhPreset::ALL.into_iter().flat_map(|p| [(p, 1), (p, 8), (p, 4)]) {
         let bvh = Bvh::build_clustered(&s, preset, cluster);
         let mut rays: Vec<(DVec3, DVec3)> = (0..200)
             .map(|k| {
@@ -89,7 +97,7 @@ fn axis_aligned_rays_find_their_spheres() {
     // Direction components of exactly 0 take the finite stand-in for 1/0; a ray
     // grazing a box face must still find the sphere inside.
     let s = spheres(300);
-    for cluster in [1, 8] {
+    for cluster in [1, 8, 4] {
         let bvh = Bvh::build_clustered(&s, BvhPreset::Fast, cluster);
         for (i, sp) in s.iter().enumerate() {
             for (o, d) in [
@@ -297,7 +305,7 @@ fn binary_candidates(bin: &Binary, bvh: &Bvh, o: DVec3, d: DVec3, t_max: f64) ->
 fn wide_walk_offers_every_sphere_the_binary_walk_offers() {
     for (name, s) in clouds() {
         let rays = rays(&s);
-        for (preset, cluster) in BvhPreset::ALL.into_iter().flat_map(|p| [(p, 1), (p, 8), (p, 3)]) {
+        for (preset, cluster) in builds() {
             let bin = Binary::build(&s, preset, cluster);
             let bvh = Bvh::from_binary(&bin, &s);
             assert!(
@@ -410,13 +418,12 @@ fn fused_leaf_collapse_makes_obvhs_tree() {
     all.push(("scatter of 20000", spheres(20_000)));
     let (mut swept, mut tried) = (0, 0);
     for (name, s) in all {
-        for (preset, cluster) in BvhPreset::ALL.into_iter().flat_map(|p| [(p, 1), (p, 8), (p, 3)]) {
+        for (preset, cluster) in builds() {
             let what = format!("{name}, preset {preset:?}, cluster {cluster}");
             let bin = Binary::build_with(&s, preset, cluster, true);
-            let p = preset.params();
-            // (Clusters are built with one per leaf: nothing to collapse.)
-            if cluster == 1
-                && p.max_prims_per_leaf > 1
+            let p = binary::leaf_params(preset, cluster);
+            // (Clusters of 8 are built with one per leaf: nothing to collapse.)
+            if p.max_prims_per_leaf > 1
                 && p.reinsertion_batch_ratio * p.post_collapse_reinsertion_batch_ratio_multiplier <= 0.0
             {
                 // The collapse is ours: the same leaves as a plain post-order walk.
