@@ -3,6 +3,10 @@
 //!
 //! Every wait is bounded. Tests synchronise on what the processes say (the coordinator's
 //! "listening on" line, log lines, `kugel status`), not on sleeps.
+//!
+//! This file holds the harness (the binaries, the tiny scene, child processes and their
+//! lines) and the plain runs; recovery from dead workers, coordinators and journals is in
+//! `distributed/recovery.rs`, hostile peers and faulty workers in `distributed/hostile.rs`.
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpStream;
@@ -298,6 +302,22 @@ pub(crate) fn manifest_of(out: &Path) -> Manifest {
     Manifest::read(&out.with_extension("manifest.json")).unwrap()
 }
 
+/// True if the coordinator closes the connection (EOF or reset) within the limit.
+pub(crate) fn closed_by_peer(s: &mut TcpStream) -> bool {
+    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+    let mut buf = [0u8; 256];
+    loop {
+        match s.read(&mut buf) {
+            Ok(0) => return true,
+            Ok(_) => continue, // e.g. the preamble before the close
+            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
+                return false
+            }
+            Err(_) => return true,
+        }
+    }
+}
+
 #[test]
 fn local_render_with_one_and_three_workers_matches_in_process() {
     let dir = tempfile::tempdir().unwrap();
@@ -398,398 +418,6 @@ fn serve_with_three_workers_writes_image_and_manifest_and_verify_passes() {
 }
 
 #[test]
-fn a_worker_killed_mid_render_is_replaced_and_the_image_is_identical() {
-    let dir = tempfile::tempdir().unwrap();
-    let scene = tiny_scene(dir.path(), 0.0);
-    let out = dir.path().join("out.exr");
-    // A long lease timeout: recovery must come from noticing the disconnect.
-    let mut c = serve_to(&scene, &out, &["--tile-size", "4"]);
-    let mut a = worker(&c.addr, "doomed", &[("KUGEL_WORKER_FAULT", "hang-after:5")]);
-    a.stderr.wait_for("hanging after 5 tiles");
-    // It holds leases now; kill it for real.
-    a.sigkill();
-    let mut b = worker(&c.addr, "rescuer", &[]);
-    assert!(c.proc.wait(), "{}", c.proc.stderr.text());
-    assert!(b.wait());
-    assert_eq!(manifest_of(&out).image_hash, reference_hash(&scene));
-}
-
-#[test]
-fn a_silent_worker_loses_its_leases_to_others() {
-    let dir = tempfile::tempdir().unwrap();
-    let scene = tiny_scene(dir.path(), 0.0);
-    let out = dir.path().join("out.exr");
-    let mut c = serve_to(
-        &scene,
-        &out,
-        &["--tile-size", "8", "--lease-timeout", "1", "--heartbeat", "0.2"],
-    );
-    let hung = worker(&c.addr, "hung", &[("KUGEL_WORKER_FAULT", "hang-after:2")]);
-    hung.stderr.wait_for("hanging after 2 tiles");
-    let mut b = worker(&c.addr, "healthy", &[]);
-    assert!(c.proc.wait(), "{}", c.proc.stderr.text());
-    assert!(b.wait());
-    assert_eq!(manifest_of(&out).image_hash, reference_hash(&scene));
-    // Whichever noticed first: the lapsed lease or the silent connection.
-    let log = c.proc.stderr.text();
-    assert!(log.contains("lapsed") || log.contains("silent for"), "{log}");
-}
-
-#[test]
-fn a_coordinator_killed_and_resumed_re_renders_only_what_was_not_journalled() {
-    let dir = tempfile::tempdir().unwrap();
-    let scene = tiny_scene(dir.path(), 0.0);
-    let out = dir.path().join("out.exr");
-    let journal = dir.path().join("journal");
-    let args = [
-        "serve",
-        scene.to_str().unwrap(),
-        "-o",
-        out.to_str().unwrap(),
-        "--tile-size",
-        "8",
-        "--journal",
-        journal.to_str().unwrap(),
-    ];
-    let mut c1 = serve(&args);
-    let a = worker(&c1.addr, "first", &[("KUGEL_WORKER_FAULT", "hang-after:7")]);
-    a.stderr.wait_for("hanging after 7 tiles");
-    let s = wait_tiles_done(&c1.addr, 7);
-    assert_eq!(s["tiles_total"], 48);
-    assert_eq!(s["workers"][0]["name"], "first");
-    c1.proc.sigkill();
-    drop(a);
-    assert!(!out.exists());
-    // A torn record at the end, as a crash in mid-write leaves.
-    let mut f = std::fs::OpenOptions::new()
-        .append(true)
-        .open(journal.join("journal.kgj"))
-        .unwrap();
-    f.write_all(&kugel_coordinator::journal::SYNC).unwrap();
-    f.write_all(&[200, 0, 0, 0, 1, 2, 3, 4, 5]).unwrap();
-    drop(f);
-
-    let mut c2 = serve(&["resume", journal.to_str().unwrap()]);
-    let mut b = worker(&c2.addr, "second", &[]);
-    assert!(c2.proc.wait(), "{}", c2.proc.stderr.text());
-    assert!(b.wait());
-    c2.proc.stderr.wait_for("(41 rendered in this run, 7 from the journal)");
-    c2.proc.stderr.wait_for("damaged byte(s)");
-    assert_eq!(manifest_of(&out).image_hash, reference_hash(&scene));
-}
-
-#[test]
-fn a_journal_of_another_scene_or_other_settings_is_refused() {
-    let dir = tempfile::tempdir().unwrap();
-    let scene = tiny_scene(dir.path(), 0.0);
-    let other = tiny_scene(dir.path(), 0.25);
-    let out = dir.path().join("out.exr");
-    let journal = dir.path().join("journal");
-    let mut c = serve_to(
-        &scene,
-        &out,
-        &["--tile-size", "16", "--journal", journal.to_str().unwrap()],
-    );
-    let mut w = worker(&c.addr, "w", &[]);
-    assert!(c.proc.wait() && w.wait());
-    let run = |scene: &Path, extra: &[&str]| {
-        let o = Command::new(&bins().0)
-            .args([
-                "serve",
-                scene.to_str().unwrap(),
-                "-o",
-                out.to_str().unwrap(),
-                "--listen",
-                "127.0.0.1:0",
-            ])
-            .args(["--journal", journal.to_str().unwrap()])
-            .args(extra)
-            .env("KUGEL_TOKEN", TOKEN)
-            .output()
-            .unwrap();
-        assert!(!o.status.success());
-        String::from_utf8_lossy(&o.stderr).into_owned()
-    };
-    let e = run(&scene, &["--tile-size", "8"]);
-    assert!(
-        e.contains("belongs to another job") && e.contains("tile size is 16, this render's is 8"),
-        "{e}"
-    );
-    let e = run(&other, &["--tile-size", "16"]);
-    assert!(e.contains("belongs to another job") && e.contains("scene hash"), "{e}");
-    let e = run(&scene, &["--tile-size", "16", "--accuracy", "preview"]);
-    assert!(e.contains("render settings"), "{e}");
-}
-
-/// True if the coordinator closes the connection (EOF or reset) within the limit.
-pub(crate) fn closed_by_peer(s: &mut TcpStream) -> bool {
-    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
-    let mut buf = [0u8; 256];
-    loop {
-        match s.read(&mut buf) {
-            Ok(0) => return true,
-            Ok(_) => continue, // e.g. the preamble before the close
-            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
-                return false
-            }
-            Err(_) => return true,
-        }
-    }
-}
-
-#[test]
-fn wrong_tokens_and_hostile_peers_are_dropped_and_the_coordinator_carries_on() {
-    let dir = tempfile::tempdir().unwrap();
-    let scene = tiny_scene(dir.path(), 0.0);
-    let out = dir.path().join("out.exr");
-    let mut c = serve_to(&scene, &out, &["--tile-size", "16"]);
-    let addr = c.addr.clone();
-    let connect = || TcpStream::connect(&addr).unwrap();
-
-    // A worker with another token cannot complete the handshake.
-    let other = kugel_protocol::random_token();
-    let mut bad = worker(&addr, "intruder", &[("KUGEL_TOKEN", other.as_str())]);
-    assert!(!bad.wait());
-    bad.stderr.wait_for("different tokens");
-    // A weak token is refused before any connection.
-    let mut weak = worker(&addr, "weak", &[("KUGEL_TOKEN", "integration-test-token-0123456789")]);
-    assert!(!weak.wait());
-    weak.stderr.wait_for("64 hexadecimal digits");
-
-    // Random bytes.
-    let mut s = connect();
-    let junk: Vec<u8> = (0..2000u32)
-        .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
-        .collect();
-    let _ = s.write_all(&junk);
-    assert!(closed_by_peer(&mut s), "garbage");
-    // The right preamble, then a Noise message claiming 64 KiB.
-    let mut s = connect();
-    s.write_all(&MAGIC).unwrap();
-    s.write_all(&PROTOCOL_VERSION.to_le_bytes()).unwrap();
-    s.write_all(&[0xff, 0xff]).unwrap();
-    assert!(closed_by_peer(&mut s), "huge handshake message");
-    // Another protocol version is told why.
-    let mut s = connect();
-    s.write_all(&MAGIC).unwrap();
-    s.write_all(&(PROTOCOL_VERSION + 7).to_le_bytes()).unwrap();
-    let mut reply = Vec::new();
-    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
-    let _ = s.read_to_end(&mut reply);
-    assert!(
-        String::from_utf8_lossy(&reply).contains("protocol version"),
-        "{:?}",
-        String::from_utf8_lossy(&reply)
-    );
-    // A truncated preamble, then EOF.
-    let mut s = connect();
-    s.write_all(&MAGIC[..5]).unwrap();
-    s.shutdown(std::net::Shutdown::Write).unwrap();
-    assert!(closed_by_peer(&mut s), "truncated preamble");
-    // A silent client stays connected meanwhile; it must not stall anyone else.
-    let _silent = connect();
-
-    // Authenticated attacks, with the real protocol.
-    let rt = crate::attacks::runtime();
-    rt.block_on(async {
-        use crate::attacks::Adversary;
-        // A message that does not belong before Ready.
-        let mut a = Adversary::handshake(&addr, [127, 0, 0, 1], 1, "early").await;
-        a.send(&WorkerMsg::Request { max: 4 }).await;
-        assert!(a.closed().await, "request before Ready");
-        // Fully joined, then results that must be rejected: another job's, an unknown
-        // tile, a hash that does not match the bytes, the wrong size.
-        let mut a = Adversary::join(&addr, [127, 0, 0, 1], 1, "rejects").await;
-        let tile = kugel_shared::image::Tile {
-            x0: 0,
-            y0: 0,
-            width: 16,
-            height: 16,
-        };
-        let image = kugel_shared::image::TileImage {
-            tile,
-            pixels: vec![Default::default(); 256],
-        };
-        let job = a.job_id();
-        let result = |job_id, index, hash: Option<[u8; 32]>| {
-            WorkerMsg::Result(kugel_protocol::TileResult {
-                job_id,
-                index,
-                hash: hash.unwrap_or(*image.hash().as_bytes()),
-                canonical: kugel_protocol::Bytes(image.canonical_bytes()),
-            })
-        };
-        for (msg, why) in [
-            (result([9; 16], 0, None), "result for job"),
-            (result(job, 9999, None), "unknown tile 9999"),
-            (result(job, 0, Some([0; 32])), "does not match its pixels"),
-            (result(job, 1, None), "expected Some(5136) bytes"),
-            (result(job, 0, None), "not leased to this connection"),
-        ] {
-            a.send(&msg).await;
-            match a.recv().await {
-                Some(CoordMsg::Rejected { reason, .. }) => assert!(reason.contains(why), "{reason}"),
-                other => panic!("expected Rejected ({why}), got {other:?}"),
-            }
-        }
-        // A worker that loaded another scene is refused.
-        let mut a = Adversary::handshake(&addr, [127, 0, 0, 1], 1, "other-scene").await;
-        let Some(CoordMsg::Welcome(_)) = a.recv().await else {
-            panic!("no welcome")
-        };
-        a.send(&WorkerMsg::Ready { scene_hash: [7; 32] }).await;
-        match a.recv().await {
-            Some(CoordMsg::Refused { reason }) => assert!(reason.contains("worker has scene 0707"), "{reason}"),
-            other => panic!("expected Refused, got {other:?}"),
-        }
-    });
-
-    // The coordinator still works for an honest worker.
-    let st = status(&addr);
-    assert_eq!(st["tiles_done"], 0);
-    let mut w = worker(&addr, "honest", &[]);
-    assert!(c.proc.wait(), "{}", c.proc.stderr.text());
-    assert!(w.wait());
-    let m = manifest_of(&out);
-    assert_eq!(m.image_hash, reference_hash(&scene));
-    let log = c.proc.stderr.text();
-    for reason in [
-        "handshake failed",
-        "not a Kugel peer",
-        "exceeds the limit",
-        "protocol version",
-        "unexpected message",
-        "hash-mismatch",
-        "unleased-result",
-    ] {
-        assert!(log.contains(reason), "no {reason:?} in the coordinator's log:\n{log}");
-    }
-    let kinds: Vec<&str> = m.incidents.iter().map(|i| i.kind.as_str()).collect();
-    for kind in [
-        "wrong-token",
-        "failed-handshake",
-        "hash-mismatch",
-        "unleased-result",
-        "malformed-result",
-    ] {
-        assert!(kinds.contains(&kind), "no {kind} incident in {kinds:?}");
-    }
-}
-
-#[test]
-fn a_faulty_worker_is_caught_by_a_worker_on_another_host_and_excluded() {
-    let dir = tempfile::tempdir().unwrap();
-    let scene = tiny_scene(dir.path(), 0.0);
-    let out = dir.path().join("out.exr");
-    let mut c = serve_to(&scene, &out, &["--tile-size", "16", "--verify-fraction", "1"]);
-    // Every tile is confirmed by a worker on another host (the workers connect from
-    // three loopback addresses), and the faulty one gets wrong every tile it renders:
-    // whichever tiles the scheduler hands it, the first confirmation of one of them
-    // disagrees, and the coordinator's own render settles it. (A fault on one chosen tile
-    // would be a race: with three hosts, the two good ones may render that tile both.)
-    let mut f = worker_with(
-        &c.addr,
-        "faulty",
-        &[("KUGEL_WORKER_FAULT", "flip-bit:all")],
-        &["--source-addr", "127.0.0.2"],
-    );
-    let mut g = worker_with(&c.addr, "good", &[], &["--source-addr", "127.0.0.3"]);
-    // A third host, connected from the start: once the faulty host is excluded, the two
-    // good ones finish its share. (Started only after the disagreement, it could find the
-    // job already finished by `good` and the coordinator gone.)
-    let mut g2 = worker_with(&c.addr, "good-2", &[], &["--source-addr", "127.0.0.4"]);
-    assert!(c.proc.wait(), "{}", c.proc.stderr.text());
-    assert!(g.wait(), "{}", g.stderr.text());
-    assert!(g2.wait(), "{}", g2.stderr.text());
-    assert!(!f.wait(), "the faulty worker is refused");
-    f.stderr.wait_for("excluded");
-    let m = manifest_of(&out);
-    assert_eq!(m.image_hash, reference_hash(&scene));
-    // Renders of the faulty host still in flight when it is excluded may be caught too,
-    // each on its own tile; none of them is in the image.
-    assert!(!m.faults.is_empty(), "no fault reported");
-    for fault in &m.faults {
-        assert_eq!(fault.worker, "faulty", "{:?}", m.faults);
-        c.proc.stderr.wait_for(&format!("disagree on tile {}", fault.tile));
-        assert_eq!(
-            m.tiles[fault.tile as usize]
-                .provenance
-                .confirmed_by
-                .last()
-                .map(|s| s.as_str()),
-            Some("coordinator")
-        );
-    }
-    assert_eq!(m.excluded_hosts, vec!["127.0.0.2".to_string()]);
-    for t in &m.tiles {
-        assert_eq!(t.provenance.check, "peer");
-        assert!(!t.provenance.confirmed_by.is_empty(), "tile {} unconfirmed", t.index);
-    }
-    c.proc.stderr.wait_for("FAULTY WORKER");
-}
-
-#[test]
-fn a_damaged_or_forged_journal_keeps_every_valid_record_and_the_image_is_identical() {
-    use kugel_coordinator::journal::{encode_record, Record};
-    use kugel_coordinator::manifest::Provenance;
-    let dir = tempfile::tempdir().unwrap();
-    let scene = tiny_scene(dir.path(), 0.0);
-    let out = dir.path().join("out.exr");
-    let journal = dir.path().join("journal");
-    let mut c1 = serve_to(
-        &scene,
-        &out,
-        &["--tile-size", "8", "--journal", journal.to_str().unwrap()],
-    );
-    let a = worker(&c1.addr, "first", &[("KUGEL_WORKER_FAULT", "hang-after:10")]);
-    a.stderr.wait_for("hanging after 10 tiles");
-    wait_tiles_done(&c1.addr, 10);
-    c1.proc.sigkill();
-    drop(a);
-    let path = journal.join("journal.kgj");
-    let mut bytes = std::fs::read(&path).unwrap();
-    // One flipped byte in the middle of the file: inside one tile record.
-    let mid = bytes.len() / 2;
-    bytes[mid] ^= 0x20;
-    // A record forged without the token, and one claiming 2^31 x 2^31 pixels framed
-    // with the right key (as a buggy or hostile token holder could write).
-    let tile = |rect: [u32; 4]| -> Vec<u8> { rect.iter().flat_map(|v| v.to_le_bytes()).collect() };
-    let forged = Record::Tile {
-        index: 40,
-        hash: [1; 32],
-        canonical: kugel_protocol::Bytes(tile([0, 40, 8, 8])),
-        provenance: Provenance::default(),
-    };
-    encode_record(&[9; 32], &forged, &mut bytes);
-    let huge = Record::Tile {
-        index: 47,
-        hash: *blake3::hash(&tile([0, 0, 1 << 31, 1 << 31])).as_bytes(),
-        canonical: kugel_protocol::Bytes(tile([0, 0, 1 << 31, 1 << 31])),
-        provenance: Provenance::default(),
-    };
-    let key = kugel_protocol::AuthKey::from_token(TOKEN).unwrap().journal_key();
-    encode_record(&key, &huge, &mut bytes);
-    std::fs::write(&path, &bytes).unwrap();
-
-    let mut c2 = serve(&["resume", journal.to_str().unwrap()]);
-    let mut b = worker(&c2.addr, "second", &[]);
-    assert!(c2.proc.wait(), "{}", c2.proc.stderr.text());
-    assert!(b.wait());
-    // Ten journalled, one damaged: the other nine are kept.
-    c2.proc.stderr.wait_for("(39 rendered in this run, 9 from the journal)");
-    c2.proc.stderr.wait_for("damaged byte(s)");
-    c2.proc.stderr.wait_for("journal record of tile 47 does not fit");
-    assert_eq!(manifest_of(&out).image_hash, reference_hash(&scene));
-    let copies: Vec<_> = std::fs::read_dir(&journal)
-        .unwrap()
-        .filter_map(|e| e.ok())
-        .filter(|e| e.file_name().to_string_lossy().contains(".damaged-"))
-        .collect();
-    assert_eq!(copies.len(), 1, "a copy of the damaged journal is kept");
-    assert_eq!(std::fs::read(copies[0].path()).unwrap(), bytes);
-}
-
-#[test]
 fn an_unwritable_output_folder_is_refused_before_rendering() {
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_scene(dir.path(), 0.0);
@@ -834,3 +462,6 @@ fn kugel_token_makes_tokens_the_coordinator_accepts() {
         .unwrap();
     assert!(!o.status.success());
 }
+
+mod hostile;
+mod recovery;
