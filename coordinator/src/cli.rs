@@ -468,10 +468,14 @@ pub fn run_info(args: &InfoArgs) -> Result<String> {
     let grids = built.unwrap_or_default().iter().flatten().count();
     let _ = writeln!(
         out,
-        "memory     {:.1} MiB (spheres, a 4-wide BVH: {} nodes, {} in the binary build; {}); prepared in {:.2} s",
+        "memory     {:.1} MiB (spheres, a 4-wide BVH: {} nodes, {} in the binary build over {}; {}); prepared in {:.2} s",
         prepared.memory_bytes() as f64 / (1 << 20) as f64,
         prepared.bvh.wide_node_count(),
         prepared.bvh.node_count(),
+        match kugel_shared::bvh::cluster_for(prepared.spheres.len()) {
+            1 => "single spheres".to_owned(),
+            c => format!("clusters of {c} spheres"),
+        },
         match built {
             Some(_) => format!("light grids for {grids} of {} lights", prepared.lights.len()),
             None => "no light grids: the closed form does not use them".to_owned(),

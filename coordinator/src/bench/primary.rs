@@ -125,8 +125,9 @@ pub fn run_primary(o: &PrimaryOptions, log: &mut dyn std::io::Write) -> Result<(
         let (_, secs) = render(&p, &settings, &on, false);
         writeln!(
             log,
-            "tree {preset:?}: build {build:.3} s, {} nodes; whole preparation {prep:.3} s; render {secs:.3} s",
-            bvh.node_count()
+            "tree {preset:?}: build {build:.3} s, {} nodes over {} sphere(s) a primitive; whole preparation {prep:.3} s; render {secs:.3} s",
+            bvh.node_count(),
+            kugel_shared::bvh::cluster_for(p.spheres.len())
         )?;
     }
     anyhow::ensure!(identical, "bundles and single rays gave different samples");
