@@ -25,6 +25,11 @@ use rayon::prelude::*;
 use super::{f32_down, f32_up, BvhPreset};
 use crate::geometry::Sphere;
 
+/// Up to this many spheres the clusters' boxes are made before the Morton sort and carried
+/// through it (24 bytes a sphere more while it runs); above, they are made after it, in
+/// Morton order (see [`Binary::build_with`]).
+const CARRY_BOXES_UP_TO: usize = super::CLUSTER_8_ABOVE;
+
 /// The 63-bit Morton code of a point in the unit cube (21 bits per axis).
 fn morton(p: DVec3) -> u64 {
     fn spread(v: f64) -> u64 {
@@ -39,7 +44,7 @@ fn morton(p: DVec3) -> u64 {
     spread(p.x) | spread(p.y) << 1 | spread(p.z) << 2
 }
 
-struct PrimBox(Aabb);
+pub(super) struct PrimBox(pub(super) Aabb);
 
 impl Boundable for PrimBox {
     fn aabb(&self) -> Aabb {
@@ -89,36 +94,8 @@ impl Binary {
         // sphere), and its leaves hold up to [`leaf_params`]'s clusters each. With
         // `cluster = 1` the tree is obvhs' own.
         let cluster = cluster.max(1);
-        let order: Vec<u32> = if cluster > 1 {
-            let scale = if extent > 0.0 { 1.0 / extent } else { 0.0 };
-            let mut keyed: Vec<(u64, u32)> = spheres
-                .par_iter()
-                .enumerate()
-                .map(|(i, s)| (morton((s.center - lo) * scale), i as u32))
-                .collect();
-            keyed.par_sort_unstable();
-            keyed.iter().map(|k| k.1).collect()
-        } else {
-            (0..spheres.len() as u32).collect()
-        };
-        let local_box = |s: &Sphere| {
-            let a = s.center - frame - s.radius;
-            let b = s.center - frame + s.radius;
-            Aabb::new(
-                Vec3A::new(f32_down(a.x), f32_down(a.y), f32_down(a.z)),
-                Vec3A::new(f32_up(b.x), f32_up(b.y), f32_up(b.z)),
-            )
-        };
-        let boxes: Vec<PrimBox> = order
-            .par_chunks(cluster)
-            .map(|c| {
-                let mut bx = local_box(&spheres[c[0] as usize]);
-                for &i in &c[1..] {
-                    bx = bx.union(&local_box(&spheres[i as usize]));
-                }
-                PrimBox(bx)
-            })
-            .collect();
+        let carry = spheres.len() <= CARRY_BOXES_UP_TO;
+        let (order, boxes) = primitives(spheres, cluster, lo, extent, frame, carry);
         let params = leaf_params(preset, cluster);
         // obvhs's `build_bvh2` is PLOC, reinsertion, the leaf collapse and a second
         // reinsertion (none for the presets with a multiplier of 0).
@@ -176,6 +153,72 @@ impl Binary {
             let c = c as usize * self.cluster;
             out.extend_from_slice(&self.order[c..(c + self.cluster).min(self.order.len())]);
         }
+    }
+}
+
+/// The tree's primitives: the sphere order (Morton order, ties by index, for `cluster >
+/// 1`; else index order) and the f32 box of each run of `cluster` spheres in it, in the
+/// local frame centred on `frame`, rounded outwards. With `carry` each sphere's box is
+/// made in index order and carried through the sort, else made after it (the same boxes).
+pub(super) fn primitives(
+    spheres: &[Sphere],
+    cluster: usize,
+    lo: DVec3,
+    extent: f64,
+    frame: DVec3,
+    carry: bool,
+) -> (Vec<u32>, Vec<PrimBox>) {
+    let local_box = |s: &Sphere| {
+        let a = s.center - frame - s.radius;
+        let b = s.center - frame + s.radius;
+        [
+            f32_down(a.x),
+            f32_down(a.y),
+            f32_down(a.z),
+            f32_up(b.x),
+            f32_up(b.y),
+            f32_up(b.z),
+        ]
+    };
+    let aabb = |b: &[f32; 6]| Aabb::new(Vec3A::new(b[0], b[1], b[2]), Vec3A::new(b[3], b[4], b[5]));
+    let scale = if extent > 0.0 { 1.0 / extent } else { 0.0 };
+    let key = |i: usize, s: &Sphere| (morton((s.center - lo) * scale), i as u32);
+    if cluster > 1 && carry {
+        // Each sphere's box made in index order, where the spheres are read in
+        // sequence, and carried through the sort: read in Morton order instead, the
+        // spheres cost a cache miss each (a sixth of the build at a million spheres).
+        let mut keyed: Vec<((u64, u32), [f32; 6])> = spheres
+            .par_iter()
+            .enumerate()
+            .map(|(i, s)| (key(i, s), local_box(s)))
+            .collect();
+        keyed.par_sort_unstable_by_key(|k| k.0);
+        let order = keyed.iter().map(|k| k.0 .1).collect();
+        let boxes = keyed
+            .par_chunks(cluster)
+            .map(|c| PrimBox(c[1..].iter().fold(aabb(&c[0].1), |bx, k| bx.union(&aabb(&k.1)))))
+            .collect();
+        (order, boxes)
+    } else {
+        let order: Vec<u32> = if cluster > 1 {
+            let mut keyed: Vec<(u64, u32)> = spheres.par_iter().enumerate().map(|(i, s)| key(i, s)).collect();
+            keyed.par_sort_unstable();
+            keyed.iter().map(|k| k.1).collect()
+        } else {
+            (0..spheres.len() as u32).collect()
+        };
+        let boxes = order
+            .par_chunks(cluster)
+            .map(|c| {
+                let first = aabb(&local_box(&spheres[c[0] as usize]));
+                PrimBox(
+                    c[1..]
+                        .iter()
+                        .fold(first, |bx, &i| bx.union(&aabb(&local_box(&spheres[i as usize])))),
+                )
+            })
+            .collect();
+        (order, boxes)
     }
 }
 

@@ -454,3 +454,33 @@ fn fused_leaf_collapse_makes_obvhs_tree() {
     // Some trees keep PLOC's order (children after parents), some do not (reinsertion).
     assert!(swept > 0 && swept < tried, "{swept} of {tried} trees in PLOC's order");
 }
+
+/// The clusters' boxes carried through the Morton sort (scenes up to
+/// `CLUSTER_8_ABOVE` spheres) are the boxes made after it: the same order, the same bits.
+#[test]
+fn boxes_carried_through_the_sort_are_the_boxes_made_after_it() {
+    let mut all = clouds();
+    all.push(("scatter of 20000", spheres(20_000)));
+    for (name, s) in all {
+        let (lo, hi) = s.iter().fold(
+            (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
+            |(lo, hi), s| (lo.min(s.center - s.radius), hi.max(s.center + s.radius)),
+        );
+        let (frame, extent) = ((lo + hi) * 0.5, (hi - lo).max_element());
+        for cluster in [1, 3, 4, 8] {
+            let (o1, b1) = binary::primitives(&s, cluster, lo, extent, frame, true);
+            let (o2, b2) = binary::primitives(&s, cluster, lo, extent, frame, false);
+            assert_eq!(o1, o2, "{name}, cluster {cluster}: order");
+            let bits = |b: &[binary::PrimBox]| -> Vec<[u32; 6]> {
+                b.iter()
+                    .map(|p| {
+                        let (a, z) = (p.0.min, p.0.max);
+                        [a.x, a.y, a.z, z.x, z.y, z.z].map(f32::to_bits)
+                    })
+                    .collect()
+            };
+            assert_eq!(bits(&b1), bits(&b2), "{name}, cluster {cluster}: boxes");
+            assert_eq!(b1.len(), s.len().div_ceil(cluster), "{name}, cluster {cluster}");
+        }
+    }
+}
