@@ -472,7 +472,7 @@ pub fn run_info(args: &InfoArgs) -> Result<String> {
         prepared.memory_bytes() as f64 / (1 << 20) as f64,
         prepared.bvh.wide_node_count(),
         prepared.bvh.node_count(),
-        match kugel_shared::bvh::cluster_for(prepared.spheres.len()) {
+        match prepared.bvh.cluster() {
             1 => "single spheres".to_owned(),
             c => format!("clusters of {c} spheres"),
         },

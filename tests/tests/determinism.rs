@@ -72,6 +72,7 @@ fn bytes_do_not_depend_on_threads_tiles_order_or_bvh() {
         // of particles get.
         for cluster in [4, 8] {
             p.bvh = Bvh::build_clustered(&p.spheres, preset, cluster);
+            assert_eq!(p.bvh.cluster(), cluster, "the tree reports its clustering");
             assert_eq!(
                 render_with(&p, &s, 2, 8, false).hash(),
                 want.hash(),

@@ -127,7 +127,7 @@ pub fn run_primary(o: &PrimaryOptions, log: &mut dyn std::io::Write) -> Result<(
             log,
             "tree {preset:?}: build {build:.3} s, {} nodes over {} sphere(s) a primitive; whole preparation {prep:.3} s; render {secs:.3} s",
             bvh.node_count(),
-            kugel_shared::bvh::cluster_for(p.spheres.len())
+            bvh.cluster()
         )?;
     }
     anyhow::ensure!(identical, "bundles and single rays gave different samples");

@@ -149,6 +149,8 @@ pub struct Bvh {
     pad: f64,
     /// Bounds of all spheres, world units (min, max); empty scene: `None`.
     bounds: Option<(DVec3, DVec3)>,
+    /// Spheres per tree primitive (1: single spheres; see [`cluster_for`]).
+    cluster: usize,
 }
 
 impl Bvh {
@@ -181,6 +183,7 @@ impl Bvh {
                 frame: DVec3::ZERO,
                 pad: 0.0,
                 bounds: None,
+                cluster: cluster.max(1),
             };
         }
         Bvh::from_binary(&Binary::build(spheres, preset, cluster), spheres)
@@ -237,6 +240,7 @@ impl Bvh {
             frame,
             pad,
             bounds: Some((bin.lo, bin.hi)),
+            cluster: bin.cluster,
         }
     }
 
@@ -250,6 +254,12 @@ impl Bvh {
     /// The bounds of all spheres, or `None` for an empty scene.
     pub fn bounds(&self) -> Option<(DVec3, DVec3)> {
         self.bounds
+    }
+
+    /// Spheres per primitive of the tree as built (1, or the clusters of [`cluster_for`]),
+    /// for reports.
+    pub fn cluster(&self) -> usize {
+        self.cluster
     }
 
     /// Number of nodes of obvhs's binary tree, for reports.
