@@ -63,7 +63,7 @@ def heavy_scene(size, n=300):
 
 
 def test_the_gil_is_released_while_rendering():
-    scene = heavy_scene(96)
+    scene = heavy_scene(160)  # some 0.9 s on 2 cores (96 took 0.31 s: too near the bound below)
     ticks = []
     done = threading.Event()
 
@@ -103,9 +103,14 @@ def test_ctrl_c_stops_a_render_and_the_scene_stays_usable():
 
 
 def test_ctrl_c_during_the_preparation_returns_at_once():
-    """The BVH build cannot stop half-way; the interrupt is raised without waiting for it."""
+    """The BVH build cannot stop half-way; the interrupt is raised without waiting for it.
+
+    The interrupt is looked for every 50 ms, so the preparation must last well beyond the
+    0.05 s at which it comes plus one look: 2M spheres take some 0.6 s on 2 cores (400,000
+    took 0.09 s, and a preparation that ends before the look is kept, rightly, and raced
+    this test)."""
     rng = np.random.default_rng(5)
-    n = 400_000
+    n = 2_000_000
     scene = kugel.Scene(width=8, height=8, centers=rng.uniform(-1, 1, (n, 3)), radii=0.003, opacities=0.5)
     timer = threading.Timer(0.05, _thread.interrupt_main)
     t0 = time.perf_counter()
