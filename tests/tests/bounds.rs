@@ -289,4 +289,6 @@ fn golden_image_hash() {
     assert_eq!(img.hash().to_hex().as_str(), GOLDEN, "the image bits changed");
 }
 
-const GOLDEN: &str = "b617ce887ca8b6469f3fa1dae658e7d92eb9c7ad52fb1e6aa64dd65c92ddc96c";
+// 2026-12-17: the lit integral climbs G3/K7 → P15 → P31 on an interval before it bisects
+// (quadrature::nested, docs/MODEL.md §9.8), where it bisected with G7/K15 after G3/K7.
+const GOLDEN: &str = "429dd5ba32736f6ada603e0891e0680dab0c9ae56a27e3ed8cde715de7a80b46";

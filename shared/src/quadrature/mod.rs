@@ -1,5 +1,6 @@
 //! Quadrature on `[0, 1]` and its drivers: Gauss–Legendre of any order, the embedded
-//! Gauss–Kronrod pairs G3/K7 and G7/K15, and the seed's left Riemann sum (MODEL.md §6).
+//! Gauss–Kronrod pair G3/K7 and its Gauss–Patterson extensions ([`nested`]), and the
+//! seed's left Riemann sum (MODEL.md §6).
 //!
 //! Every rule here has positive weights that sum to 1 (up to rounding), so a quadrature
 //! of a function bounded by `[lo, hi]` stays in `[lo, hi]`: the convexity that MODEL.md
@@ -9,8 +10,10 @@
 // The tables are quoted as published, to more digits than f64 holds.
 #![allow(clippy::excessive_precision)]
 
+pub mod nested;
 pub mod weighted;
 
+pub use nested::Ladder;
 pub use weighted::{weighted, Item, LazyIntegrand, Outcome, WeightedScratch};
 
 /// A rule on `[0, 1]`: `∫_0^1 f ≈ Σ weights[i] · f(nodes[i])`.
@@ -86,14 +89,8 @@ pub struct KronrodPair {
 }
 
 impl KronrodPair {
-    /// G3/K7, built once for the whole process: the lit integral asks for it on every
-    /// primary ray, and building it costs three allocations and the weights' expansion.
-    pub fn gk7_shared() -> &'static KronrodPair {
-        static PAIR: std::sync::OnceLock<KronrodPair> = std::sync::OnceLock::new();
-        PAIR.get_or_init(KronrodPair::gk7)
-    }
-
-    /// G3/K7: 7 evaluations, for tolerances of 1e-5 and looser.
+    /// G3/K7: 7 evaluations; the lit integral's first rule, whose nodes the Patterson
+    /// rungs of [`nested`] extend.
     pub fn gk7() -> KronrodPair {
         // The Kronrod extension of the 3-point Gauss rule on [-1, 1]: nodes ±x0, ±x1,
         // ±x2, 0, of which x1 = sqrt(3/5) and 0 are the Gauss points (Kronrod 1965).
@@ -110,41 +107,6 @@ impl KronrodPair {
             0.450_916_538_658_474_1,
         ];
         let wg = [0.0, 0.555_555_555_555_555_6, 0.0, 0.888_888_888_888_888_9];
-        Self::from_half(&xk, &wk, &wg)
-    }
-
-    /// G7/K15: 15 evaluations (QUADPACK qk15).
-    pub fn gk15() -> KronrodPair {
-        let xk = [
-            0.991_455_371_120_812_6,
-            0.949_107_912_342_758_5,
-            0.864_864_423_359_769_1,
-            0.741_531_185_599_394_4,
-            0.586_087_235_467_691_1,
-            0.405_845_151_377_397_2,
-            0.207_784_955_007_898_5,
-            0.0,
-        ];
-        let wk = [
-            0.022_935_322_010_529_22,
-            0.063_092_092_629_978_55,
-            0.104_790_010_322_250_2,
-            0.140_653_259_715_525_9,
-            0.169_004_726_639_267_9,
-            0.190_350_578_064_785_4,
-            0.204_432_940_075_298_9,
-            0.209_482_141_084_727_8,
-        ];
-        let wg = [
-            0.0,
-            0.129_484_966_168_869_7,
-            0.0,
-            0.279_705_391_489_276_7,
-            0.0,
-            0.381_830_050_505_118_9,
-            0.0,
-            0.417_959_183_673_469_4,
-        ];
         Self::from_half(&xk, &wk, &wg)
     }
 
@@ -278,19 +240,12 @@ mod tests {
     }
 
     #[test]
-    fn kronrod_pairs_integrate_polynomials() {
-        for (pair, kdeg, gdeg) in [(KronrodPair::gk7(), 11, 5), (KronrodPair::gk15(), 23, 13)] {
-            let k = integrate(&pair.nodes, &pair.kronrod, |x| x.powi(kdeg));
-            let g = integrate(&pair.nodes, &pair.gauss, |x| x.powi(gdeg));
-            assert!(
-                (k - 1.0 / (kdeg as f64 + 1.0)).abs() < 1e-14,
-                "kronrod degree {kdeg}: {k}"
-            );
-            assert!(
-                (g - 1.0 / (gdeg as f64 + 1.0)).abs() < 1e-14,
-                "gauss degree {gdeg}: {g}"
-            );
-        }
+    fn g3_k7_integrates_polynomials_to_its_degrees() {
+        let pair = KronrodPair::gk7();
+        let k = integrate(&pair.nodes, &pair.kronrod, |x| x.powi(11));
+        let g = integrate(&pair.nodes, &pair.gauss, |x| x.powi(5));
+        assert!((k - 1.0 / 12.0).abs() < 1e-14, "kronrod degree 11: {k}");
+        assert!((g - 1.0 / 6.0).abs() < 1e-14, "gauss degree 5: {g}");
     }
 
     #[test]

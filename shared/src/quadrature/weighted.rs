@@ -13,18 +13,24 @@
 //! 1. an item not yet split: splits it at its break points (the caller's
 //!    [`LazyIntegrand::expand`]: candidate lists and tangencies, no evaluation), each
 //!    sub-interval unevaluated;
-//! 2. an unevaluated interval: applies the `first` Gauss–Kronrod pair (G3/K7: a piece of
-//!    moderate weight rarely needs more), or `pair` (the accuracy's) at once where its
-//!    proven error is at least [`DIRECT_SHARE`] times the whole allowance (G3/K7 would
-//!    rarely do there, and its 7 evaluations would be spent before a bisection anyway),
-//!    and keeps whichever of the rule's value (error `KRONROD_SAFETY·|K − G|`, capped by
-//!    the proven `width·range`, plus the evaluations' own error bounds) and the midpoint
-//!    has the smaller bound;
-//! 3. an evaluated interval: bisects it and applies `pair` to both halves.
+//! 2. an unevaluated interval: applies G3/K7 (a piece of moderate weight rarely needs
+//!    more) and keeps whichever of the rule's value (error `KRONROD_SAFETY·|K − G|`,
+//!    capped by the proven `width·range`, plus the evaluations' own error bounds) and the
+//!    midpoint has the smaller bound;
+//! 3. an evaluated interval below the accuracy's top rung of the [`Ladder`] (P31, or K7
+//!    at `preview`): climbs one rung on the same interval, K7 to P15 to P31, reusing every
+//!    value computed there (8 and 16 evaluations), judged the same way against the rung
+//!    below (`KRONROD_SAFETY·|P15 − K7|`, `KRONROD_SAFETY·|P31 − P15|`);
+//! 4. an evaluated interval at the top rung: bisects it, and both halves start again
+//!    with G3/K7.
 //!
 //! Pieces of low weight thus take no evaluation (a piece whose worst case fits takes
 //! none), pieces of moderate weight one pass over the sub-intervals that matter, heavy
-//! ones the adaptive refinement; the budget cheap pieces leave is spent on the others.
+//! ones the higher rungs and, rarely, bisection; the budget cheap pieces leave is spent on
+//! the others. (Before the ladder, a G3/K7 pass that did not suffice was followed by a
+//! bisection with G7/K15 on both halves, 30 evaluations where P15 costs 8; heavy fresh
+//! intervals got G7/K15 at once, which K7 followed by P15 matches at 15: docs/MODEL.md
+//! §9.8, docs/PERFORMANCE-14-LIT.md.)
 //! Every decision depends on computed values only (ties: the interval created first),
 //! so the result is deterministic (MODEL.md §8). The midpoint keeps MODEL.md §5's bounds
 //! (it lies in `[lo, hi]`) and gives `c` exactly where every input is `c`.
@@ -32,7 +38,8 @@
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 
-use super::{KronrodPair, Substitution, KRONROD_SAFETY};
+use super::nested::{Ladder, K7};
+use super::{Substitution, KRONROD_SAFETY};
 
 /// One term of the sum: `scale · ∫_{wa}^{wb} f_item(w) dw`.
 #[derive(Clone, Copy, Debug)]
@@ -66,19 +73,6 @@ pub struct Outcome {
 /// The most intervals one ray may use; past it the bound is what it is (still a bound).
 pub const MAX_INTERVALS: usize = 20_000;
 
-/// An unevaluated sub-interval whose proven (midpoint) error is at least this many times
-/// the whole allowance gets `pair` at once instead of `first`.
-///
-/// Only the choice of rule depends on it, never whether a bound holds: every rule's
-/// result goes through the same estimate, cap and comparison with the midpoint. The
-/// value is measured (docs/PERFORMANCE.md, issue 9): on the 1M one-light target, G3/K7
-/// left a fresh sub-interval to be bisected (7 + 30 evaluations) for 4 % of those at
-/// 16–32 times the allowance, 39 % at 64–128 times, 66 % at 128–256 and 83 % above,
-/// while one G7/K15 pass (15) mostly suffices there. Thresholds of 32, 64 and 128 gave
-/// 116, 112 and 120 evaluations per pixel on that target (159 without), and 52.0k,
-/// 51.5k and 52.5k secondary rays on a grid of the protein's pixels (56.7k without).
-pub const DIRECT_SHARE: f64 = 64.0;
-
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum State {
     /// A whole item, not yet split at its break points.
@@ -102,6 +96,19 @@ struct Interval {
     eval_err: f64,
     estimated: bool,
     state: State,
+    /// The rung of the [`Ladder`] applied (0: none yet).
+    level: u8,
+    /// Where the values of that level's nodes start in [`WeightedScratch`]'s `values`.
+    vals: u32,
+    /// The largest error bound among those values.
+    worst: f64,
+}
+
+/// The integrand at one node: the substitution's derivative and the value.
+#[derive(Clone, Copy, Debug)]
+struct NodeValue {
+    dw: f64,
+    v: [f64; 3],
 }
 
 /// A queue entry: the worst error first, among equals the interval created first.
@@ -132,6 +139,7 @@ pub struct WeightedScratch {
     maps: Vec<Substitution>,
     new_maps: Vec<Substitution>,
     heap: BinaryHeap<Key>,
+    values: Vec<NodeValue>,
 }
 
 /// The range's midpoint times the width, and the proven error of that (MODEL.md §5: the
@@ -141,10 +149,12 @@ fn midpoint(width: f64, mid: &[f64; 3], half_range: f64) -> ([f64; 3], f64) {
 }
 
 /// `Σ_items scale · ∫ f dw` within `allowed` where the budget reaches (module docs).
-/// `lo`/`hi` bound `f` per channel; `range = max_c (hi_c − lo_c)`.
+/// `lo`/`hi` bound `f` per channel; `range = max_c (hi_c − lo_c)`. `top_rung` is the
+/// highest rung of `ladder` an interval climbs before it is bisected (at least K7).
+#[allow(clippy::too_many_arguments)]
 pub fn weighted(
-    first: &KronrodPair,
-    pair: &KronrodPair,
+    ladder: &Ladder,
+    top_rung: usize,
     items: &[Item],
     allowed: f64,
     lo: [f64; 3],
@@ -158,6 +168,8 @@ pub fn weighted(
     s.intervals.clear();
     s.maps.clear();
     s.heap.clear();
+    s.values.clear();
+    let top_rung = top_rung.clamp(K7, ladder.top());
     let mut total = 0.0;
     for (n, it) in items.iter().enumerate() {
         let (value, err) = midpoint(it.wb - it.wa, &mid, half_range);
@@ -172,6 +184,9 @@ pub fn weighted(
             eval_err: 0.0,
             estimated: false,
             state: State::Whole,
+            level: 0,
+            vals: 0,
+            worst: 0.0,
         });
         let key = it.scale * err;
         total += key;
@@ -208,6 +223,9 @@ pub fn weighted(
                         eval_err: 0.0,
                         estimated: false,
                         state: State::Fresh,
+                        level: 0,
+                        vals: 0,
+                        worst: 0.0,
                     });
                     s.maps.push(m);
                     live += 1;
@@ -216,17 +234,46 @@ pub fn weighted(
                 }
             }
             State::Fresh => {
-                let rule = if top.err >= DIRECT_SHARE * allowed { pair } else { first };
-                let new = apply_pair(
-                    rule,
-                    &s.maps[iv.map as usize],
+                // Every interval starts with G3/K7: a heavy one climbs on at the cost of the
+                // added nodes alone (K7 then P15 is the 15 evaluations of G7/K15).
+                let map = &s.maps[iv.map as usize];
+                let new = climb(
+                    ladder,
+                    K7,
+                    map,
                     &iv,
                     0.0,
                     1.0,
+                    false,
                     &mid,
                     half_range,
                     range,
                     f,
+                    &mut s.values,
+                );
+                s.intervals[top.idx as usize] = new;
+                total += scale * new.err - top.err;
+                s.heap.push(Key {
+                    err: scale * new.err,
+                    idx: top.idx,
+                });
+            }
+            State::Tried if (iv.level as usize) < top_rung => {
+                let map = &s.maps[iv.map as usize];
+                let up = iv.level as usize + 1;
+                let new = climb(
+                    ladder,
+                    up,
+                    map,
+                    &iv,
+                    iv.ua,
+                    iv.ub,
+                    true,
+                    &mid,
+                    half_range,
+                    range,
+                    f,
+                    &mut s.values,
                 );
                 s.intervals[top.idx as usize] = new;
                 total += scale * new.err - top.err;
@@ -243,8 +290,35 @@ pub fn weighted(
                     continue;
                 }
                 let map = &s.maps[iv.map as usize];
-                let left = apply_pair(pair, map, &iv, ua, half, &mid, half_range, range, f);
-                let right = apply_pair(pair, map, &iv, half, ub, &mid, half_range, range, f);
+                // The halves start the ladder again.
+                let left = climb(
+                    ladder,
+                    K7,
+                    map,
+                    &iv,
+                    ua,
+                    half,
+                    false,
+                    &mid,
+                    half_range,
+                    range,
+                    f,
+                    &mut s.values,
+                );
+                let right = climb(
+                    ladder,
+                    K7,
+                    map,
+                    &iv,
+                    half,
+                    ub,
+                    false,
+                    &mid,
+                    half_range,
+                    range,
+                    f,
+                    &mut s.values,
+                );
                 s.intervals[top.idx as usize].state = State::Dead;
                 total -= top.err;
                 for new in [left, right] {
@@ -278,44 +352,100 @@ pub fn weighted(
     out
 }
 
-/// The Kronrod pair on `[ua, ub]` of `map` (docs/MODEL.md §9.6), or the midpoint where
-/// its bound is smaller.
-fn apply_pair(
-    pair: &KronrodPair,
+/// Level `l` of the ladder on `[ua, ub]` of `map` (docs/MODEL.md §9.6): with `reuse`,
+/// `parent` holds level `l − 1` on the same interval and only the added nodes are
+/// evaluated. The estimate is `KRONROD_SAFETY · |R_l − R_{l−1}|`, both from these values;
+/// the midpoint is kept where its bound is smaller. The values stay in `values` for the
+/// next level.
+#[allow(clippy::too_many_arguments)]
+fn climb(
+    ladder: &Ladder,
+    l: usize,
     map: &Substitution,
     parent: &Interval,
     ua: f64,
     ub: f64,
+    reuse: bool,
     mid: &[f64; 3],
     half_range: f64,
     range: f64,
     f: &mut impl LazyIntegrand,
+    values: &mut Vec<NodeValue>,
 ) -> Interval {
+    let (lv, down) = (&ladder.levels[l], &ladder.levels[l - 1]);
     let h = ub - ua;
-    let mut k = [0.0; 3];
-    let mut g = [0.0; 3];
+    let at = values.len();
+    let unset = NodeValue {
+        dw: f64::NAN,
+        v: [f64::NAN; 3],
+    };
+    values.resize(at + lv.nodes.len(), unset);
+    let mut known = [false; 32];
     let mut worst = 0.0f64;
-    for i in 0..pair.nodes.len() {
-        let (w, dw) = map.map(ua + h * pair.nodes[i]);
-        let (v, e) = f.eval(parent.item as usize, w);
-        worst = worst.max(e);
-        for c in 0..3 {
-            k[c] += pair.kronrod[i] * h * dw * v[c];
-            g[c] += pair.gauss[i] * h * dw * v[c];
+    if reuse {
+        debug_assert_eq!(parent.level as usize, l - 1);
+        for (j, &i) in lv.below.iter().enumerate() {
+            values[at + i] = values[parent.vals as usize + j];
+            known[i] = true;
+        }
+        worst = parent.worst;
+    }
+    for (i, &u) in lv.nodes.iter().enumerate() {
+        if !known[i] {
+            let (w, dw) = map.map(ua + h * u);
+            let (v, e) = f.eval(parent.item as usize, w);
+            worst = worst.max(e);
+            values[at + i] = NodeValue { dw, v };
         }
     }
+    let block = &values[at..];
+    let mut k = [0.0; 3];
+    for (n, &wt) in block.iter().zip(&lv.weights) {
+        for c in 0..3 {
+            k[c] += wt * h * n.dw * n.v[c];
+        }
+    }
+    let mut g = [0.0; 3];
+    for (&i, &wt) in lv.below.iter().zip(&down.weights) {
+        let n = block[i];
+        for c in 0..3 {
+            g[c] += wt * h * n.dw * n.v[c];
+        }
+    }
+    let base = Interval {
+        ua,
+        ub,
+        state: State::Tried,
+        level: l as u8,
+        vals: at as u32,
+        ..*parent
+    };
+    judge(base, map, k, g, worst, mid, half_range, range)
+}
+
+/// The interval `base` with the rule's value `k`, judged against the embedded lower
+/// rule's `g`: the estimate `KRONROD_SAFETY · |k − g|` capped by the proven
+/// `width · range`, plus the values' own error (`width · worst`); or the midpoint where
+/// its proven bound is smaller (module docs).
+#[allow(clippy::too_many_arguments)]
+fn judge(
+    base: Interval,
+    map: &Substitution,
+    k: [f64; 3],
+    g: [f64; 3],
+    worst: f64,
+    mid: &[f64; 3],
+    half_range: f64,
+    range: f64,
+) -> Interval {
+    let (ua, ub) = (base.ua, base.ub);
     let width = map.map(ub).0 - map.map(ua).0;
     let est = KRONROD_SAFETY * (0..3).map(|c| (k[c] - g[c]).abs()).fold(0.0, f64::max);
     let proven = width * range;
     let (err, estimated) = if est < proven { (est, true) } else { (proven, false) };
     let eval_err = width * worst;
     let (mv, me) = midpoint(width, mid, half_range);
-    let base = Interval {
-        ua,
-        ub,
-        state: State::Tried,
-        ..*parent
-    };
+    let base = Interval { worst, ..base };
     if me < err + eval_err {
         Interval {
             value: mv,
@@ -338,6 +468,7 @@ fn apply_pair(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::quadrature::nested::{P15, P31};
 
     /// `f = w^p` on items of different scales; no break points.
     struct Poly {
@@ -363,17 +494,17 @@ mod tests {
         }
     }
 
-    /// `Σ scale·∫ w^p` over `items` (values in [0, 1]) with `first` on fresh intervals and
-    /// G7/K15 after: the outcome and the evaluations it spent.
-    fn integrate_poly(first: &KronrodPair, items: &[Item], p: i32, allowed: f64) -> (Outcome, u32) {
+    /// `Σ scale·∫ w^p` over `items` (values in [0, 1]), climbing up to `top_rung`: the
+    /// outcome and the evaluations it spent.
+    fn integrate_poly(top_rung: usize, items: &[Item], p: i32, allowed: f64) -> (Outcome, u32) {
         let mut f = Poly {
             items: items.to_vec(),
             p,
             evals: 0,
         };
         let out = weighted(
-            first,
-            &KronrodPair::gk15(),
+            Ladder::shared(),
+            top_rung,
             items,
             allowed,
             [0.0; 3],
@@ -412,35 +543,140 @@ mod tests {
                 wb: 0.9,
             },
         ];
-        for allowed in [1e-2, 1e-4, 1e-8] {
-            let (out, evals) = integrate_poly(&KronrodPair::gk15(), &items, 7, allowed);
-            let e = (out.value[0] - exact(&items, 7)).abs();
-            assert!(e <= out.err, "allowed {allowed}: error {e} > bound {}", out.err);
-            assert!(out.err <= allowed, "allowed {allowed}: bound {}", out.err);
-            // The 1e-9-wide item's worst case fits every budget here: never evaluated,
-            // so at most the other two items' passes and bisections are spent.
-            assert!(evals.is_multiple_of(15) && evals > 0);
+        for top in [K7, P31] {
+            for allowed in [1e-2, 1e-4, 1e-8] {
+                let (out, evals) = integrate_poly(top, &items, 7, allowed);
+                let e = (out.value[0] - exact(&items, 7)).abs();
+                assert!(e <= out.err, "allowed {allowed}: error {e} > bound {}", out.err);
+                assert!(out.err <= allowed, "allowed {allowed}: bound {}", out.err);
+                // The 1e-9-wide item's worst case fits every budget here: never evaluated.
+                // Climbing to P31, each of the other two stops at P15 at the latest (exact
+                // for w^7, so |P15 − K7| is K7's rounding); stopping at K7, each interval
+                // costs a G3/K7 pass.
+                assert!(evals > 0, "allowed {allowed}");
+                if top == P31 {
+                    assert!(evals <= 2 * 15, "allowed {allowed}: {evals} evaluations");
+                } else {
+                    assert!(evals.is_multiple_of(7), "allowed {allowed}: {evals} evaluations");
+                }
+            }
         }
     }
 
     #[test]
-    fn a_heavy_fresh_interval_gets_the_full_pair_at_once() {
+    fn an_interval_climbs_the_rungs_on_its_own_nodes_before_it_is_bisected() {
         // One item of width 1, range 1: its midpoint error is 0.5.
         let items = [Item {
             scale: 1.0,
             wa: 0.0,
             wb: 1.0,
         }];
-        let run = |allowed: f64| {
-            let (out, evals) = integrate_poly(&KronrodPair::gk7(), &items, 3, allowed);
-            let e = (out.value[0] - exact(&items, 3)).abs();
-            assert!(e <= out.err + 1e-15, "allowed {allowed}: error {e} > bound {}", out.err);
+        let run = |p: i32, allowed: f64| {
+            let (out, evals) = integrate_poly(P31, &items, p, allowed);
+            let e = (out.value[0] - exact(&items, p)).abs();
+            assert!(e <= out.err + 1e-15, "w^{p}: error {e} > bound {}", out.err);
+            assert!(out.err <= allowed, "w^{p}: bound {} above {allowed}", out.err);
             evals
         };
-        // 0.5 is below DIRECT_SHARE times the allowance: G3/K7 (exact for w³) suffices.
-        assert_eq!(run(0.4), 7);
-        // 0.5 is above it: one G7/K15 pass, no G3/K7 first.
-        assert_eq!(run(0.5 / DIRECT_SHARE), 15);
+        // w^5: G3 is exact, so |K7 − G3| vanishes and K7's 7 evaluations suffice.
+        assert_eq!(run(5, 1e-12), 7);
+        // w^11: K7 is exact but G3 is not; P15 then agrees with K7 (8 more, 15 in all:
+        // the cost of one G7/K15 pass).
+        assert_eq!(run(11, 1e-12), 15);
+        // w^23: P15 is exact, K7 is not: P31 (16 more) confirms P15; no bisection.
+        assert_eq!(run(23, 1e-12), 31);
+        // w^60 to 1e-13: past P31 the interval is bisected and the halves start again.
+        assert!(run(60, 1e-13) > 31);
+        // Stopping at K7 (`preview`), w^11 is bisected instead: two G3/K7 halves.
+        let (out, evals) = integrate_poly(K7, &items, 11, 1e-12);
+        assert!(out.err <= 1e-12);
+        assert_eq!(evals % 7, 0);
+        assert!(evals > 7);
+    }
+
+    #[test]
+    fn climbing_gives_the_bits_of_the_rung_applied_at_once() {
+        // The values reused from the rungs below are the values the rung itself would
+        // compute: the same nodes, the same sums.
+        let items = [Item {
+            scale: 1.0,
+            wa: 0.1,
+            wb: 0.7,
+        }];
+        let mut f = Poly {
+            items: items.to_vec(),
+            p: 9,
+            evals: 0,
+        };
+        let ladder = Ladder::shared();
+        let map = Substitution {
+            wa: 0.1,
+            wb: 0.7,
+            left: true,
+            right: false,
+        };
+        let fresh = Interval {
+            item: 0,
+            map: 0,
+            ua: 0.0,
+            ub: 1.0,
+            value: [0.0; 3],
+            err: 1.0,
+            eval_err: 0.0,
+            estimated: false,
+            state: State::Fresh,
+            level: 0,
+            vals: 0,
+            worst: 0.0,
+        };
+        let (mid, half, range) = ([0.5; 3], 0.5, 1.0);
+        let mut values = Vec::new();
+        let mut iv = climb(
+            ladder,
+            K7,
+            &map,
+            &fresh,
+            0.25,
+            0.75,
+            false,
+            &mid,
+            half,
+            range,
+            &mut f,
+            &mut values,
+        );
+        for rung in [P15, P31] {
+            let up = climb(
+                ladder,
+                rung,
+                &map,
+                &iv,
+                0.25,
+                0.75,
+                true,
+                &mid,
+                half,
+                range,
+                &mut f,
+                &mut values,
+            );
+            let direct = climb(
+                ladder,
+                rung,
+                &map,
+                &fresh,
+                0.25,
+                0.75,
+                false,
+                &mid,
+                half,
+                range,
+                &mut f,
+                &mut values,
+            );
+            assert_eq!((up.value, up.err, up.level), (direct.value, direct.err, direct.level));
+            iv = up;
+        }
     }
 
     #[test]
@@ -457,17 +693,7 @@ mod tests {
         };
         let mut s = WeightedScratch::default();
         let c = [0.3, 0.3, 0.3];
-        let out = weighted(
-            &KronrodPair::gk15(),
-            &KronrodPair::gk15(),
-            &items,
-            1.0,
-            c,
-            c,
-            0.0,
-            &mut f,
-            &mut s,
-        );
+        let out = weighted(Ladder::shared(), P31, &items, 1.0, c, c, 0.0, &mut f, &mut s);
         assert_eq!(f.evals, 0);
         assert_eq!(out.value, [0.5 * 0.3; 3]);
         assert_eq!(out.err, 0.0);

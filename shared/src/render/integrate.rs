@@ -6,7 +6,7 @@ use super::{PreparedScene, Rules, Sample, Scratch};
 use crate::camera::Ray;
 use crate::geometry::U;
 use crate::model::{tangencies, LightCandidates, LightKind, LitScratch, Piece, SourceScene, SourceScratch};
-use crate::quadrature::{apply_rule, weighted, Item, KronrodPair, LazyIntegrand, Substitution};
+use crate::quadrature::{apply_rule, weighted, Item, Ladder, LazyIntegrand, Substitution};
 use crate::settings::QuadratureMethod;
 
 /// The extended model over the pieces in `sc.pieces`, with the opaque particles of
@@ -154,8 +154,8 @@ pub(super) fn integrate_extended(
         f.lit.used = 0;
         // 88 % of the budget E for the quadrature (MODEL.md §6; 1 % is the primary ray's early stop, §9.7).
         let r = weighted(
-            KronrodPair::gk7_shared(),
-            &rules.kronrod,
+            Ladder::shared(),
+            rules.top_rung,
             &items,
             0.88 * budget,
             scene.lo,

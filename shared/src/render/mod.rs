@@ -23,7 +23,7 @@ use crate::image::{Image, Pixel, Tile, TileImage};
 use crate::model::{
     clip_and_cut_between, mean_color, simple_radiance, Chord, LightCandidates, Piece, SourceScratch, Sweep,
 };
-use crate::quadrature::{gauss_legendre, KronrodPair, Rule};
+use crate::quadrature::{gauss_legendre, nested, Rule};
 use crate::settings::{QuadratureMethod, RenderSettings};
 
 use bundle::{Bundle, Shape};
@@ -78,7 +78,10 @@ pub struct Rules {
     pub(crate) tolerance: f64,
     pub(crate) gauss: Rule,
     pub(crate) gauss_half: Option<Rule>,
-    pub(crate) kronrod: KronrodPair,
+    /// The highest rung of the nested rules (`quadrature::nested`) the lit integral
+    /// climbs on an interval before it bisects: P31, or K7 at `preview` (tolerance 1e-2
+    /// and looser), where G3/K7 and bisection suffice.
+    pub(crate) top_rung: usize,
     pub(crate) riemann_n: usize,
     /// Stop primary rays early (render/primary.rs). Always on in renders; off only to
     /// compare against the exhaustive walk (tests, benchmarks).
@@ -94,11 +97,7 @@ impl Rules {
             tolerance,
             gauss: gauss_legendre(n),
             gauss_half: (n >= 2).then(|| gauss_legendre(n / 2)),
-            kronrod: if tolerance >= 1e-2 {
-                KronrodPair::gk7()
-            } else {
-                KronrodPair::gk15()
-            },
+            top_rung: if tolerance >= 1e-2 { nested::K7 } else { nested::P31 },
             riemann_n: n,
             early_exit: true,
         }

@@ -1,0 +1,199 @@
+//! The nested rules of the lit integral: the midpoint G1 ⊂ G3 ⊂ K7 (the Kronrod extension
+//! of G3) ⊂ P15 ⊂ P31, the Gauss–Patterson extensions of K7 (T. N. L. Patterson, "The
+//! optimum addition of points to quadrature formulae", Math. Comp. 22 (1968) 847–856).
+//! Each keeps every node of the one below: G3 adds 2 nodes to G1's 1, K7 adds 4, P15 8
+//! and P31 16. They are exact for polynomials of degree 1, 5, 11, 23 and 47, and all
+//! their weights are positive (MODEL.md §5's convexity holds at every level).
+//!
+//! The lit integral's driver (`quadrature::weighted`) climbs this ladder on one interval,
+//! reusing every value computed there, before it bisects: a level costs only its added
+//! nodes (P15 8 evaluations more where a bisection with G7/K15 costs 30), and its estimate
+//! is `KRONROD_SAFETY · |R_l − R_{l−1}|` of two embedded rules, as for G3/K7
+//! (docs/MODEL.md §9.6).
+//!
+//! The Patterson tables below are the non-negative halves on `[-1, 1]`, computed for this
+//! file with 80-digit arithmetic (the Stieltjes polynomial of each level as the
+//! polynomial of degree `n + 1` orthogonal to every lower one under the weight of the
+//! level's node polynomial; the weights as the interpolatory rule on all nodes) and
+//! checked against Patterson's published nodes. The unit tests check every level's
+//! exactness in f64.
+
+// The tables are quoted to more digits than f64 holds.
+#![allow(clippy::excessive_precision)]
+
+use super::KronrodPair;
+/// P15 on `[-1, 1]`, `x > 0` descending, then 0: node and weight.
+const P15_HALF: [(f64, f64); 8] = [
+    (0.993_831_963_212_755_022_208_5, 0.017_001_719_629_940_260_339_03),
+    (0.960_491_268_708_020_3, 0.051_603_282_997_079_739_696_92),
+    (0.888_459_232_872_256_998_890_4, 0.092_927_195_315_124_537_685_89),
+    (0.774_596_669_241_483_4, 0.134_415_255_243_784_220_36),
+    (0.621_102_946_737_226_402_940_7, 0.171_511_909_136_391_380_787_4),
+    (0.434_243_749_346_802_6, 0.200_628_529_376_989_021_033_9),
+    (0.223_386_686_428_966_881_628_2, 0.219_156_858_401_587_496_403_7),
+    (0.0, 0.225_510_499_798_206_687_386_4),
+];
+
+/// P31 on `[-1, 1]`, `x > 0` descending, then 0: node and weight.
+const P31_HALF: [(f64, f64); 16] = [
+    (0.999_098_124_967_667_597_662_2, 0.002_544_780_791_561_874_415_403),
+    (0.993_831_963_212_755_022_208_5, 0.008_434_565_739_321_106_246_315),
+    (0.981_531_149_553_740_106_867_4, 0.016_446_049_854_387_810_933_79),
+    (0.960_491_268_708_020_3, 0.025_807_598_096_176_653_564_65),
+    (0.929_654_857_429_740_056_670_1, 0.035_957_103_307_129_322_096_78),
+    (0.888_459_232_872_256_998_890_4, 0.046_462_893_261_757_986_541_4),
+    (0.836_725_938_168_868_735_502_8, 0.056_979_509_494_123_357_412_2),
+    (0.774_596_669_241_483_4, 0.067_207_754_295_990_703_540_4),
+    (0.702_496_206_491_527_078_609_8, 0.076_879_620_499_003_531_042_71),
+    (0.621_102_946_737_226_402_940_7, 0.085_755_920_049_990_351_154_19),
+    (0.531_319_743_644_375_623_972_1, 0.093_627_109_981_264_473_616_66),
+    (0.434_243_749_346_802_6, 0.100_314_278_611_795_578_771_3),
+    (0.331_135_393_257_976_833_092_6, 0.105_669_893_580_234_809_743_8),
+    (0.223_386_686_428_966_881_628_2, 0.109_578_421_055_924_638_236_7),
+    (0.112_488_943_133_186_625_745_8, 0.111_956_873_020_953_456_880_1),
+    (0.0, 0.112_755_256_720_768_691_607_1),
+];
+
+/// One rung on `[0, 1]`: all its nodes (in the order its sum runs), its weights, and for
+/// each node of the rung below where it sits among these.
+#[derive(Clone, Debug)]
+pub struct Level {
+    pub nodes: Vec<f64>,
+    pub weights: Vec<f64>,
+    /// `below[j]`: the position here of node `j` of the level below (empty for G1).
+    pub below: Vec<usize>,
+}
+
+/// The ladder: `levels[G1]`, then G3, K7, P15 and `levels[P31]`.
+#[derive(Clone, Debug)]
+pub struct Ladder {
+    pub levels: Vec<Level>,
+}
+
+/// The rungs of [`Ladder::levels`].
+pub const G1: usize = 0;
+pub const G3: usize = 1;
+/// The rung every interval starts with (G3/K7 is its estimate).
+pub const K7: usize = 2;
+pub const P15: usize = 3;
+pub const P31: usize = 4;
+
+impl Ladder {
+    /// Built once for the whole process: the lit integral asks for it on every primary
+    /// ray.
+    pub fn shared() -> &'static Ladder {
+        static RULES: std::sync::OnceLock<Ladder> = std::sync::OnceLock::new();
+        RULES.get_or_init(Ladder::new)
+    }
+
+    fn new() -> Ladder {
+        // K7 and G3 as `KronrodPair::gk7` has them (the same node bits, sums in the same
+        // order: K7's value and estimate are those of the pair).
+        let k7 = KronrodPair::gk7();
+        let g3_at: Vec<usize> = (0..7).filter(|&i| k7.gauss[i] > 0.0).collect();
+        let g3 = Level {
+            nodes: g3_at.iter().map(|&i| k7.nodes[i]).collect(),
+            weights: g3_at.iter().map(|&i| k7.gauss[i]).collect(),
+            below: vec![1],
+        };
+        let g1 = Level {
+            nodes: vec![g3.nodes[1]],
+            weights: vec![1.0],
+            below: vec![],
+        };
+        let k7 = Level {
+            nodes: k7.nodes.clone(),
+            weights: k7.kronrod.clone(),
+            below: g3_at,
+        };
+        let p15 = patterson(&k7, &P15_HALF);
+        let p31 = patterson(&p15, &P31_HALF);
+        let levels = vec![g1, g3, k7, p15, p31];
+        debug_assert_eq!(levels[P31].nodes.len(), 31);
+        Ladder { levels }
+    }
+
+    /// The highest level.
+    pub fn top(&self) -> usize {
+        self.levels.len() - 1
+    }
+}
+
+/// The Patterson level of `half` (a symmetric rule's non-negative half on `[-1, 1]`) on
+/// `[0, 1]` above `below`, whose nodes it contains: those first, in their order, then the
+/// added ones.
+fn patterson(below: &Level, half: &[(f64, f64)]) -> Level {
+    // The whole rule on [0, 1], as `KronrodPair::from_half` maps it.
+    let mut all = Vec::with_capacity(2 * half.len() - 1);
+    for &(x, w) in half {
+        all.push((0.5 * (1.0 - x), 0.5 * w));
+    }
+    for &(x, w) in half[..half.len() - 1].iter().rev() {
+        all.push((0.5 * (1.0 + x), 0.5 * w));
+    }
+    let mut nodes = below.nodes.clone();
+    nodes.extend(all.iter().map(|p| p.0).filter(|u| !below.nodes.contains(u)));
+    assert_eq!(nodes.len(), all.len(), "a Patterson level contains the level below it");
+    let weights = nodes
+        .iter()
+        .map(|&u| all.iter().find(|p| p.0 == u).expect("every node has its weight").1)
+        .collect();
+    Level {
+        nodes,
+        weights,
+        below: (0..below.nodes.len()).collect(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `Σ w_i f(u_i)` for `f(u) = u^p` against `1/(p + 1)`.
+    fn error(l: &Level, p: i32) -> f64 {
+        let q: f64 = l.nodes.iter().zip(&l.weights).map(|(&u, &w)| w * u.powi(p)).sum();
+        (q - 1.0 / (p + 1) as f64).abs()
+    }
+
+    #[test]
+    fn each_level_keeps_the_nodes_below_and_is_exact_to_its_degree() {
+        let r = Ladder::shared();
+        let k7 = KronrodPair::gk7();
+        assert_eq!(
+            r.levels.iter().map(|l| l.nodes.len()).collect::<Vec<_>>(),
+            [1, 3, 7, 15, 31]
+        );
+        assert_eq!(r.levels[K7].nodes, k7.nodes, "K7's nodes, bit for bit");
+        assert_eq!(r.levels[K7].weights, k7.kronrod);
+        assert_eq!(
+            (r.levels[G1].nodes.len(), r.levels[G3].nodes.len(), r.top()),
+            (1, 3, P31)
+        );
+        assert_eq!(r.levels[P15].nodes.len(), 15);
+        for (l, degree) in [1, 5, 11, 23, 47].into_iter().enumerate() {
+            let lv = &r.levels[l];
+            assert_eq!(lv.nodes.len(), lv.weights.len());
+            assert!(lv.weights.iter().all(|&x| x > 0.0), "positive weights (MODEL.md §5)");
+            for p in 0..=degree {
+                let e = error(lv, p);
+                assert!(e < 1e-15, "level {l}: u^{p} off by {e}");
+            }
+            // One degree more is not exact: the table is this level, not a higher one
+            // (P31's error on u^48 is below f64's reach).
+            if l < P31 {
+                assert!(error(lv, degree + 1) > 1e-17, "level {l}");
+            }
+            if l > 0 {
+                let down = &r.levels[l - 1];
+                assert_eq!(lv.below.len(), down.nodes.len());
+                for (j, &at) in lv.below.iter().enumerate() {
+                    assert_eq!(lv.nodes[at], down.nodes[j], "level {l} keeps node {j} of the one below");
+                }
+            }
+            for (i, &u) in lv.nodes.iter().enumerate() {
+                assert!(u > 0.0 && u < 1.0);
+                assert!(lv.nodes[i + 1..].iter().all(|&v| v != u), "level {l}: node {u} twice");
+            }
+        }
+    }
+}
