@@ -132,6 +132,12 @@ impl PartialOrd for Key {
     }
 }
 
+/// The node values kept for climbing are compacted once there are more than this many
+/// (2 MiB): a climb leaves the values of the rung below behind, and only intervals that
+/// may still climb need theirs. Without it a ray near [`MAX_INTERVALS`] would keep some
+/// 64 bytes per evaluation, tens of MiB per thread.
+const VALUES_COMPACT_AT: usize = 1 << 16;
+
 /// Reusable storage for [`weighted`].
 #[derive(Default)]
 pub struct WeightedScratch {
@@ -140,6 +146,28 @@ pub struct WeightedScratch {
     new_maps: Vec<Substitution>,
     heap: BinaryHeap<Key>,
     values: Vec<NodeValue>,
+    spare: Vec<NodeValue>,
+    /// [`VALUES_COMPACT_AT`] unless a test sets it.
+    compact_at: Option<usize>,
+}
+
+impl WeightedScratch {
+    /// Keep only the values of the intervals that may still climb (below `top_rung`), in
+    /// their order; the values themselves are moved, not recomputed, so nothing changes.
+    fn compact(&mut self, ladder: &Ladder, top_rung: usize) {
+        self.spare.clear();
+        for iv in &mut self.intervals {
+            let level = iv.level as usize;
+            if iv.state == State::Tried && level >= K7 && level < top_rung {
+                let n = ladder.levels[level].nodes.len();
+                let from = iv.vals as usize;
+                iv.vals = self.spare.len() as u32;
+                self.spare.extend_from_slice(&self.values[from..from + n]);
+            }
+        }
+        std::mem::swap(&mut self.values, &mut self.spare);
+        self.spare.clear();
+    }
 }
 
 /// The range's midpoint times the width, and the proven error of that (MODEL.md §5: the
@@ -333,6 +361,9 @@ pub fn weighted(
                 live += 1;
             }
             State::Dead => {}
+        }
+        if s.values.len() > s.compact_at.unwrap_or(VALUES_COMPACT_AT) {
+            s.compact(ladder, top_rung);
         }
     }
     let mut out = Outcome::default();
@@ -592,6 +623,52 @@ mod tests {
         assert!(out.err <= 1e-12);
         assert_eq!(evals % 7, 0);
         assert!(evals > 7);
+    }
+
+    #[test]
+    fn compacting_the_kept_values_changes_nothing() {
+        // Items that climb and bisect: the outcome with the values compacted after every
+        // step is the outcome without, bit for bit.
+        let items: Vec<Item> = (0..2)
+            .map(|n| Item {
+                scale: 1.0 + n as f64,
+                wa: 0.0,
+                wb: 1.0,
+            })
+            .collect();
+        let run = |compact_at: Option<usize>| {
+            let mut f = Poly {
+                items: items.clone(),
+                p: 60,
+                evals: 0,
+            };
+            let mut s = WeightedScratch {
+                compact_at,
+                ..WeightedScratch::default()
+            };
+            let out = weighted(
+                Ladder::shared(),
+                P31,
+                &items,
+                1e-13,
+                [0.0; 3],
+                [1.0; 3],
+                1.0,
+                &mut f,
+                &mut s,
+            );
+            (out.value, out.err, out.eval_err, out.intervals, f.evals, s.values.len())
+        };
+        let (plain, always) = (run(None), run(Some(0)));
+        assert_eq!(plain.0, always.0);
+        assert_eq!(
+            (plain.1, plain.2, plain.3, plain.4),
+            (always.1, always.2, always.3, always.4)
+        );
+        assert!(plain.4 > 2 * 31, "the items climbed: {} evaluations", plain.4);
+        assert!(plain.3 > 2, "and were bisected: {} intervals", plain.3);
+        // Compacted, only intervals below P31 keep values: at most a P15 block each.
+        assert!(always.5 <= 15 * plain.3 as usize && always.5 < plain.5);
     }
 
     #[test]
