@@ -104,6 +104,27 @@ struct Interval {
     worst: f64,
 }
 
+impl Interval {
+    /// A whole item or an unevaluated sub-interval (all of map `map`'s `u ∈ [0, 1]`)
+    /// at its midpoint value.
+    fn midpoint(item: u32, map: u32, value: [f64; 3], err: f64, state: State) -> Interval {
+        Interval {
+            item,
+            map,
+            ua: 0.0,
+            ub: 1.0,
+            value,
+            err,
+            eval_err: 0.0,
+            estimated: false,
+            state,
+            level: 0,
+            vals: 0,
+            worst: 0.0,
+        }
+    }
+}
+
 /// The integrand at one node: the substitution's derivative and the value.
 #[derive(Clone, Copy, Debug)]
 struct NodeValue {
@@ -198,24 +219,18 @@ pub fn weighted(
     s.heap.clear();
     s.values.clear();
     let top_rung = top_rung.clamp(K7, ladder.top());
+    let rungs = Rungs {
+        ladder,
+        mid,
+        half_range,
+        range,
+    };
     let mut total = 0.0;
     for (n, it) in items.iter().enumerate() {
         let (value, err) = midpoint(it.wb - it.wa, &mid, half_range);
         let idx = s.intervals.len() as u32;
-        s.intervals.push(Interval {
-            item: n as u32,
-            map: u32::MAX,
-            ua: 0.0,
-            ub: 1.0,
-            value,
-            err,
-            eval_err: 0.0,
-            estimated: false,
-            state: State::Whole,
-            level: 0,
-            vals: 0,
-            worst: 0.0,
-        });
+        s.intervals
+            .push(Interval::midpoint(n as u32, u32::MAX, value, err, State::Whole));
         let key = it.scale * err;
         total += key;
         s.heap.push(Key { err: key, idx });
@@ -228,8 +243,26 @@ pub fn weighted(
         }
         let iv = s.intervals[top.idx as usize];
         let scale = items[iv.item as usize].scale;
-        match iv.state {
-            State::Whole => {
+        // Every interval starts with G3/K7 (K7 is its rung); one that did not settle
+        // climbs on at the cost of the added nodes alone (K7 then P15 is the 15
+        // evaluations of G7/K15), up to the top rung.
+        let climb_to = match iv.state {
+            State::Fresh => Some((K7, false)),
+            State::Tried if (iv.level as usize) < top_rung => Some((iv.level as usize + 1, true)),
+            _ => None,
+        };
+        match (iv.state, climb_to) {
+            (_, Some((rung, reuse))) => {
+                let map = &s.maps[iv.map as usize];
+                let new = rungs.climb(rung, map, &iv, (iv.ua, iv.ub), reuse, f, &mut s.values);
+                s.intervals[top.idx as usize] = new;
+                total += scale * new.err - top.err;
+                s.heap.push(Key {
+                    err: scale * new.err,
+                    idx: top.idx,
+                });
+            }
+            (State::Whole, None) => {
                 s.new_maps.clear();
                 f.expand(iv.item as usize, &mut s.new_maps);
                 s.intervals[top.idx as usize].state = State::Dead;
@@ -241,76 +274,16 @@ pub fn weighted(
                     }
                     let (value, err) = midpoint(m.wb - m.wa, &mid, half_range);
                     let idx = s.intervals.len() as u32;
-                    s.intervals.push(Interval {
-                        item: iv.item,
-                        map: s.maps.len() as u32,
-                        ua: 0.0,
-                        ub: 1.0,
-                        value,
-                        err,
-                        eval_err: 0.0,
-                        estimated: false,
-                        state: State::Fresh,
-                        level: 0,
-                        vals: 0,
-                        worst: 0.0,
-                    });
+                    let map = s.maps.len() as u32;
+                    s.intervals
+                        .push(Interval::midpoint(iv.item, map, value, err, State::Fresh));
                     s.maps.push(m);
                     live += 1;
                     total += scale * err;
                     s.heap.push(Key { err: scale * err, idx });
                 }
             }
-            State::Fresh => {
-                // Every interval starts with G3/K7: a heavy one climbs on at the cost of the
-                // added nodes alone (K7 then P15 is the 15 evaluations of G7/K15).
-                let map = &s.maps[iv.map as usize];
-                let new = climb(
-                    ladder,
-                    K7,
-                    map,
-                    &iv,
-                    0.0,
-                    1.0,
-                    false,
-                    &mid,
-                    half_range,
-                    range,
-                    f,
-                    &mut s.values,
-                );
-                s.intervals[top.idx as usize] = new;
-                total += scale * new.err - top.err;
-                s.heap.push(Key {
-                    err: scale * new.err,
-                    idx: top.idx,
-                });
-            }
-            State::Tried if (iv.level as usize) < top_rung => {
-                let map = &s.maps[iv.map as usize];
-                let up = iv.level as usize + 1;
-                let new = climb(
-                    ladder,
-                    up,
-                    map,
-                    &iv,
-                    iv.ua,
-                    iv.ub,
-                    true,
-                    &mid,
-                    half_range,
-                    range,
-                    f,
-                    &mut s.values,
-                );
-                s.intervals[top.idx as usize] = new;
-                total += scale * new.err - top.err;
-                s.heap.push(Key {
-                    err: scale * new.err,
-                    idx: top.idx,
-                });
-            }
-            State::Tried => {
+            (State::Tried, None) => {
                 let (ua, ub) = (iv.ua, iv.ub);
                 let half = 0.5 * (ua + ub);
                 if !(half > ua && half < ub) {
@@ -319,34 +292,8 @@ pub fn weighted(
                 }
                 let map = &s.maps[iv.map as usize];
                 // The halves start the ladder again.
-                let left = climb(
-                    ladder,
-                    K7,
-                    map,
-                    &iv,
-                    ua,
-                    half,
-                    false,
-                    &mid,
-                    half_range,
-                    range,
-                    f,
-                    &mut s.values,
-                );
-                let right = climb(
-                    ladder,
-                    K7,
-                    map,
-                    &iv,
-                    half,
-                    ub,
-                    false,
-                    &mid,
-                    half_range,
-                    range,
-                    f,
-                    &mut s.values,
-                );
+                let left = rungs.climb(K7, map, &iv, (ua, half), false, f, &mut s.values);
+                let right = rungs.climb(K7, map, &iv, (half, ub), false, f, &mut s.values);
                 s.intervals[top.idx as usize].state = State::Dead;
                 total -= top.err;
                 for new in [left, right] {
@@ -360,7 +307,7 @@ pub fn weighted(
                 }
                 live += 1;
             }
-            State::Dead => {}
+            (State::Fresh | State::Dead, None) => {}
         }
         if s.values.len() > s.compact_at.unwrap_or(VALUES_COMPACT_AT) {
             s.compact(ladder, top_rung);
@@ -383,115 +330,110 @@ pub fn weighted(
     out
 }
 
-/// Level `l` of the ladder on `[ua, ub]` of `map` (docs/MODEL.md §9.6): with `reuse`,
-/// `parent` holds level `l − 1` on the same interval and only the added nodes are
-/// evaluated. The estimate is `KRONROD_SAFETY · |R_l − R_{l−1}|`, both from these values;
-/// the midpoint is kept where its bound is smaller. The values stay in `values` for the
-/// next level.
-#[allow(clippy::too_many_arguments)]
-fn climb(
-    ladder: &Ladder,
-    l: usize,
-    map: &Substitution,
-    parent: &Interval,
-    ua: f64,
-    ub: f64,
-    reuse: bool,
-    mid: &[f64; 3],
+/// What every rule application on one ray shares: the ladder and the inputs' range.
+struct Rungs<'a> {
+    ladder: &'a Ladder,
+    mid: [f64; 3],
     half_range: f64,
     range: f64,
-    f: &mut impl LazyIntegrand,
-    values: &mut Vec<NodeValue>,
-) -> Interval {
-    let (lv, down) = (&ladder.levels[l], &ladder.levels[l - 1]);
-    let h = ub - ua;
-    let at = values.len();
-    let unset = NodeValue {
-        dw: f64::NAN,
-        v: [f64::NAN; 3],
-    };
-    values.resize(at + lv.nodes.len(), unset);
-    let mut known = [false; 32];
-    let mut worst = 0.0f64;
-    if reuse {
-        debug_assert_eq!(parent.level as usize, l - 1);
-        for (j, &i) in lv.below.iter().enumerate() {
-            values[at + i] = values[parent.vals as usize + j];
-            known[i] = true;
-        }
-        worst = parent.worst;
-    }
-    for (i, &u) in lv.nodes.iter().enumerate() {
-        if !known[i] {
-            let (w, dw) = map.map(ua + h * u);
-            let (v, e) = f.eval(parent.item as usize, w);
-            worst = worst.max(e);
-            values[at + i] = NodeValue { dw, v };
-        }
-    }
-    let block = &values[at..];
-    let mut k = [0.0; 3];
-    for (n, &wt) in block.iter().zip(&lv.weights) {
-        for c in 0..3 {
-            k[c] += wt * h * n.dw * n.v[c];
-        }
-    }
-    let mut g = [0.0; 3];
-    for (&i, &wt) in lv.below.iter().zip(&down.weights) {
-        let n = block[i];
-        for c in 0..3 {
-            g[c] += wt * h * n.dw * n.v[c];
-        }
-    }
-    let base = Interval {
-        ua,
-        ub,
-        state: State::Tried,
-        level: l as u8,
-        vals: at as u32,
-        ..*parent
-    };
-    judge(base, map, k, g, worst, mid, half_range, range)
 }
 
-/// The interval `base` with the rule's value `k`, judged against the embedded lower
-/// rule's `g`: the estimate `KRONROD_SAFETY · |k − g|` capped by the proven
-/// `width · range`, plus the values' own error (`width · worst`); or the midpoint where
-/// its proven bound is smaller (module docs).
-#[allow(clippy::too_many_arguments)]
-fn judge(
-    base: Interval,
-    map: &Substitution,
-    k: [f64; 3],
-    g: [f64; 3],
-    worst: f64,
-    mid: &[f64; 3],
-    half_range: f64,
-    range: f64,
-) -> Interval {
-    let (ua, ub) = (base.ua, base.ub);
-    let width = map.map(ub).0 - map.map(ua).0;
-    let est = KRONROD_SAFETY * (0..3).map(|c| (k[c] - g[c]).abs()).fold(0.0, f64::max);
-    let proven = width * range;
-    let (err, estimated) = if est < proven { (est, true) } else { (proven, false) };
-    let eval_err = width * worst;
-    let (mv, me) = midpoint(width, mid, half_range);
-    let base = Interval { worst, ..base };
-    if me < err + eval_err {
-        Interval {
-            value: mv,
-            err: me,
-            eval_err: 0.0,
-            estimated: false,
-            ..base
+impl Rungs<'_> {
+    /// Rung `l` of the ladder on `[ua, ub]` of `map` (docs/MODEL.md §9.6): with `reuse`,
+    /// `parent` holds rung `l − 1` on the same interval and only the added nodes are
+    /// evaluated. The estimate is `KRONROD_SAFETY · |R_l − R_{l−1}|`, both from these
+    /// values; the midpoint is kept where its bound is smaller. The values stay in
+    /// `values` for the next rung.
+    #[allow(clippy::too_many_arguments)]
+    fn climb(
+        &self,
+        l: usize,
+        map: &Substitution,
+        parent: &Interval,
+        (ua, ub): (f64, f64),
+        reuse: bool,
+        f: &mut impl LazyIntegrand,
+        values: &mut Vec<NodeValue>,
+    ) -> Interval {
+        let (lv, down) = (&self.ladder.levels[l], &self.ladder.levels[l - 1]);
+        let h = ub - ua;
+        let at = values.len();
+        let unset = NodeValue {
+            dw: f64::NAN,
+            v: [f64::NAN; 3],
+        };
+        values.resize(at + lv.nodes.len(), unset);
+        let mut known = [false; 32];
+        let mut worst = 0.0f64;
+        if reuse {
+            debug_assert_eq!(parent.level as usize, l - 1);
+            for (j, &i) in lv.below.iter().enumerate() {
+                values[at + i] = values[parent.vals as usize + j];
+                known[i] = true;
+            }
+            worst = parent.worst;
         }
-    } else {
-        Interval {
-            value: k,
-            err,
-            eval_err,
-            estimated,
-            ..base
+        for (i, &u) in lv.nodes.iter().enumerate() {
+            if !known[i] {
+                let (w, dw) = map.map(ua + h * u);
+                let (v, e) = f.eval(parent.item as usize, w);
+                worst = worst.max(e);
+                values[at + i] = NodeValue { dw, v };
+            }
+        }
+        let block = &values[at..];
+        let mut k = [0.0; 3];
+        for (n, &wt) in block.iter().zip(&lv.weights) {
+            for c in 0..3 {
+                k[c] += wt * h * n.dw * n.v[c];
+            }
+        }
+        let mut g = [0.0; 3];
+        for (&i, &wt) in lv.below.iter().zip(&down.weights) {
+            let n = block[i];
+            for c in 0..3 {
+                g[c] += wt * h * n.dw * n.v[c];
+            }
+        }
+        let base = Interval {
+            ua,
+            ub,
+            state: State::Tried,
+            level: l as u8,
+            vals: at as u32,
+            worst,
+            ..*parent
+        };
+        self.judge(base, map, k, g)
+    }
+
+    /// The interval `base` with the rule's value `k`, judged against the embedded lower
+    /// rule's `g`: the estimate `KRONROD_SAFETY · |k − g|` capped by the proven
+    /// `width · range`, plus the values' own error (`width · base.worst`); or the
+    /// midpoint where its proven bound is smaller (module docs).
+    fn judge(&self, base: Interval, map: &Substitution, k: [f64; 3], g: [f64; 3]) -> Interval {
+        let width = map.map(base.ub).0 - map.map(base.ua).0;
+        let est = KRONROD_SAFETY * (0..3).map(|c| (k[c] - g[c]).abs()).fold(0.0, f64::max);
+        let proven = width * self.range;
+        let (err, estimated) = if est < proven { (est, true) } else { (proven, false) };
+        let eval_err = width * base.worst;
+        let (mv, me) = midpoint(width, &self.mid, self.half_range);
+        if me < err + eval_err {
+            Interval {
+                value: mv,
+                err: me,
+                eval_err: 0.0,
+                estimated: false,
+                ..base
+            }
+        } else {
+            Interval {
+                value: k,
+                err,
+                eval_err,
+                estimated,
+                ..base
+            }
         }
     }
 }
@@ -545,6 +487,17 @@ mod tests {
             &mut WeightedScratch::default(),
         );
         (out, f.evals)
+    }
+
+    /// One item of scale 1 over `[wa, wb]`, and `w^p` over it.
+    fn single(wa: f64, wb: f64, p: i32) -> (Vec<Item>, Poly) {
+        let items = vec![Item { scale: 1.0, wa, wb }];
+        let f = Poly {
+            items: items.clone(),
+            p,
+            evals: 0,
+        };
+        (items, f)
     }
 
     fn exact(items: &[Item], p: i32) -> f64 {
@@ -675,16 +628,7 @@ mod tests {
     fn climbing_gives_the_bits_of_the_rung_applied_at_once() {
         // The values reused from the rungs below are the values the rung itself would
         // compute: the same nodes, the same sums.
-        let items = [Item {
-            scale: 1.0,
-            wa: 0.1,
-            wb: 0.7,
-        }];
-        let mut f = Poly {
-            items: items.to_vec(),
-            p: 9,
-            evals: 0,
-        };
+        let (_, mut f) = single(0.1, 0.7, 9);
         let ladder = Ladder::shared();
         let map = Substitution {
             wa: 0.1,
@@ -692,65 +636,19 @@ mod tests {
             left: true,
             right: false,
         };
-        let fresh = Interval {
-            item: 0,
-            map: 0,
-            ua: 0.0,
-            ub: 1.0,
-            value: [0.0; 3],
-            err: 1.0,
-            eval_err: 0.0,
-            estimated: false,
-            state: State::Fresh,
-            level: 0,
-            vals: 0,
-            worst: 0.0,
-        };
-        let (mid, half, range) = ([0.5; 3], 0.5, 1.0);
-        let mut values = Vec::new();
-        let mut iv = climb(
+        let fresh = Interval::midpoint(0, 0, [0.0; 3], 1.0, State::Fresh);
+        let rungs = Rungs {
             ladder,
-            K7,
-            &map,
-            &fresh,
-            0.25,
-            0.75,
-            false,
-            &mid,
-            half,
-            range,
-            &mut f,
-            &mut values,
-        );
+            mid: [0.5; 3],
+            half_range: 0.5,
+            range: 1.0,
+        };
+        let mut values = Vec::new();
+        let span = (0.25, 0.75);
+        let mut iv = rungs.climb(K7, &map, &fresh, span, false, &mut f, &mut values);
         for rung in [P15, P31] {
-            let up = climb(
-                ladder,
-                rung,
-                &map,
-                &iv,
-                0.25,
-                0.75,
-                true,
-                &mid,
-                half,
-                range,
-                &mut f,
-                &mut values,
-            );
-            let direct = climb(
-                ladder,
-                rung,
-                &map,
-                &fresh,
-                0.25,
-                0.75,
-                false,
-                &mid,
-                half,
-                range,
-                &mut f,
-                &mut values,
-            );
+            let up = rungs.climb(rung, &map, &iv, span, true, &mut f, &mut values);
+            let direct = rungs.climb(rung, &map, &fresh, span, false, &mut f, &mut values);
             assert_eq!((up.value, up.err, up.level), (direct.value, direct.err, direct.level));
             iv = up;
         }
@@ -758,16 +656,7 @@ mod tests {
 
     #[test]
     fn a_loose_budget_costs_nothing_and_keeps_a_constant_exact() {
-        let items = [Item {
-            scale: 1.0,
-            wa: 0.25,
-            wb: 0.75,
-        }];
-        let mut f = Poly {
-            items: items.to_vec(),
-            p: 0,
-            evals: 0,
-        };
+        let (items, mut f) = single(0.25, 0.75, 0);
         let mut s = WeightedScratch::default();
         let c = [0.3, 0.3, 0.3];
         let out = weighted(Ladder::shared(), P31, &items, 1.0, c, c, 0.0, &mut f, &mut s);
