@@ -1,0 +1,227 @@
+//! Tests of the weight-driven quadrature and its ladder of rules.
+
+use super::*;
+use crate::quadrature::nested::{P15, P31};
+
+/// `f = w^p` on items of different scales; no break points.
+struct Poly {
+    items: Vec<Item>,
+    p: i32,
+    evals: u32,
+}
+
+impl LazyIntegrand for Poly {
+    fn expand(&mut self, item: usize, maps: &mut Vec<Substitution>) {
+        let it = self.items[item];
+        maps.push(Substitution {
+            wa: it.wa,
+            wb: it.wb,
+            left: false,
+            right: false,
+        });
+    }
+    fn eval(&mut self, _item: usize, w: f64) -> ([f64; 3], f64) {
+        self.evals += 1;
+        let v = w.powi(self.p);
+        ([v, v, v], 0.0)
+    }
+}
+
+/// `Σ scale·∫ w^p` over `items` (values in [0, 1]), climbing up to `top_rung`: the
+/// outcome and the evaluations it spent.
+fn integrate_poly(top_rung: usize, items: &[Item], p: i32, allowed: f64) -> (Outcome, u32) {
+    let mut f = Poly {
+        items: items.to_vec(),
+        p,
+        evals: 0,
+    };
+    let out = weighted(
+        Ladder::shared(),
+        top_rung,
+        items,
+        allowed,
+        [0.0; 3],
+        [1.0; 3],
+        1.0,
+        &mut f,
+        &mut WeightedScratch::default(),
+    );
+    (out, f.evals)
+}
+
+/// One item of scale 1 over `[wa, wb]`, and `w^p` over it.
+fn single(wa: f64, wb: f64, p: i32) -> (Vec<Item>, Poly) {
+    let items = vec![Item { scale: 1.0, wa, wb }];
+    let f = Poly {
+        items: items.clone(),
+        p,
+        evals: 0,
+    };
+    (items, f)
+}
+
+fn exact(items: &[Item], p: i32) -> f64 {
+    let q = (p + 1) as f64;
+    items
+        .iter()
+        .map(|it| it.scale * (it.wb.powf(q) - it.wa.powf(q)) / q)
+        .sum()
+}
+
+#[test]
+fn light_items_take_no_evaluation_and_bounds_hold() {
+    let items = vec![
+        Item {
+            scale: 1.0,
+            wa: 0.0,
+            wb: 0.5,
+        },
+        Item {
+            scale: 1.0,
+            wa: 0.5,
+            wb: 0.5 + 1e-9,
+        },
+        Item {
+            scale: 0.5,
+            wa: 0.6,
+            wb: 0.9,
+        },
+    ];
+    for top in [K7, P31] {
+        for allowed in [1e-2, 1e-4, 1e-8] {
+            let (out, evals) = integrate_poly(top, &items, 7, allowed);
+            let e = (out.value[0] - exact(&items, 7)).abs();
+            assert!(e <= out.err, "allowed {allowed}: error {e} > bound {}", out.err);
+            assert!(out.err <= allowed, "allowed {allowed}: bound {}", out.err);
+            // The 1e-9-wide item's worst case fits every budget here: never evaluated.
+            // Climbing to P31, each of the other two stops at P15 at the latest (exact
+            // for w^7, so |P15 − K7| is K7's rounding); stopping at K7, each interval
+            // costs a G3/K7 pass.
+            assert!(evals > 0, "allowed {allowed}");
+            if top == P31 {
+                assert!(evals <= 2 * 15, "allowed {allowed}: {evals} evaluations");
+            } else {
+                assert!(evals.is_multiple_of(7), "allowed {allowed}: {evals} evaluations");
+            }
+        }
+    }
+}
+
+#[test]
+fn an_interval_climbs_the_rungs_on_its_own_nodes_before_it_is_bisected() {
+    // One item of width 1, range 1: its midpoint error is 0.5.
+    let items = [Item {
+        scale: 1.0,
+        wa: 0.0,
+        wb: 1.0,
+    }];
+    let run = |p: i32, allowed: f64| {
+        let (out, evals) = integrate_poly(P31, &items, p, allowed);
+        let e = (out.value[0] - exact(&items, p)).abs();
+        assert!(e <= out.err + 1e-15, "w^{p}: error {e} > bound {}", out.err);
+        assert!(out.err <= allowed, "w^{p}: bound {} above {allowed}", out.err);
+        evals
+    };
+    // w^5: G3 is exact, so |K7 − G3| vanishes and K7's 7 evaluations suffice.
+    assert_eq!(run(5, 1e-12), 7);
+    // w^11: K7 is exact but G3 is not; P15 then agrees with K7 (8 more, 15 in all:
+    // the cost of one G7/K15 pass).
+    assert_eq!(run(11, 1e-12), 15);
+    // w^23: P15 is exact, K7 is not: P31 (16 more) confirms P15; no bisection.
+    assert_eq!(run(23, 1e-12), 31);
+    // w^60 to 1e-13: past P31 the interval is bisected and the halves start again.
+    assert!(run(60, 1e-13) > 31);
+    // Stopping at K7 (`preview`), w^11 is bisected instead: two G3/K7 halves.
+    let (out, evals) = integrate_poly(K7, &items, 11, 1e-12);
+    assert!(out.err <= 1e-12);
+    assert_eq!(evals % 7, 0);
+    assert!(evals > 7);
+}
+
+#[test]
+fn compacting_the_kept_values_changes_nothing() {
+    // Items that climb and bisect: the outcome with the values compacted after every
+    // step is the outcome without, bit for bit.
+    let items: Vec<Item> = (0..2)
+        .map(|n| Item {
+            scale: 1.0 + n as f64,
+            wa: 0.0,
+            wb: 1.0,
+        })
+        .collect();
+    let run = |compact_at: Option<usize>| {
+        let mut f = Poly {
+            items: items.clone(),
+            p: 60,
+            evals: 0,
+        };
+        let mut s = WeightedScratch {
+            compact_at,
+            ..WeightedScratch::default()
+        };
+        let out = weighted(
+            Ladder::shared(),
+            P31,
+            &items,
+            1e-13,
+            [0.0; 3],
+            [1.0; 3],
+            1.0,
+            &mut f,
+            &mut s,
+        );
+        (out.value, out.err, out.eval_err, out.intervals, f.evals, s.values.len())
+    };
+    let (plain, always) = (run(None), run(Some(0)));
+    assert_eq!(plain.0, always.0);
+    assert_eq!(
+        (plain.1, plain.2, plain.3, plain.4),
+        (always.1, always.2, always.3, always.4)
+    );
+    assert!(plain.4 > 2 * 31, "the items climbed: {} evaluations", plain.4);
+    assert!(plain.3 > 2, "and were bisected: {} intervals", plain.3);
+    // Compacted, only intervals below P31 keep values: at most a P15 block each.
+    assert!(always.5 <= 15 * plain.3 as usize && always.5 < plain.5);
+}
+
+#[test]
+fn climbing_gives_the_bits_of_the_rung_applied_at_once() {
+    // The values reused from the rungs below are the values the rung itself would
+    // compute: the same nodes, the same sums.
+    let (_, mut f) = single(0.1, 0.7, 9);
+    let ladder = Ladder::shared();
+    let map = Substitution {
+        wa: 0.1,
+        wb: 0.7,
+        left: true,
+        right: false,
+    };
+    let fresh = Interval::midpoint(0, 0, [0.0; 3], 1.0, State::Fresh);
+    let rungs = Rungs {
+        ladder,
+        mid: [0.5; 3],
+        half_range: 0.5,
+        range: 1.0,
+    };
+    let mut values = Vec::new();
+    let span = (0.25, 0.75);
+    let mut iv = rungs.climb(K7, &map, &fresh, span, false, &mut f, &mut values);
+    for rung in [P15, P31] {
+        let up = rungs.climb(rung, &map, &iv, span, true, &mut f, &mut values);
+        let direct = rungs.climb(rung, &map, &fresh, span, false, &mut f, &mut values);
+        assert_eq!((up.value, up.err, up.level), (direct.value, direct.err, direct.level));
+        iv = up;
+    }
+}
+
+#[test]
+fn a_loose_budget_costs_nothing_and_keeps_a_constant_exact() {
+    let (items, mut f) = single(0.25, 0.75, 0);
+    let mut s = WeightedScratch::default();
+    let c = [0.3, 0.3, 0.3];
+    let out = weighted(Ladder::shared(), P31, &items, 1.0, c, c, 0.0, &mut f, &mut s);
+    assert_eq!(f.evals, 0);
+    assert_eq!(out.value, [0.5 * 0.3; 3]);
+    assert_eq!(out.err, 0.0);
+    assert!(!out.estimated);
+}
