@@ -1,9 +1,10 @@
-//! The nested rules of the lit integral: the midpoint G1 ⊂ G3 ⊂ K7 (the Kronrod extension
-//! of G3) ⊂ P15 ⊂ P31, the Gauss–Patterson extensions of K7 (T. N. L. Patterson, "The
-//! optimum addition of points to quadrature formulae", Math. Comp. 22 (1968) 847–856).
-//! Each keeps every node of the one below: G3 adds 2 nodes to G1's 1, K7 adds 4, P15 8
-//! and P31 16. They are exact for polynomials of degree 1, 5, 11, 23 and 47, and all
-//! their weights are positive (MODEL.md §5's convexity holds at every level).
+//! The nested rules of the lit integral: G3 ⊂ K7 (the Kronrod extension of G3) ⊂ P15 ⊂
+//! P31, the Gauss–Patterson extensions of K7 (T. N. L. Patterson, "The optimum addition
+//! of points to quadrature formulae", Math. Comp. 22 (1968) 847–856). Each keeps every
+//! node of the one below: K7 adds 4 nodes to G3's 3, P15 8 and P31 16. They are exact for
+//! polynomials of degree 5, 11, 23 and 47, and all their weights are positive (MODEL.md
+//! §5's convexity holds at every level). G3 is never applied alone: it is the rule K7's
+//! estimate compares against.
 //!
 //! The lit integral's driver (`quadrature::weighted`) climbs this ladder on one interval,
 //! reusing every value computed there, before it bisects: a level costs only its added
@@ -60,23 +61,22 @@ const P31_HALF: [(f64, f64); 16] = [
 pub struct Level {
     pub nodes: Vec<f64>,
     pub weights: Vec<f64>,
-    /// `below[j]`: the position here of node `j` of the level below (empty for G1).
+    /// `below[j]`: the position here of node `j` of the level below (empty for G3).
     pub below: Vec<usize>,
 }
 
-/// The ladder: `levels[G1]`, then G3, K7, P15 and `levels[P31]`.
+/// The ladder: `levels[G3]`, then K7, P15 and `levels[P31]`.
 #[derive(Clone, Debug)]
 pub struct Ladder {
     pub levels: Vec<Level>,
 }
 
 /// The rungs of [`Ladder::levels`].
-pub const G1: usize = 0;
-pub const G3: usize = 1;
+pub const G3: usize = 0;
 /// The rung every interval starts with (G3/K7 is its estimate).
-pub const K7: usize = 2;
-pub const P15: usize = 3;
-pub const P31: usize = 4;
+pub const K7: usize = 1;
+pub const P15: usize = 2;
+pub const P31: usize = 3;
 
 impl Ladder {
     /// Built once for the whole process: the lit integral asks for it on every primary
@@ -94,11 +94,6 @@ impl Ladder {
         let g3 = Level {
             nodes: g3_at.iter().map(|&i| k7.nodes[i]).collect(),
             weights: g3_at.iter().map(|&i| k7.gauss[i]).collect(),
-            below: vec![1],
-        };
-        let g1 = Level {
-            nodes: vec![g3.nodes[1]],
-            weights: vec![1.0],
             below: vec![],
         };
         let k7 = Level {
@@ -108,7 +103,7 @@ impl Ladder {
         };
         let p15 = patterson(&k7, &P15_HALF);
         let p31 = patterson(&p15, &P31_HALF);
-        let levels = vec![g1, g3, k7, p15, p31];
+        let levels = vec![g3, k7, p15, p31];
         debug_assert_eq!(levels[P31].nodes.len(), 31);
         Ladder { levels }
     }
@@ -161,16 +156,13 @@ mod tests {
         let k7 = KronrodPair::gk7();
         assert_eq!(
             r.levels.iter().map(|l| l.nodes.len()).collect::<Vec<_>>(),
-            [1, 3, 7, 15, 31]
+            [3, 7, 15, 31]
         );
         assert_eq!(r.levels[K7].nodes, k7.nodes, "K7's nodes, bit for bit");
         assert_eq!(r.levels[K7].weights, k7.kronrod);
-        assert_eq!(
-            (r.levels[G1].nodes.len(), r.levels[G3].nodes.len(), r.top()),
-            (1, 3, P31)
-        );
+        assert_eq!((r.levels[G3].nodes.len(), r.top()), (3, P31));
         assert_eq!(r.levels[P15].nodes.len(), 15);
-        for (l, degree) in [1, 5, 11, 23, 47].into_iter().enumerate() {
+        for (l, degree) in [5, 11, 23, 47].into_iter().enumerate() {
             let lv = &r.levels[l];
             assert_eq!(lv.nodes.len(), lv.weights.len());
             assert!(lv.weights.iter().all(|&x| x > 0.0), "positive weights (MODEL.md §5)");
