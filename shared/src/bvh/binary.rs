@@ -180,7 +180,12 @@ pub(super) fn primitives(
             f32_up(b.z),
         ]
     };
-    let aabb = |b: &[f32; 6]| Aabb::new(Vec3A::new(b[0], b[1], b[2]), Vec3A::new(b[3], b[4], b[5]));
+    // The union of a cluster's boxes, each as [lo; hi].
+    fn union(mut boxes: impl Iterator<Item = [f32; 6]>) -> PrimBox {
+        let aabb = |b: [f32; 6]| Aabb::new(Vec3A::new(b[0], b[1], b[2]), Vec3A::new(b[3], b[4], b[5]));
+        let first = aabb(boxes.next().expect("a cluster holds a sphere"));
+        PrimBox(boxes.fold(first, |bx, b| bx.union(&aabb(b))))
+    }
     let scale = if extent > 0.0 { 1.0 / extent } else { 0.0 };
     let key = |i: usize, s: &Sphere| (morton((s.center - lo) * scale), i as u32);
     if cluster > 1 && carry {
@@ -196,7 +201,7 @@ pub(super) fn primitives(
         let order = keyed.iter().map(|k| k.0 .1).collect();
         let boxes = keyed
             .par_chunks(cluster)
-            .map(|c| PrimBox(c[1..].iter().fold(aabb(&c[0].1), |bx, k| bx.union(&aabb(&k.1)))))
+            .map(|c| union(c.iter().map(|k| k.1)))
             .collect();
         (order, boxes)
     } else {
@@ -209,14 +214,7 @@ pub(super) fn primitives(
         };
         let boxes = order
             .par_chunks(cluster)
-            .map(|c| {
-                let first = aabb(&local_box(&spheres[c[0] as usize]));
-                PrimBox(
-                    c[1..]
-                        .iter()
-                        .fold(first, |bx, &i| bx.union(&aabb(&local_box(&spheres[i as usize])))),
-                )
-            })
+            .map(|c| union(c.iter().map(|&i| local_box(&spheres[i as usize]))))
             .collect();
         (order, boxes)
     }
