@@ -26,14 +26,15 @@ pub struct LightCandidates {
     scale: f64,
     /// Scratch of the sort by key.
     order: Vec<(f64, u32)>,
-    /// Whether `ids` is ordered by `keys`: it holds an opaque sphere and is a segment's.
+    /// Whether the list holds an opaque sphere (and is a segment's, so ordered by key):
+    /// secondary rays may then stop testing it at an opaque entry.
     opaque: bool,
     listed: bool,
 }
 
 impl LightCandidates {
-    /// The candidates (unique; in order of entry key where one is opaque and the list is
-    /// a segment's, else by index), or `None`: every secondary ray walks the tree.
+    /// The candidates (unique; in order of entry key where the list is a segment's, else
+    /// by index), or `None`: every secondary ray walks the tree.
     #[inline]
     pub fn list(&self) -> Option<&[u32]> {
         self.listed.then_some(&self.ids[..])
@@ -52,9 +53,13 @@ impl LightCandidates {
         self.listed && self.opaque
     }
 
-    /// Where the list holds an opaque sphere, order it by entry key (ties: by index), so
-    /// that secondary rays meet its spheres roughly front to back and stop testing them
-    /// once they lie beyond an opaque entry (docs/MODEL.md §9.8).
+    /// Order a segment's list by entry key (ties: by index), so that secondary rays meet
+    /// its spheres roughly front to back: their chords then arrive nearly in order of
+    /// entry, which the sort by entry of every ray (`clip_and_cut_between`) finishes in
+    /// about one comparison a chord (4 % of the protein's render); and where the list
+    /// holds an opaque sphere, a ray stops testing them once they lie beyond an opaque
+    /// entry (docs/MODEL.md §9.8). The value does not depend on the list's order: the
+    /// chords are sorted by `(t_in, index)` before the sweep.
     ///
     /// A point `y` of sphere `i` on the secondary ray `x + s·l` has
     /// - towards a directional light (`l` fixed): `s = (y − x)·l ≥ c_i·l − r_i − x·l`;
@@ -63,13 +68,12 @@ impl LightCandidates {
     ///
     /// So `k_i = c_i·l − r_i` with base `−x·l`, or `k_i = −(|c_i − P| + r_i)` with base `D`.
     ///
-    /// Other lists keep their order (by index): every chord on a list of translucent
-    /// spheres is needed, and the list of a single point (`point`: an opaque particle's
-    /// entry, one secondary ray per light) would cost more to sort than to test whole.
+    /// The list of a single point (`point`: an opaque particle's entry, one secondary ray
+    /// per light) keeps its order (by index): sorting it would cost more than it saves.
     fn order_by_entry(&mut self, spheres: &[Sphere], kind: &LightKind, point: bool) {
         self.keys.clear();
         self.opaque = self.listed && !point && self.ids.iter().any(|&i| spheres[i as usize].is_opaque());
-        if !self.opaque {
+        if !self.listed || point {
             return;
         }
         self.order.clear();

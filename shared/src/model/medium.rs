@@ -6,6 +6,7 @@
 //! stops a ray at the first opaque particle (§5), and [`simple_radiance`] evaluates the
 //! closed form of §2 over the pieces.
 
+use super::opacity::opacity;
 use crate::geometry::{Sphere, U};
 
 /// A chord of sphere `index` along a ray: `t ∈ [t_in, t_out]`.
@@ -386,11 +387,11 @@ pub fn mean_color(opaque: &[Chord], spheres: &[Sphere]) -> [f64; 3] {
 }
 
 /// The simple model over pieces (MODEL.md §2) with radiance `background` entering at
-/// the far end: `L = B·T(0, D) + Σ_k T(0, t_k) · C_k · Θ_k`, `Θ_k = −expm1(−σ_k Δ_k)`.
+/// the far end: `L = B·T(0, D) + Σ_k T(0, t_k) · C_k · Θ_k`, `Θ_k = 1 − e^{−σ_k Δ_k}`.
 /// Returns the running sums: `L`, `T(0, D)` and the error terms of docs/MODEL.md §8.
 ///
 /// The transmittance is carried as the product `T(0, t_k+1) = T(0, t_k) · (1 − Θ_k)`,
-/// one `expm1` per piece; its rounding is absolute (below 1e-16 per piece), which is what
+/// one [`opacity`] per piece; its rounding is absolute (below 1e-16 per piece), which is what
 /// the error of a radiance bounded by `L_scale` needs.
 pub fn simple_radiance(pieces: &[Piece], background: [f64; 3]) -> Radiance {
     let mut acc = Radiance::default();
@@ -409,7 +410,7 @@ pub struct Radiance {
     pub l: [f64; 3],
     /// The transmittance so far.
     pub t: f64,
-    /// Pieces added: the arithmetic's rounding is `(6n + 8)·u·L_scale` (§9.3).
+    /// Pieces added: the arithmetic's rounding is `(7n + 8)·u·L_scale` (§9.3).
     pub n: u32,
     /// Weight on the range of the inputs (`max_c (hi_c − lo_c)`): optical depth that
     /// may be wrong, from chord errors and the sums of overlaps (§9.2).
@@ -434,17 +435,17 @@ impl Radiance {
     /// A piece of optical depth `od` and colour `color`.
     #[inline]
     pub fn add(&mut self, od: f64, color: [f64; 3]) {
-        self.add_theta(-libm::expm1(-od), color);
+        self.add_theta(opacity(od), color);
     }
 
     /// A piece of the sweep, with its sums' error: `σ_k` off by `rel_err` moves the
     /// optical depth by `rel_err·σ_k·Δ_k`, the colour by `2·rel_err·L_scale`.
     ///
-    /// One `expm1` per piece: the colour term's `Θ_k` is the one [`Radiance::add`] uses.
+    /// One [`opacity`] per piece: the colour term's `Θ_k` is the one [`Radiance::add`] uses.
     #[inline]
     pub fn add_piece(&mut self, p: &Piece) {
         let od = p.sigma * p.len;
-        let theta = -libm::expm1(-od);
+        let theta = opacity(od);
         if p.rel_err > 0.0 {
             self.g += self.t * (p.rel_err * od).min(1.0);
             self.c += self.t * theta * 2.0 * p.rel_err;
@@ -452,7 +453,7 @@ impl Radiance {
         self.add_theta(theta, p.color);
     }
 
-    /// [`Radiance::add`] with `Θ = −expm1(−od)` already computed.
+    /// [`Radiance::add`] with `Θ = opacity(od)` already computed.
     #[inline(always)]
     pub(crate) fn add_theta(&mut self, theta: f64, color: [f64; 3]) {
         let w = self.t * theta;
@@ -475,7 +476,7 @@ impl Radiance {
     /// and colour terms plus the arithmetic's rounding (docs/MODEL.md §9.2, §9.3).
     #[inline]
     pub fn error(&self, range: f64, l_scale: f64) -> f64 {
-        range * self.g.min(1.0) + l_scale * (self.c + (6.0 * self.n as f64 + 8.0) * U)
+        range * self.g.min(1.0) + l_scale * (self.c + (7.0 * self.n as f64 + 8.0) * U)
     }
 }
 

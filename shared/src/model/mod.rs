@@ -7,10 +7,12 @@
 //! - [`shadow`]: the sweep of a secondary ray, each piece summed afresh, and its stop
 //!   (§1, §2).
 //! - [`breaks`]: the tangency break points of the source (§6).
+//! - [`opacity`]: `Θ = 1 − e^{−τ}` of a piece, in plain IEEE arithmetic (§2).
 
 pub mod breaks;
 pub mod candidates;
 pub mod medium;
+pub mod opacity;
 pub mod shadow;
 pub mod source;
 
@@ -19,4 +21,5 @@ pub use candidates::{LightCandidates, GRID_CANDIDATE_LIMIT, REGION_CANDIDATE_LIM
 pub use medium::{
     clip_and_cut, clip_and_cut_between, mean_color, simple_radiance, sort_chords, Chord, OpaqueHit, Piece, Sweep,
 };
+pub use opacity::opacity;
 pub use source::{LightKind, LitScratch, ModelLight, SourceScene, SourceScratch};

@@ -16,6 +16,7 @@
 //! end point.
 
 use super::medium::{Chord, Radiance};
+use super::opacity::opacity;
 use crate::geometry::{Sphere, U};
 
 /// Reusable scratch space of [`SecondarySweep::run`].
@@ -59,7 +60,7 @@ pub fn fresh_rel_err(k: usize) -> f64 {
 ///
 /// The rest of the ray weighs `T(x, s*)` of the real ray at the stop `s*`, and its value
 /// and the background that replaces it both lie within the inputs, so the change is at
-/// most `T(x, s*)·range`. The computed `T̃ = acc.t` is off by at most `(6n + 8)u`
+/// most `T(x, s*)·range`. The computed `T̃ = acc.t` is off by at most `(7n + 8)u`
 /// absolutely from the arithmetic (`n` pieces, docs/MODEL.md §9.3), and by the factor
 /// `e^{δτ} ≤ 1 + 2δτ` (for `δτ ≤ 1`) from an optical depth off by `δτ`: the chords'
 /// errors (§9.2) plus the sums' and lengths' rounding ([`SweepEnd::depth_err`]), which
@@ -68,13 +69,13 @@ pub fn stop_weight(acc: &Radiance, d_tau: f64) -> f64 {
     if d_tau > 1.0 {
         return 1.0;
     }
-    let t = acc.t + (6.0 * acc.n as f64 + 8.0) * U;
+    let t = acc.t + (7.0 * acc.n as f64 + 8.0) * U;
     (t * (1.0 + 2.0 * d_tau) * (1.0 + 4.0 * U)).min(1.0)
 }
 
 impl SecondarySweep {
     /// Add the pieces of `chords` to `acc` in order, front to back (MODEL.md §2:
-    /// `L += T(0, t_k)·(ε_k/σ_k)·Θ_k`, `T ← T·(1 − Θ_k)`, `Θ_k = −expm1(−σ_k Δ_k)`),
+    /// `L += T(0, t_k)·(ε_k/σ_k)·Θ_k`, `T ← T·(1 − Θ_k)`, `Θ_k = 1 − e^{−σ_k Δ_k}` by [`opacity`]),
     /// and stop after the first piece that leaves `acc.t < stop` (`stop = 0`: never).
     ///
     /// `chords` as [`super::clip_and_cut_between`] leaves them: sorted by `(t_in, index)`,
@@ -177,7 +178,7 @@ impl SecondarySweep {
                 if sigma > 0.0 {
                     let rel_err = fresh_rel_err(active.len());
                     let od = sigma * (t_next - t_cur);
-                    let theta = -libm::expm1(-od);
+                    let theta = opacity(od);
                     acc.g += acc.t * (rel_err * od).min(1.0);
                     acc.c += acc.t * theta * 2.0 * rel_err;
                     end.depth_err += (rel_err + 2.0 * U) * od;
