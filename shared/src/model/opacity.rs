@@ -3,7 +3,7 @@
 //!
 //! Every secondary ray takes one `Θ` per piece it crosses (some fifteen on a protein at
 //! van der Waals radii), and `libm::expm1` was 23 % of the protein's render
-//! (docs/PERFORMANCE-14-LIT.md). The sums that use `Θ` need it only to an *absolute*
+//! (docs/PERFORMANCE-14-OPACITY.md). The sums that use `Θ` need it only to an *absolute*
 //! error of a few `u`: the transmittance and the radiance are carried as absolute
 //! quantities bounded by 1 and `L_scale` (docs/MODEL.md §9.3), so the relative accuracy
 //! `expm1` keeps for tiny `τ` buys nothing there. This is Tang's table-driven
