@@ -74,10 +74,13 @@ pub struct Hit {
 /// near miss: the real ray may cross a chord of half-length up to `√ddisc`.
 #[cold]
 #[inline(never)]
-fn near_miss(b: f64, l_len: f64, radius: f64, lam: f64, ddisc: f64) -> Option<Hit> {
+fn near_miss(b: f64, l2: f64, radius: f64, lam: f64) -> Option<Hit> {
+    let l_len = l2.sqrt();
     if l_len - radius >= lam {
         return None;
     }
+    // disc = r² − |l|², and how far the real ray's may differ: |l| moves by up to lam.
+    let ddisc = lam * (2.0 * l_len + lam) + 4.0 * U * radius * radius;
     Some(Hit {
         t_in: -b,
         t_out: -b,
@@ -126,16 +129,19 @@ pub fn chord_hit(origin: DVec3, dir: DVec3, center: DVec3, radius: f64, lam0: f6
     if l2 > reach * reach * (1.0 + 1e-9) {
         return None;
     }
-    let l_len = l2.sqrt();
-    // disc = r² − |l|², and how far the real ray's may differ: |l| moves by up to lam.
-    let ddisc = lam * (2.0 * l_len + lam) + 4.0 * U * radius * radius;
-    if l_len >= radius {
-        return near_miss(b, l_len, radius, lam, ddisc);
+    let r2 = radius * radius;
+    if l2 >= r2 {
+        return near_miss(b, l2, radius, lam);
     }
-    let disc = (radius - l_len) * (radius + l_len);
+    // disc = r² − |l|² straight from |l|², so that the half-length does not wait for
+    // √|l|²: within 2u·|l|² + 2u·r² ≤ 4u·r² of r² − |l̃|² (the rounding of r·r, of |l̃|²
+    // and of the difference), as (r − |l|)(r + |l|) from √|l|² was; and how far the real
+    // ray's may differ: |l| moves by up to lam (|l| itself only for this bound).
+    let disc = r2 - l2;
     let half = disc.sqrt();
-    let f_len = f.length();
-    let c = (f_len - radius) * (f_len + radius);
+    let ddisc = lam * (2.0 * l2.sqrt() + lam) + 4.0 * U * r2;
+    // c = |f|² − r², likewise without a square root (within 3u·(|f|² + r²)).
+    let c = f.length_squared() - r2;
     // q has the sign of −b so that −b and ∓√disc never cancel.
     let q = if b > 0.0 { -b - half } else { -b + half };
     let (t0, t1) = (c / q, q);
@@ -144,8 +150,10 @@ pub fn chord_hit(origin: DVec3, dir: DVec3, center: DVec3, radius: f64, lam0: f6
         return None;
     }
     // |√a − √b| ≤ min(√|a − b|, |a − b| / √a): the half-length's error; the end points
-    // add the rounding of the midpoint −b = −f·d (4u|f|) and of their own size.
+    // add the rounding of the midpoint −b = −f·d (4u|f|, with |f| = √(b² + |l|²) below
+    // |b| + r up to the rounding) and of their own size.
     let e_half = if disc > ddisc { ddisc / half } else { ddisc.sqrt() };
+    let f_len = (b.abs() + radius) * (1.0 + 4.0 * U);
     let err = e_half + 4.0 * U * (f_len + t_in.abs().max(t_out.abs()));
     Some(Hit { t_in, t_out, half, err })
 }

@@ -289,9 +289,13 @@ fn golden_image_hash() {
     assert_eq!(img.hash().to_hex().as_str(), GOLDEN, "the image bits changed");
 }
 
+// 2026-12-17, later still: geometry::chord_hit takes the discriminant as r·r − |l|² and
+// the roots' product as |o − M|² − r·r, from squared lengths (docs/MODEL.md §9.1), where
+// it took (r − |l|)(r + |l|) and (|o − M| − r)(|o − M| + r) from square roots: every
+// chord's end points move by a few u.
 // 2026-12-17, later: a piece's Θ from model::opacity (within 2.4u absolute, where expm1
 // was within 2u·Θ) and the candidate lists ordered by entry key: the same bits here (the
 // radiance moves by a few u, which the f32 output absorbs), though larger images change.
 // 2026-12-17: the lit integral climbs G3/K7 → P15 → P31 on an interval before it bisects
 // (quadrature::nested, docs/MODEL.md §9.8), where it bisected with G7/K15 after G3/K7.
-const GOLDEN: &str = "429dd5ba32736f6ada603e0891e0680dab0c9ae56a27e3ed8cde715de7a80b46";
+const GOLDEN: &str = "bd4184daa16d981f48145621d6b091f45e749d0b5e319811fe97a746f456f641";
