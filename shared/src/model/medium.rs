@@ -40,10 +40,33 @@ impl Chord {
     }
 }
 
-/// Sort chords by `(t_in, index)` (MODEL.md §8).
+/// Sort chords by `(t_in, index)` (MODEL.md §8). The keys are distinct (one chord per
+/// sphere), so every sort gives the same order.
+///
+/// A secondary ray's chords come from a list ordered by entry key
+/// (`LightCandidates::order_by_entry`) and arrive nearly sorted: up to
+/// [`INSERTION_SORT_MAX`] of them, a plain insertion sort finishes in about one
+/// comparison a chord, where the library's small-slice sort still ran its sorting network
+/// (4 % of the protein's render).
 pub fn sort_chords(chords: &mut [Chord]) {
-    chords.sort_unstable_by(|a, b| a.t_in.total_cmp(&b.t_in).then(a.index.cmp(&b.index)));
+    let before = |a: &Chord, b: &Chord| a.t_in.total_cmp(&b.t_in).then(a.index.cmp(&b.index)).is_lt();
+    if chords.len() > INSERTION_SORT_MAX {
+        chords.sort_unstable_by(|a, b| a.t_in.total_cmp(&b.t_in).then(a.index.cmp(&b.index)));
+        return;
+    }
+    for i in 1..chords.len() {
+        let c = chords[i];
+        let mut j = i;
+        while j > 0 && before(&c, &chords[j - 1]) {
+            chords[j] = chords[j - 1];
+            j -= 1;
+        }
+        chords[j] = c;
+    }
 }
+
+/// The most chords [`sort_chords`] sorts by insertion (a secondary ray's are some ten).
+pub const INSERTION_SORT_MAX: usize = 32;
 
 /// One piece of constant medium on `[t0, t1]` (MODEL.md §1).
 #[derive(Clone, Copy, Debug, PartialEq)]

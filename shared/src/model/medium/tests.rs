@@ -194,3 +194,28 @@ fn huge_sigma_leaving_does_not_leave_garbage() {
     assert_eq!(out[1].sigma, 1e-3);
     assert_eq!(out[1].color, [0.5; 3]);
 }
+
+#[test]
+fn sort_chords_gives_the_order_of_the_library_sort_at_every_size() {
+    // Random, nearly sorted and reversed chords, with ties in t_in (broken by index),
+    // on both sides of INSERTION_SORT_MAX.
+    let mut rng = crate::lightgrid::tests::lcg(7);
+    for n in 0..=2 * INSERTION_SORT_MAX + 3 {
+        for shape in 0..3 {
+            let mut chords: Vec<Chord> = (0..n)
+                .map(|i| {
+                    let t = match shape {
+                        0 => (rng() * 8.0).floor(),
+                        1 => i as f64 + 3.0 * rng(),
+                        _ => -(i as f64),
+                    };
+                    ch(t, t + 1.0, (n - i) as u32, false)
+                })
+                .collect();
+            let mut want = chords.clone();
+            want.sort_by(|a, b| a.t_in.total_cmp(&b.t_in).then(a.index.cmp(&b.index)));
+            sort_chords(&mut chords);
+            assert_eq!(chords, want, "{n} chords, shape {shape}");
+        }
+    }
+}
