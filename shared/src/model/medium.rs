@@ -49,15 +49,15 @@ impl Chord {
 /// comparison a chord, where the library's small-slice sort still ran its sorting network
 /// (4 % of the protein's render).
 pub fn sort_chords(chords: &mut [Chord]) {
-    let before = |a: &Chord, b: &Chord| a.t_in.total_cmp(&b.t_in).then(a.index.cmp(&b.index)).is_lt();
+    let order = |a: &Chord, b: &Chord| a.t_in.total_cmp(&b.t_in).then(a.index.cmp(&b.index));
     if chords.len() > INSERTION_SORT_MAX {
-        chords.sort_unstable_by(|a, b| a.t_in.total_cmp(&b.t_in).then(a.index.cmp(&b.index)));
+        chords.sort_unstable_by(order);
         return;
     }
     for i in 1..chords.len() {
         let c = chords[i];
         let mut j = i;
-        while j > 0 && before(&c, &chords[j - 1]) {
+        while j > 0 && order(&c, &chords[j - 1]).is_lt() {
             chords[j] = chords[j - 1];
             j -= 1;
         }
