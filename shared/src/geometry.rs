@@ -74,13 +74,10 @@ pub struct Hit {
 /// near miss: the real ray may cross a chord of half-length up to `√ddisc`.
 #[cold]
 #[inline(never)]
-fn near_miss(b: f64, l2: f64, radius: f64, lam: f64) -> Option<Hit> {
-    let l_len = l2.sqrt();
+fn near_miss(b: f64, l_len: f64, radius: f64, lam: f64, ddisc: f64) -> Option<Hit> {
     if l_len - radius >= lam {
         return None;
     }
-    // disc = r² − |l|², and how far the real ray's may differ: |l| moves by up to lam.
-    let ddisc = lam * (2.0 * l_len + lam) + 4.0 * U * radius * radius;
     Some(Hit {
         t_in: -b,
         t_out: -b,
@@ -130,16 +127,18 @@ pub fn chord_hit(origin: DVec3, dir: DVec3, center: DVec3, radius: f64, lam0: f6
         return None;
     }
     let r2 = radius * radius;
+    // How far the real ray's disc = r² − |l|² may differ: |l| moves by up to lam (|l|
+    // itself is needed only for this bound and a near miss).
+    let l_len = l2.sqrt();
+    let ddisc = lam * (2.0 * l_len + lam) + 4.0 * U * r2;
     if l2 >= r2 {
-        return near_miss(b, l2, radius, lam);
+        return near_miss(b, l_len, radius, lam, ddisc);
     }
-    // disc = r² − |l|² straight from |l|², so that the half-length does not wait for
-    // √|l|²: within 2u·|l|² + 2u·r² ≤ 4u·r² of r² − |l̃|² (the rounding of r·r, of |l̃|²
-    // and of the difference), as (r − |l|)(r + |l|) from √|l|² was; and how far the real
-    // ray's may differ: |l| moves by up to lam (|l| itself only for this bound).
+    // disc straight from |l|², so that the half-length does not wait for √|l|²: within
+    // 2u·|l|² + 2u·r² ≤ 4u·r² of r² − |l̃|² (the rounding of r·r, of |l̃|² and of the
+    // difference), as (r − |l|)(r + |l|) from √|l|² was.
     let disc = r2 - l2;
     let half = disc.sqrt();
-    let ddisc = lam * (2.0 * l2.sqrt() + lam) + 4.0 * U * r2;
     // c = |f|² − r², likewise without a square root (within 3u·(|f|² + r²)).
     let c = f.length_squared() - r2;
     // q has the sign of −b so that −b and ∓√disc never cancel.
