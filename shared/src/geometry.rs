@@ -3,8 +3,10 @@
 //! The chord end points use the formulation of Haines et al., "Precision Improvements
 //! for Ray/Sphere Intersection" (Ray Tracing Gems, ch. 7): the discriminant is computed
 //! from the perpendicular offset of the centre, so it stays accurate for grazing rays
-//! and for spheres far from the ray origin, and the near root comes from `c / q` so no
-//! digits cancel.
+//! and for spheres far from the ray origin. The end points are the midpoint ∓ the
+//! half-length: the bound on them is absolute (docs/MODEL.md §9.1), and Haines's near
+//! root `c / q`, accurate relative to its own size, bought nothing that bound uses at
+//! the price of a division per chord.
 
 use glam::DVec3;
 
@@ -53,8 +55,7 @@ pub const U: f64 = f64::EPSILON / 2.0;
 
 /// A ray–sphere chord as its midpoint parameter and half-length (docs/MODEL.md §9.1).
 ///
-/// `t_in`, `t_out` are the end points (Haines's formulation, accurate relative to their
-/// own size); `half` is the half-length taken straight from the discriminant, so
+/// `t_in`, `t_out` are the end points, the midpoint ∓ the half-length; `half` is the half-length taken straight from the discriminant, so
 /// `2·half` keeps every digit even where the end points are large and nearly equal (a
 /// small sphere far from the ray origin). `err` bounds the error of each end point
 /// against the real-number ray (both rounding and the ray's lateral uncertainty `λ`):
@@ -112,6 +113,13 @@ pub fn chord_hit(origin: DVec3, dir: DVec3, center: DVec3, radius: f64, lam0: f6
     // Perpendicular offset of the centre from the ray: r² − |l|² is the discriminant.
     let l = f - b * dir;
     let l2 = l.length_squared();
+    chord_hit_from(b, l2, radius, lam0)
+}
+
+/// The rest of [`chord_hit`] from `b = (o − M)·d` and `|l|²`, computed as it computes them
+/// (`model::batch` computes them for several rays at once).
+#[inline(always)]
+pub fn chord_hit_from(b: f64, l2: f64, radius: f64, lam0: f64) -> Option<Hit> {
     // Quick rejection well clear of the surface, as cheap as without the uncertainty:
     // with lam0 ≤ 1e-10·r and |b| ≤ 1e5·r the uncertainty below is under 2e-10·r, inside
     // the 1e-9 margin (which is 5e-10·r wide), so no near miss is lost. Otherwise, and
@@ -139,21 +147,25 @@ pub fn chord_hit(origin: DVec3, dir: DVec3, center: DVec3, radius: f64, lam0: f6
     // difference), as (r − |l|)(r + |l|) from √|l|² was.
     let disc = r2 - l2;
     let half = disc.sqrt();
-    // c = |f|² − r², likewise without a square root (within 3u·(|f|² + r²)).
-    let c = f.length_squared() - r2;
-    // q has the sign of −b so that −b and ∓√disc never cancel.
-    let q = if b > 0.0 { -b - half } else { -b + half };
-    let (t0, t1) = (c / q, q);
-    let (t_in, t_out) = if t0 < t1 { (t0, t1) } else { (t1, t0) };
-    if !(t_in < t_out) {
-        return None;
-    }
+    // The end points as midpoint ∓ half-length: each within its bound below in absolute
+    // terms, which is all the bound claims (no division for the nearer root).
+    let (t_in, t_out) = (-b - half, -b + half);
     // |√a − √b| ≤ min(√|a − b|, |a − b| / √a): the half-length's error; the end points
     // add the rounding of the midpoint −b = −f·d (4u|f|, with |f| = √(b² + |l|²) below
     // |b| + r up to the rounding) and of their own size.
     let e_half = if disc > ddisc { ddisc / half } else { ddisc.sqrt() };
     let f_len = (b.abs() + radius) * (1.0 + 4.0 * U);
     let err = e_half + 4.0 * U * (f_len + t_in.abs().max(t_out.abs()));
+    if !(t_in < t_out) {
+        // A chord too short for its end points to differ (|b| ≫ half): a near miss whose
+        // real half-length is at most half + err. Not finite (NaN input): no chord.
+        return (half + err < f64::INFINITY).then_some(Hit {
+            t_in: -b,
+            t_out: -b,
+            half: 0.0,
+            err: half + err,
+        });
+    }
     Some(Hit { t_in, t_out, half, err })
 }
 

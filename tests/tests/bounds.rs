@@ -289,6 +289,9 @@ fn golden_image_hash() {
     assert_eq!(img.hash().to_hex().as_str(), GOLDEN, "the image bits changed");
 }
 
+// 2026-12-17, last: geometry::chord_hit takes the end points as −b ∓ h, where the nearer
+// one was Haines's c/q (docs/MODEL.md §9.1): end points move by a few u. The batched
+// secondary rays of model::batch give each ray's bits and change nothing here.
 // 2026-12-17, later still: geometry::chord_hit takes the discriminant as r·r − |l|² and
 // the roots' product as |o − M|² − r·r, from squared lengths (docs/MODEL.md §9.1), where
 // it took (r − |l|)(r + |l|) and (|o − M| − r)(|o − M| + r) from square roots: every
@@ -298,4 +301,4 @@ fn golden_image_hash() {
 // radiance moves by a few u, which the f32 output absorbs), though larger images change.
 // 2026-12-17: the lit integral climbs G3/K7 → P15 → P31 on an interval before it bisects
 // (quadrature::nested, docs/MODEL.md §9.8), where it bisected with G7/K15 after G3/K7.
-const GOLDEN: &str = "bd4184daa16d981f48145621d6b091f45e749d0b5e319811fe97a746f456f641";
+const GOLDEN: &str = "6b110e8d0f0e4e7a1b042f9ebe8a6a750b128839090b8b0bf7f1054601806c38";
