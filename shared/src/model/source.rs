@@ -5,11 +5,12 @@
 
 use glam::DVec3;
 
+use super::batch::BatchChords;
 use super::candidates::{entry_base, LightCandidates};
-use super::medium::{clip_and_cut_between, mean_color, Chord, Radiance};
-use super::shadow::{stop_weight, SecondarySweep};
+use super::medium::{clip_and_cut_between, mean_color, Chord, OpaqueHit, Radiance};
+use super::shadow::{stop_weight, SecondarySweep, SweepEnd};
 use crate::bvh::Bvh;
-use crate::geometry::{chord_hit, Sphere, U};
+use crate::geometry::{chord_hit, Hit, Sphere, U};
 use crate::lightgrid::LightGrid;
 use crate::quadrature::{Item, Substitution, WeightedScratch};
 
@@ -79,6 +80,8 @@ pub struct SourceScratch {
     pub(crate) chords: Vec<Chord>,
     pub(crate) opaque: Vec<Chord>,
     pub(crate) sweep: SecondarySweep,
+    /// One chord list per ray of a batch (`model::batch`).
+    pub(crate) batch: BatchChords,
     /// The lit integral's working storage (`render::integrate`), kept here to be reused.
     pub(crate) lit: LitScratch,
 }
@@ -101,7 +104,7 @@ pub struct LitScratch {
 /// [`SourceScene::secondary_chords`] for one candidate `i`: its chord into `out` where it
 /// meets `(s_a, s_b)`, its error (and a near miss's) into `g`.
 #[inline(always)]
-fn secondary_test(
+pub(crate) fn secondary_test(
     spheres: &[Sphere],
     i: u32,
     x: DVec3,
@@ -112,7 +115,21 @@ fn secondary_test(
     g: &mut f64,
 ) {
     let s = &spheres[i as usize];
-    if let Some(h) = chord_hit(x, l, s.center, s.radius, lam0) {
+    record_hit(s, i, chord_hit(x, l, s.center, s.radius, lam0), (s_a, s_b), out, g);
+}
+
+/// The second half of [`secondary_test`]: the chord `hit` of sphere `s` (index `i`) into
+/// `out` where it meets `(s_a, s_b)`, its error (and a near miss's) into `g`.
+#[inline(always)]
+pub(crate) fn record_hit(
+    s: &Sphere,
+    i: u32,
+    hit: Option<Hit>,
+    (s_a, s_b): (f64, f64),
+    out: &mut Vec<Chord>,
+    g: &mut f64,
+) {
+    if let Some(h) = hit {
         // Moving one end by err changes the optical depth by σ·err at most; an opaque
         // chord's entry is counted where the ray stops, its near miss as a whole range
         // (min(1, ∞) = 1).
@@ -150,6 +167,17 @@ impl Trim {
             base: entry_base(kind, x, l, d),
             margin: lam0 + 1e-9 * (scale + 2.0 * x.abs().max_element() + reach),
         }
+    }
+}
+
+/// The lateral uncertainty of the secondary ray from `x` (itself `lam_x` off) towards
+/// `light`: the direction towards a point light carries the rounding of `P − x`
+/// (docs/MODEL.md §9.1).
+#[inline]
+pub(crate) fn secondary_lam(light: &ModelLight, x: DVec3, lam_x: f64) -> f64 {
+    match light.kind {
+        LightKind::Directional { .. } => lam_x,
+        LightKind::Point { position } => lam_x + 2.0 * U * (x.abs().max_element() + position.abs().max_element()),
     }
 }
 
@@ -249,11 +277,14 @@ impl SourceScene<'_> {
         let Some((l, d)) = light.secondary(x) else {
             return (light.intensity, 0.0);
         };
-        // The direction towards a point light carries the rounding of P − x.
-        let lam0 = match light.kind {
-            LightKind::Directional { .. } => lam_x,
-            LightKind::Point { position } => lam_x + 2.0 * U * (x.abs().max_element() + position.abs().max_element()),
-        };
+        let lam0 = secondary_lam(light, x, lam_x);
+        if cands.list().is_some() && !cands.opaque() {
+            // The common case: one segment, every listed chord collected (the batches of
+            // `model::batch` take the same path).
+            let mut g = 0.0;
+            self.secondary_chords(x, l, (0.0, d), cands, skip, lam0, None, &mut s.chords, &mut g);
+            return self.listed_tail(light, x, l, d, g, s);
+        }
         // The segments: [0, d] whole, or from 0 in steps of diag/64, 2·diag/64, … up to
         // where the ray leaves the scene's box (padded: nothing lies beyond). The scene
         // is of unit size after preparation (docs/MODEL.md §9.5), so diag/64 > 0.
@@ -266,74 +297,21 @@ impl SourceScene<'_> {
             end = d.min(((lo + hi) * 0.5 - x).dot(l) + diag);
             len = diag / 64.0;
         }
-        let spheres = self.spheres;
         let listed = cands.list().is_some();
         // A listed ray that may meet an opaque particle collects its chords only as far as
         // they matter.
         let mut trim = cands.opaque().then(|| Trim::new(cands, &light.kind, x, l, d, lam0));
-        // The value with `background` behind it, and its bound: the arithmetic's, the
-        // chords' (`g`) and a stop's (`extra`).
-        let finish = |acc: Radiance, background: [f64; 3], g: f64, extra: f64| {
-            let acc = acc.finish(background);
-            (
-                acc.l,
-                acc.error(self.range, self.l_scale) + self.range * g.min(1.0) + extra,
-            )
-        };
         let mut acc = Radiance::default();
         let mut g = 0.0;
         let mut s_a = 0.0f64;
         while s_a < end {
             let s_b = if s_a + len >= end { end } else { s_a + len };
             let collected = self.secondary_chords(x, l, (s_a, s_b), cands, skip, lam0, trim, &mut s.chords, &mut g);
-            // Chords far from x next to their length (a small sphere near a far point
-            // light): rebase this segment at its first chord, as primary rays are
-            // (docs/MODEL.md §9.1), so their lengths keep their digits. Scale-free, and
-            // rare: one comparison otherwise.
-            let (mut d_lo, mut d_hi) = (s_a, s_b);
-            let mut shift = 0.0;
-            let first = s.chords.iter().map(|c| c.t_in).fold(f64::INFINITY, f64::min);
-            // The radii only where the first chord starts ahead of x (a ray from inside a
-            // sphere never rebases).
-            if first > 0.0
-                && first.is_finite()
-                && first
-                    > REBASE_RATIO
-                        * s.chords
-                            .iter()
-                            .map(|c| spheres[c.index as usize].radius)
-                            .fold(f64::INFINITY, f64::min)
-            {
-                let x2 = DVec3::new(
-                    libm::fma(first, l.x, x.x),
-                    libm::fma(first, l.y, x.y),
-                    libm::fma(first, l.z, x.z),
-                );
-                // The bound keeps the errors found before rebasing (and the near misses):
-                // larger, so still a bound.
-                let mut k = 0;
-                for n in 0..s.chords.len() {
-                    let c = s.chords[n];
-                    let sp = &spheres[c.index as usize];
-                    if let Some(h) = chord_hit(x2, l, sp.center, sp.radius, 0.0) {
-                        if h.half > 0.0 {
-                            s.chords[k] = Chord::from_hit(&h, c.index, true);
-                            k += 1;
-                        }
-                    }
-                }
-                s.chords.truncate(k);
-                (d_lo, d_hi, shift) = (s_a - first, s_b - first, first);
-            }
-            let hit = clip_and_cut_between(&mut s.chords, spheres, d_lo, d_hi, &mut s.opaque);
             // A listed ray stops too, after the piece at which its transmittance has
-            // fallen to walk_stop: what lies beyond is replaced by the light (within the
-            // bounds), at most T(x, s_stop)·range, added to this value's own
-            // bound below. In a protein at van der Waals radii the ray towards the light
-            // crosses dozens of atoms, of which the first dozen decide L_j
-            // (docs/MODEL.md §9.8). A walking ray stops between segments instead.
+            // fallen to walk_stop (docs/MODEL.md §9.8). A walking ray stops between
+            // segments instead.
             let stop = if listed { self.walk_stop } else { 0.0 };
-            let swept = s.sweep.run(&s.chords, spheres, stop, &mut acc);
+            let (hit, swept, shift) = self.sweep_segment(x, l, (s_a, s_b), stop, s, &mut acc);
             if let Some(limit) = collected {
                 // The chords not collected start after `limit`: the value is that of the
                 // whole list where the ray ended before it, at an opaque entry or at the
@@ -350,22 +328,8 @@ impl SourceScene<'_> {
                     continue;
                 }
             }
-            if hit.is_some() {
-                // The opaque entry may be off by its chord's error: the medium in front
-                // of it (at most every chord's σ) by as much.
-                let e = s.opaque.iter().map(|c| c.err).fold(0.0, f64::max);
-                let front: f64 = s.chords.iter().map(|c| spheres[c.index as usize].sigma).sum();
-                g += (e * front).min(1.0);
-            }
-            if swept.stopped || hit.is_some() {
-                // A stopped ray's rest, opaque particle or not, is the light's (within
-                // the bounds, docs/MODEL.md §9.8).
-                let (background, stop_err) = if swept.stopped {
-                    (light.intensity, self.range * stop_weight(&acc, g + swept.depth_err))
-                } else {
-                    (mean_color(&s.opaque, spheres), 0.0)
-                };
-                return finish(acc, background, g, stop_err);
+            if let Some(v) = self.segment_end(light, &acc, g, hit, swept, s) {
+                return v;
             }
             if acc.t <= self.walk_stop {
                 break;
@@ -373,7 +337,129 @@ impl SourceScene<'_> {
             s_a = s_b;
             len *= 2.0;
         }
-        finish(acc, light.intensity, g, 0.0)
+        self.finish(acc, light.intensity, g, 0.0)
+    }
+
+    /// The rest of [`SourceScene::light_radiance`] for a listed ray without opaque
+    /// candidates, once its chords over `[0, d]` are in `s.chords` and their errors in `g`.
+    pub(crate) fn listed_tail(
+        &self,
+        light: &ModelLight,
+        x: DVec3,
+        l: DVec3,
+        d: f64,
+        g: f64,
+        s: &mut SourceScratch,
+    ) -> ([f64; 3], f64) {
+        let mut acc = Radiance::default();
+        let (hit, swept, _) = self.sweep_segment(x, l, (0.0, d), self.walk_stop, s, &mut acc);
+        self.segment_end(light, &acc, g, hit, swept, s)
+            .unwrap_or_else(|| self.finish(acc, light.intensity, g, 0.0))
+    }
+
+    /// One segment `(s_a, s_b)` of a secondary ray, its chords in `s.chords`: rebased where
+    /// they lie far from `x`, clipped at the first opaque entry and swept into `acc`,
+    /// stopping after the piece whose transmittance falls below `stop` (docs/MODEL.md
+    /// §9.8). Returns the opaque entry, how the sweep ended and the rebase's shift.
+    fn sweep_segment(
+        &self,
+        x: DVec3,
+        l: DVec3,
+        (s_a, s_b): (f64, f64),
+        stop: f64,
+        s: &mut SourceScratch,
+        acc: &mut Radiance,
+    ) -> (Option<OpaqueHit>, SweepEnd, f64) {
+        let spheres = self.spheres;
+        // Chords far from x next to their length (a small sphere near a far point
+        // light): rebase this segment at its first chord, as primary rays are
+        // (docs/MODEL.md §9.1), so their lengths keep their digits. Scale-free, and
+        // rare: one comparison otherwise.
+        let (mut d_lo, mut d_hi) = (s_a, s_b);
+        let mut shift = 0.0;
+        let first = s.chords.iter().map(|c| c.t_in).fold(f64::INFINITY, f64::min);
+        // The radii only where the first chord starts ahead of x (a ray from inside a
+        // sphere never rebases).
+        if first > 0.0
+            && first.is_finite()
+            && first
+                > REBASE_RATIO
+                    * s.chords
+                        .iter()
+                        .map(|c| spheres[c.index as usize].radius)
+                        .fold(f64::INFINITY, f64::min)
+        {
+            let x2 = DVec3::new(
+                libm::fma(first, l.x, x.x),
+                libm::fma(first, l.y, x.y),
+                libm::fma(first, l.z, x.z),
+            );
+            // The bound keeps the errors found before rebasing (and the near misses):
+            // larger, so still a bound.
+            let mut k = 0;
+            for n in 0..s.chords.len() {
+                let c = s.chords[n];
+                let sp = &spheres[c.index as usize];
+                if let Some(h) = chord_hit(x2, l, sp.center, sp.radius, 0.0) {
+                    if h.half > 0.0 {
+                        s.chords[k] = Chord::from_hit(&h, c.index, true);
+                        k += 1;
+                    }
+                }
+            }
+            s.chords.truncate(k);
+            (d_lo, d_hi, shift) = (s_a - first, s_b - first, first);
+        }
+        let hit = clip_and_cut_between(&mut s.chords, spheres, d_lo, d_hi, &mut s.opaque);
+        // Past the stop, what lies beyond is replaced by the light (within the bounds),
+        // at most T(x, s_stop)·range, added to this value's own bound in `segment_end`.
+        // In a protein at van der Waals radii the ray towards the light crosses dozens of
+        // atoms, of which the first dozen decide L_j.
+        let swept = s.sweep.run(&s.chords, spheres, stop, acc);
+        (hit, swept, shift)
+    }
+
+    /// The value of a ray that ended in this segment, at an opaque entry or at the stop,
+    /// with its bound; `None` where it goes on.
+    fn segment_end(
+        &self,
+        light: &ModelLight,
+        acc: &Radiance,
+        mut g: f64,
+        hit: Option<OpaqueHit>,
+        swept: SweepEnd,
+        s: &SourceScratch,
+    ) -> Option<([f64; 3], f64)> {
+        if !(swept.stopped || hit.is_some()) {
+            return None;
+        }
+        let spheres = self.spheres;
+        if hit.is_some() {
+            // The opaque entry may be off by its chord's error: the medium in front
+            // of it (at most every chord's σ) by as much.
+            let e = s.opaque.iter().map(|c| c.err).fold(0.0, f64::max);
+            let front: f64 = s.chords.iter().map(|c| spheres[c.index as usize].sigma).sum();
+            g += (e * front).min(1.0);
+        }
+        // A stopped ray's rest, opaque particle or not, is the light's (within the
+        // bounds, docs/MODEL.md §9.8).
+        let (background, stop_err) = if swept.stopped {
+            (light.intensity, self.range * stop_weight(acc, g + swept.depth_err))
+        } else {
+            (mean_color(&s.opaque, spheres), 0.0)
+        };
+        Some(self.finish(*acc, background, g, stop_err))
+    }
+
+    /// The value with `background` behind it, and its bound: the arithmetic's, the
+    /// chords' (`g`) and a stop's (`extra`).
+    #[inline]
+    fn finish(&self, acc: Radiance, background: [f64; 3], g: f64, extra: f64) -> ([f64; 3], f64) {
+        let acc = acc.finish(background);
+        (
+            acc.l,
+            acc.error(self.range, self.l_scale) + self.range * g.min(1.0) + extra,
+        )
     }
 
     /// `S(x) = (1/m) Σ_j L_j(x)` (MODEL.md §3, seed eq. 14), and a bound on its error.

@@ -56,6 +56,13 @@ pub trait LazyIntegrand {
     fn expand(&mut self, item: usize, maps: &mut Vec<Substitution>);
     /// `f_item(w)` and a bound on that value's own error (largest channel).
     fn eval(&mut self, item: usize, w: f64) -> ([f64; 3], f64);
+    /// `out[n] = self.eval(item, ws[n])` for every `n`, the same values however the
+    /// integrand shares work between them (the nodes of one rule application).
+    fn eval_batch(&mut self, item: usize, ws: &[f64], out: &mut [([f64; 3], f64)]) {
+        for (o, &w) in out.iter_mut().zip(ws) {
+            *o = self.eval(item, w);
+        }
+    }
 }
 
 /// The result: the scaled sum of the values, of the quadrature error bounds, of the
@@ -373,13 +380,25 @@ impl Rungs<'_> {
             }
             worst = parent.worst;
         }
+        // The new nodes, evaluated together (one rule application's secondary rays
+        // share their light and candidates: `LazyIntegrand::eval_batch`).
+        let mut ws = [0.0; 32];
+        let mut slots = [0usize; 32];
+        let mut new = 0;
         for (i, &u) in lv.nodes.iter().enumerate() {
             if !known[i] {
                 let (w, dw) = map.map(ua + h * u);
-                let (v, e) = f.eval(parent.item as usize, w);
-                worst = worst.max(e);
-                values[at + i] = NodeValue { dw, v };
+                values[at + i].dw = dw;
+                ws[new] = w;
+                slots[new] = i;
+                new += 1;
             }
+        }
+        let mut got = [([0.0; 3], 0.0); 32];
+        f.eval_batch(parent.item as usize, &ws[..new], &mut got[..new]);
+        for (&i, &(v, e)) in slots[..new].iter().zip(&got[..new]) {
+            worst = worst.max(e);
+            values[at + i].v = v;
         }
         let block = &values[at..];
         let mut k = [0.0; 3];

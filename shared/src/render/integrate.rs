@@ -562,4 +562,28 @@ impl LazyIntegrand for LitIntegrand<'_, '_> {
         self.src
             .light_radiance(x, lam, j as usize, &self.lit.pool[slot], None, self.source)
     }
+
+    fn eval_batch(&mut self, item: usize, ws: &[f64], out: &mut [([f64; 3], f64)]) {
+        self.evaluations += ws.len() as u32;
+        let (k, j) = self.lit.keys[item];
+        let slot = self.lit.slots[item] as usize;
+        let k = k as usize;
+        let map = PieceMap {
+            piece: &self.pieces[k],
+            tau0: self.taus[k],
+            tau1: self.taus[k + 1],
+            lam0: self.lam0,
+        };
+        for (ws, out) in ws.chunks(32).zip(out.chunks_mut(32)) {
+            let (mut xs, mut lams) = ([glam::DVec3::ZERO; 32], [0.0; 32]);
+            for (n, &w) in ws.iter().enumerate() {
+                let t = map.t_of_w(w);
+                xs[n] = self.ray.origin + t * self.ray.dir;
+                lams[n] = map.lam_at(t, xs[n]);
+            }
+            let n = ws.len();
+            self.src
+                .light_radiance_batch(&xs[..n], &lams[..n], j as usize, &self.lit.pool[slot], self.source, out);
+        }
+    }
 }
