@@ -55,14 +55,16 @@ pub const U: f64 = f64::EPSILON / 2.0;
 
 /// A ray–sphere chord as its midpoint parameter and half-length (docs/MODEL.md §9.1).
 ///
-/// `t_in`, `t_out` are the end points, the midpoint ∓ the half-length; `half` is the half-length taken straight from the discriminant, so
-/// `2·half` keeps every digit even where the end points are large and nearly equal (a
-/// small sphere far from the ray origin). `err` bounds the error of each end point
-/// against the real-number ray (both rounding and the ray's lateral uncertainty `λ`):
-/// `|t̃ − t| ≤ err`, and `|2·half − ℓ| ≤ 2·err`.
+/// `t_in`, `t_out` are the end points, the midpoint ∓ the half-length; `half` is the
+/// half-length taken straight from the discriminant, so `2·half` keeps every digit even
+/// where the end points are large and nearly equal (a small sphere far from the ray
+/// origin). `err` bounds the error of each end point against the real-number ray (both
+/// rounding and the ray's lateral uncertainty `λ`): `|t̃ − t| ≤ err`, and
+/// `|2·half − ℓ| ≤ 2·err`.
 ///
-/// A near miss (the computed ray passes outside the ball, but within `λ` of it) comes
-/// back with `half = 0`, `t_in = t_out` and `err` the half-length the real ray might have.
+/// A near miss (the computed ray passes outside the ball, but within `λ` of it, or a
+/// chord too short for its end points to differ) comes back with `half = 0`,
+/// `t_in = t_out` and `err` the half-length the real ray might have.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Hit {
     pub t_in: f64,
@@ -212,6 +214,22 @@ mod tests {
         let lateral = 4.0 * U * 3e6;
         let slack = (y + lateral) * (y + lateral) - y * y;
         assert!((h.half - want).abs() <= slack / h.half + h.err, "{} vs {want}", h.half);
+    }
+
+    #[test]
+    fn a_chord_too_short_for_its_end_points_is_a_near_miss() {
+        // Radius 1e-9 seen from 1e6 away, 1e-6 of the radius inside its rim: the real
+        // half-length, about 1.4e-12, is far below half a step of f64 at 1e6 (5.8e-11),
+        // so −b − h and −b + h round to the same number. A near miss whose error covers
+        // the real chord, not a clean miss.
+        let (r, y) = (1e-9, 1e-9 * (1.0 - 1e-6));
+        let h = chord_hit(DVec3::new(0.0, y, 1e6), DVec3::NEG_Z, DVec3::ZERO, r, 0.0).unwrap();
+        let real = ((r - y) * (r + y)).sqrt();
+        assert!(real > 1e-12 && real < 2e-12, "{real:e}");
+        assert_eq!((h.half, h.t_in, h.t_out), (0.0, 1e6, 1e6));
+        assert!(h.err >= real, "err {:e} below the real half-length {real:e}", h.err);
+        // A NaN origin gives no chord at all.
+        assert_eq!(chord_hit(DVec3::splat(f64::NAN), DVec3::NEG_Z, DVec3::ZERO, r, 0.0), None);
     }
 
     #[test]
