@@ -229,7 +229,10 @@ mod tests {
         assert_eq!((h.half, h.t_in, h.t_out), (0.0, 1e6, 1e6));
         assert!(h.err >= real, "err {:e} below the real half-length {real:e}", h.err);
         // A NaN origin gives no chord at all.
-        assert_eq!(chord_hit(DVec3::splat(f64::NAN), DVec3::NEG_Z, DVec3::ZERO, r, 0.0), None);
+        assert_eq!(
+            chord_hit(DVec3::splat(f64::NAN), DVec3::NEG_Z, DVec3::ZERO, r, 0.0),
+            None
+        );
     }
 
     #[test]

@@ -70,6 +70,9 @@ impl SourceScene<'_> {
                     None => out[n] = (light.intensity, 0.0),
                 }
             }
+            if live == 0 {
+                continue;
+            }
             // The rays' origins and directions by coordinate, every lane filled (the
             // unused ones with the first ray), so that the first half of the chord test
             // runs over all lanes at once.
@@ -112,6 +115,7 @@ struct Lanes {
 }
 
 impl Lanes {
+    /// The lanes of `rays` (at least one).
     fn new(rays: &[Ray]) -> Lanes {
         let mut lanes = Lanes {
             x: [[0.0; BATCH_MAX]; 3],
@@ -222,6 +226,10 @@ mod tests {
                 let lams: Vec<f64> = (0..n).map(|k| 1e-15 * k as f64).collect();
                 if case % 11 == 3 {
                     xs[n / 2] = light_pos;
+                }
+                if case % 13 == 5 {
+                    // Every ray of the batch from the point light itself.
+                    xs.iter_mut().for_each(|x| *x = light_pos);
                 }
                 for j in 0..lights.len() {
                     let mut cands = LightCandidates::default();
