@@ -155,11 +155,10 @@ pub(crate) type BatchChords = Vec<Vec<Chord>>;
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::bvh::{Bvh, BvhPreset};
     use crate::geometry::Sphere;
     use crate::lightgrid::tests::lcg;
-    use crate::lightgrid::LightGrid;
-    use crate::model::source::{LightKind, ModelLight};
+    use crate::model::fixture::LitFixture;
+    use crate::model::source::LightKind;
 
     /// Overlapping spheres of various σ; with `opaque`, every fifth is opaque.
     fn cloud(n: usize, opaque: bool) -> Vec<Sphere> {
@@ -184,9 +183,6 @@ mod tests {
     #[test]
     fn a_batch_gives_each_rays_bits() {
         for opaque in [false, true] {
-            let spheres = cloud(500, opaque);
-            let bvh = Bvh::build(&spheres, BvhPreset::default());
-            let bounds = bvh.bounds().unwrap();
             let light_pos = DVec3::new(0.4, 0.3, -0.2);
             let kinds = [
                 LightKind::Directional {
@@ -194,26 +190,9 @@ mod tests {
                 },
                 LightKind::Point { position: light_pos },
             ];
-            let lights: Vec<ModelLight> = kinds
-                .iter()
-                .map(|&kind| ModelLight {
-                    kind,
-                    intensity: [1.0, 0.9, 0.8],
-                })
-                .collect();
-            let grids: Vec<Option<LightGrid>> = kinds
-                .iter()
-                .map(|k| Some(LightGrid::build(&spheres, bounds, k)))
-                .collect();
-            let src = SourceScene {
-                spheres: &spheres,
-                bvh: &bvh,
-                lights: &lights,
-                grids: &grids,
-                walk_stop: 1e-6,
-                range: 1.0,
-                l_scale: 1.0,
-            };
+            let fixture = LitFixture::new(cloud(500, opaque), &kinds);
+            let lights = &fixture.lights;
+            let src = fixture.source();
             let mut next = lcg(17);
             let mut one = SourceScratch::default();
             let mut many = SourceScratch::default();

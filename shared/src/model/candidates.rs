@@ -172,10 +172,9 @@ impl SourceScene<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::bvh::{Bvh, BvhPreset};
     use crate::lightgrid::tests::lcg;
-    use crate::lightgrid::LightGrid;
-    use crate::model::source::{ModelLight, SourceScratch, Trim};
+    use crate::model::fixture::LitFixture;
+    use crate::model::source::{SourceScratch, Trim};
 
     /// A cloud of overlapping spheres, every third opaque, the rest of various σ.
     fn cloud(n: usize) -> Vec<Sphere> {
@@ -196,10 +195,6 @@ mod tests {
     /// no larger (the chords left out add no error terms).
     #[test]
     fn a_ray_that_stops_at_an_opaque_entry_keeps_the_whole_lists_value() {
-        let spheres = cloud(400);
-        let bvh = Bvh::build(&spheres, BvhPreset::default());
-        // The grids over the tree's bounds, as the renderer builds them.
-        let bounds = bvh.bounds().unwrap();
         let kinds = [
             LightKind::Directional {
                 to_light: DVec3::new(0.3, -0.5, 0.8).normalize(),
@@ -208,26 +203,9 @@ mod tests {
                 position: DVec3::new(2.5, 3.0, -2.8),
             },
         ];
-        let lights: Vec<ModelLight> = kinds
-            .iter()
-            .map(|&kind| ModelLight {
-                kind,
-                intensity: [1.0, 0.9, 0.8],
-            })
-            .collect();
-        let grids: Vec<Option<LightGrid>> = kinds
-            .iter()
-            .map(|k| Some(LightGrid::build(&spheres, bounds, k)))
-            .collect();
-        let src = SourceScene {
-            spheres: &spheres,
-            bvh: &bvh,
-            lights: &lights,
-            grids: &grids,
-            walk_stop: 1e-6,
-            range: 1.0,
-            l_scale: 1.0,
-        };
+        let fixture = LitFixture::new(cloud(400), &kinds);
+        let (spheres, lights) = (&fixture.spheres, &fixture.lights);
+        let src = fixture.source();
         let mut next = lcg(11);
         let mut scratch = SourceScratch::default();
         let (mut compared, mut stopped, mut left_out) = (0, 0, 0);

@@ -13,6 +13,8 @@
 pub mod batch;
 pub mod breaks;
 pub mod candidates;
+#[cfg(test)]
+pub(crate) mod fixture;
 pub mod medium;
 pub mod opacity;
 pub mod shadow;
