@@ -104,7 +104,7 @@ pub struct LitScratch {
 /// [`SourceScene::secondary_chords`] for one candidate `i`: its chord into `out` where it
 /// meets `(s_a, s_b)`, its error (and a near miss's) into `g`.
 #[inline(always)]
-pub(crate) fn secondary_test(
+fn secondary_test(
     spheres: &[Sphere],
     i: u32,
     x: DVec3,

@@ -552,36 +552,25 @@ impl LazyIntegrand for LitIntegrand<'_, '_> {
     }
 
     fn eval(&mut self, item: usize, w: f64) -> ([f64; 3], f64) {
-        self.evaluations += 1;
-        let (k, j) = self.lit.keys[item];
-        let slot = self.lit.slots[item] as usize;
-        let map = self.map(k as usize);
-        let t = map.t_of_w(w);
-        let x = self.ray.origin + t * self.ray.dir;
-        let lam = map.lam_at(t, x);
-        self.src
-            .light_radiance(x, lam, j as usize, &self.lit.pool[slot], None, self.source)
+        let mut out = [([0.0; 3], 0.0)];
+        self.eval_batch(item, &[w], &mut out);
+        out[0]
     }
 
     fn eval_batch(&mut self, item: usize, ws: &[f64], out: &mut [([f64; 3], f64)]) {
         self.evaluations += ws.len() as u32;
         let (k, j) = self.lit.keys[item];
         let slot = self.lit.slots[item] as usize;
-        let k = k as usize;
-        let map = PieceMap {
-            piece: &self.pieces[k],
-            tau0: self.taus[k],
-            tau1: self.taus[k + 1],
-            lam0: self.lam0,
-        };
         for (ws, out) in ws.chunks(32).zip(out.chunks_mut(32)) {
             let (mut xs, mut lams) = ([glam::DVec3::ZERO; 32], [0.0; 32]);
+            let map = self.map(k as usize);
             for (n, &w) in ws.iter().enumerate() {
                 let t = map.t_of_w(w);
                 xs[n] = self.ray.origin + t * self.ray.dir;
                 lams[n] = map.lam_at(t, xs[n]);
             }
             let n = ws.len();
+            // One ray goes the way of `light_radiance` itself (`light_radiance_batch`).
             self.src
                 .light_radiance_batch(&xs[..n], &lams[..n], j as usize, &self.lit.pool[slot], self.source, out);
         }
