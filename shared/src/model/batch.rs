@@ -88,7 +88,7 @@ impl SourceScene<'_> {
             }
             for (r, c) in rays.iter().zip(chords.iter_mut()) {
                 std::mem::swap(&mut s.chords, c);
-                out[r.node] = self.listed_tail(light, r.x, r.l, r.d, r.g, s);
+                out[r.node] = self.listed_tail(light, r.x, r.l, r.d, r.g, cands.translucent(), s);
                 std::mem::swap(&mut s.chords, c);
             }
         }

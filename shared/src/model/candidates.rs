@@ -29,6 +29,9 @@ pub struct LightCandidates {
     /// Whether the list holds an opaque sphere (and is a segment's, so ordered by key):
     /// secondary rays may then stop testing it at an opaque entry.
     opaque: bool,
+    /// Whether the list is known to hold no opaque sphere (set with the order by key):
+    /// its rays then clip their chords without looking for an opaque entry.
+    translucent: bool,
     listed: bool,
 }
 
@@ -53,6 +56,12 @@ impl LightCandidates {
         self.listed && self.opaque
     }
 
+    /// Whether the list holds no opaque sphere (false where that is not known).
+    #[inline]
+    pub(crate) fn translucent(&self) -> bool {
+        self.listed && self.translucent
+    }
+
     /// Order a segment's list by entry key (ties: by index), so that secondary rays meet
     /// its spheres roughly front to back: their chords then arrive nearly in order of
     /// entry, which the sort by entry of every ray (`clip_and_cut_between`) finishes in
@@ -72,7 +81,9 @@ impl LightCandidates {
     /// per light) keeps its order (by index): sorting it would cost more than it saves.
     fn order_by_entry(&mut self, spheres: &[Sphere], kind: &LightKind, point: bool) {
         self.keys.clear();
-        self.opaque = self.listed && !point && self.ids.iter().any(|&i| spheres[i as usize].is_opaque());
+        let any_opaque = self.ids.iter().any(|&i| spheres[i as usize].is_opaque());
+        self.opaque = self.listed && !point && any_opaque;
+        self.translucent = self.listed && !any_opaque;
         if !self.listed || point {
             return;
         }

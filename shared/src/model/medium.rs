@@ -346,6 +346,21 @@ pub fn clip_and_cut(
     clip_and_cut_between(chords, spheres, 0.0, d_max, opaque)
 }
 
+/// [`clip_and_cut_between`] for chords of which none is opaque (a secondary ray's whose
+/// candidate list holds no opaque sphere): the same chords in the same order, without
+/// looking up each chord's sphere.
+pub fn clip_between(chords: &mut Vec<Chord>, d_min: f64, d_max: f64) {
+    for c in chords.iter_mut() {
+        if c.t_in < d_min || c.t_out > d_max {
+            c.t_in = c.t_in.max(d_min);
+            c.t_out = c.t_out.min(d_max);
+            c.len = c.t_out - c.t_in;
+        }
+    }
+    chords.retain(|c| c.t_in < c.t_out);
+    sort_chords(chords);
+}
+
 /// [`clip_and_cut`] for the part `[d_min, d_max]` of a ray (`inside`: the opaque chord
 /// starts before `d_min`).
 pub fn clip_and_cut_between(

@@ -7,7 +7,7 @@ use glam::DVec3;
 
 use super::batch::BatchChords;
 use super::candidates::{entry_base, LightCandidates};
-use super::medium::{clip_and_cut_between, mean_color, Chord, OpaqueHit, Radiance};
+use super::medium::{clip_and_cut_between, clip_between, mean_color, Chord, OpaqueHit, Radiance};
 use super::shadow::{stop_weight, SecondarySweep, SweepEnd};
 use crate::bvh::Bvh;
 use crate::geometry::{chord_hit, Hit, Sphere, U};
@@ -283,7 +283,7 @@ impl SourceScene<'_> {
             // `model::batch` take the same path).
             let mut g = 0.0;
             self.secondary_chords(x, l, (0.0, d), cands, skip, lam0, None, &mut s.chords, &mut g);
-            return self.listed_tail(light, x, l, d, g, s);
+            return self.listed_tail(light, x, l, d, g, cands.translucent(), s);
         }
         // The segments: [0, d] whole, or from 0 in steps of diag/64, 2·diag/64, … up to
         // where the ray leaves the scene's box (padded: nothing lies beyond). The scene
@@ -311,7 +311,7 @@ impl SourceScene<'_> {
             // fallen to walk_stop (docs/MODEL.md §9.8). A walking ray stops between
             // segments instead.
             let stop = if listed { self.walk_stop } else { 0.0 };
-            let (hit, swept, shift) = self.sweep_segment(x, l, (s_a, s_b), stop, s, &mut acc);
+            let (hit, swept, shift) = self.sweep_segment(x, l, (s_a, s_b), stop, false, s, &mut acc);
             if let Some(limit) = collected {
                 // The chords not collected start after `limit`: the value is that of the
                 // whole list where the ray ended before it, at an opaque entry or at the
@@ -340,8 +340,10 @@ impl SourceScene<'_> {
         self.finish(acc, light.intensity, g, 0.0)
     }
 
-    /// The rest of [`SourceScene::light_radiance`] for a listed ray without opaque
-    /// candidates, once its chords over `[0, d]` are in `s.chords` and their errors in `g`.
+    /// The rest of [`SourceScene::light_radiance`] for a listed ray that collects its
+    /// whole list, once its chords over `[0, d]` are in `s.chords` and their errors in
+    /// `g` (`translucent`: the list holds no opaque sphere).
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn listed_tail(
         &self,
         light: &ModelLight,
@@ -349,10 +351,11 @@ impl SourceScene<'_> {
         l: DVec3,
         d: f64,
         g: f64,
+        translucent: bool,
         s: &mut SourceScratch,
     ) -> ([f64; 3], f64) {
         let mut acc = Radiance::default();
-        let (hit, swept, _) = self.sweep_segment(x, l, (0.0, d), self.walk_stop, s, &mut acc);
+        let (hit, swept, _) = self.sweep_segment(x, l, (0.0, d), self.walk_stop, translucent, s, &mut acc);
         self.segment_end(light, &acc, g, hit, swept, s)
             .unwrap_or_else(|| self.finish(acc, light.intensity, g, 0.0))
     }
@@ -361,12 +364,15 @@ impl SourceScene<'_> {
     /// they lie far from `x`, clipped at the first opaque entry and swept into `acc`,
     /// stopping after the piece whose transmittance falls below `stop` (docs/MODEL.md
     /// §9.8). Returns the opaque entry, how the sweep ended and the rebase's shift.
+    /// `translucent`: no chord can be opaque (a list without opaque candidates).
+    #[allow(clippy::too_many_arguments)]
     fn sweep_segment(
         &self,
         x: DVec3,
         l: DVec3,
         (s_a, s_b): (f64, f64),
         stop: f64,
+        translucent: bool,
         s: &mut SourceScratch,
         acc: &mut Radiance,
     ) -> (Option<OpaqueHit>, SweepEnd, f64) {
@@ -410,7 +416,14 @@ impl SourceScene<'_> {
             s.chords.truncate(k);
             (d_lo, d_hi, shift) = (s_a - first, s_b - first, first);
         }
-        let hit = clip_and_cut_between(&mut s.chords, spheres, d_lo, d_hi, &mut s.opaque);
+        let hit = if translucent {
+            debug_assert!(s.chords.iter().all(|c| !spheres[c.index as usize].is_opaque()));
+            s.opaque.clear();
+            clip_between(&mut s.chords, d_lo, d_hi);
+            None
+        } else {
+            clip_and_cut_between(&mut s.chords, spheres, d_lo, d_hi, &mut s.opaque)
+        };
         // Past the stop, what lies beyond is replaced by the light (within the bounds),
         // at most T(x, s_stop)·range, added to this value's own bound in `segment_end`.
         // In a protein at van der Waals radii the ray towards the light crosses dozens of

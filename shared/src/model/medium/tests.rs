@@ -219,3 +219,32 @@ fn sort_chords_gives_the_order_of_the_library_sort_at_every_size() {
         }
     }
 }
+
+#[test]
+fn clip_between_gives_the_translucent_chords_of_clip_and_cut_between() {
+    // Chords on both sides of both ends, one wholly before, one wholly after, one of
+    // zero length after clipping, in no order: the same chords, the same order.
+    let spheres: Vec<Sphere> = (0..7)
+        .map(|i| sphere([0.0; 3], 1.0, 0.5 + i as f64, [0.2; 3]))
+        .collect();
+    let chords = vec![
+        ch(2.5, 4.0, 3, true),
+        ch(-1.0, 0.5, 0, true),
+        ch(0.2, 0.9, 1, true),
+        ch(-3.0, -2.0, 2, true),
+        ch(3.5, 6.0, 4, true),
+        ch(5.0, 7.0, 5, true),
+        ch(0.2, 1.5, 6, true),
+    ];
+    for (d_min, d_max) in [(0.0, 5.0), (0.0, f64::INFINITY), (0.5, 3.5), (4.0, 4.5)] {
+        let (mut a, mut b) = (chords.clone(), chords.clone());
+        let mut opaque = Vec::new();
+        assert_eq!(clip_and_cut_between(&mut a, &spheres, d_min, d_max, &mut opaque), None);
+        clip_between(&mut b, d_min, d_max);
+        assert!(opaque.is_empty());
+        assert_eq!(a, b, "[{d_min}, {d_max}]");
+        assert!(b
+            .iter()
+            .all(|c| c.t_in >= d_min && c.t_out <= d_max && c.t_in < c.t_out));
+    }
+}
