@@ -22,6 +22,10 @@ b=$(realpath "$2")
 dir=${3:-target/bench-lit}
 mkdir -p "$dir"
 dir=$(realpath "$dir")
+if [[ ! -x /usr/bin/time ]]; then
+    echo "$0: needs GNU time at /usr/bin/time (the user seconds of each render)" >&2
+    exit 2
+fi
 for bin in "$a" "$b"; do
     [[ -x "$bin" ]] || { echo "$0: $bin is not an executable kugel binary" >&2; exit 2; }
 done
