@@ -159,6 +159,7 @@ impl SourceScene<'_> {
                 let Some((lo, hi)) = self.bvh.bounds() else {
                     out.listed = true;
                     out.opaque = false;
+                    out.translucent = true;
                     return;
                 };
                 // Long enough that a + len·l and b + len·l are beyond the scene.
