@@ -351,14 +351,21 @@ pub fn clip_and_cut(
 /// looking up each chord's sphere.
 pub fn clip_between(chords: &mut Vec<Chord>, d_min: f64, d_max: f64) {
     for c in chords.iter_mut() {
-        if c.t_in < d_min || c.t_out > d_max {
-            c.t_in = c.t_in.max(d_min);
-            c.t_out = c.t_out.min(d_max);
-            c.len = c.t_out - c.t_in;
-        }
+        clip_chord(c, d_min, d_max);
     }
     chords.retain(|c| c.t_in < c.t_out);
     sort_chords(chords);
+}
+
+/// Clip one chord to `[d_min, d_max]`: a clipped chord's length is the difference of its
+/// clipped end points (an unclipped one keeps the length from its half-length).
+#[inline]
+fn clip_chord(c: &mut Chord, d_min: f64, d_max: f64) {
+    if c.t_in < d_min || c.t_out > d_max {
+        c.t_in = c.t_in.max(d_min);
+        c.t_out = c.t_out.min(d_max);
+        c.len = c.t_out - c.t_in;
+    }
 }
 
 /// [`clip_and_cut`] for the part `[d_min, d_max]` of a ray (`inside`: the opaque chord
@@ -375,12 +382,7 @@ pub fn clip_and_cut_between(
     let mut inside = false;
     for c in chords.iter_mut() {
         let raw_in = c.t_in;
-        if c.t_in < d_min || c.t_out > d_max {
-            // Clipped: the length is now the difference of the clipped end points.
-            c.t_in = c.t_in.max(d_min);
-            c.t_out = c.t_out.min(d_max);
-            c.len = c.t_out - c.t_in;
-        }
+        clip_chord(c, d_min, d_max);
         if spheres[c.index as usize].is_opaque() && c.t_in < c.t_out && c.t_in <= t_o {
             if c.t_in < t_o {
                 inside = false;
