@@ -311,6 +311,8 @@ impl SourceScene<'_> {
             // fallen to walk_stop (docs/MODEL.md §9.8). A walking ray stops between
             // segments instead.
             let stop = if listed { self.walk_stop } else { 0.0 };
+            // Not known translucent: the list holds an opaque sphere, or the tree's
+            // chords have no list to tell.
             let (hit, swept, shift) = self.sweep_segment(x, l, (s_a, s_b), stop, false, s, &mut acc);
             if let Some(limit) = collected {
                 // The chords not collected start after `limit`: the value is that of the
