@@ -301,4 +301,8 @@ fn golden_image_hash() {
 // radiance moves by a few u, which the f32 output absorbs), though larger images change.
 // 2026-12-17: the lit integral climbs G3/K7 → P15 → P31 on an interval before it bisects
 // (quadrature::nested, docs/MODEL.md §9.8), where it bisected with G7/K15 after G3/K7.
-const GOLDEN: &str = "6b110e8d0f0e4e7a1b042f9ebe8a6a750b128839090b8b0bf7f1054601806c38";
+// 2026-12-17 (fourth session): a sub-interval between two smoothed break points climbs the
+// Gauss–Kronrod–Lobatto rules L4/KL7 → KL13 (quadrature::nested::Ladder::free_ends,
+// docs/MODEL.md §9.8), whose end nodes need no evaluation, where it climbed G3/K7 → P15 →
+// P31: other nodes, other values within the bound.
+const GOLDEN: &str = "653e194fb50aaa9c745a051d52d5f455a20d8d42fbba172bf04821221337bc0f";

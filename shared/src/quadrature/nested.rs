@@ -12,6 +12,16 @@
 //! is `KRONROD_SAFETY · |R_l − R_{l−1}|` of two embedded rules, as for G3/K7
 //! (docs/MODEL.md §9.6).
 //!
+//! Between two break points that are both smoothed (`Substitution::map` with `left` and
+//! `right`: tangencies, MODEL.md §6) the integrand `L_j(w(u))·w'(u)` vanishes at both ends
+//! of `[0, 1]`, because `w'(0) = w'(1) = 0`. There the driver uses a second ladder
+//! ([`Ladder::free_ends`]): the Gauss–Kronrod–Lobatto rules L4 ⊂ KL7 ⊂ KL13 of W. Gander
+//! and W. Gautschi ("Adaptive quadrature — revisited", BIT 40 (2000) 84–101), exact for
+//! polynomials of degree 5, 9 and 19, all weights positive. Their end nodes carry a zero
+//! value, so they are left out, and the rules cost 2, 5 and 11 evaluations where G3, K7 and
+//! P15 cost 3, 7 and 15 (docs/PERFORMANCE-14-FLOOR.md). Rung `K7` is the first rule on
+//! both ladders, its estimate `KRONROD_SAFETY · |KL7 − L4|`.
+//!
 //! The Patterson tables below are the non-negative halves on `[-1, 1]`, computed for this
 //! file with 80-digit arithmetic (the Stieltjes polynomial of each level as the
 //! polynomial of degree `n + 1` orthogonal to every lower one under the weight of the
@@ -55,6 +65,30 @@ const P31_HALF: [(f64, f64); 16] = [
     (0.0, 0.112_755_256_720_768_691_607_1),
 ];
 
+/// The Gauss–Kronrod–Lobatto rules of [`Ladder::free_ends`] on `[-1, 1]` without their end
+/// nodes `±1` (module docs): the interior nodes `x ≥ 0` descending and their weights, as
+/// Gander and Gautschi give them, checked here with 60-digit arithmetic (the Kronrod
+/// extensions recomputed as the roots of the Stieltjes polynomials, the weights as the
+/// interpolatory rule on all nodes, the ends included) and by the unit tests. The end
+/// weights, left out, are 1/6, 11/210 and 0.015827191973480183.
+const L4_HALF: [(f64, f64); 1] = [(0.447_213_595_499_957_939_281_834_7, 0.833_333_333_333_333_333_333_333_3)];
+const KL7_HALF: [(f64, f64); 3] = [
+    (0.816_496_580_927_726_032_732_428, 0.293_877_551_020_408_163_265_306_1),
+    (0.447_213_595_499_957_939_281_834_7, 0.425_170_068_027_210_884_353_741_5),
+    (0.0, 0.457_142_857_142_857_142_857_142_9),
+];
+const KL13_HALF: [(f64, f64); 6] = [
+    (
+        0.942_882_415_695_479_719_056_351_8,
+        0.094_273_840_218_850_045_531_282_51,
+    ),
+    (0.816_496_580_927_726_032_732_428, 0.155_071_987_336_585_396_253_636),
+    (0.641_853_342_345_781_305_781_235_5, 0.188_821_573_960_182_454_420_005_3),
+    (0.447_213_595_499_957_939_281_834_7, 0.199_773_405_226_858_526_792_068),
+    (0.236_383_199_662_149_880_282_223_8, 0.224_926_465_333_339_527_016_017_7),
+    (0.0, 0.242_611_071_901_407_733_799_641),
+];
+
 /// One rung on `[0, 1]`: all its nodes (in the order its sum runs), its weights, and for
 /// each node of the rung below where it sits among these.
 #[derive(Clone, Debug)]
@@ -77,6 +111,10 @@ pub const G3: usize = 0;
 pub const K7: usize = 1;
 pub const P15: usize = 2;
 pub const P31: usize = 3;
+/// The rungs of [`Ladder::free_ends`]: L4 is the estimate's partner of KL7 (rung `K7`, the
+/// first rule), KL13 the top.
+pub const L4: usize = 0;
+pub const KL13: usize = 2;
 
 impl Ladder {
     /// Built once for the whole process: the lit integral asks for it on every primary
@@ -108,9 +146,47 @@ impl Ladder {
         Ladder { levels }
     }
 
+    /// The Lobatto ladder for intervals whose integrand vanishes at both ends (their end
+    /// nodes left out): `levels[0]` L4, then KL7 and KL13.
+    pub fn free_ends() -> &'static Ladder {
+        static RULES: std::sync::OnceLock<Ladder> = std::sync::OnceLock::new();
+        RULES.get_or_init(|| {
+            let l4 = symmetric(&L4_HALF, None);
+            let k7 = symmetric(&KL7_HALF, Some(&l4));
+            let k13 = symmetric(&KL13_HALF, Some(&k7));
+            Ladder {
+                levels: vec![l4, k7, k13],
+            }
+        })
+    }
+
     /// The highest level.
     pub fn top(&self) -> usize {
         self.levels.len() - 1
+    }
+}
+
+/// The symmetric rule of `half` on `[0, 1]`, with the nodes of `below` first (in their
+/// order), then the added ones.
+fn symmetric(half: &[(f64, f64)], below: Option<&Level>) -> Level {
+    match below {
+        Some(b) => patterson(b, half),
+        None => {
+            let mut all = Vec::new();
+            for &(x, w) in half {
+                all.push((0.5 * (1.0 - x), 0.5 * w));
+            }
+            for &(x, w) in half.iter().rev() {
+                if x > 0.0 {
+                    all.push((0.5 * (1.0 + x), 0.5 * w));
+                }
+            }
+            Level {
+                nodes: all.iter().map(|p| p.0).collect(),
+                weights: all.iter().map(|p| p.1).collect(),
+                below: vec![],
+            }
+        }
     }
 }
 
@@ -178,6 +254,54 @@ mod tests {
             if l > 0 {
                 let down = &r.levels[l - 1];
                 assert_eq!(lv.below.len(), down.nodes.len());
+                for (j, &at) in lv.below.iter().enumerate() {
+                    assert_eq!(lv.nodes[at], down.nodes[j], "level {l} keeps node {j} of the one below");
+                }
+            }
+            for (i, &u) in lv.nodes.iter().enumerate() {
+                assert!(u > 0.0 && u < 1.0);
+                assert!(lv.nodes[i + 1..].iter().all(|&v| v != u), "level {l}: node {u} twice");
+            }
+        }
+    }
+
+    /// `Σ w_i g(u_i)` for `g(u) = u^{p+1}(1 − u)`, which vanishes at both ends, against its
+    /// integral `1/(p + 2) − 1/(p + 3)`.
+    fn free_error(l: &Level, p: i32) -> f64 {
+        let q: f64 = l
+            .nodes
+            .iter()
+            .zip(&l.weights)
+            .map(|(&u, &w)| w * u.powi(p + 1) * (1.0 - u))
+            .sum();
+        (q - (1.0 / (p + 2) as f64 - 1.0 / (p + 3) as f64)).abs()
+    }
+
+    #[test]
+    fn the_lobatto_ladder_is_exact_to_its_degree_where_the_integrand_vanishes_at_the_ends() {
+        let r = Ladder::free_ends();
+        assert_eq!(r.levels.iter().map(|l| l.nodes.len()).collect::<Vec<_>>(), [2, 5, 11]);
+        assert_eq!(r.top(), KL13);
+        // The end weights left out: 1/6, 11/210 and KL13's, of the rule on [0, 1] (halved).
+        for (l, end) in [1.0 / 6.0, 11.0 / 210.0, 0.015_827_191_973_480_183]
+            .into_iter()
+            .enumerate()
+        {
+            let sum: f64 = r.levels[l].weights.iter().sum();
+            assert!((sum + end - 1.0).abs() < 1e-15, "level {l}: weights sum to {sum}");
+        }
+        for (l, degree) in [5, 9, 19].into_iter().enumerate() {
+            let lv = &r.levels[l];
+            assert!(lv.weights.iter().all(|&x| x > 0.0), "positive weights (MODEL.md §5)");
+            // g of degree p + 2 ≤ degree is integrated exactly, one degree more is not.
+            for p in 0..=degree - 2 {
+                let e = free_error(lv, p);
+                assert!(e < 1e-15, "level {l}: degree {} off by {e}", p + 2);
+            }
+            let beyond = free_error(lv, degree - 1);
+            assert!(beyond > 1e-17, "level {l}: degree {} off by only {beyond}", degree + 1);
+            if l > L4 {
+                let down = &r.levels[l - 1];
                 for (j, &at) in lv.below.iter().enumerate() {
                     assert_eq!(lv.nodes[at], down.nodes[j], "level {l} keeps node {j} of the one below");
                 }

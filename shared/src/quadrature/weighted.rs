@@ -24,6 +24,11 @@
 //! 4. an evaluated interval at the top rung: bisects it, and both halves start again
 //!    with G3/K7.
 //!
+//! A sub-interval whose both ends are smoothed break points (its integrand vanishes
+//! there) climbs the Lobatto ladder ([`Ladder::free_ends`]) in steps 2 to 4 instead: L4/KL7
+//! (5 evaluations), then KL13 (6 more, KL7 at `preview`), then bisection into halves that
+//! take G3/K7 (docs/MODEL.md §9.8).
+//!
 //! Pieces of low weight thus take no evaluation (a piece whose worst case fits takes
 //! none), pieces of moderate weight one pass over the sub-intervals that matter, heavy
 //! ones the higher rungs and, rarely, bisection; the budget cheap pieces leave is spent on
@@ -38,7 +43,7 @@
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 
-use super::nested::{Ladder, K7};
+use super::nested::{Ladder, K7, KL13};
 use super::{Substitution, KRONROD_SAFETY};
 
 /// One term of the sum: `scale · ∫_{wa}^{wb} f_item(w) dw`.
@@ -109,6 +114,9 @@ struct Interval {
     vals: u32,
     /// The largest error bound among those values.
     worst: f64,
+    /// On the Lobatto ladder ([`Ladder::free_ends`]): a whole sub-interval whose both ends
+    /// are smoothed break points, where the integrand vanishes. Otherwise on the Gauss one.
+    free: bool,
 }
 
 impl Interval {
@@ -128,6 +136,7 @@ impl Interval {
             level: 0,
             vals: 0,
             worst: 0.0,
+            free: false,
         }
     }
 }
@@ -182,11 +191,12 @@ pub struct WeightedScratch {
 impl WeightedScratch {
     /// Keep only the values of the intervals that may still climb (below `top_rung`), in
     /// their order; the values themselves are moved, not recomputed, so nothing changes.
-    fn compact(&mut self, ladder: &Ladder, top_rung: usize) {
+    fn compact(&mut self, rungs: &Rungs<'_>) {
         self.spare.clear();
         for iv in &mut self.intervals {
             let level = iv.level as usize;
-            if iv.state == State::Tried && level >= K7 && level < top_rung {
+            let (ladder, top) = rungs.ladder(iv.free);
+            if iv.state == State::Tried && level >= K7 && level < top {
                 let n = ladder.levels[level].nodes.len();
                 let from = iv.vals as usize;
                 iv.vals = self.spare.len() as u32;
@@ -226,8 +236,12 @@ pub fn weighted(
     s.heap.clear();
     s.values.clear();
     let top_rung = top_rung.clamp(K7, ladder.top());
+    let free = Ladder::free_ends();
     let rungs = Rungs {
         ladder,
+        top: top_rung,
+        free,
+        free_top: if top_rung > K7 { KL13 } else { K7 },
         mid,
         half_range,
         range,
@@ -250,17 +264,26 @@ pub fn weighted(
         }
         let iv = s.intervals[top.idx as usize];
         let scale = items[iv.item as usize].scale;
-        // Every interval starts with G3/K7 (K7 is its rung); one that did not settle
-        // climbs on at the cost of the added nodes alone (K7 then P15 is the 15
-        // evaluations of G7/K15), up to the top rung.
+        // Every interval starts with G3/K7, or L4/KL7 between two smoothed break points
+        // (rung K7 of either ladder); one that did not settle climbs on at the cost of the
+        // added nodes alone (K7 then P15 is the 15 evaluations of G7/K15), up to the top
+        // rung of its ladder.
         let climb_to = match iv.state {
             State::Fresh => Some((K7, false)),
-            State::Tried if (iv.level as usize) < top_rung => Some((iv.level as usize + 1, true)),
+            State::Tried if (iv.level as usize) < rungs.ladder(iv.free).1 => Some((iv.level as usize + 1, true)),
             _ => None,
         };
         match (iv.state, climb_to) {
             (_, Some((rung, reuse))) => {
                 let map = &s.maps[iv.map as usize];
+                // A whole sub-interval chooses its ladder once, by its ends.
+                let iv = match iv.state {
+                    State::Fresh => Interval {
+                        free: map.left && map.right,
+                        ..iv
+                    },
+                    _ => iv,
+                };
                 let new = rungs.climb(rung, map, &iv, (iv.ua, iv.ub), reuse, f, &mut s.values);
                 s.intervals[top.idx as usize] = new;
                 total += scale * new.err - top.err;
@@ -298,7 +321,9 @@ pub fn weighted(
                     continue;
                 }
                 let map = &s.maps[iv.map as usize];
-                // The halves start the ladder again.
+                // The halves start the Gauss ladder again: the middle is no smoothed end,
+                // the integrand does not vanish there.
+                let iv = Interval { free: false, ..iv };
                 let left = rungs.climb(K7, map, &iv, (ua, half), false, f, &mut s.values);
                 let right = rungs.climb(K7, map, &iv, (half, ub), false, f, &mut s.values);
                 s.intervals[top.idx as usize].state = State::Dead;
@@ -317,7 +342,7 @@ pub fn weighted(
             (State::Fresh | State::Dead, None) => {}
         }
         if s.values.len() > s.compact_at.unwrap_or(VALUES_COMPACT_AT) {
-            s.compact(ladder, top_rung);
+            s.compact(&rungs);
         }
     }
     let mut out = Outcome::default();
@@ -337,15 +362,29 @@ pub fn weighted(
     out
 }
 
-/// What every rule application on one ray shares: the ladder and the inputs' range.
+/// What every rule application on one ray shares: the two ladders with their top rungs,
+/// and the inputs' range.
 struct Rungs<'a> {
     ladder: &'a Ladder,
+    top: usize,
+    /// [`Ladder::free_ends`], for intervals whose integrand vanishes at both ends.
+    free: &'a Ladder,
+    free_top: usize,
     mid: [f64; 3],
     half_range: f64,
     range: f64,
 }
 
 impl Rungs<'_> {
+    /// The ladder of an interval (`free`: the Lobatto one) and its top rung.
+    fn ladder(&self, free: bool) -> (&Ladder, usize) {
+        if free {
+            (self.free, self.free_top)
+        } else {
+            (self.ladder, self.top)
+        }
+    }
+
     /// Rung `l` of the ladder on `[ua, ub]` of `map` (docs/MODEL.md §9.6): with `reuse`,
     /// `parent` holds rung `l − 1` on the same interval and only the added nodes are
     /// evaluated. The estimate is `KRONROD_SAFETY · |R_l − R_{l−1}|`, both from these
@@ -362,7 +401,8 @@ impl Rungs<'_> {
         f: &mut impl LazyIntegrand,
         values: &mut Vec<NodeValue>,
     ) -> Interval {
-        let (lv, down) = (&self.ladder.levels[l], &self.ladder.levels[l - 1]);
+        let ladder = self.ladder(parent.free).0;
+        let (lv, down) = (&ladder.levels[l], &ladder.levels[l - 1]);
         let h = ub - ua;
         let at = values.len();
         let unset = NodeValue {

@@ -1,13 +1,15 @@
 //! Tests of the weight-driven quadrature and its ladder of rules.
 
 use super::*;
-use crate::quadrature::nested::{P15, P31};
+use crate::quadrature::nested::{KL13, P15, P31};
 
-/// `f = w^p` on items of different scales; no break points.
+/// `f = w^p` on items of different scales; no break points, but with `smooth` each item
+/// is one sub-interval between two smoothed ones (`Substitution` `left` and `right`).
 struct Poly {
     items: Vec<Item>,
     p: i32,
     evals: u32,
+    smooth: bool,
 }
 
 impl LazyIntegrand for Poly {
@@ -16,8 +18,8 @@ impl LazyIntegrand for Poly {
         maps.push(Substitution {
             wa: it.wa,
             wb: it.wb,
-            left: false,
-            right: false,
+            left: self.smooth,
+            right: self.smooth,
         });
     }
     fn eval(&mut self, _item: usize, w: f64) -> ([f64; 3], f64) {
@@ -30,10 +32,16 @@ impl LazyIntegrand for Poly {
 /// `Σ scale·∫ w^p` over `items` (values in [0, 1]), climbing up to `top_rung`: the
 /// outcome and the evaluations it spent.
 fn integrate_poly(top_rung: usize, items: &[Item], p: i32, allowed: f64) -> (Outcome, u32) {
+    integrate(top_rung, items, p, allowed, false)
+}
+
+/// [`integrate_poly`], with `smooth` items on the Lobatto ladder.
+fn integrate(top_rung: usize, items: &[Item], p: i32, allowed: f64, smooth: bool) -> (Outcome, u32) {
     let mut f = Poly {
         items: items.to_vec(),
         p,
         evals: 0,
+        smooth,
     };
     let out = weighted(
         Ladder::shared(),
@@ -56,6 +64,7 @@ fn single(wa: f64, wb: f64, p: i32) -> (Vec<Item>, Poly) {
         items: items.clone(),
         p,
         evals: 0,
+        smooth: false,
     };
     (items, f)
 }
@@ -131,6 +140,31 @@ fn an_interval_climbs_the_rungs_on_its_own_nodes_before_it_is_bisected() {
     assert_eq!(run(23, 1e-12), 31);
     // w^60 to 1e-13: past P31 the interval is bisected and the halves start again.
     assert!(run(60, 1e-13) > 31);
+    // Between two smoothed ends the Lobatto ladder: `w(u) = 3u² − 2u³` makes w^p times
+    // `w'(u)` a polynomial of degree 3p + 2 in u. w: L4 is exact, KL7's 5 evaluations
+    // suffice. w²: KL7 is exact, L4 is not; KL13 (6 more) confirms it. w^8 to 1e-13: past
+    // KL13 the interval is bisected, and the halves take G3/K7 (their middle end is not
+    // smoothed).
+    let smooth = |p: i32, allowed: f64| {
+        let (out, evals) = integrate(P31, &items, p, allowed, true);
+        let e = (out.value[0] - exact(&items, p)).abs();
+        assert!(e <= out.err + 1e-15, "smooth w^{p}: error {e} > bound {}", out.err);
+        assert!(out.err <= allowed, "smooth w^{p}: bound {} above {allowed}", out.err);
+        evals
+    };
+    assert_eq!(smooth(1, 1e-12), 5);
+    assert_eq!(smooth(2, 1e-12), 11);
+    let (out, past) = integrate(P31, &items, 8, 1e-13, true);
+    assert!(out.err <= 1e-13 && (out.value[0] - exact(&items, 8)).abs() <= out.err + 1e-15);
+    assert!(
+        past > 11 && out.intervals > 1,
+        "{past} evaluations, {} intervals",
+        out.intervals
+    );
+    // At `preview` the Lobatto ladder stops at KL7 too: w² is bisected.
+    let (out, evals) = integrate(K7, &items, 2, 1e-12, true);
+    assert!(out.err <= 1e-12);
+    assert!(evals > 5 && (evals - 5) % 7 == 0, "{evals} evaluations");
     // Stopping at K7 (`preview`), w^11 is bisected instead: two G3/K7 halves.
     let (out, evals) = integrate_poly(K7, &items, 11, 1e-12);
     assert!(out.err <= 1e-12);
@@ -140,8 +174,8 @@ fn an_interval_climbs_the_rungs_on_its_own_nodes_before_it_is_bisected() {
 
 #[test]
 fn compacting_the_kept_values_changes_nothing() {
-    // Items that climb and bisect: the outcome with the values compacted after every
-    // step is the outcome without, bit for bit.
+    // Items that climb and bisect, on either ladder first: the outcome with the values
+    // compacted after every step is the outcome without, bit for bit.
     let items: Vec<Item> = (0..2)
         .map(|n| Item {
             scale: 1.0 + n as f64,
@@ -149,11 +183,12 @@ fn compacting_the_kept_values_changes_nothing() {
             wb: 1.0,
         })
         .collect();
-    let run = |compact_at: Option<usize>| {
+    let run = |compact_at: Option<usize>, smooth: bool| {
         let mut f = Poly {
             items: items.clone(),
             p: 60,
             evals: 0,
+            smooth,
         };
         let mut s = WeightedScratch {
             compact_at,
@@ -172,16 +207,19 @@ fn compacting_the_kept_values_changes_nothing() {
         );
         (out.value, out.err, out.eval_err, out.intervals, f.evals, s.values.len())
     };
-    let (plain, always) = (run(None), run(Some(0)));
-    assert_eq!(plain.0, always.0);
-    assert_eq!(
-        (plain.1, plain.2, plain.3, plain.4),
-        (always.1, always.2, always.3, always.4)
-    );
-    assert!(plain.4 > 2 * 31, "the items climbed: {} evaluations", plain.4);
-    assert!(plain.3 > 2, "and were bisected: {} intervals", plain.3);
-    // Compacted, only intervals below P31 keep values: at most a P15 block each.
-    assert!(always.5 <= 15 * plain.3 as usize && always.5 < plain.5);
+    for smooth in [false, true] {
+        let (plain, always) = (run(None, smooth), run(Some(0), smooth));
+        assert_eq!(plain.0, always.0);
+        assert_eq!(
+            (plain.1, plain.2, plain.3, plain.4),
+            (always.1, always.2, always.3, always.4)
+        );
+        assert!(plain.4 > 2 * 31, "the items climbed: {} evaluations", plain.4);
+        assert!(plain.3 > 2, "and were bisected: {} intervals", plain.3);
+        // Compacted, only intervals below their top rung keep values: at most a P15
+        // block each.
+        assert!(always.5 <= 15 * plain.3 as usize && always.5 < plain.5);
+    }
 }
 
 #[test]
@@ -196,21 +234,32 @@ fn climbing_gives_the_bits_of_the_rung_applied_at_once() {
         left: true,
         right: false,
     };
-    let fresh = Interval::midpoint(0, 0, [0.0; 3], 1.0, State::Fresh);
     let rungs = Rungs {
         ladder,
+        top: P31,
+        free: Ladder::free_ends(),
+        free_top: KL13,
         mid: [0.5; 3],
         half_range: 0.5,
         range: 1.0,
     };
     let mut values = Vec::new();
     let span = (0.25, 0.75);
-    let mut iv = rungs.climb(K7, &map, &fresh, span, false, &mut f, &mut values);
-    for rung in [P15, P31] {
-        let up = rungs.climb(rung, &map, &iv, span, true, &mut f, &mut values);
-        let direct = rungs.climb(rung, &map, &fresh, span, false, &mut f, &mut values);
-        assert_eq!((up.value, up.err, up.level), (direct.value, direct.err, direct.level));
-        iv = up;
+    // Both ladders: the Gauss one, and the Lobatto one of an interval between smoothed ends.
+    for (free, rungs_above) in [(false, &[P15, P31][..]), (true, &[KL13][..])] {
+        let fresh = Interval {
+            free,
+            ..Interval::midpoint(0, 0, [0.0; 3], 1.0, State::Fresh)
+        };
+        let map = Substitution { right: free, ..map };
+        let mut iv = rungs.climb(K7, &map, &fresh, span, false, &mut f, &mut values);
+        for &rung in rungs_above {
+            let up = rungs.climb(rung, &map, &iv, span, true, &mut f, &mut values);
+            let direct = rungs.climb(rung, &map, &fresh, span, false, &mut f, &mut values);
+            assert_eq!((up.value, up.err, up.level), (direct.value, direct.err, direct.level));
+            assert!(up.free == free && up.level as usize == rung);
+            iv = up;
+        }
     }
 }
 
