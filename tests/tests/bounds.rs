@@ -305,4 +305,6 @@ fn golden_image_hash() {
 // Gauss–Kronrod–Lobatto rules L4/KL7 → KL13 (quadrature::nested::Ladder::free_ends,
 // docs/MODEL.md §9.8), whose end nodes need no evaluation, where it climbed G3/K7 → P15 →
 // P31: other nodes, other values within the bound.
-const GOLDEN: &str = "653e194fb50aaa9c745a051d52d5f455a20d8d42fbba172bf04821221337bc0f";
+// 2026-12-17 (fourth session, later): the weighted rule smooths a piece's own ends too, so
+// every first pass takes the Lobatto rules, and their ladder goes on to KL25: other nodes.
+const GOLDEN: &str = "5094579320cf08db95203141b9366fae62c64f37902755ae0976e135e9048a87";

@@ -12,15 +12,17 @@
 //! is `KRONROD_SAFETY · |R_l − R_{l−1}|` of two embedded rules, as for G3/K7
 //! (docs/MODEL.md §9.6).
 //!
-//! Between two break points that are both smoothed (`Substitution::map` with `left` and
-//! `right`: tangencies, MODEL.md §6) the integrand `L_j(w(u))·w'(u)` vanishes at both ends
-//! of `[0, 1]`, because `w'(0) = w'(1) = 0`. There the driver uses a second ladder
-//! ([`Ladder::free_ends`]): the Gauss–Kronrod–Lobatto rules L4 ⊂ KL7 ⊂ KL13 of W. Gander
-//! and W. Gautschi ("Adaptive quadrature — revisited", BIT 40 (2000) 84–101), exact for
-//! polynomials of degree 5, 9 and 19, all weights positive. Their end nodes carry a zero
-//! value, so they are left out, and the rules cost 2, 5 and 11 evaluations where G3, K7 and
-//! P15 cost 3, 7 and 15 (docs/PERFORMANCE-14-FLOOR.md). Rung `K7` is the first rule on
-//! both ladders, its estimate `KRONROD_SAFETY · |KL7 − L4|`.
+//! On a sub-interval whose both ends are smoothed (`Substitution::map` with `left` and
+//! `right`: the lit integral smooths every end, tangencies and piece ends alike, MODEL.md
+//! §6) the integrand `L_j(w(u))·w'(u)` vanishes at both ends of `[0, 1]`, because
+//! `w'(0) = w'(1) = 0`. There the driver uses a second ladder ([`Ladder::free_ends`]): the
+//! Gauss–Kronrod–Lobatto rules L4 ⊂ KL7 ⊂ KL13 of W. Gander and W. Gautschi ("Adaptive
+//! quadrature — revisited", BIT 40 (2000) 84–101) and KL25, the Kronrod extension of KL13
+//! (computed for this file), exact for polynomials of degree 5, 9, 19 and 37, all weights
+//! positive. Their end nodes carry a zero value, so they are left out, and the rules cost
+//! 2, 5, 11 and 23 evaluations where G3, K7, P15 and P31 cost 3, 7, 15 and 31
+//! (docs/PERFORMANCE-14-ENDS.md). Rung `K7` is the first rule on both ladders, its
+//! estimate `KRONROD_SAFETY · |KL7 − L4|`.
 //!
 //! The Patterson tables below are the non-negative halves on `[-1, 1]`, computed for this
 //! file with 80-digit arithmetic (the Stieltjes polynomial of each level as the
@@ -67,9 +69,12 @@ const P31_HALF: [(f64, f64); 16] = [
 
 /// The Gauss–Kronrod–Lobatto rules of [`Ladder::free_ends`] on `[-1, 1]` without their end
 /// nodes `±1` (module docs): the interior nodes `x ≥ 0` descending and their weights, as
-/// Gander and Gautschi give them, checked here with 60-digit arithmetic (the Kronrod
-/// extensions recomputed as the roots of the Stieltjes polynomials, the weights as the
-/// interpolatory rule on all nodes, the ends included) and by the unit tests. The end
+/// Gander and Gautschi give them up to KL13, computed with 60-digit arithmetic (each
+/// Kronrod extension as the roots of its Stieltjes polynomial, the polynomial of degree
+/// `n + 1` orthogonal to every lower one under the weight of the level's node polynomial,
+/// the ends included; the weights as the interpolatory rule on all nodes) and checked by
+/// the unit tests. KL25's 12 added nodes are real, inside `(−1, 1)`, and all its weights
+/// positive. The end
 /// weights, left out, are 1/6, 11/210 and 0.015827191973480183.
 const L4_HALF: [(f64, f64); 1] = [(0.447_213_595_499_957_939_281_834_7, 0.833_333_333_333_333_333_333_333_3)];
 const KL7_HALF: [(f64, f64); 3] = [
@@ -87,6 +92,36 @@ const KL13_HALF: [(f64, f64); 6] = [
     (0.447_213_595_499_957_939_281_834_7, 0.199_773_405_226_858_526_792_068),
     (0.236_383_199_662_149_880_282_223_8, 0.224_926_465_333_339_527_016_017_7),
     (0.0, 0.242_611_071_901_407_733_799_641),
+];
+
+const KL25_HALF: [(f64, f64); 12] = [
+    (0.982_576_740_939_282_418_878_422, 0.029_007_536_218_645_716_703_866_79),
+    (
+        0.942_882_415_695_479_719_056_351_8,
+        0.049_751_240_693_306_354_641_663_44,
+    ),
+    (
+        0.885_025_020_653_933_766_762_513_3,
+        0.064_591_711_064_571_719_187_952_27,
+    ),
+    (0.816_496_580_927_726_032_732_428, 0.071_855_106_984_634_290_574_120_23),
+    (
+        0.738_820_717_199_852_032_899_083_6,
+        0.085_939_570_859_330_608_673_301_56,
+    ),
+    (0.641_853_342_345_781_305_781_235_5, 0.107_711_539_812_263_061_096_968_9),
+    (0.526_963_739_081_422_176_922_691_5, 0.117_417_286_661_415_999_639_743_7),
+    (
+        0.447_213_595_499_957_939_281_834_7,
+        0.034_869_544_438_240_289_504_078_76,
+    ),
+    (0.375_318_629_819_538_568_216_308_2, 0.125_454_397_308_670_289_179_412_1),
+    (0.236_383_199_662_149_880_282_223_8, 0.145_233_249_055_623_009_530_551_7),
+    (
+        0.093_241_827_196_352_612_831_864_11,
+        0.133_710_122_119_337_814_787_165_4,
+    ),
+    (0.0, 0.059_343_376_418_096_674_142_321_05),
 ];
 
 /// One rung on `[0, 1]`: all its nodes (in the order its sum runs), its weights, and for
@@ -112,9 +147,10 @@ pub const K7: usize = 1;
 pub const P15: usize = 2;
 pub const P31: usize = 3;
 /// The rungs of [`Ladder::free_ends`]: L4 is the estimate's partner of KL7 (rung `K7`, the
-/// first rule), KL13 the top.
+/// first rule), then KL13 and KL25, the top.
 pub const L4: usize = 0;
 pub const KL13: usize = 2;
+pub const KL25: usize = 3;
 
 impl Ladder {
     /// Built once for the whole process: the lit integral asks for it on every primary
@@ -147,15 +183,16 @@ impl Ladder {
     }
 
     /// The Lobatto ladder for intervals whose integrand vanishes at both ends (their end
-    /// nodes left out): `levels[0]` L4, then KL7 and KL13.
+    /// nodes left out): `levels[0]` L4, then KL7, KL13 and KL25.
     pub fn free_ends() -> &'static Ladder {
         static RULES: std::sync::OnceLock<Ladder> = std::sync::OnceLock::new();
         RULES.get_or_init(|| {
             let l4 = symmetric(&L4_HALF, None);
             let k7 = symmetric(&KL7_HALF, Some(&l4));
             let k13 = symmetric(&KL13_HALF, Some(&k7));
+            let k25 = symmetric(&KL25_HALF, Some(&k13));
             Ladder {
-                levels: vec![l4, k7, k13],
+                levels: vec![l4, k7, k13, k25],
             }
         })
     }
@@ -280,17 +317,23 @@ mod tests {
     #[test]
     fn the_lobatto_ladder_is_exact_to_its_degree_where_the_integrand_vanishes_at_the_ends() {
         let r = Ladder::free_ends();
-        assert_eq!(r.levels.iter().map(|l| l.nodes.len()).collect::<Vec<_>>(), [2, 5, 11]);
-        assert_eq!(r.top(), KL13);
-        // The end weights left out: 1/6, 11/210 and KL13's, of the rule on [0, 1] (halved).
-        for (l, end) in [1.0 / 6.0, 11.0 / 210.0, 0.015_827_191_973_480_183]
-            .into_iter()
-            .enumerate()
-        {
+        assert_eq!(
+            r.levels.iter().map(|l| l.nodes.len()).collect::<Vec<_>>(),
+            [2, 5, 11, 23]
+        );
+        assert_eq!(r.top(), KL25);
+        // The end weights left out, on [-1, 1]: 1/6, 11/210, KL13's and KL25's.
+        let ends = [
+            1.0 / 6.0,
+            11.0 / 210.0,
+            0.015_827_191_973_480_183,
+            0.004_787_006_574_912_509,
+        ];
+        for (l, end) in ends.into_iter().enumerate() {
             let sum: f64 = r.levels[l].weights.iter().sum();
             assert!((sum + end - 1.0).abs() < 1e-15, "level {l}: weights sum to {sum}");
         }
-        for (l, degree) in [5, 9, 19].into_iter().enumerate() {
+        for (l, degree) in [5, 9, 19, 37].into_iter().enumerate() {
             let lv = &r.levels[l];
             assert!(lv.weights.iter().all(|&x| x > 0.0), "positive weights (MODEL.md §5)");
             // g of degree p + 2 ≤ degree is integrated exactly, one degree more is not.
@@ -298,8 +341,11 @@ mod tests {
                 let e = free_error(lv, p);
                 assert!(e < 1e-15, "level {l}: degree {} off by {e}", p + 2);
             }
+            // (KL25's error one degree up is below f64's reach.)
             let beyond = free_error(lv, degree - 1);
-            assert!(beyond > 1e-17, "level {l}: degree {} off by only {beyond}", degree + 1);
+            if l < KL25 {
+                assert!(beyond > 1e-17, "level {l}: degree {} off by only {beyond}", degree + 1);
+            }
             if l > L4 {
                 let down = &r.levels[l - 1];
                 for (j, &at) in lv.below.iter().enumerate() {

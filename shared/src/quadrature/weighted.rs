@@ -24,10 +24,10 @@
 //! 4. an evaluated interval at the top rung: bisects it, and both halves start again
 //!    with G3/K7.
 //!
-//! A sub-interval whose both ends are smoothed break points (its integrand vanishes
-//! there) climbs the Lobatto ladder ([`Ladder::free_ends`]) in steps 2 to 4 instead: L4/KL7
-//! (5 evaluations), then KL13 (6 more, KL7 at `preview`), then bisection into halves that
-//! take G3/K7 (docs/MODEL.md §9.8).
+//! A sub-interval whose both ends are smoothed (its integrand vanishes there; the lit
+//! integral smooths every end) climbs the Lobatto ladder ([`Ladder::free_ends`]) in steps
+//! 2 to 4 instead: L4/KL7 (5 evaluations), then KL13 (6 more) and KL25 (12 more; KL7 is
+//! the top at `preview`), then bisection into halves that take G3/K7 (docs/MODEL.md §9.8).
 //!
 //! Pieces of low weight thus take no evaluation (a piece whose worst case fits takes
 //! none), pieces of moderate weight one pass over the sub-intervals that matter, heavy
@@ -43,7 +43,7 @@
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 
-use super::nested::{Ladder, K7, KL13};
+use super::nested::{Ladder, K7, KL25};
 use super::{Substitution, KRONROD_SAFETY};
 
 /// One term of the sum: `scale · ∫_{wa}^{wb} f_item(w) dw`.
@@ -241,7 +241,7 @@ pub fn weighted(
         ladder,
         top: top_rung,
         free,
-        free_top: if top_rung > K7 { KL13 } else { K7 },
+        free_top: if top_rung > K7 { KL25 } else { K7 },
         mid,
         half_range,
         range,

@@ -421,7 +421,7 @@ fn integrate_light(
         v
     };
     let mut subs = Vec::new();
-    sub_intervals(map, breaks, &mut subs);
+    sub_intervals(map, breaks, false, &mut subs);
     let mut total = [0.0; 3];
     let mut err = 0.0;
     for sub in &subs {
@@ -455,16 +455,19 @@ fn integrate_light(
 
 /// The sub-intervals of a piece between the break points `breaks` (sorted, in t), in w
 /// (into `out`, cleared first), covering `[w(t_k), w(t_k+1)]` in order: an end at a break
-/// point is smoothed (`L_j` behaves like a square root there), the piece's ends are not
-/// (MODEL.md §6).
-fn sub_intervals(map: &PieceMap<'_>, breaks: &[f64], out: &mut Vec<Substitution>) {
+/// point is smoothed (`L_j` behaves like a square root there, MODEL.md §6), the piece's
+/// own ends only with `smooth_ends`. The weighted rule smooths them too: `L_j` is smooth
+/// up to a piece's end from inside, so the substitution costs it nothing there, and with
+/// both ends smoothed every sub-interval vanishes at its ends and takes the Lobatto rules
+/// (`quadrature::nested`, docs/MODEL.md §9.8).
+fn sub_intervals(map: &PieceMap<'_>, breaks: &[f64], smooth_ends: bool, out: &mut Vec<Substitution>) {
     out.clear();
     let (t_start, t_end) = (map.piece.t0, map.piece.t1);
     let w_start = -libm::expm1(-map.tau0);
     let w_end = -libm::expm1(-map.tau1);
     let lo = breaks.partition_point(|&t| t <= t_start);
     let hi = breaks.partition_point(|&t| t < t_end);
-    let (mut wa, mut left) = (w_start, false);
+    let (mut wa, mut left) = (w_start, smooth_ends);
     for &t in &breaks[lo..hi] {
         let w = map.w_of_t(t);
         if w > wa && w < w_end {
@@ -482,7 +485,7 @@ fn sub_intervals(map: &PieceMap<'_>, breaks: &[f64], out: &mut Vec<Substitution>
             wa,
             wb: w_end,
             left,
-            right: false,
+            right: smooth_ends,
         });
     }
 }
@@ -545,7 +548,7 @@ impl LazyIntegrand for LitIntegrand<'_, '_> {
             self.walk += it.scale * (it.wb - it.wa) * self.walk_err;
         }
         let mut subs = std::mem::take(&mut self.lit.subs);
-        sub_intervals(&self.map(k), &breaks, &mut subs);
+        sub_intervals(&self.map(k), &breaks, true, &mut subs);
         maps.append(&mut subs);
         self.lit.subs = subs;
         self.lit.breaks = breaks;
@@ -576,3 +579,6 @@ impl LazyIntegrand for LitIntegrand<'_, '_> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests;

@@ -1,7 +1,7 @@
 //! Tests of the weight-driven quadrature and its ladder of rules.
 
 use super::*;
-use crate::quadrature::nested::{KL13, P15, P31};
+use crate::quadrature::nested::{KL13, KL25, P15, P31};
 
 /// `f = w^p` on items of different scales; no break points, but with `smooth` each item
 /// is one sub-interval between two smoothed ones (`Substitution` `left` and `right`).
@@ -142,9 +142,9 @@ fn an_interval_climbs_the_rungs_on_its_own_nodes_before_it_is_bisected() {
     assert!(run(60, 1e-13) > 31);
     // Between two smoothed ends the Lobatto ladder: `w(u) = 3u² − 2u³` makes w^p times
     // `w'(u)` a polynomial of degree 3p + 2 in u. w: L4 is exact, KL7's 5 evaluations
-    // suffice. w²: KL7 is exact, L4 is not; KL13 (6 more) confirms it. w^8 to 1e-13: past
-    // KL13 the interval is bisected, and the halves take G3/K7 (their middle end is not
-    // smoothed).
+    // suffice. w²: KL7 is exact, L4 is not; KL13 (6 more) confirms it. w^5: KL13 is exact,
+    // KL25 (12 more) confirms it. w^20 to 1e-13: past KL25 the interval is bisected, and
+    // the halves take G3/K7 (their middle end is not smoothed).
     let smooth = |p: i32, allowed: f64| {
         let (out, evals) = integrate(P31, &items, p, allowed, true);
         let e = (out.value[0] - exact(&items, p)).abs();
@@ -154,10 +154,11 @@ fn an_interval_climbs_the_rungs_on_its_own_nodes_before_it_is_bisected() {
     };
     assert_eq!(smooth(1, 1e-12), 5);
     assert_eq!(smooth(2, 1e-12), 11);
-    let (out, past) = integrate(P31, &items, 8, 1e-13, true);
-    assert!(out.err <= 1e-13 && (out.value[0] - exact(&items, 8)).abs() <= out.err + 1e-15);
+    assert_eq!(smooth(5, 1e-12), 23);
+    let (out, past) = integrate(P31, &items, 20, 1e-13, true);
+    assert!(out.err <= 1e-13 && (out.value[0] - exact(&items, 20)).abs() <= out.err + 1e-15);
     assert!(
-        past > 11 && out.intervals > 1,
+        past > 23 && out.intervals > 1,
         "{past} evaluations, {} intervals",
         out.intervals
     );
@@ -238,7 +239,7 @@ fn climbing_gives_the_bits_of_the_rung_applied_at_once() {
         ladder,
         top: P31,
         free: Ladder::free_ends(),
-        free_top: KL13,
+        free_top: KL25,
         mid: [0.5; 3],
         half_range: 0.5,
         range: 1.0,
@@ -246,7 +247,7 @@ fn climbing_gives_the_bits_of_the_rung_applied_at_once() {
     let mut values = Vec::new();
     let span = (0.25, 0.75);
     // Both ladders: the Gauss one, and the Lobatto one of an interval between smoothed ends.
-    for (free, rungs_above) in [(false, &[P15, P31][..]), (true, &[KL13][..])] {
+    for (free, rungs_above) in [(false, &[P15, P31][..]), (true, &[KL13, KL25][..])] {
         let fresh = Interval {
             free,
             ..Interval::midpoint(0, 0, [0.0; 3], 1.0, State::Fresh)
