@@ -307,4 +307,6 @@ fn golden_image_hash() {
 // P31: other nodes, other values within the bound.
 // 2026-12-17 (fourth session, later): the weighted rule smooths a piece's own ends too, so
 // every first pass takes the Lobatto rules, and their ladder goes on to KL25: other nodes.
-const GOLDEN: &str = "5094579320cf08db95203141b9366fae62c64f37902755ae0976e135e9048a87";
+// Then lists with an opaque sphere were kept to the Gauss rules and unsmoothed piece ends,
+// as before this session (L_j jumps where two opaque entries cross; tests/tests/lit.rs).
+const GOLDEN: &str = "1a404234c54abe7ad07039c6d818a984dcbffd24f8f07209327a50186459c550";

@@ -5,7 +5,7 @@
 
 use kugel_shared::image::Tile;
 use kugel_shared::render::render_tile;
-use kugel_shared::scene::{Particle, Scene};
+use kugel_shared::scene::{CameraSpec, Particle, Projection, Scene};
 use kugel_shared::settings::{Accuracy, RenderSettings};
 use kugel_shared::PreparedScene;
 
@@ -135,6 +135,78 @@ fn light_pieces_take_fewer_evaluations_than_a_full_pass_each() {
         "{} evaluations for {crossed} crossed spheres",
         got.evaluations
     );
+}
+
+/// Two opaque spheres on the way to the light, one fully crossed by the secondary rays and
+/// one just past its tangency, whose entry along the secondary ray sweeps in fast and
+/// passes the other's a hair after the tangency. There `L_j` jumps from one opaque
+/// colour to the other: no break point, and close to a sub-interval's end, where the
+/// Lobatto rules have no node (their first rule's outermost node lies 2.4e-3 of the
+/// sub-interval from the end, the crossing 3e-4). Found on the 100k mixed cloud of
+/// docs/PERFORMANCE.md, where a `reference` pixel was off by 5.8e-6 with a bound of
+/// 6.2e-7 before such lists were kept to the Gauss rules (`LazyIntegrand::continuous`,
+/// docs/PERFORMANCE-14-ENDS.md). The configuration is that pixel's sample, in the units of
+/// the prepared scene: the primary ray starts inside the translucent host.
+#[test]
+fn opaque_entries_that_cross_near_a_tangency_are_bounded() {
+    let o = [0.6593923902497566, 0.22475316139853538, 0.43281282483152156];
+    let d = [-0.4372411571557469, 0.7759912835250553, -0.45459619266139994];
+    let to_light = [0.39862710068276674, -0.29897032551207503, 0.8670139439850176];
+    let r = 3.90625e-3;
+    let eye = [o[0] - d[0], o[1] - d[1], o[2] - d[2]];
+    let camera = CameraSpec {
+        projection: Projection::Orthographic,
+        eye,
+        look_at: o,
+        up: [0.0, 0.0, 1.0],
+        fov_y_deg: 30.0,
+        view_height: Some(1e-6),
+    };
+    let sc = scene(
+        1,
+        1,
+        camera,
+        [1.0; 3],
+        vec![directional(to_light.map(|x| -x), [1.0; 3])],
+        vec![
+            particle(
+                [0.6567363427084494, 0.22734249781742027, 0.4315882688178363],
+                r,
+                [0.5, 0.6, 0.4],
+                0.4,
+            ),
+            particle(
+                [0.668511990131638, 0.22342549964276834, 0.44858936319846615],
+                r,
+                [0.2, 0.3, 0.2],
+                1.0,
+            ),
+            particle(
+                [0.6685787654953526, 0.21800632779937462, 0.4506696278359991],
+                r,
+                [0.95, 0.9, 0.9],
+                1.0,
+            ),
+        ],
+    );
+    let p = prepare(sc.clone());
+    let ray = p.world_ray(0, 0, 0, 0);
+    let (ps, lights, bg) = (&sc.particles, &sc.lights, sc.image.background);
+    let brute = brute_pixel_checked(ps, lights, ray.origin.to_array(), ray.dir.to_array(), bg, 8192, None);
+    // Far below the 5e-5 that the jump cost a `reference` sample before.
+    assert!(brute.accuracy < 1e-6, "brute force only good to {:e}", brute.accuracy);
+    for s in [RenderSettings::default(), reference()] {
+        let got = pixel(&p, &s, 0, 0);
+        let err = max_abs_diff(got.rgb, brute.rgb);
+        assert!(
+            err <= got.error + brute.accuracy,
+            "{:?}: {:?} vs brute force {:?}: error {err:e} above the bound {:e}",
+            s.accuracy,
+            got.rgb,
+            brute.rgb,
+            got.error
+        );
+    }
 }
 
 /// An opaque ball lit by a point light 1e4 away, with two overlapping spheres of radius 2

@@ -13,8 +13,8 @@
 //! (docs/MODEL.md §9.6).
 //!
 //! On a sub-interval whose both ends are smoothed (`Substitution::map` with `left` and
-//! `right`: the lit integral smooths every end, tangencies and piece ends alike, MODEL.md
-//! §6) the integrand `L_j(w(u))·w'(u)` vanishes at both ends of `[0, 1]`, because
+//! `right`: the lit integral smooths every end, tangencies and piece ends alike, where the
+//! list holds no opaque sphere, MODEL.md §6) the integrand `L_j(w(u))·w'(u)` vanishes at both ends of `[0, 1]`, because
 //! `w'(0) = w'(1) = 0`. There the driver uses a second ladder ([`Ladder::free_ends`]): the
 //! Gauss–Kronrod–Lobatto rules L4 ⊂ KL7 ⊂ KL13 of W. Gander and W. Gautschi ("Adaptive
 //! quadrature — revisited", BIT 40 (2000) 84–101) and KL25, the Kronrod extension of KL13

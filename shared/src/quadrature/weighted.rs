@@ -25,8 +25,9 @@
 //!    with G3/K7.
 //!
 //! A sub-interval whose both ends are smoothed (its integrand vanishes there; the lit
-//! integral smooths every end) climbs the Lobatto ladder ([`Ladder::free_ends`]) in steps
-//! 2 to 4 instead: L4/KL7 (5 evaluations), then KL13 (6 more) and KL25 (12 more; KL7 is
+//! integral smooths every end where the list holds no opaque sphere) and whose integrand
+//! is continuous ([`LazyIntegrand::continuous`]) climbs the Lobatto ladder
+//! ([`Ladder::free_ends`]) in steps 2 to 4 instead: L4/KL7 (5 evaluations), then KL13 (6 more) and KL25 (12 more; KL7 is
 //! the top at `preview`), then bisection into halves that take G3/K7 (docs/MODEL.md §9.8).
 //!
 //! Pieces of low weight thus take no evaluation (a piece whose worst case fits takes
@@ -61,6 +62,13 @@ pub trait LazyIntegrand {
     fn expand(&mut self, item: usize, maps: &mut Vec<Substitution>);
     /// `f_item(w)` and a bound on that value's own error (largest channel).
     fn eval(&mut self, item: usize, w: f64) -> ([f64; 3], f64);
+    /// Whether `f_item` is continuous on each sub-interval of `item` (kinks allowed). Only
+    /// then does a sub-interval whose ends are both smoothed take the Lobatto rules: their
+    /// outermost nodes keep further from the ends than P15's and P31's, and a jump close to
+    /// an end would fall between the nodes of both rules of an estimate.
+    fn continuous(&self, _item: usize) -> bool {
+        true
+    }
     /// `out[n] = self.eval(item, ws[n])` for every `n`, the same values however the
     /// integrand shares work between them (the nodes of one rule application).
     fn eval_batch(&mut self, item: usize, ws: &[f64], out: &mut [([f64; 3], f64)]) {
@@ -279,7 +287,7 @@ pub fn weighted(
                 // A whole sub-interval chooses its ladder once, by its ends.
                 let iv = match iv.state {
                     State::Fresh => Interval {
-                        free: map.left && map.right,
+                        free: map.left && map.right && f.continuous(iv.item as usize),
                         ..iv
                     },
                     _ => iv,

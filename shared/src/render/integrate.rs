@@ -456,10 +456,11 @@ fn integrate_light(
 /// The sub-intervals of a piece between the break points `breaks` (sorted, in t), in w
 /// (into `out`, cleared first), covering `[w(t_k), w(t_k+1)]` in order: an end at a break
 /// point is smoothed (`L_j` behaves like a square root there, MODEL.md §6), the piece's
-/// own ends only with `smooth_ends`. The weighted rule smooths them too: `L_j` is smooth
-/// up to a piece's end from inside, so the substitution costs it nothing there, and with
-/// both ends smoothed every sub-interval vanishes at its ends and takes the Lobatto rules
-/// (`quadrature::nested`, docs/MODEL.md §9.8).
+/// own ends only with `smooth_ends`. The weighted rule smooths them too where the list
+/// holds no opaque sphere: `L_j` is smooth up to a piece's end from inside, so the
+/// substitution costs it little there, and with both ends smoothed every sub-interval
+/// vanishes at its ends and takes the Lobatto rules (`quadrature::nested`, docs/MODEL.md
+/// §9.8).
 fn sub_intervals(map: &PieceMap<'_>, breaks: &[f64], smooth_ends: bool, out: &mut Vec<Substitution>) {
     out.clear();
     let (t_start, t_end) = (map.piece.t0, map.piece.t1);
@@ -547,11 +548,23 @@ impl LazyIntegrand for LitIntegrand<'_, '_> {
             let it = &self.items[item];
             self.walk += it.scale * (it.wb - it.wa) * self.walk_err;
         }
+        // A translucent list: `L_j` is continuous on the piece, and its own ends are smoothed
+        // too (the Lobatto rules, `LazyIntegrand::continuous`).
+        let smooth_ends = self.continuous(item);
         let mut subs = std::mem::take(&mut self.lit.subs);
-        sub_intervals(&self.map(k), &breaks, true, &mut subs);
+        sub_intervals(&self.map(k), &breaks, smooth_ends, &mut subs);
         maps.append(&mut subs);
         self.lit.subs = subs;
         self.lit.breaks = breaks;
+    }
+
+    /// `L_j` jumps where the secondary ray starts to meet an opaque sphere (at a tangency,
+    /// a break point) and also where the entries of two opaque spheres on it cross, which
+    /// is no break point. So only a list without opaque spheres makes it continuous, and a
+    /// ray without a list may meet anything.
+    fn continuous(&self, item: usize) -> bool {
+        let cands = &self.lit.pool[self.lit.slots[item] as usize];
+        cands.list().is_some() && !cands.opaque()
     }
 
     fn eval(&mut self, item: usize, w: f64) -> ([f64; 3], f64) {
