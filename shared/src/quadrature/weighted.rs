@@ -27,8 +27,9 @@
 //! A sub-interval whose both ends are smoothed (its integrand vanishes there; the lit
 //! integral smooths every end where the list holds no opaque sphere) and whose integrand
 //! is continuous ([`LazyIntegrand::continuous`]) climbs the Lobatto ladder
-//! ([`Ladder::free_ends`]) in steps 2 to 4 instead: L4/KL7 (5 evaluations), then KL13 (6 more) and KL25 (12 more; KL7 is
-//! the top at `preview`), then bisection into halves that take G3/K7 (docs/MODEL.md §9.8).
+//! ([`Ladder::free_ends`]) in steps 2 to 4 instead: L4/KL7 (5 evaluations), then KL13
+//! (6 more) and KL25 (12 more; KL7 is the top at `preview`), then bisection into halves
+//! that take G3/K7 (docs/MODEL.md §9.8).
 //!
 //! Pieces of low weight thus take no evaluation (a piece whose worst case fits takes
 //! none), pieces of moderate weight one pass over the sub-intervals that matter, heavy
@@ -123,7 +124,8 @@ struct Interval {
     /// The largest error bound among those values.
     worst: f64,
     /// On the Lobatto ladder ([`Ladder::free_ends`]): a whole sub-interval whose both ends
-    /// are smoothed break points, where the integrand vanishes. Otherwise on the Gauss one.
+    /// are smoothed, where the integrand vanishes, and whose integrand is continuous.
+    /// Otherwise on the Gauss one.
     free: bool,
 }
 
@@ -272,8 +274,8 @@ pub fn weighted(
         }
         let iv = s.intervals[top.idx as usize];
         let scale = items[iv.item as usize].scale;
-        // Every interval starts with G3/K7, or L4/KL7 between two smoothed break points
-        // (rung K7 of either ladder); one that did not settle climbs on at the cost of the
+        // Every interval starts with G3/K7, or L4/KL7 between two smoothed ends of a
+        // continuous integrand (rung K7 of either ladder); one that did not settle climbs on at the cost of the
         // added nodes alone (K7 then P15 is the 15 evaluations of G7/K15), up to the top
         // rung of its ladder.
         let climb_to = match iv.state {
