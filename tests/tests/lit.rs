@@ -190,22 +190,9 @@ fn opaque_entries_that_cross_near_a_tangency_are_bounded() {
         ],
     );
     let p = prepare(sc.clone());
-    let ray = p.world_ray(0, 0, 0, 0);
-    let (ps, lights, bg) = (&sc.particles, &sc.lights, sc.image.background);
-    let brute = brute_pixel_checked(ps, lights, ray.origin.to_array(), ray.dir.to_array(), bg, 8192, None);
-    // Far below the 5e-5 that the jump cost a `reference` sample before.
-    assert!(brute.accuracy < 1e-6, "brute force only good to {:e}", brute.accuracy);
+    // The brute force good to 1e-6, far below the 5e-5 that the jump cost a sample.
     for s in [RenderSettings::default(), reference()] {
-        let got = pixel(&p, &s, 0, 0);
-        let err = max_abs_diff(got.rgb, brute.rgb);
-        assert!(
-            err <= got.error + brute.accuracy,
-            "{:?}: {:?} vs brute force {:?}: error {err:e} above the bound {:e}",
-            s.accuracy,
-            got.rgb,
-            brute.rgb,
-            got.error
-        );
+        check_every_pixel(&sc, &p, &s, 8192, 1e-6);
     }
 }
 

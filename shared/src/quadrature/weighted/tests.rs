@@ -5,11 +5,13 @@ use crate::quadrature::nested::{KL13, KL25, P15, P31};
 
 /// `f = w^p` on items of different scales; no break points, but with `smooth` each item
 /// is one sub-interval between two smoothed ones (`Substitution` `left` and `right`).
+/// `jumps`: it says it is not continuous (`LazyIntegrand::continuous`).
 struct Poly {
     items: Vec<Item>,
     p: i32,
     evals: u32,
     smooth: bool,
+    jumps: bool,
 }
 
 impl LazyIntegrand for Poly {
@@ -22,6 +24,9 @@ impl LazyIntegrand for Poly {
             right: self.smooth,
         });
     }
+    fn continuous(&self, _item: usize) -> bool {
+        !self.jumps
+    }
     fn eval(&mut self, _item: usize, w: f64) -> ([f64; 3], f64) {
         self.evals += 1;
         let v = w.powi(self.p);
@@ -32,16 +37,17 @@ impl LazyIntegrand for Poly {
 /// `Σ scale·∫ w^p` over `items` (values in [0, 1]), climbing up to `top_rung`: the
 /// outcome and the evaluations it spent.
 fn integrate_poly(top_rung: usize, items: &[Item], p: i32, allowed: f64) -> (Outcome, u32) {
-    integrate(top_rung, items, p, allowed, false)
+    integrate(top_rung, items, p, allowed, (false, false))
 }
 
-/// [`integrate_poly`], with `smooth` items on the Lobatto ladder.
-fn integrate(top_rung: usize, items: &[Item], p: i32, allowed: f64, smooth: bool) -> (Outcome, u32) {
+/// [`integrate_poly`], with `smooth` items (on the Lobatto ladder unless `jumps`).
+fn integrate(top_rung: usize, items: &[Item], p: i32, allowed: f64, (smooth, jumps): (bool, bool)) -> (Outcome, u32) {
     let mut f = Poly {
         items: items.to_vec(),
         p,
         evals: 0,
         smooth,
+        jumps,
     };
     let out = weighted(
         Ladder::shared(),
@@ -65,6 +71,7 @@ fn single(wa: f64, wb: f64, p: i32) -> (Vec<Item>, Poly) {
         p,
         evals: 0,
         smooth: false,
+        jumps: false,
     };
     (items, f)
 }
@@ -124,13 +131,15 @@ fn an_interval_climbs_the_rungs_on_its_own_nodes_before_it_is_bisected() {
         wa: 0.0,
         wb: 1.0,
     }];
-    let run = |p: i32, allowed: f64| {
-        let (out, evals) = integrate_poly(P31, &items, p, allowed);
+    // `kind`: (smooth, jumps) as `integrate` takes them.
+    let climb = |p: i32, allowed: f64, kind: (bool, bool)| {
+        let (out, evals) = integrate(P31, &items, p, allowed, kind);
         let e = (out.value[0] - exact(&items, p)).abs();
-        assert!(e <= out.err + 1e-15, "w^{p}: error {e} > bound {}", out.err);
-        assert!(out.err <= allowed, "w^{p}: bound {} above {allowed}", out.err);
+        assert!(e <= out.err + 1e-15, "{kind:?} w^{p}: error {e} > bound {}", out.err);
+        assert!(out.err <= allowed, "{kind:?} w^{p}: bound {} above {allowed}", out.err);
         evals
     };
+    let run = |p: i32, allowed: f64| climb(p, allowed, (false, false));
     // w^5: G3 is exact, so |K7 − G3| vanishes and K7's 7 evaluations suffice.
     assert_eq!(run(5, 1e-12), 7);
     // w^11: K7 is exact but G3 is not; P15 then agrees with K7 (8 more, 15 in all:
@@ -145,17 +154,14 @@ fn an_interval_climbs_the_rungs_on_its_own_nodes_before_it_is_bisected() {
     // suffice. w²: KL7 is exact, L4 is not; KL13 (6 more) confirms it. w^5: KL13 is exact,
     // KL25 (12 more) confirms it. w^20 to 1e-13: past KL25 the interval is bisected, and
     // the halves take G3/K7 (their middle end is not smoothed).
-    let smooth = |p: i32, allowed: f64| {
-        let (out, evals) = integrate(P31, &items, p, allowed, true);
-        let e = (out.value[0] - exact(&items, p)).abs();
-        assert!(e <= out.err + 1e-15, "smooth w^{p}: error {e} > bound {}", out.err);
-        assert!(out.err <= allowed, "smooth w^{p}: bound {} above {allowed}", out.err);
-        evals
-    };
+    let smooth = |p: i32, allowed: f64| climb(p, allowed, (true, false));
     assert_eq!(smooth(1, 1e-12), 5);
     assert_eq!(smooth(2, 1e-12), 11);
     assert_eq!(smooth(5, 1e-12), 23);
-    let (out, past) = integrate(P31, &items, 20, 1e-13, true);
+    // An integrand that may jump keeps the Gauss ladder between smoothed ends: w (degree 5
+    // in u) takes G3/K7's 7 evaluations, where the Lobatto rules took 5.
+    assert_eq!(climb(1, 1e-12, (true, true)), 7);
+    let (out, past) = integrate(P31, &items, 20, 1e-13, (true, false));
     assert!(out.err <= 1e-13 && (out.value[0] - exact(&items, 20)).abs() <= out.err + 1e-15);
     assert!(
         past > 23 && out.intervals > 1,
@@ -163,7 +169,7 @@ fn an_interval_climbs_the_rungs_on_its_own_nodes_before_it_is_bisected() {
         out.intervals
     );
     // At `preview` the Lobatto ladder stops at KL7 too: w² is bisected.
-    let (out, evals) = integrate(K7, &items, 2, 1e-12, true);
+    let (out, evals) = integrate(K7, &items, 2, 1e-12, (true, false));
     assert!(out.err <= 1e-12);
     assert!(evals > 5 && (evals - 5) % 7 == 0, "{evals} evaluations");
     // Stopping at K7 (`preview`), w^11 is bisected instead: two G3/K7 halves.
@@ -190,6 +196,7 @@ fn compacting_the_kept_values_changes_nothing() {
             p: 60,
             evals: 0,
             smooth,
+            jumps: false,
         };
         let mut s = WeightedScratch {
             compact_at,
