@@ -14,8 +14,8 @@
 //!
 //! On a sub-interval whose both ends are smoothed (`Substitution::map` with `left` and
 //! `right`: the lit integral smooths every end, tangencies and piece ends alike, where the
-//! list holds no opaque sphere, MODEL.md §6) the integrand `L_j(w(u))·w'(u)` vanishes at both ends of `[0, 1]`, because
-//! `w'(0) = w'(1) = 0`. There the driver uses a second ladder ([`Ladder::free_ends`]): the
+//! list holds no opaque sphere, MODEL.md §6) the integrand `L_j(w(u))·w'(u)` vanishes at
+//! both ends of `[0, 1]`, because `w'(0) = w'(1) = 0`. There the driver uses a second ladder ([`Ladder::free_ends`]): the
 //! Gauss–Kronrod–Lobatto rules L4 ⊂ KL7 ⊂ KL13 of W. Gander and W. Gautschi ("Adaptive
 //! quadrature — revisited", BIT 40 (2000) 84–101) and KL25, the Kronrod extension of KL13
 //! (computed for this file), exact for polynomials of degree 5, 9, 19 and 37, all weights
@@ -74,8 +74,8 @@ const P31_HALF: [(f64, f64); 16] = [
 /// `n + 1` orthogonal to every lower one under the weight of the level's node polynomial,
 /// the ends included; the weights as the interpolatory rule on all nodes) and checked by
 /// the unit tests. KL25's 12 added nodes are real, inside `(−1, 1)`, and all its weights
-/// positive. The end
-/// weights, left out, are 1/6, 11/210 and 0.015827191973480183.
+/// positive. The end weights left out are 1/6, 11/210, 0.015827191973480183 (KL13) and
+/// 0.004787006574912509 (KL25).
 const L4_HALF: [(f64, f64); 1] = [(0.447_213_595_499_957_939_281_834_7, 0.833_333_333_333_333_333_333_333_3)];
 const KL7_HALF: [(f64, f64); 3] = [
     (0.816_496_580_927_726_032_732_428, 0.293_877_551_020_408_163_265_306_1),
@@ -209,15 +209,7 @@ fn symmetric(half: &[(f64, f64)], below: Option<&Level>) -> Level {
     match below {
         Some(b) => patterson(b, half),
         None => {
-            let mut all = Vec::new();
-            for &(x, w) in half {
-                all.push((0.5 * (1.0 - x), 0.5 * w));
-            }
-            for &(x, w) in half.iter().rev() {
-                if x > 0.0 {
-                    all.push((0.5 * (1.0 + x), 0.5 * w));
-                }
-            }
+            let all = whole_rule(half);
             Level {
                 nodes: all.iter().map(|p| p.0).collect(),
                 weights: all.iter().map(|p| p.1).collect(),
@@ -227,18 +219,27 @@ fn symmetric(half: &[(f64, f64)], below: Option<&Level>) -> Level {
     }
 }
 
+/// The whole rule on `[0, 1]` of a symmetric rule's non-negative half on `[-1, 1]` (`x`
+/// descending, the centre `x = 0` last where the rule has one), as
+/// `KronrodPair::from_half` maps it: node and weight.
+fn whole_rule(half: &[(f64, f64)]) -> Vec<(f64, f64)> {
+    let mut all = Vec::with_capacity(2 * half.len());
+    for &(x, w) in half {
+        all.push((0.5 * (1.0 - x), 0.5 * w));
+    }
+    for &(x, w) in half.iter().rev() {
+        if x > 0.0 {
+            all.push((0.5 * (1.0 + x), 0.5 * w));
+        }
+    }
+    all
+}
+
 /// The Patterson level of `half` (a symmetric rule's non-negative half on `[-1, 1]`) on
 /// `[0, 1]` above `below`, whose nodes it contains: those first, in their order, then the
 /// added ones.
 fn patterson(below: &Level, half: &[(f64, f64)]) -> Level {
-    // The whole rule on [0, 1], as `KronrodPair::from_half` maps it.
-    let mut all = Vec::with_capacity(2 * half.len() - 1);
-    for &(x, w) in half {
-        all.push((0.5 * (1.0 - x), 0.5 * w));
-    }
-    for &(x, w) in half[..half.len() - 1].iter().rev() {
-        all.push((0.5 * (1.0 + x), 0.5 * w));
-    }
+    let all = whole_rule(half);
     let mut nodes = below.nodes.clone();
     nodes.extend(all.iter().map(|p| p.0).filter(|u| !below.nodes.contains(u)));
     assert_eq!(nodes.len(), all.len(), "a Patterson level contains the level below it");

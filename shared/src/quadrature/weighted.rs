@@ -199,8 +199,9 @@ pub struct WeightedScratch {
 }
 
 impl WeightedScratch {
-    /// Keep only the values of the intervals that may still climb (below `top_rung`), in
-    /// their order; the values themselves are moved, not recomputed, so nothing changes.
+    /// Keep only the values of the intervals that may still climb (below their ladder's top
+    /// rung), in their order; the values themselves are moved, not recomputed, so nothing
+    /// changes.
     fn compact(&mut self, rungs: &Rungs<'_>) {
         self.spare.clear();
         for iv in &mut self.intervals {
@@ -226,7 +227,8 @@ fn midpoint(width: f64, mid: &[f64; 3], half_range: f64) -> ([f64; 3], f64) {
 
 /// `Σ_items scale · ∫ f dw` within `allowed` where the budget reaches (module docs).
 /// `lo`/`hi` bound `f` per channel; `range = max_c (hi_c − lo_c)`. `top_rung` is the
-/// highest rung of `ladder` an interval climbs before it is bisected (at least K7).
+/// highest rung of `ladder` an interval climbs before it is bisected (at least K7); on the
+/// Lobatto ladder ([`Ladder::free_ends`]) that is KL25, or KL7 where `top_rung` is K7.
 #[allow(clippy::too_many_arguments)]
 pub fn weighted(
     ladder: &Ladder,
@@ -246,11 +248,10 @@ pub fn weighted(
     s.heap.clear();
     s.values.clear();
     let top_rung = top_rung.clamp(K7, ladder.top());
-    let free = Ladder::free_ends();
     let rungs = Rungs {
         ladder,
         top: top_rung,
-        free,
+        free: Ladder::free_ends(),
         free_top: if top_rung > K7 { KL25 } else { K7 },
         mid,
         half_range,
