@@ -309,4 +309,7 @@ fn golden_image_hash() {
 // every first pass takes the Lobatto rules, and their ladder goes on to KL25: other nodes.
 // Then lists with an opaque sphere were kept to the Gauss rules and unsmoothed piece ends,
 // as before this session (L_j jumps where two opaque entries cross; tests/tests/lit.rs).
-const GOLDEN: &str = "1a404234c54abe7ad07039c6d818a984dcbffd24f8f07209327a50186459c550";
+// 2026-12-17 (fifth session): the Lobatto ladder starts with S3/L4 (3 evaluations) below
+// KL7, except where a sub-interval is heavy (quadrature::weighted::HEAVY_SHARE), and KL7's
+// sum runs over its nodes in a new order (S3's first): other values within the bound.
+const GOLDEN: &str = "d2d01aaed07a8a330fea339d9e1f8047e3ac685be0a5ba10305d22566e171bb5";

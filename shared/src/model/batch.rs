@@ -73,18 +73,13 @@ impl SourceScene<'_> {
             if live == 0 {
                 continue;
             }
-            // The rays' origins and directions by coordinate, every lane filled (the
-            // unused ones with the first ray), so that the first half of the chord test
-            // runs over all lanes at once.
-            let lanes = Lanes::new(&rays[..live]);
+            // Four lanes where they suffice (the first rung of the Lobatto ladder sends 3
+            // rays, its climb 2): the same operations per lane, so the same bits.
             let rays = &mut rays[..live];
-            for &i in ids {
-                let sp = &self.spheres[i as usize];
-                let (b, l2) = lanes.closest_approach(sp.center);
-                for (n, (r, c)) in rays.iter_mut().zip(chords.iter_mut()).enumerate() {
-                    let hit = chord_hit_from(b[n], l2[n], sp.radius, r.lam0);
-                    record_hit(sp, i, hit, (0.0, r.d), c, &mut r.g);
-                }
+            if live <= 4 {
+                self.collect::<4>(ids, rays, &mut chords);
+            } else {
+                self.collect::<BATCH_MAX>(ids, rays, &mut chords);
             }
             for (r, c) in rays.iter().zip(chords.iter_mut()) {
                 std::mem::swap(&mut s.chords, c);
@@ -93,6 +88,25 @@ impl SourceScene<'_> {
             }
         }
         s.batch = chords;
+    }
+}
+
+impl SourceScene<'_> {
+    /// The chords of every candidate `ids` on each of `rays` (at most `N`), into
+    /// `chords[n]`: the rays' origins and directions by coordinate in `N` lanes, every
+    /// lane filled (the unused ones with the first ray), so that the first half of the
+    /// chord test runs over all lanes at once.
+    #[inline(always)]
+    fn collect<const N: usize>(&self, ids: &[u32], rays: &mut [Ray], chords: &mut [Vec<Chord>]) {
+        let lanes = Lanes::<N>::new(rays);
+        for &i in ids {
+            let sp = &self.spheres[i as usize];
+            let (b, l2) = lanes.closest_approach(sp.center);
+            for (n, (r, c)) in rays.iter_mut().zip(chords.iter_mut()).enumerate() {
+                let hit = chord_hit_from(b[n], l2[n], sp.radius, r.lam0);
+                record_hit(sp, i, hit, (0.0, r.d), c, &mut r.g);
+            }
+        }
     }
 }
 
@@ -108,20 +122,21 @@ struct Ray {
     node: usize,
 }
 
-/// A batch's origins `x` and directions `l` by coordinate, [`BATCH_MAX`] lanes.
-struct Lanes {
-    x: [[f64; BATCH_MAX]; 3],
-    l: [[f64; BATCH_MAX]; 3],
+/// A batch's origins `x` and directions `l` by coordinate, `N` lanes.
+struct Lanes<const N: usize> {
+    x: [[f64; N]; 3],
+    l: [[f64; N]; 3],
 }
 
-impl Lanes {
-    /// The lanes of `rays` (at least one).
-    fn new(rays: &[Ray]) -> Lanes {
+impl<const N: usize> Lanes<N> {
+    /// The lanes of `rays` (at least one, at most `N`).
+    fn new(rays: &[Ray]) -> Lanes<N> {
+        debug_assert!(!rays.is_empty() && rays.len() <= N);
         let mut lanes = Lanes {
-            x: [[0.0; BATCH_MAX]; 3],
-            l: [[0.0; BATCH_MAX]; 3],
+            x: [[0.0; N]; 3],
+            l: [[0.0; N]; 3],
         };
-        for n in 0..BATCH_MAX {
+        for n in 0..N {
             let r = rays.get(n).unwrap_or(&rays[0]);
             for (c, (x, l)) in r.x.to_array().into_iter().zip(r.l.to_array()).enumerate() {
                 lanes.x[c][n] = x;
@@ -135,9 +150,9 @@ impl Lanes {
     /// [`crate::geometry::chord_hit`], operation for operation as it computes them (glam's
     /// `dot` sums left to right), so the rest gives the same bits.
     #[inline(always)]
-    fn closest_approach(&self, m: DVec3) -> ([f64; BATCH_MAX], [f64; BATCH_MAX]) {
-        let (mut b, mut l2) = ([0.0; BATCH_MAX], [0.0; BATCH_MAX]);
-        for n in 0..BATCH_MAX {
+    fn closest_approach(&self, m: DVec3) -> ([f64; N], [f64; N]) {
+        let (mut b, mut l2) = ([0.0; N], [0.0; N]);
+        for n in 0..N {
             let (fx, fy, fz) = (self.x[0][n] - m.x, self.x[1][n] - m.y, self.x[2][n] - m.z);
             let (lx, ly, lz) = (self.l[0][n], self.l[1][n], self.l[2][n]);
             let bn = fx * lx + fy * ly + fz * lz;
@@ -177,7 +192,7 @@ mod tests {
             .collect()
     }
 
-    /// Batches of every size a rule sends (and longer ones, in parts) give each ray's
+    /// Batches of every size a rule sends (and longer ones, in parts; four lanes and eight) give each ray's
     /// value and bound bit for bit as one ray at a time does: listed rays, lists with an
     /// opaque sphere, rays that walk the tree, and a ray from the point light itself.
     #[test]
@@ -200,7 +215,7 @@ mod tests {
             for case in 0..240 {
                 let a = DVec3::new(next() * 3.0 - 1.5, next() * 3.0 - 1.5, next() * 3.0 - 1.5);
                 let b = a + DVec3::new(next() - 0.5, next() - 0.5, next() - 0.5) * 0.3;
-                let n = [1, 2, 7, 8, 11, 16, 31][case % 7];
+                let n = [1, 2, 3, 4, 5, 7, 8, 11, 16, 31][case % 10];
                 let mut xs: Vec<DVec3> = (0..n).map(|k| a + (b - a) * ((k as f64 + 0.5) / n as f64)).collect();
                 let lams: Vec<f64> = (0..n).map(|k| 1e-15 * k as f64).collect();
                 if case % 11 == 3 {

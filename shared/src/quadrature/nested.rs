@@ -15,14 +15,20 @@
 //! On a sub-interval whose both ends are smoothed (`Substitution::map` with `left` and
 //! `right`: the lit integral smooths every end, tangencies and piece ends alike, where the
 //! list holds no opaque sphere, MODEL.md §6) the integrand `L_j(w(u))·w'(u)` vanishes at
-//! both ends of `[0, 1]`, because `w'(0) = w'(1) = 0`. There the driver uses a second ladder ([`Ladder::free_ends`]): the
-//! Gauss–Kronrod–Lobatto rules L4 ⊂ KL7 ⊂ KL13 of W. Gander and W. Gautschi ("Adaptive
-//! quadrature — revisited", BIT 40 (2000) 84–101) and KL25, the Kronrod extension of KL13
-//! (computed for this file), exact for polynomials of degree 5, 9, 19 and 37, all weights
-//! positive. Their end nodes carry a zero value, so they are left out, and the rules cost
-//! 2, 5, 11 and 23 evaluations where G3, K7, P15 and P31 cost 3, 7, 15 and 31
-//! (docs/PERFORMANCE-14-ENDS.md). Rung `K7` is the first rule on both ladders, its
-//! estimate `KRONROD_SAFETY · |KL7 − L4|`.
+//! both ends of `[0, 1]`, because `w'(0) = w'(1) = 0`. There the driver uses a second
+//! ladder ([`Ladder::free_ends`]): Simpson's rule S3 ⊂ L4' ⊂ KL7 ⊂ KL13 ⊂ KL25. L4, KL7
+//! and KL13 are the Gauss–Kronrod–Lobatto rules of W. Gander and W. Gautschi ("Adaptive
+//! quadrature — revisited", BIT 40 (2000) 84–101), KL25 the Kronrod extension of KL13
+//! (computed for this file); L4' is L4 with the centre node that S3 and KL7 share, at
+//! weight 0. They are exact for polynomials of degree 3, 5, 9, 19 and 37, no weight
+//! negative. Their end nodes carry a zero value, so they are left out, and the rules cost
+//! 1, 3, 5, 11 and 23 evaluations where G3, K7, P15 and P31 cost 3, 7, 15 and 31
+//! (docs/PERFORMANCE-14-ENDS.md). Rung `K7` is the first rule on both ladders: on this one
+//! L4', its estimate `KRONROD_SAFETY · |L4 − S3|`, and a climb to KL7 costs the 2 nodes L4'
+//! lacks, so an interval that needs KL7 pays its 5 evaluations, as it did when KL7 was the
+//! first rule. (Simpson's rule is exact for `L_j` linear, the integrand `L_j·w'` then a
+//! cubic: it is no crude partner, as the midpoint rule G1 was for G3.) An interval heavy
+//! enough that L4 would hardly ever settle it starts at KL7 (`quadrature::weighted`).
 //!
 //! The Patterson tables below are the non-negative halves on `[-1, 1]`, computed for this
 //! file with 80-digit arithmetic (the Stieltjes polynomial of each level as the
@@ -146,11 +152,15 @@ pub const G3: usize = 0;
 pub const K7: usize = 1;
 pub const P15: usize = 2;
 pub const P31: usize = 3;
-/// The rungs of [`Ladder::free_ends`]: L4 is the estimate's partner of KL7 (rung `K7`, the
-/// first rule), then KL13 and KL25, the top.
-pub const L4: usize = 0;
-pub const KL13: usize = 2;
-pub const KL25: usize = 3;
+/// The rungs of [`Ladder::free_ends`]: S3 is the estimate's partner of L4 (rung `K7`, the
+/// first rule of an interval of moderate weight), then KL7, KL13 and KL25, the top.
+pub const S3: usize = 0;
+pub const L4: usize = 1;
+pub const KL7: usize = 2;
+pub const KL13: usize = 3;
+pub const KL25: usize = 4;
+// A fresh interval takes rung `K7` of its ladder: L4 on this one.
+const _: () = assert!(L4 == K7);
 
 impl Ladder {
     /// Built once for the whole process: the lit integral asks for it on every primary
@@ -183,16 +193,31 @@ impl Ladder {
     }
 
     /// The Lobatto ladder for intervals whose integrand vanishes at both ends (their end
-    /// nodes left out): `levels[0]` L4, then KL7, KL13 and KL25.
+    /// nodes left out): `levels[S3]` Simpson's rule, then L4 (with S3's node), KL7, KL13
+    /// and KL25.
     pub fn free_ends() -> &'static Ladder {
         static RULES: std::sync::OnceLock<Ladder> = std::sync::OnceLock::new();
         RULES.get_or_init(|| {
+            // Simpson's rule, its ends left out: 1/6, 4/6, 1/6 on [0, 1].
+            let s3 = Level {
+                nodes: vec![0.5],
+                weights: vec![4.0 / 6.0],
+                below: vec![],
+            };
+            // L4 with S3's node kept, at weight 0 (L4 is the interpolatory rule on these
+            // nodes and the ends: its weight there vanishes), so that KL7, which holds both,
+            // is one climb above.
             let l4 = symmetric(&L4_HALF, None);
+            let l4 = Level {
+                nodes: [&s3.nodes[..], &l4.nodes].concat(),
+                weights: [&[0.0][..], &l4.weights].concat(),
+                below: vec![0],
+            };
             let k7 = symmetric(&KL7_HALF, Some(&l4));
             let k13 = symmetric(&KL13_HALF, Some(&k7));
             let k25 = symmetric(&KL25_HALF, Some(&k13));
             Ladder {
-                levels: vec![l4, k7, k13, k25],
+                levels: vec![s3, l4, k7, k13, k25],
             }
         })
     }
@@ -320,11 +345,13 @@ mod tests {
         let r = Ladder::free_ends();
         assert_eq!(
             r.levels.iter().map(|l| l.nodes.len()).collect::<Vec<_>>(),
-            [2, 5, 11, 23]
+            [1, 3, 5, 11, 23]
         );
-        assert_eq!(r.top(), KL25);
-        // The end weights left out, on [-1, 1]: 1/6, 11/210, KL13's and KL25's.
+        assert_eq!((r.top(), r.levels[S3].nodes[0]), (KL25, 0.5));
+        // The end weights left out, on [-1, 1]: Simpson's 1/3, 1/6 (L4's, whose centre
+        // weight is 0), 11/210, KL13's and KL25's.
         let ends = [
+            1.0 / 3.0,
             1.0 / 6.0,
             11.0 / 210.0,
             0.015_827_191_973_480_183,
@@ -334,9 +361,12 @@ mod tests {
             let sum: f64 = r.levels[l].weights.iter().sum();
             assert!((sum + end - 1.0).abs() < 1e-15, "level {l}: weights sum to {sum}");
         }
-        for (l, degree) in [5, 9, 19, 37].into_iter().enumerate() {
+        assert_eq!(r.levels[L4].weights[0], 0.0, "L4 has no weight at the centre");
+        for (l, degree) in [3, 5, 9, 19, 37].into_iter().enumerate() {
             let lv = &r.levels[l];
-            assert!(lv.weights.iter().all(|&x| x > 0.0), "positive weights (MODEL.md §5)");
+            // No weight negative (MODEL.md §5); only L4's centre weight is 0.
+            assert!(lv.weights.iter().all(|&x| x >= 0.0), "level {l}: a negative weight");
+            assert!(lv.weights.iter().filter(|&&x| x == 0.0).count() == (l == L4) as usize);
             // g of degree p + 2 ≤ degree is integrated exactly, one degree more is not.
             for p in 0..=degree - 2 {
                 let e = free_error(lv, p);
@@ -347,8 +377,9 @@ mod tests {
             if l < KL25 {
                 assert!(beyond > 1e-17, "level {l}: degree {} off by only {beyond}", degree + 1);
             }
-            if l > L4 {
+            if l > S3 {
                 let down = &r.levels[l - 1];
+                assert_eq!(lv.below.len(), down.nodes.len());
                 for (j, &at) in lv.below.iter().enumerate() {
                     assert_eq!(lv.nodes[at], down.nodes[j], "level {l} keeps node {j} of the one below");
                 }

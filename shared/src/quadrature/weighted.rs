@@ -27,9 +27,10 @@
 //! A sub-interval whose both ends are smoothed (its integrand vanishes there; the lit
 //! integral smooths every end where the list holds no opaque sphere) and whose integrand
 //! is continuous ([`LazyIntegrand::continuous`]) climbs the Lobatto ladder
-//! ([`Ladder::free_ends`]) in steps 2 to 4 instead: L4/KL7 (5 evaluations), then KL13
-//! (6 more) and KL25 (12 more; KL7 is the top at `preview`), then bisection into halves
-//! that take G3/K7 (docs/MODEL.md §9.8).
+//! ([`Ladder::free_ends`]) in steps 2 to 4 instead: S3/L4 (3 evaluations), then KL7 (2
+//! more), KL13 (6 more) and KL25 (12 more; KL7 is the top at `preview`), then bisection
+//! into halves that take G3/K7 (docs/MODEL.md §9.8). One whose midpoint bound is above
+//! [`HEAVY_SHARE`] times the allowance starts at KL7 (5 evaluations).
 //!
 //! Pieces of low weight thus take no evaluation (a piece whose worst case fits takes
 //! none), pieces of moderate weight one pass over the sub-intervals that matter, heavy
@@ -45,7 +46,7 @@
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 
-use super::nested::{Ladder, K7, KL25};
+use super::nested::{Ladder, K7, KL25, KL7};
 use super::{Substitution, KRONROD_SAFETY};
 
 /// One term of the sum: `scale · ∫_{wa}^{wb} f_item(w) dw`.
@@ -179,6 +180,14 @@ impl PartialOrd for Key {
     }
 }
 
+/// A fresh sub-interval on the Lobatto ladder whose midpoint bound (scaled) is above this
+/// many times the ray's whole allowance starts at KL7 instead of L4: so heavy a piece is
+/// hardly ever settled by L4, and KL7 in one batch costs less than L4 and then the climb
+/// (the same 5 evaluations in two batches). Measured (docs/PERFORMANCE-14-ENDS.md): 1, 3,
+/// 10, 30, 100 and never; 10 took the fewest instructions on the protein and the 100k
+/// cloud alike.
+const HEAVY_SHARE: f64 = 10.0;
+
 /// The node values kept for climbing are compacted once there are more than this many
 /// (2 MiB): a climb leaves the values of the rung below behind, and only intervals that
 /// may still climb need theirs. Without it a ray near [`MAX_INTERVALS`] would keep some
@@ -252,7 +261,7 @@ pub fn weighted(
         ladder,
         top: top_rung,
         free: Ladder::free_ends(),
-        free_top: if top_rung > K7 { KL25 } else { K7 },
+        free_top: if top_rung > K7 { KL25 } else { KL7 },
         mid,
         half_range,
         range,
@@ -275,10 +284,10 @@ pub fn weighted(
         }
         let iv = s.intervals[top.idx as usize];
         let scale = items[iv.item as usize].scale;
-        // Every interval starts with G3/K7, or L4/KL7 between two smoothed ends of a
-        // continuous integrand (rung K7 of either ladder); one that did not settle climbs on at the cost of the
-        // added nodes alone (K7 then P15 is the 15 evaluations of G7/K15), up to the top
-        // rung of its ladder.
+        // Every interval starts with G3/K7, or between two smoothed ends of a continuous
+        // integrand with S3/L4 (rung K7 of either ladder; KL7 where it is heavy); one that
+        // did not settle climbs on at the cost of the added nodes alone (K7 then P15 is the
+        // 15 evaluations of G7/K15), up to the top rung of its ladder.
         let climb_to = match iv.state {
             State::Fresh => Some((K7, false)),
             State::Tried if (iv.level as usize) < rungs.ladder(iv.free).1 => Some((iv.level as usize + 1, true)),
@@ -287,13 +296,15 @@ pub fn weighted(
         match (iv.state, climb_to) {
             (_, Some((rung, reuse))) => {
                 let map = &s.maps[iv.map as usize];
-                // A whole sub-interval chooses its ladder once, by its ends.
-                let iv = match iv.state {
-                    State::Fresh => Interval {
-                        free: map.left && map.right && f.continuous(iv.item as usize),
-                        ..iv
-                    },
-                    _ => iv,
+                // A whole sub-interval chooses its ladder once, by its ends, and on the
+                // Lobatto one its first rung by its weight.
+                let (iv, rung) = match iv.state {
+                    State::Fresh => {
+                        let free = map.left && map.right && f.continuous(iv.item as usize);
+                        let heavy = free && top.err > HEAVY_SHARE * allowed;
+                        (Interval { free, ..iv }, if heavy { KL7 } else { rung })
+                    }
+                    _ => (iv, rung),
                 };
                 let new = rungs.climb(rung, map, &iv, (iv.ua, iv.ub), reuse, f, &mut s.values);
                 s.intervals[top.idx as usize] = new;

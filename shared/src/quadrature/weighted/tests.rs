@@ -1,17 +1,20 @@
 //! Tests of the weight-driven quadrature and its ladder of rules.
 
 use super::*;
-use crate::quadrature::nested::{KL13, KL25, P15, P31};
+use crate::quadrature::nested::{KL13, KL25, KL7, P15, P31};
 
 /// `f = w^p` on items of different scales; no break points, but with `smooth` each item
 /// is one sub-interval between two smoothed ones (`Substitution` `left` and `right`).
-/// `jumps`: it says it is not continuous (`LazyIntegrand::continuous`).
+/// `jumps`: it says it is not continuous (`LazyIntegrand::continuous`). `batches`: the
+/// size of every batch of nodes evaluated, in order.
+#[derive(Default)]
 struct Poly {
     items: Vec<Item>,
     p: i32,
     evals: u32,
     smooth: bool,
     jumps: bool,
+    batches: Vec<usize>,
 }
 
 impl LazyIntegrand for Poly {
@@ -32,6 +35,12 @@ impl LazyIntegrand for Poly {
         let v = w.powi(self.p);
         ([v, v, v], 0.0)
     }
+    fn eval_batch(&mut self, item: usize, ws: &[f64], out: &mut [([f64; 3], f64)]) {
+        self.batches.push(ws.len());
+        for (o, &w) in out.iter_mut().zip(ws) {
+            *o = self.eval(item, w);
+        }
+    }
 }
 
 /// `Σ scale·∫ w^p` over `items` (values in [0, 1]), climbing up to `top_rung`: the
@@ -41,13 +50,25 @@ fn integrate_poly(top_rung: usize, items: &[Item], p: i32, allowed: f64) -> (Out
 }
 
 /// [`integrate_poly`], with `smooth` items (on the Lobatto ladder unless `jumps`).
-fn integrate(top_rung: usize, items: &[Item], p: i32, allowed: f64, (smooth, jumps): (bool, bool)) -> (Outcome, u32) {
+fn integrate(top_rung: usize, items: &[Item], p: i32, allowed: f64, kind: (bool, bool)) -> (Outcome, u32) {
+    let (out, f) = integrate_batches(top_rung, items, p, allowed, kind);
+    (out, f.evals)
+}
+
+/// [`integrate`], with the integrand's record of its batches.
+fn integrate_batches(
+    top_rung: usize,
+    items: &[Item],
+    p: i32,
+    allowed: f64,
+    (smooth, jumps): (bool, bool),
+) -> (Outcome, Poly) {
     let mut f = Poly {
         items: items.to_vec(),
         p,
-        evals: 0,
         smooth,
         jumps,
+        ..Poly::default()
     };
     let out = weighted(
         Ladder::shared(),
@@ -60,7 +81,7 @@ fn integrate(top_rung: usize, items: &[Item], p: i32, allowed: f64, (smooth, jum
         &mut f,
         &mut WeightedScratch::default(),
     );
-    (out, f.evals)
+    (out, f)
 }
 
 /// One item of scale 1 over `[wa, wb]`, and `w^p` over it.
@@ -69,9 +90,7 @@ fn single(wa: f64, wb: f64, p: i32) -> (Vec<Item>, Poly) {
     let f = Poly {
         items: items.clone(),
         p,
-        evals: 0,
-        smooth: false,
-        jumps: false,
+        ..Poly::default()
     };
     (items, f)
 }
@@ -150,14 +169,24 @@ fn an_interval_climbs_the_rungs_on_its_own_nodes_before_it_is_bisected() {
     // w^60 to 1e-13: past P31 the interval is bisected and the halves start again.
     assert!(run(60, 1e-13) > 31);
     // Between two smoothed ends the Lobatto ladder: `w(u) = 3u² − 2u³` makes w^p times
-    // `w'(u)` a polynomial of degree 3p + 2 in u. w: L4 is exact, KL7's 5 evaluations
-    // suffice. w²: KL7 is exact, L4 is not; KL13 (6 more) confirms it. w^5: KL13 is exact,
-    // KL25 (12 more) confirms it. w^20 to 1e-13: past KL25 the interval is bisected, and
-    // the halves take G3/K7 (their middle end is not smoothed).
+    // `w'(u)` a polynomial of degree 3p + 2 in u. With so small a budget the interval is
+    // heavy (its midpoint bound 0.5 is above HEAVY_SHARE times it) and starts at KL7.
+    // w: L4 is exact, KL7's 5 evaluations suffice. w²: KL7 is exact, L4 is not; KL13
+    // (6 more) confirms it. w^5: KL13 is exact, KL25 (12 more) confirms it. w^20 to
+    // 1e-13: past KL25 the interval is bisected, and the halves take G3/K7 (their middle
+    // end is not smoothed).
     let smooth = |p: i32, allowed: f64| climb(p, allowed, (true, false));
+    let batches = |p: i32, allowed: f64| integrate_batches(P31, &items, p, allowed, (true, false)).1.batches;
+    assert_eq!(batches(1, 1e-12), [5]);
     assert_eq!(smooth(1, 1e-12), 5);
     assert_eq!(smooth(2, 1e-12), 11);
     assert_eq!(smooth(5, 1e-12), 23);
+    // With a budget of a tenth the interval is light and starts with S3/L4 (3
+    // evaluations). 1 (w' of degree 2 in u): S3 is exact, L4 agrees. w²: S3 is off by a
+    // twelfth, so L4 climbs to KL7 on the 2 nodes it lacks, and as above KL13 (6 more)
+    // confirms KL7: the 11 evaluations of the heavy start, in three batches.
+    assert_eq!(batches(0, 0.1), [3]);
+    assert_eq!(batches(2, 0.1), [3, 2, 6]);
     // An integrand that may jump keeps the Gauss ladder between smoothed ends: w (degree 5
     // in u) takes G3/K7's 7 evaluations, where the Lobatto rules took 5.
     assert_eq!(climb(1, 1e-12, (true, true)), 7);
@@ -194,9 +223,8 @@ fn compacting_the_kept_values_changes_nothing() {
         let mut f = Poly {
             items: items.clone(),
             p: 60,
-            evals: 0,
             smooth,
-            jumps: false,
+            ..Poly::default()
         };
         let mut s = WeightedScratch {
             compact_at,
@@ -254,7 +282,7 @@ fn climbing_gives_the_bits_of_the_rung_applied_at_once() {
     let mut values = Vec::new();
     let span = (0.25, 0.75);
     // Both ladders: the Gauss one, and the Lobatto one of an interval between smoothed ends.
-    for (free, rungs_above) in [(false, &[P15, P31][..]), (true, &[KL13, KL25][..])] {
+    for (free, rungs_above) in [(false, &[P15, P31][..]), (true, &[KL7, KL13, KL25][..])] {
         let fresh = Interval {
             free,
             ..Interval::midpoint(0, 0, [0.0; 3], 1.0, State::Fresh)
