@@ -89,9 +89,7 @@ impl SourceScene<'_> {
         }
         s.batch = chords;
     }
-}
 
-impl SourceScene<'_> {
     /// The chords of every candidate `ids` on each of `rays` (at most `N`), into
     /// `chords[n]`: the rays' origins and directions by coordinate in `N` lanes, every
     /// lane filled (the unused ones with the first ray), so that the first half of the
@@ -192,9 +190,10 @@ mod tests {
             .collect()
     }
 
-    /// Batches of every size a rule sends (and longer ones, in parts; four lanes and eight) give each ray's
-    /// value and bound bit for bit as one ray at a time does: listed rays, lists with an
-    /// opaque sphere, rays that walk the tree, and a ray from the point light itself.
+    /// Batches of every size a rule sends (and longer ones, in parts; over four lanes and
+    /// over eight) give each ray's value and bound bit for bit as one ray at a time does:
+    /// listed rays, lists with an opaque sphere, rays that walk the tree, and a ray from
+    /// the point light itself.
     #[test]
     fn a_batch_gives_each_rays_bits() {
         for opaque in [false, true] {
