@@ -27,8 +27,8 @@
 //! L4', its estimate `KRONROD_SAFETY · |L4 − S3|`, and a climb to KL7 costs the 2 nodes L4'
 //! lacks, so an interval that needs KL7 pays its 5 evaluations, as it did when KL7 was the
 //! first rule. (Simpson's rule is exact for `L_j` linear in `u`, the integrand `L_j·w'`
-//! then a cubic: it is no crude partner, as the midpoint rule G1 was for G3.) An interval heavy
-//! enough that L4 would hardly ever settle it starts at KL7 (`quadrature::weighted`).
+//! then a cubic: it is no crude partner, as the midpoint rule G1 was for G3.) An interval
+//! heavy enough that L4 would hardly ever settle it starts at KL7 (`quadrature::weighted`).
 //!
 //! The Patterson tables below are the non-negative halves on `[-1, 1]`, computed for this
 //! file with 80-digit arithmetic (the Stieltjes polynomial of each level as the
