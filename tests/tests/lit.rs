@@ -141,8 +141,8 @@ fn light_pieces_take_fewer_evaluations_than_a_full_pass_each() {
 /// one just past its tangency, whose entry along the secondary ray sweeps in fast and
 /// passes the other's a hair after the tangency. There `L_j` jumps from one opaque
 /// colour to the other: no break point, and close to a sub-interval's end, where the
-/// Lobatto rules have no node (their first rule's outermost node lies 2.4e-3 of the
-/// sub-interval from the end, the crossing 3e-4). Found on the 100k mixed cloud of
+/// Lobatto rules have no node (the outermost nodes of KL13 and KL25 lie 2.4e-3 and 2.3e-4
+/// of the sub-interval from the end, after the smoothing; the crossing lies at 3e-4). Found on the 100k mixed cloud of
 /// docs/PERFORMANCE.md, where a `reference` pixel was off by 5.8e-6 with a bound of
 /// 6.2e-7 before such lists were kept to the Gauss rules (`LazyIntegrand::continuous`,
 /// docs/PERFORMANCE-14-ENDS.md). The configuration is that pixel's sample, in the units of

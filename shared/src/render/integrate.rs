@@ -560,11 +560,12 @@ impl LazyIntegrand for LitIntegrand<'_, '_> {
 
     /// `L_j` jumps where the secondary ray starts to meet an opaque sphere (at a tangency,
     /// a break point) and also where the entries of two opaque spheres on it cross, which
-    /// is no break point. So only a list without opaque spheres makes it continuous, and a
-    /// ray without a list may meet anything.
+    /// is no break point. So only a list known to hold no opaque sphere makes it continuous
+    /// (`LightCandidates::translucent`, which also holds for the list of a piece so short
+    /// that its ends are one point, whose `opaque` is never set), and a ray without a list
+    /// may meet anything.
     fn continuous(&self, item: usize) -> bool {
-        let cands = &self.lit.pool[self.lit.slots[item] as usize];
-        cands.list().is_some() && !cands.opaque()
+        self.lit.pool[self.lit.slots[item] as usize].translucent()
     }
 
     fn eval(&mut self, item: usize, w: f64) -> ([f64; 3], f64) {
