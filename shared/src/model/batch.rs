@@ -73,13 +73,15 @@ impl SourceScene<'_> {
             if live == 0 {
                 continue;
             }
-            // Four lanes where they suffice (the first rung of the Lobatto ladder sends 3
-            // rays, its climb 2): the same operations per lane, so the same bits.
+            // As many lanes as the rays fill, in pairs (a pair is one SSE2 operation; the
+            // first rung of the Lobatto ladder sends 3 rays, its climb 2, KL7 at once 5):
+            // the same operations per lane, so the same bits.
             let rays = &mut rays[..live];
-            if live <= 4 {
-                self.collect::<4>(ids, rays, &mut chords);
-            } else {
-                self.collect::<BATCH_MAX>(ids, rays, &mut chords);
+            match live {
+                0..=2 => self.collect::<2>(ids, rays, &mut chords),
+                3..=4 => self.collect::<4>(ids, rays, &mut chords),
+                5..=6 => self.collect::<6>(ids, rays, &mut chords),
+                _ => self.collect::<BATCH_MAX>(ids, rays, &mut chords),
             }
             for (r, c) in rays.iter().zip(chords.iter_mut()) {
                 std::mem::swap(&mut s.chords, c);

@@ -47,22 +47,44 @@ impl Chord {
 /// (`LightCandidates::order_by_entry`) and arrive nearly sorted: up to
 /// [`INSERTION_SORT_MAX`] of them, a plain insertion sort finishes in about one
 /// comparison a chord, where the library's small-slice sort still ran its sorting network
-/// (4 % of the protein's render).
+/// (4 % of the protein's render). A chord already after its predecessor stays where it is,
+/// unread and unwritten beyond that one comparison.
 pub fn sort_chords(chords: &mut [Chord]) {
-    let order = |a: &Chord, b: &Chord| a.t_in.total_cmp(&b.t_in).then(a.index.cmp(&b.index));
     if chords.len() > INSERTION_SORT_MAX {
-        chords.sort_unstable_by(order);
+        chords.sort_unstable_by(chord_order);
         return;
     }
     for i in 1..chords.len() {
-        let c = chords[i];
-        let mut j = i;
-        while j > 0 && order(&c, &chords[j - 1]).is_lt() {
-            chords[j] = chords[j - 1];
-            j -= 1;
+        if chord_before(&chords[i], &chords[i - 1]) {
+            let c = chords[i];
+            let mut j = i;
+            while j > 0 && chord_before(&c, &chords[j - 1]) {
+                chords[j] = chords[j - 1];
+                j -= 1;
+            }
+            chords[j] = c;
         }
-        chords[j] = c;
     }
+}
+
+/// The order of [`sort_chords`]: `t_in` by `f64::total_cmp`, then `index`.
+#[inline]
+fn chord_order(a: &Chord, b: &Chord) -> std::cmp::Ordering {
+    a.t_in.total_cmp(&b.t_in).then(a.index.cmp(&b.index))
+}
+
+/// `chord_order(a, b)` is `Less`, deciding by the plain comparison of `t_in` where it
+/// can: two numbers that compare unequal are ordered alike by `<` and by `total_cmp`, so
+/// only equal ones (and `±0`, and NaN) need the full order.
+#[inline(always)]
+fn chord_before(a: &Chord, b: &Chord) -> bool {
+    if a.t_in < b.t_in {
+        return true;
+    }
+    if a.t_in > b.t_in {
+        return false;
+    }
+    chord_order(a, b).is_lt()
 }
 
 /// The most chords [`sort_chords`] sorts by insertion (a secondary ray's are some ten).
@@ -350,11 +372,32 @@ pub fn clip_and_cut(
 /// candidate list holds no opaque sphere): the same chords in the same order, without
 /// looking up each chord's sphere.
 pub fn clip_between(chords: &mut Vec<Chord>, d_min: f64, d_max: f64) {
-    for c in chords.iter_mut() {
-        clip_chord(c, d_min, d_max);
+    if chords.len() > INSERTION_SORT_MAX {
+        for c in chords.iter_mut() {
+            clip_chord(c, d_min, d_max);
+        }
+        chords.retain(|c| c.t_in < c.t_out);
+        sort_chords(chords);
+        return;
     }
-    chords.retain(|c| c.t_in < c.t_out);
-    sort_chords(chords);
+    // Clip, drop and insertion-sort in one pass (the order of `sort_chords`): the chords
+    // kept so far are `chords[..k]`, sorted, and `k ≤ i`.
+    let mut k = 0;
+    for i in 0..chords.len() {
+        let mut c = chords[i];
+        clip_chord(&mut c, d_min, d_max);
+        if !(c.t_in < c.t_out) {
+            continue;
+        }
+        let mut j = k;
+        while j > 0 && chord_before(&c, &chords[j - 1]) {
+            chords[j] = chords[j - 1];
+            j -= 1;
+        }
+        chords[j] = c;
+        k += 1;
+    }
+    chords.truncate(k);
 }
 
 /// Clip one chord to `[d_min, d_max]`: a clipped chord's length is the difference of its

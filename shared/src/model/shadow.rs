@@ -119,16 +119,25 @@ impl SecondarySweep {
             // the chords' order (those that stay, then those that enter).
             let mut exit = f64::INFINITY;
             let mut sum = [0.0; 4];
+            let mut stays = |m: &Member| {
+                exit = exit.min(m.t_out);
+                for (s, w) in sum.iter_mut().zip(m.w) {
+                    *s += w;
+                }
+            };
+            // The members before the first that leaves stay where they are; after it,
+            // those that stay move up.
             let mut kept = 0;
-            for i in 0..active.len() {
+            while kept < active.len() && active[kept].t_out > t_cur {
+                stays(&active[kept]);
+                kept += 1;
+            }
+            for i in kept + 1..active.len() {
                 let m = active[i];
                 if m.t_out > t_cur {
                     active[kept] = m;
                     kept += 1;
-                    exit = exit.min(m.t_out);
-                    for (s, w) in sum.iter_mut().zip(m.w) {
-                        *s += w;
-                    }
+                    stays(&m);
                 }
             }
             active.truncate(kept);

@@ -197,17 +197,19 @@ fn huge_sigma_leaving_does_not_leave_garbage() {
 
 #[test]
 fn sort_chords_gives_the_order_of_the_library_sort_at_every_size() {
-    // Random, nearly sorted and reversed chords, with ties in t_in (broken by index),
-    // on both sides of INSERTION_SORT_MAX.
+    // Random, nearly sorted and reversed chords, with ties in t_in (broken by index) and
+    // signed zeros, on both sides of INSERTION_SORT_MAX.
     let mut rng = crate::lightgrid::tests::lcg(7);
     for n in 0..=2 * INSERTION_SORT_MAX + 3 {
-        for shape in 0..3 {
+        for shape in 0..4 {
             let mut chords: Vec<Chord> = (0..n)
                 .map(|i| {
                     let t = match shape {
                         0 => (rng() * 8.0).floor(),
                         1 => i as f64 + 3.0 * rng(),
-                        _ => -(i as f64),
+                        2 => -(i as f64),
+                        // −0 and 0, which compare equal but are ordered by total_cmp.
+                        _ => [-0.0, 0.0, -1.0, 1.0][(rng() * 4.0) as usize],
                     };
                     ch(t, t + 1.0, (n - i) as u32, false)
                 })
@@ -246,5 +248,37 @@ fn clip_between_gives_the_translucent_chords_of_clip_and_cut_between() {
         assert!(b
             .iter()
             .all(|c| c.t_in >= d_min && c.t_out <= d_max && c.t_in < c.t_out));
+    }
+}
+
+#[test]
+fn clip_between_keeps_the_order_and_chords_of_clip_and_cut_between_at_every_size() {
+    // Random chords, some wholly outside, some cut to nothing, ties in t_in, on both sides
+    // of INSERTION_SORT_MAX (clip_between sorts as it clips up to it).
+    let mut rng = crate::lightgrid::tests::lcg(11);
+    let spheres: Vec<Sphere> = (0..80)
+        .map(|i| sphere([0.0; 3], 1.0, 0.5 + i as f64, [0.2; 3]))
+        .collect();
+    for n in 0..=2 * INSERTION_SORT_MAX + 3 {
+        for case in 0..4 {
+            let chords: Vec<Chord> = (0..n)
+                .map(|i| {
+                    let t = (rng() * 16.0).floor() * 0.5 - 2.0;
+                    let len = if case == 0 { 0.5 } else { 0.25 + 4.0 * rng() };
+                    ch(t, t + len, ((i * 37) % 80) as u32, true)
+                })
+                .collect();
+            let (d_min, d_max) = [(0.0, 4.0), (0.0, f64::INFINITY), (1.0, 2.5), (-0.0, 0.5)][case];
+            let (mut a, mut b) = (chords.clone(), chords.clone());
+            let mut opaque = Vec::new();
+            assert_eq!(clip_and_cut_between(&mut a, &spheres, d_min, d_max, &mut opaque), None);
+            clip_between(&mut b, d_min, d_max);
+            let bits = |v: &[Chord]| {
+                v.iter()
+                    .map(|c| (c.t_in.to_bits(), c.t_out.to_bits(), c.len.to_bits(), c.index))
+                    .collect::<Vec<_>>()
+            };
+            assert_eq!(bits(&a), bits(&b), "{n} chords, [{d_min}, {d_max}]");
+        }
     }
 }
