@@ -315,16 +315,19 @@ pub fn opacity(tau: f64) -> f64 {
     if tau >= OPAQUE_DEPTH {
         return 1.0;
     }
-    let nf = (tau * INV_STEP + ROUND) - ROUND;
-    // 0 ≤ n ≤ 261,500 (NaN converts to 0 and stays NaN through r).
-    let n = nf as i64;
+    let y = tau * INV_STEP + ROUND;
+    let nf = y - ROUND;
+    // 0 ≤ n ≤ 261,500, read off y's low mantissa bits (y = ROUND + n exactly, in the
+    // binade of unit spacing), which is what `nf as i64` gives without its range checks.
+    // A NaN makes n meaningless but stays NaN through r.
+    let n = (y.to_bits() as i64).wrapping_sub(ROUND.to_bits() as i64);
     let r = (tau - nf * STEP_HI) - nf * STEP_LO;
     // e^{−r} − 1 = −r + r²/2 − r³/6 + r⁴/24, as r·((−1 + r/2) + r²·(−1/6 + r/24)).
     let r2 = r * r;
     let s = r * ((-1.0 + r * 0.5) + r2 * (-1.0 / 6.0 + r * (1.0 / 24.0)));
     let t = TWO_POW_NEG[(n & 255) as usize];
     // 2^{−⌊n/256⌋}, at least 2^{−1021}: a normal number, so the product is exact.
-    let scale = f64::from_bits(((1023 - (n >> 8)) as u64) << 52);
+    let scale = f64::from_bits((1023i64.wrapping_sub(n >> 8) as u64) << 52);
     let e = (t + t * s) * scale;
     1.0 - e
 }

@@ -203,6 +203,8 @@ pub struct WeightedScratch {
     heap: BinaryHeap<Key>,
     values: Vec<NodeValue>,
     spare: Vec<NodeValue>,
+    /// One rule application's new nodes and their values ([`Rungs::climb`]).
+    nodes: NewNodes,
     /// [`VALUES_COMPACT_AT`] unless a test sets it.
     compact_at: Option<usize>,
 }
@@ -226,6 +228,16 @@ impl WeightedScratch {
         std::mem::swap(&mut self.values, &mut self.spare);
         self.spare.clear();
     }
+}
+
+/// The new nodes of one rule application: their `w`, their place in the rung's nodes, and
+/// the integrand's values there (kept between applications, so that each one fills only
+/// as many as it has).
+#[derive(Default)]
+struct NewNodes {
+    ws: Vec<f64>,
+    slots: Vec<usize>,
+    got: Vec<([f64; 3], f64)>,
 }
 
 /// The range's midpoint times the width, and the proven error of that (MODEL.md §5: the
@@ -306,7 +318,7 @@ pub fn weighted(
                     }
                     _ => (iv, rung),
                 };
-                let new = rungs.climb(rung, map, &iv, (iv.ua, iv.ub), reuse, f, &mut s.values);
+                let new = rungs.climb(rung, map, &iv, (iv.ua, iv.ub), reuse, f, &mut s.values, &mut s.nodes);
                 s.intervals[top.idx as usize] = new;
                 total += scale * new.err - top.err;
                 s.heap.push(Key {
@@ -346,8 +358,8 @@ pub fn weighted(
                 // The halves start the Gauss ladder again: the middle is no smoothed end,
                 // the integrand does not vanish there.
                 let iv = Interval { free: false, ..iv };
-                let left = rungs.climb(K7, map, &iv, (ua, half), false, f, &mut s.values);
-                let right = rungs.climb(K7, map, &iv, (half, ub), false, f, &mut s.values);
+                let left = rungs.climb(K7, map, &iv, (ua, half), false, f, &mut s.values, &mut s.nodes);
+                let right = rungs.climb(K7, map, &iv, (half, ub), false, f, &mut s.values, &mut s.nodes);
                 s.intervals[top.idx as usize].state = State::Dead;
                 total -= top.err;
                 for new in [left, right] {
@@ -422,6 +434,7 @@ impl Rungs<'_> {
         reuse: bool,
         f: &mut impl LazyIntegrand,
         values: &mut Vec<NodeValue>,
+        nodes: &mut NewNodes,
     ) -> Interval {
         let ladder = self.ladder(parent.free).0;
         let (lv, down) = (&ladder.levels[l], &ladder.levels[l - 1]);
@@ -444,21 +457,21 @@ impl Rungs<'_> {
         }
         // The new nodes, evaluated together (one rule application's secondary rays
         // share their light and candidates: `LazyIntegrand::eval_batch`).
-        let mut ws = [0.0; 32];
-        let mut slots = [0usize; 32];
-        let mut new = 0;
+        let NewNodes { ws, slots, got } = nodes;
+        ws.clear();
+        slots.clear();
         for (i, &u) in lv.nodes.iter().enumerate() {
             if !known[i] {
                 let (w, dw) = map.map(ua + h * u);
                 values[at + i].dw = dw;
-                ws[new] = w;
-                slots[new] = i;
-                new += 1;
+                ws.push(w);
+                slots.push(i);
             }
         }
-        let mut got = [([0.0; 3], 0.0); 32];
-        f.eval_batch(parent.item as usize, &ws[..new], &mut got[..new]);
-        for (&i, &(v, e)) in slots[..new].iter().zip(&got[..new]) {
+        got.clear();
+        got.resize(ws.len(), ([0.0; 3], 0.0));
+        f.eval_batch(parent.item as usize, ws, got);
+        for (&i, &(v, e)) in slots.iter().zip(got.iter()) {
             worst = worst.max(e);
             values[at + i].v = v;
         }

@@ -578,8 +578,10 @@ impl LazyIntegrand for LitIntegrand<'_, '_> {
         self.evaluations += ws.len() as u32;
         let (k, j) = self.lit.keys[item];
         let slot = self.lit.slots[item] as usize;
-        for (ws, out) in ws.chunks(32).zip(out.chunks_mut(32)) {
-            let (mut xs, mut lams) = ([glam::DVec3::ZERO; 32], [0.0; 32]);
+        // In parts of BATCH_MAX, as `light_radiance_batch` takes them anyway.
+        const PART: usize = crate::model::batch::BATCH_MAX;
+        for (ws, out) in ws.chunks(PART).zip(out.chunks_mut(PART)) {
+            let (mut xs, mut lams) = ([glam::DVec3::ZERO; PART], [0.0; PART]);
             let map = self.map(k as usize);
             for (n, &w) in ws.iter().enumerate() {
                 let t = map.t_of_w(w);

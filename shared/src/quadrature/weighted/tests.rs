@@ -279,7 +279,7 @@ fn climbing_gives_the_bits_of_the_rung_applied_at_once() {
         half_range: 0.5,
         range: 1.0,
     };
-    let mut values = Vec::new();
+    let (mut values, mut nodes) = (Vec::new(), NewNodes::default());
     let span = (0.25, 0.75);
     // Both ladders: the Gauss one, and the Lobatto one of an interval between smoothed ends.
     for (free, rungs_above) in [(false, &[P15, P31][..]), (true, &[KL7, KL13, KL25][..])] {
@@ -288,10 +288,10 @@ fn climbing_gives_the_bits_of_the_rung_applied_at_once() {
             ..Interval::midpoint(0, 0, [0.0; 3], 1.0, State::Fresh)
         };
         let map = Substitution { right: free, ..map };
-        let mut iv = rungs.climb(K7, &map, &fresh, span, false, &mut f, &mut values);
+        let mut iv = rungs.climb(K7, &map, &fresh, span, false, &mut f, &mut values, &mut nodes);
         for &rung in rungs_above {
-            let up = rungs.climb(rung, &map, &iv, span, true, &mut f, &mut values);
-            let direct = rungs.climb(rung, &map, &fresh, span, false, &mut f, &mut values);
+            let up = rungs.climb(rung, &map, &iv, span, true, &mut f, &mut values, &mut nodes);
+            let direct = rungs.climb(rung, &map, &fresh, span, false, &mut f, &mut values, &mut nodes);
             assert_eq!((up.value, up.err, up.level), (direct.value, direct.err, direct.level));
             assert!(up.free == free && up.level as usize == rung);
             iv = up;
