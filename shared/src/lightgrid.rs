@@ -300,6 +300,12 @@ impl LightGrid {
             }
         };
         let (qa, qb) = (qa - self.origin, qb - self.origin);
+        // The segment's box, for a rejection cheaper than the distance: a point farther
+        // from the box along one axis than its reach is farther from the segment, and the
+        // computed distance is off by a few u of these coordinates, far below `box_pad`
+        // (so the set kept is the distance test's alone).
+        let (seg_lo, seg_hi) = (qa.min(qb), qa.max(qb));
+        let box_pad = 1e-9 * (1.0 + qa.abs().max_element().max(qb.abs().max_element()));
         let rects = rects.as_slice();
         let mut ranges = [((0u64, 0u64), (0u64, 0u64)); 8];
         let mut visited = 0usize;
@@ -334,7 +340,12 @@ impl LightGrid {
                                 break;
                             }
                             let q = DVec3::new(e.q[0] as f64, e.q[1] as f64, e.q[2] as f64);
-                            if distance_to_segment(q, qa, qb) <= e.rho as f64 + slack + self.q_pad {
+                            let reach = e.rho as f64 + slack + self.q_pad;
+                            let gap = (seg_lo - q).max(q - seg_hi).max_element();
+                            if gap > (reach + box_pad) * (1.0 + REL_PAD) {
+                                continue;
+                            }
+                            if distance_to_segment(q, qa, qb) <= reach {
                                 if out.len() >= 4 * limit {
                                     return Err(Overflow);
                                 }
