@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 14's lit targets, two binaries side by side in one run (docs/PERFORMANCE-14-ENDS.md):
+# Issue 14's lit targets, two binaries side by side in one run (docs/PERFORMANCE-14-SWEEP.md):
 # the protein (examples/adk.toml, both lights), the 1M half-opaque cloud at 9 samples per
 # pixel and the 1M one-light cloud at 1920x1080, each rendered A B B A so that a drift of
 # the machine's load shows as a difference between the two runs of one binary.
