@@ -78,7 +78,7 @@ impl SourceScene<'_> {
             // the same operations per lane, so the same bits.
             let rays = &mut rays[..live];
             match live {
-                0..=2 => self.collect::<2>(ids, rays, &mut chords),
+                1..=2 => self.collect::<2>(ids, rays, &mut chords),
                 3..=4 => self.collect::<4>(ids, rays, &mut chords),
                 5..=6 => self.collect::<6>(ids, rays, &mut chords),
                 _ => self.collect::<BATCH_MAX>(ids, rays, &mut chords),

@@ -55,16 +55,23 @@ pub fn sort_chords(chords: &mut [Chord]) {
         return;
     }
     for i in 1..chords.len() {
-        if chord_before(&chords[i], &chords[i - 1]) {
-            let c = chords[i];
-            let mut j = i;
-            while j > 0 && chord_before(&c, &chords[j - 1]) {
-                chords[j] = chords[j - 1];
-                j -= 1;
-            }
-            chords[j] = c;
+        let c = chords[i];
+        if chord_before(&c, &chords[i - 1]) {
+            insert_sorted(chords, i, c);
         }
     }
+}
+
+/// Put `c` into `chords[..=k]`, whose first `k` chords are sorted (the order of
+/// [`sort_chords`]): those after `c` move up by one, into `chords[k]` at the last.
+#[inline(always)]
+fn insert_sorted(chords: &mut [Chord], k: usize, c: Chord) {
+    let mut j = k;
+    while j > 0 && chord_before(&c, &chords[j - 1]) {
+        chords[j] = chords[j - 1];
+        j -= 1;
+    }
+    chords[j] = c;
 }
 
 /// The order of [`sort_chords`]: `t_in` by `f64::total_cmp`, then `index`.
@@ -389,12 +396,7 @@ pub fn clip_between(chords: &mut Vec<Chord>, d_min: f64, d_max: f64) {
         if !(c.t_in < c.t_out) {
             continue;
         }
-        let mut j = k;
-        while j > 0 && chord_before(&c, &chords[j - 1]) {
-            chords[j] = chords[j - 1];
-            j -= 1;
-        }
-        chords[j] = c;
+        insert_sorted(chords, k, c);
         k += 1;
     }
     chords.truncate(k);
