@@ -169,6 +169,8 @@ pub fn render_still(
     let (image, how, effects, l_scale, t_scan, settings) = match still {
         Still::Loaded(scene) => {
             let scene = *scene;
+            // This process holds the whole image, as a coordinator does.
+            crate::limits::check_image_memory(scene.image.width, scene.image.height)?;
             let settings = args.settings.settings(&scene)?;
             let effects = Effects::of_scene(&scene, &settings);
             let l_scale = l_scale(&scene);
@@ -208,6 +210,7 @@ pub fn render_still(
             );
             let l_scale = scene.l_scale();
             let t_scan = t0.elapsed();
+            warn_if_no_particles(scene.particles, scene.visible);
             eprintln!(
                 "{} particles in {} file(s) ({:.1} MB), rendering with {} local worker process(es)",
                 scene.particles,
@@ -250,7 +253,27 @@ pub fn render_still(
 }
 
 /// Counts, bounds and memory of a prepared scene, on stderr.
+/// A scene without a visible particle renders the background alone: legal, but what an
+/// empty or truncated particle file also gives, so say so.
+pub fn warn_if_no_particles(total: u64, visible: u64) {
+    if visible > 0 {
+        return;
+    }
+    let why = if total == 0 {
+        "its particle files and tables hold no particles".to_owned()
+    } else {
+        format!("all {total} have opacity 0")
+    };
+    eprintln!(
+        "warning: the scene has no visible particle ({why}): the image is the background alone; check the particle files (an empty or truncated file reads as no particles)"
+    );
+}
+
 fn print_scene_line(prepared: &PreparedScene) {
+    warn_if_no_particles(
+        (prepared.spheres.len() + prepared.dropped_transparent) as u64,
+        prepared.spheres.len() as u64,
+    );
     if let Some((lo, hi)) = prepared.world_bounds() {
         eprintln!(
             "{} particles ({} dropped with opacity 0, {} opaque), bounds {} .. {}, {:.1} MiB",
@@ -296,21 +319,6 @@ fn yes_no(b: bool) -> &'static str {
     } else {
         "no"
     }
-}
-
-/// Refuse an output path whose folder does not exist before any work is done.
-pub fn check_output_path(path: &Path) -> Result<()> {
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
-    if !dir.is_dir() {
-        bail!(
-            "output folder {} does not exist: create it or choose another -o path",
-            dir.display()
-        );
-    }
-    Ok(())
 }
 
 /// A rayon pool with `threads` threads (default: all cores).

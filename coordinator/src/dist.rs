@@ -176,7 +176,8 @@ pub fn run_serve(args: &ServeArgs) -> Result<()> {
         scene.files.total_bytes() as f64 / 1e6,
         scene.content_hash.to_hex()
     );
-    check_output_dir(&output)?;
+    crate::cli::warn_if_no_particles(scene.particles, scene.visible);
+    check_outputs(&output, &[], args.net.no_png)?;
     let key = AuthKey::load(args.net.token_file.as_deref()).map_err(|e| anyhow!(e))?;
     let spec = serve_spec(args, scene, scene_path, &output, &key, Vec::new(), Vec::new())?;
     serve_and_write(spec, key, &args.net, args.verify_threads)
@@ -229,10 +230,11 @@ fn serve_spec(
 
 /// `kugel serve --frames`: the animation as one job ([`crate::dist_frames`]).
 fn run_serve_frames(args: &ServeArgs, scene_path: &Path, output: &Path, sel: FrameSelection) -> Result<()> {
-    check_output_dir(output)?;
+    crate::outputs::check_output_path(output, "-o")?;
     let t0 = std::time::Instant::now();
     let job = dist_frames::prepare(scene_path, dist_frames::Frames::Selection(sel), CHUNK_SIZE)?;
     let frame_outputs = dist_frames::outputs(output, &job.plan.frames, args.net.no_png)?;
+    check_outputs(output, &frame_outputs, args.net.no_png)?;
     eprintln!(
         "animation {}: {} frame(s) ({}), {} file(s), {:.1} MB, planned and scanned in {:.2} s, animation hash {}",
         scene_path.display(),
@@ -303,39 +305,26 @@ pub fn run_resume(args: &ResumeArgs) -> Result<()> {
         frames,
         frame_outputs,
     };
-    check_output_dir(&spec.output)?;
+    check_outputs(&spec.output, &spec.frame_outputs, args.net.no_png)?;
     serve_and_write(spec, key, &args.net, 1)
 }
 
-fn check_output_dir(output: &Path) -> Result<()> {
-    let dir = match output.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
-    if !dir.is_dir() {
-        bail!(
-            "output folder {} does not exist; create it or choose another -o path",
-            dir.display()
-        );
+/// Every file the job will write (the EXR, PNG and manifest of a still; each frame's EXR
+/// and PNG and the manifest of an animation), checked before it starts
+/// ([`crate::outputs`]).
+fn check_outputs(output: &Path, frames: &[FrameOutput], no_png: bool) -> Result<()> {
+    let mut paths = vec![manifest_path(output)];
+    if frames.is_empty() {
+        paths.push(output.to_owned());
+        if !no_png {
+            paths.push(output.with_extension("png"));
+        }
     }
-    // Probe now, not after the render: a file that can be created, written and removed.
-    let probe = tempfile::Builder::new()
-        .prefix(".kugel-write-probe")
-        .tempfile_in(dir)
-        .and_then(|mut f| {
-            use std::io::Write;
-            f.write_all(b"probe")?;
-            f.as_file().sync_all()?;
-            Ok(f)
-        });
-    match probe {
-        Ok(f) => drop(f),
-        Err(e) => bail!(
-            "cannot write to the output folder {}: {e}; fix its permissions or choose another -o path",
-            dir.display()
-        ),
+    for f in frames {
+        paths.push(f.exr.clone());
+        paths.extend(f.png.clone());
     }
-    Ok(())
+    crate::outputs::check_output_paths(paths.iter().map(PathBuf::as_path), "-o")
 }
 
 fn serve_and_write(spec: JobSpec, key: AuthKey, net: &NetArgs, verify_threads: usize) -> Result<()> {

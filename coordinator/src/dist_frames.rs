@@ -14,7 +14,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use kugel_protocol::{hex, parse_hex};
 use kugel_shared::animation::{animation_hash, frame_path, Animation, FrameScene, FrameSelection, Plan};
 use kugel_shared::bvh::BvhPreset;
-use kugel_shared::image::{Image, Tile};
+use kugel_shared::image::Image;
 use kugel_shared::scene_source::SceneScan;
 use kugel_shared::{render_tile, PreparedScene};
 use rayon::prelude::*;
@@ -111,7 +111,7 @@ pub fn verify(
     seed: u64,
     threads: Option<usize>,
 ) -> Result<String> {
-    let grid = Tile::grid(m.width, m.height, m.tile_size);
+    let grid = m.tile_grid(m.frames.first().map_or(0, |f| f.tiles.len()))?;
     let per = grid.len();
     let dir = manifest_path.parent().unwrap_or(Path::new("."));
     let mut all_hashes: Vec<[u8; 32]> = Vec::with_capacity(per * m.frames.len());

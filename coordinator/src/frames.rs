@@ -11,8 +11,9 @@ use std::time::Instant;
 use anyhow::{anyhow, bail, Context, Result};
 use kugel_shared::animation::{frame_path, Animation, FrameSelection, Plan};
 
-use crate::cli::{check_output_path, render_still, stage, RenderArgs, Still};
+use crate::cli::{render_still, stage, RenderArgs, Still};
 use crate::local::{render_scene_distributed, LocalOptions};
+use crate::outputs::{check_output_path, check_output_paths};
 use crate::serve::FrameOutput;
 
 /// The animation options of `kugel render`.
@@ -68,7 +69,10 @@ fn output_paths(args: &RenderArgs, frames: &[u64]) -> Result<Vec<(PathBuf, Optio
 /// `kugel render`, still or animated.
 pub fn run_render_frames(args: &RenderArgs) -> Result<()> {
     let fa = &args.frames;
-    check_output_path(&args.output)?;
+    check_output_path(&args.output, "-o")?;
+    if let Some(png) = &args.png {
+        check_output_path(png, "--png")?;
+    }
     if fa.video.is_some() {
         if args.no_png {
             bail!("--video assembles the PNGs: drop --no-png");
@@ -77,7 +81,7 @@ pub fn run_render_frames(args: &RenderArgs) -> Result<()> {
             bail!("--fps must be a positive number, got {}", fa.fps);
         }
         ffmpeg().context("--video")?;
-        check_output_path(fa.video.as_deref().expect("checked"))?;
+        check_output_path(fa.video.as_deref().expect("checked"), "--video")?;
     }
     let t0 = Instant::now();
     let spinner = stage("reading the scene and planning the frames");
@@ -86,6 +90,9 @@ pub fn run_render_frames(args: &RenderArgs) -> Result<()> {
     spinner.finish_and_clear();
     let plan = plan?;
     let outputs = output_paths(args, &plan.frames)?;
+    // Every frame's EXR and PNG, before the first frame renders.
+    check_output_paths(outputs.iter().map(|(exr, _)| exr.as_path()), "-o")?;
+    check_output_paths(outputs.iter().filter_map(|(_, png)| png.as_deref()), "the PNG")?;
     report_ranges(&animation, &plan, fa.frames.is_some());
     if let Some(bar) = &fa.colorbar {
         write_colorbars(&animation, &plan, bar)?;
@@ -272,7 +279,7 @@ fn report_ranges(animation: &Animation, plan: &Plan, animated: bool) {
 /// One colour bar per set with `color_by` (`PATH`, or `PATH-N.svg` for the N-th when
 /// several sets have one).
 fn write_colorbars(animation: &Animation, plan: &Plan, path: &Path) -> Result<()> {
-    check_output_path(path)?;
+    check_output_path(path, "--colorbar")?;
     let sets: Vec<usize> = (0..animation.sets.len())
         .filter(|&i| animation.sets[i].color_by.is_some())
         .collect();

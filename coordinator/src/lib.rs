@@ -16,6 +16,7 @@ pub mod journal;
 pub mod limits;
 pub mod local;
 pub mod manifest;
+pub mod outputs;
 pub mod progress;
 pub mod serve;
 pub mod verify;

@@ -33,11 +33,12 @@ pub fn check_image_memory(width: u32, height: u32) -> Result<()> {
 }
 
 fn check_image_memory_against(width: u32, height: u32, available: Option<u64>) -> Result<()> {
-    let need = width as u64 * height as u64 * COORDINATOR_BYTES_PER_PIXEL;
+    // Saturating: (2^32 − 1)² pixels times 40 bytes is past u64.
+    let need = (width as u64 * height as u64).saturating_mul(COORDINATOR_BYTES_PER_PIXEL);
     if let Some(avail) = available {
         if need > avail {
             bail!(
-                "[image] {width} x {height} needs {:.1} GiB on the coordinator ({COORDINATOR_BYTES_PER_PIXEL} bytes a pixel: the image and its EXR/PNG encoding), but only {:.1} GiB of memory is available; render a smaller image (or in parts with a smaller [image] and a shifted camera)",
+                "[image] {width} x {height} needs {:.1} GiB in the process that assembles it ({COORDINATOR_BYTES_PER_PIXEL} bytes a pixel: the image and its EXR/PNG encoding), but only {:.1} GiB of memory is available; render a smaller image (or in parts with a smaller [image] and a shifted camera)",
                 need as f64 / (1u64 << 30) as f64,
                 avail as f64 / (1u64 << 30) as f64
             );
@@ -107,6 +108,8 @@ mod tests {
             .to_string();
         assert!(e.contains("100000 x 100000") && e.contains("1.0 GiB"), "{e}");
         check_image_memory_against(1920, 1080, Some(1 << 30)).unwrap();
+        // The product of the largest sizes does not wrap around to something small.
+        assert!(check_image_memory_against(u32::MAX, u32::MAX, Some(u64::MAX - 1)).is_err());
         let e = check_tile_frame(8000, 1 << 30).unwrap_err().to_string();
         assert!(e.contains("--tile-size 8000") && e.contains("--tile-size 7327"), "{e}");
         check_tile_frame(7327, 1 << 30).unwrap();

@@ -197,4 +197,24 @@ impl Manifest {
         }
         Ok(m)
     }
+
+    /// The tile grid of the manifest's image, built only once its size agrees with the
+    /// `listed` tiles (a still's, or one frame's): an edited width or height is refused
+    /// by the count, before a grid of billions of tiles is allocated.
+    pub fn tile_grid(&self, listed: usize) -> anyhow::Result<Vec<kugel_shared::image::Tile>> {
+        use kugel_shared::image::Tile;
+        if self.tile_size == 0 {
+            anyhow::bail!("the manifest's tile_size is 0: the manifest was edited or damaged");
+        }
+        let n = Tile::grid_len(self.width, self.height, self.tile_size);
+        if n != listed as u64 {
+            anyhow::bail!(
+                "the manifest lists {listed} tiles, but the {}-pixel grid of its {}x{} image has {n}: the manifest was edited or damaged",
+                self.tile_size,
+                self.width,
+                self.height
+            );
+        }
+        Ok(Tile::grid(self.width, self.height, self.tile_size))
+    }
 }

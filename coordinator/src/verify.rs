@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, bail, Context, Result};
 use kugel_shared::bvh::BvhPreset;
-use kugel_shared::image::{Image, Tile};
+use kugel_shared::image::Image;
 use kugel_shared::{render_tile, PreparedScene, Scene};
 
 use crate::dist_frames;
@@ -93,7 +93,7 @@ pub fn run_verify(args: &VerifyArgs) -> Result<String> {
             kugel_shared::RENDERER_VERSION
         );
     }
-    let grid = Tile::grid(m.width, m.height, m.tile_size);
+    let grid = m.tile_grid(m.tiles.len())?;
     let mut hashes = Vec::with_capacity(m.tiles.len());
     for (i, (t, e)) in grid.iter().zip(&m.tiles).enumerate() {
         let h = kugel_protocol::parse_hex::<32>(&e.hash)

@@ -25,6 +25,9 @@ use crate::scene::{ContentHasher, LengthRange, SceneError, SceneHead};
 use crate::scene_source::{FileList, SceneFiles};
 use crate::Scene;
 
+/// The most frames one render may ask for (a journal or manifest holds one entry each).
+pub const MAX_FRAMES: u64 = 10_000_000;
+
 /// Which frames to render: `--frames A..B` (inclusive), `A..B:STEP`, `N`, or `all`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum FrameSelection {
@@ -185,8 +188,20 @@ impl Animation {
             None => vec![0],
             Some(sel) => {
                 self.describe()?;
+                // Counted before any list is made: `0..2^64-1` is refused, not allocated.
+                let count = match sel {
+                    FrameSelection::All => self.all_frames(),
+                    FrameSelection::Range { first, last, step } => {
+                        (last.saturating_sub(first) / step.max(1)).saturating_add(1)
+                    }
+                };
+                if count > MAX_FRAMES {
+                    return Err(self.error(format!(
+                        "--frames {sel}: {count} frames is too many (at most {MAX_FRAMES}); choose a shorter range or a larger step"
+                    )));
+                }
                 match sel {
-                    FrameSelection::All => (0..self.all_frames()).collect(),
+                    FrameSelection::All => (0..count).collect(),
                     FrameSelection::Range { first, last, step } => (first..=last).step_by(step as usize).collect(),
                 }
             }
@@ -204,8 +219,11 @@ impl Animation {
         if selection != "(still)" {
             self.describe()?;
         }
-        if frames.len() > 10_000_000 {
-            return Err(self.error(format!("--frames {selection}: {} frames is too many", frames.len())));
+        if frames.len() as u64 > MAX_FRAMES {
+            return Err(self.error(format!(
+                "--frames {selection}: {} frames is too many (at most {MAX_FRAMES})",
+                frames.len()
+            )));
         }
         let last = *frames.iter().max().expect("checked: at least one frame");
         for (i, f) in self.files.iter().enumerate() {

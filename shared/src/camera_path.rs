@@ -25,7 +25,7 @@
 use glam::DVec3;
 use serde::{Deserialize, Serialize};
 
-use crate::scene::{CameraSpec, Projection};
+use crate::scene::{fixed, CameraSpec, Projection};
 
 /// The `[camera]` table as written: a still camera, keyframes or an orbit.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -35,12 +35,12 @@ pub struct CameraTable {
     pub projection: Projection,
     /// Required for a still camera; not allowed with `[[camera.key]]`; with an orbit,
     /// optional: the eye's direction from `center` sets where the orbit starts.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "fixed::optional")]
     pub eye: Option<[f64; 3]>,
     /// Required for a still camera; not allowed with keys or an orbit.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "fixed::optional")]
     pub look_at: Option<[f64; 3]>,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "fixed::optional")]
     pub up: Option<[f64; 3]>,
     #[serde(default)]
     pub fov_y_deg: Option<f64>,
@@ -61,11 +61,13 @@ pub struct CameraKey {
     /// `frame`: integer `>= 0`, required; keys in strictly increasing frame order.
     pub frame: u64,
     /// `eye`: `[x, y, z]`, required. World units.
+    #[serde(deserialize_with = "fixed::exact")]
     pub eye: [f64; 3],
     /// `look_at`: `[x, y, z]`, required; `!= eye`.
+    #[serde(deserialize_with = "fixed::exact")]
     pub look_at: [f64; 3],
     /// `up`: `[x, y, z]`, default: `[camera] up`, else `[0, 1, 0]`.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "fixed::optional")]
     pub up: Option<[f64; 3]>,
     /// `fov_y_deg`: default: `[camera] fov_y_deg`, else 30.
     #[serde(default)]
@@ -80,10 +82,10 @@ pub struct CameraKey {
 #[serde(deny_unknown_fields)]
 pub struct Orbit {
     /// `center` (or `centre`): `[x, y, z]`, required. The point circled and looked at.
-    #[serde(alias = "centre")]
+    #[serde(alias = "centre", deserialize_with = "fixed::exact")]
     pub center: [f64; 3],
     /// `axis`: `[x, y, z]`, default `[0, 1, 0]`, non-zero. Also the camera's `up`.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "fixed::optional")]
     pub axis: Option<[f64; 3]>,
     /// `radius`: float `> 0`, required. Distance of the eye from the axis through `center`.
     pub radius: f64,

@@ -79,7 +79,7 @@ impl FileDigest {
     /// Digest a file, reading it chunk by chunk on all cores (one buffer per thread).
     pub fn of_file(path: &Path, chunk_size: u32) -> io::Result<FileDigest> {
         assert!(chunk_size.is_power_of_two() && chunk_size >= MIN_CHUNK_SIZE);
-        let file = File::open(path)?;
+        let file = crate::formats::open_regular(path)?;
         let len = file.metadata()?.len();
         let n = chunk_count(len, chunk_size);
         let chunks: Vec<[u8; 32]> = (0..n)

@@ -20,6 +20,13 @@ impl Tile {
         self.width as usize * self.height as usize
     }
 
+    /// How many tiles [`Tile::grid`] makes, without making them: a count to check
+    /// before a grid read from a file is built.
+    pub fn grid_len(width: u32, height: u32, size: u32) -> u64 {
+        let size = size.max(1) as u64;
+        (width as u64).div_ceil(size) * (height as u64).div_ceil(size)
+    }
+
     /// Split a `width × height` image into tiles of `size × size` (smaller at the right
     /// and bottom edges), row by row.
     pub fn grid(width: u32, height: u32, size: u32) -> Vec<Tile> {
@@ -115,6 +122,32 @@ fn canonical_bytes(tile: &Tile, pixels: &[Pixel]) -> Vec<u8> {
         }
     }
     out
+}
+
+/// Check the pixels of canonical tile bytes (after the 16 bytes of the rectangle) for
+/// values no render makes: a radiance or alpha that is not finite, an alpha outside
+/// `[0, 1]` (`1 − T` of transmittances in `[0, 1]`, MODEL.md §7), an error bound that is
+/// negative or NaN (an overflowed bound is `+∞`, which claims nothing). A result from a
+/// worker holding such a pixel is malformed, whatever its hash. The error names the
+/// first such pixel.
+pub fn check_canonical_pixels(bytes: &[u8]) -> Result<(), String> {
+    let pixels = bytes.get(16..).unwrap_or_default();
+    for (n, p) in pixels.chunks_exact(20).enumerate() {
+        let v = |i: usize| f32::from_le_bytes(p[4 * i..4 * i + 4].try_into().expect("4 bytes"));
+        let (rgb, alpha, error) = ([v(0), v(1), v(2)], v(3), v(4));
+        if !rgb.iter().all(|c| c.is_finite()) {
+            return Err(format!("pixel {n} has radiance {rgb:?}, not finite"));
+        }
+        if !(0.0..=1.0).contains(&alpha) {
+            return Err(format!("pixel {n} has alpha {alpha}, outside [0, 1]"));
+        }
+        if !(error >= 0.0) {
+            return Err(format!(
+                "pixel {n} has error bound {error}, which is never negative or NaN"
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// A whole image, assembled from tiles.
@@ -334,6 +367,55 @@ pub fn write_bytes_atomically(path: &Path, bytes: &[u8]) -> Result<(), OutputErr
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn grid_len_counts_the_grid() {
+        for (w, h, s) in [
+            (70, 33, 32),
+            (1, 1, 32),
+            (64, 64, 32),
+            (65, 1, 64),
+            (0, 5, 8),
+            (9, 9, 0),
+        ] {
+            assert_eq!(Tile::grid_len(w, h, s), Tile::grid(w, h, s).len() as u64, "{w}x{h}/{s}");
+        }
+        assert_eq!(Tile::grid_len(u32::MAX, u32::MAX, 1), (u32::MAX as u64).pow(2));
+    }
+
+    #[test]
+    fn impossible_pixels_are_named() {
+        let tile = Tile {
+            x0: 0,
+            y0: 0,
+            width: 2,
+            height: 1,
+        };
+        let good = Pixel::from_f64([0.5, 0.25, 1.0], 1.0, 1e-5, true);
+        let bytes = |p: Pixel| canonical_bytes(&tile, &[good, p]);
+        assert_eq!(check_canonical_pixels(&bytes(good)), Ok(()));
+        // An overflowed bound claims nothing: allowed.
+        let unbounded = Pixel {
+            error: f32::INFINITY,
+            ..good
+        };
+        assert_eq!(check_canonical_pixels(&bytes(unbounded)), Ok(()));
+        for (bad, what) in [
+            ([f32::NAN, 0.0, 0.0, 1.0, 0.0], "radiance"),
+            ([0.0, f32::INFINITY, 0.0, 1.0, 0.0], "radiance"),
+            ([0.0, 0.0, 0.0, 7.0, 0.0], "alpha 7"),
+            ([0.0, 0.0, 0.0, f32::NAN, 0.0], "alpha NaN"),
+            ([0.0, 0.0, 0.0, 0.5, -1.0], "error bound -1"),
+            ([0.0, 0.0, 0.0, 0.5, f32::NAN], "error bound NaN"),
+        ] {
+            let p = Pixel {
+                rgba: [bad[0], bad[1], bad[2], bad[3]],
+                error: bad[4],
+            };
+            let e = check_canonical_pixels(&bytes(p)).unwrap_err();
+            assert!(e.starts_with("pixel 1 ") && e.contains(what), "{e}");
+        }
+    }
 
     #[test]
     fn grid_covers_the_image_once() {

@@ -159,7 +159,8 @@ fn results_without_a_lease_are_rejected_and_reported() {
     let addr = c.addr.clone();
     runtime().block_on(async {
         // Never asks for a lease; sends self-consistent magenta (and NaN, Inf) tiles for
-        // every index.
+        // every index. The impossible ones are refused for their values before the lease
+        // is asked about.
         let mut a = Adversary::join(&addr, [127, 0, 0, 9], 1, "forger").await;
         let grid = kugel_shared::image::Tile::grid(64, 48, 8);
         for (i, tile) in grid.iter().enumerate() {
@@ -178,7 +179,10 @@ fn results_without_a_lease_are_rejected_and_reported() {
             );
             a.send(&m).await;
             match a.recv().await {
-                Some(CoordMsg::Rejected { reason, .. }) => assert!(reason.contains("not leased"), "{reason}"),
+                Some(CoordMsg::Rejected { reason, .. }) => {
+                    let want = if i % 3 == 0 { "not leased" } else { "not finite" };
+                    assert!(reason.contains(want), "tile {i}: {reason}")
+                }
                 other => panic!("tile {i}: expected Rejected, got {other:?}"),
             }
         }
@@ -193,9 +197,82 @@ fn results_without_a_lease_are_rejected_and_reported() {
         .iter()
         .find(|i| i.kind == "unleased-result")
         .expect("incident");
-    assert_eq!((inc.count, inc.worker.as_str()), (48, "forger"));
+    assert_eq!((inc.count, inc.worker.as_str()), (16, "forger"));
     assert!(inc.address.starts_with("127.0.0.9:"), "{inc:?}");
+    let bad = m
+        .incidents
+        .iter()
+        .find(|i| i.kind == "malformed-result")
+        .expect("incident");
+    assert_eq!((bad.count, bad.worker.as_str()), (32, "forger"));
     assert!(c.proc.stderr.text().contains("unleased-result"));
+}
+
+#[test]
+fn leased_results_with_impossible_pixels_are_refused_whatever_their_hash() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut c, out, want) = coordinator(dir.path(), &[]);
+    let addr = c.addr.clone();
+    let refused = runtime().block_on(async {
+        // Leases tiles and answers each with pixels no render makes, hashed honestly:
+        // NaN radiance, an alpha of 7, a negative error bound.
+        let mut a = Adversary::join(&addr, [127, 0, 0, 9], 1, "impossible").await;
+        a.send(&WorkerMsg::Request { max: 3 }).await;
+        let Some(CoordMsg::Lease { tiles, .. }) = a.recv().await else {
+            panic!("no lease");
+        };
+        let mut refused = Vec::new();
+        for (k, t) in tiles.iter().enumerate() {
+            let pixel = [
+                Pixel {
+                    rgba: [f32::NAN, 0.5, 0.5, 1.0],
+                    error: 1e-5,
+                },
+                Pixel {
+                    rgba: [0.5, 0.5, 0.5, 7.0],
+                    error: 1e-5,
+                },
+                Pixel {
+                    rgba: [0.5, 0.5, 0.5, 1.0],
+                    error: -1.0,
+                },
+            ][k % 3];
+            let img = TileImage {
+                tile: t.tile,
+                pixels: vec![pixel; t.tile.pixel_count()],
+            };
+            let m = WorkerMsg::Result(TileResult {
+                job_id: a.job_id(),
+                index: t.index,
+                hash: *img.hash().as_bytes(),
+                canonical: Bytes(img.canonical_bytes()),
+            });
+            a.send(&m).await;
+            match a.recv().await {
+                Some(CoordMsg::Rejected { reason, .. }) => refused.push(reason),
+                other => panic!("tile {}: expected Rejected, got {other:?}", t.index),
+            }
+        }
+        refused
+    });
+    assert!(!refused.is_empty());
+    for (k, reason) in refused.iter().enumerate() {
+        let what = ["not finite", "alpha 7", "error bound -1"][k % 3];
+        assert!(reason.contains("pixel 0 ") && reason.contains(what), "{reason}");
+    }
+    // The honest worker renders every tile, those the forger held included.
+    let mut w = worker_with(&addr, "honest", &[], &["--source-addr", "127.0.0.2"]);
+    assert!(c.proc.wait(), "{}", c.proc.stderr.text());
+    assert!(w.wait());
+    let m = manifest_of(&out);
+    assert_eq!(m.image_hash, want);
+    assert!(m.tiles.iter().all(|t| t.provenance.rendered_by.starts_with("honest@")));
+    let bad = m
+        .incidents
+        .iter()
+        .find(|i| i.kind == "malformed-result")
+        .expect("incident");
+    assert_eq!((bad.count as usize, bad.worker.as_str()), (refused.len(), "impossible"));
 }
 
 #[test]

@@ -4,6 +4,7 @@
 
 mod animation;
 mod attacks;
+mod bad_input;
 mod bounds;
 mod common;
 mod determinism;

@@ -165,6 +165,26 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             size,
             target_error,
         } => {
+            // The ranges a scene's [render] table allows.
+            let tolerance = |name: &str, t: f64| -> Result<()> {
+                if !(1e-12..1.0).contains(&t) {
+                    bail!("{name} must be in [1e-12, 1), got {t}");
+                }
+                Ok(())
+            };
+            tolerance("--reference-tolerance", *reference_tolerance)?;
+            tolerance("--front-k-tolerance", *front_k_tolerance)?;
+            for &t in tolerances.iter().flatten() {
+                tolerance("--tolerances", t)?;
+            }
+            for (name, nodes) in [("--riemann", riemann), ("--gauss", gauss)] {
+                if let Some(&n) = nodes.iter().flatten().find(|n| !(1..=1024).contains(*n)) {
+                    bail!("{name}: node counts must be in 1..=1024, got {n}");
+                }
+            }
+            if !(target_error.is_finite() && *target_error > 0.0) {
+                bail!("--target-error must be a positive number, got {target_error}");
+            }
             let mut o = AccuracyOptions::standard(scene.clone(), out.clone());
             o.reference_tolerance = *reference_tolerance;
             o.riemann_nodes = riemann.clone().unwrap_or(o.riemann_nodes);
@@ -211,17 +231,25 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             repeats,
             exhaustive,
             build,
-        } => run_primary(
-            &PrimaryOptions {
-                scene: scene.clone(),
-                front_k: *front_k,
-                samples_per_axis: *samples_per_axis,
-                repeats: *repeats,
-                exhaustive: *exhaustive,
-                build_presets: build.clone(),
-            },
-            &mut stderr,
-        ),
+        } => {
+            if let Some(s) = samples_per_axis.filter(|s| !(1..=64).contains(s)) {
+                bail!("--samples-per-axis must be in 1..=64, as in a scene's [image], got {s}");
+            }
+            if *repeats == 0 {
+                bail!("--repeats must be at least 1");
+            }
+            run_primary(
+                &PrimaryOptions {
+                    scene: scene.clone(),
+                    front_k: *front_k,
+                    samples_per_axis: *samples_per_axis,
+                    repeats: *repeats,
+                    exhaustive: *exhaustive,
+                    build_presets: build.clone(),
+                },
+                &mut stderr,
+            )
+        }
         BenchCommand::Plot { dir, name } => {
             if !super::plots_from_csv(dir, name)? {
                 eprintln!("no TrueType font found: the plots have no text");

@@ -190,6 +190,13 @@ fn settings_for(accuracy: Accuracy, simple: bool) -> RenderSettings {
 
 /// `kugel bench perf`: write `perf.csv` and `perf.md` into `out`.
 pub fn run_perf(opts: &PerfOptions, log: &mut dyn std::io::Write) -> Result<()> {
+    let target = opts.target.map(|(count, _)| count);
+    for &count in opts.counts.iter().chain([&opts.sweep_count]).chain(target.as_ref()) {
+        scenes::check_count(count)?;
+    }
+    if opts.target_stride == 0 {
+        anyhow::bail!("--target-stride must be at least 1");
+    }
     std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
     let mut rows: Vec<PerfRow> = Vec::new();
     let mut t = Table::new(&PERF_COLUMNS);

@@ -33,6 +33,25 @@ impl SplitMix64 {
     }
 }
 
+/// Refuse a particle count that a generated scene cannot hold: more than the renderer
+/// indexes (32 bits), or more than this machine's memory can generate (the particles,
+/// then the scene built from them).
+pub fn check_count(count: usize) -> anyhow::Result<()> {
+    use kugel_shared::scene_source::{check_particle_count, MAX_PARTICLES};
+    check_particle_count(count as u64).map_err(|e| anyhow::anyhow!("--count {count}: {e}"))?;
+    let need = (count as u64).saturating_mul(2 * std::mem::size_of::<Particle>() as u64);
+    if let Some(avail) = crate::limits::available_memory() {
+        if need > avail {
+            anyhow::bail!(
+                "--count {count}: generating that many particles needs about {:.1} GiB, but only {:.1} GiB of memory is available; choose a smaller count (at most {MAX_PARTICLES} in any case)",
+                need as f64 / (1u64 << 30) as f64,
+                avail as f64 / (1u64 << 30) as f64
+            );
+        }
+    }
+    Ok(())
+}
+
 /// Round to 4 decimals, so that the scene written as TOML reads back bit-identical.
 fn r4(x: f64) -> f64 {
     (x * 1e4).round() / 1e4
@@ -141,6 +160,7 @@ pub fn perf_files(
     size: (u32, u32),
     particles: &std::path::Path,
 ) -> anyhow::Result<String> {
+    check_count(count)?;
     let scene = perf_scene(count, lights, size.0, size.1);
     scene_files(
         &scene,
@@ -155,6 +175,7 @@ pub fn perf_files(
 
 /// The mixed cloud of issue 14 as files, as [`perf_files`] does for the perf cloud.
 pub fn mixed_files(count: usize, size: (u32, u32), particles: &std::path::Path) -> anyhow::Result<String> {
+    check_count(count)?;
     let scene = mixed_scene(count, size.0, size.1);
     scene_files(
         &scene,
@@ -413,6 +434,7 @@ pub fn granular_scene(count: usize, width: u32, height: u32) -> Scene {
 
 /// The granular packing as files, as [`perf_files`] does for the perf cloud.
 pub fn granular_files(count: usize, size: (u32, u32), particles: &std::path::Path) -> anyhow::Result<String> {
+    check_count(count)?;
     let scene = granular_scene(count, size.0, size.1);
     scene_files(
         &scene,

@@ -71,6 +71,13 @@ pub(super) fn on_result(shared: &Shared, id: WorkerId, r: TileResult) -> Option<
         st.sched.drop_lease(id, index);
         return reject(&mut st, "malformed-result", reason);
     }
+    // Values no render makes (a NaN, an alpha of 7) are refused whatever the hash says.
+    if let Err(what) = kugel_shared::image::check_canonical_pixels(bytes) {
+        let reason = format!("tile {index}: {what}");
+        let mut st = shared.lock();
+        st.sched.drop_lease(id, index);
+        return reject(&mut st, "malformed-result", reason);
+    }
     // Re-hash: the worker's hash must describe the bytes that arrived.
     let hash = *blake3::hash(bytes).as_bytes();
     if hash != r.hash {

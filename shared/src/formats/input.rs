@@ -9,13 +9,30 @@ pub(crate) struct Input {
     map: Option<memmap2::Mmap>,
 }
 
+/// Open a particle file for reading, refusing what is not an ordinary file before
+/// opening it: a folder, and a FIFO, device or socket, which would block the open (a
+/// FIFO waits for a writer) or give other bytes on each of the several reads a render
+/// makes (the scan, the hash, each worker's load).
+pub(crate) fn open_regular(path: &Path) -> std::io::Result<std::fs::File> {
+    let meta = std::fs::metadata(path)?;
+    if meta.is_dir() {
+        return Err(std::io::Error::other("it is a folder, not a file"));
+    }
+    if !meta.is_file() {
+        return Err(std::io::Error::other(
+            "it is not an ordinary file (a FIFO, device or socket), and a render reads its particle files more than once; write the particles to a file",
+        ));
+    }
+    std::fs::File::open(path)
+}
+
 impl Input {
     pub(crate) fn open(path: &Path) -> Result<Input, FormatError> {
         let io = |source| FormatError::Io {
             path: path.to_owned(),
             source,
         };
-        let file = std::fs::File::open(path).map_err(io)?;
+        let file = open_regular(path).map_err(io)?;
         let len = file.metadata().map_err(io)?.len();
         if len == 0 {
             return Ok(Input { map: None });

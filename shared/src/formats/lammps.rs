@@ -125,6 +125,28 @@ pub(crate) fn parse(
                     format!("{count} atom lines after ITEM: ATOMS (frame {index})"),
                 )
             })?;
+            // The atoms end the frame: what follows is the next frame's ITEM: line or
+            // nothing. An atom line more than NUMBER OF ATOMS says is refused, not
+            // skipped as a value of a section.
+            let (pos, line_no) = (lines.pos, lines.line);
+            let next = loop {
+                match lines.next_line() {
+                    Some((l, _)) if trim(l).is_empty() => {}
+                    other => break other,
+                }
+            };
+            if let Some((l, ln)) = next {
+                if !trim(l).starts_with(b"ITEM:") {
+                    return Err(syntax(
+                        ln,
+                        format!(
+                            "frame {index} has more atom lines than its ITEM: NUMBER OF ATOMS ({count}): found \"{}\" where the next ITEM: line or the end of the file should be",
+                            show(l)
+                        ),
+                    ));
+                }
+            }
+            (lines.pos, lines.line) = (pos, line_no);
             if index == frame {
                 let (mut layout, scaled, atomistic) =
                     layout(&item[5..]).map_err(|m| syntax(n, format!("ITEM: ATOMS: {m}")))?;
@@ -365,6 +387,10 @@ mod tests {
                 "\"1\" = { radius = ... }",
             ),
             ("ITEM: TIMESTEP\n0\n", "an ITEM: ATOMS section"),
+            (
+                "ITEM: NUMBER OF ATOMS\n1\nITEM: ATOMS x y z radius\n0 0 0 1\n1 0 0 1\n",
+                "line 5: frame 0 has more atom lines than its ITEM: NUMBER OF ATOMS (1)",
+            ),
         ] {
             let e = load_bytes("a.dump", text.as_bytes(), |_| {}).unwrap_err().to_string();
             assert!(e.contains(want), "{text:?}: {e}");

@@ -51,7 +51,7 @@ use crate::scene::Particle;
 pub use error::{FormatError, Location};
 pub(crate) use format::detect;
 pub use format::Format;
-pub(crate) use input::{Input, Source, WINDOW};
+pub(crate) use input::{open_regular, Input, Source, WINDOW};
 pub use resolve::{RangeProbe, DEFAULT_COLOR, DEFAULT_OPACITY};
 pub use sink::{BatchSink, ParticleSink};
 pub use spec::{FrameSeek, ParticleSetSpec, TypeOverride};

@@ -20,7 +20,7 @@ pub struct ParticleSetSpec {
     #[serde(default)]
     pub radius: Option<f64>,
     /// `color`: `[r, g, b]`, linear RGB, each `>= 0`, default `[1, 1, 1]`.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "crate::scene::fixed::optional")]
     pub color: Option<[f64; 3]>,
     /// `opacity`: float in `[0, 1]`, default 1. `Θ_max` for particles whose file gives no
     /// alpha or opacity.
@@ -47,7 +47,7 @@ pub struct ParticleSetSpec {
     /// `color_range`: `[lo, hi]`, finite, `lo <= hi`, optional. The values that get the
     /// map's two ends; values outside get the end colours. Default: the data's range
     /// (over all frames rendered, for `kugel render --frames`), printed by `kugel render`.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "crate::scene::fixed::optional")]
     pub color_range: Option<[f64; 2]>,
     /// `opacity_by`: string, optional. Set `Θ_max` of every particle from this numeric
     /// column by the linear transfer `Θ = (v − lo) / (hi − lo)` clamped to `[0, 1]`
@@ -56,7 +56,7 @@ pub struct ParticleSetSpec {
     pub opacity_by: Option<String>,
     /// `opacity_range`: `[lo, hi]`, finite, `lo <= hi`, optional. `lo` maps to `Θ = 0`,
     /// `hi` to `Θ = 1`. Default: the data's range, as for `color_range`.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "crate::scene::fixed::optional")]
     pub opacity_range: Option<[f64; 2]>,
     /// `[particles.types]`: per type or element overrides, keyed by the file's type
     /// string exactly as written (`1`, `O`, `Fe`).
@@ -110,7 +110,7 @@ pub struct TypeOverride {
     #[serde(default)]
     pub radius: Option<f64>,
     /// `color`: `[r, g, b]`, linear RGB, each `>= 0`.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "crate::scene::fixed::optional")]
     pub color: Option<[f64; 3]>,
     /// `opacity`: float in `[0, 1]`.
     #[serde(default)]

@@ -104,6 +104,29 @@ pub(crate) fn parse(
                 |_| true,
                 &|p| p,
             )?;
+            // What follows must be the next frame's count line (or nothing): a count
+            // smaller than the atom lines is refused here as the scan of every frame
+            // refuses it, whichever path reads the file.
+            let next = loop {
+                match lines.next_line() {
+                    Some((l, _)) if trim(l).is_empty() => {}
+                    other => break other,
+                }
+            };
+            if let Some((l, n)) = next {
+                let is_count = std::str::from_utf8(trim(l)).is_ok_and(|s| s.parse::<usize>().is_ok());
+                if !is_count {
+                    return Err(FormatError::syntax(
+                        path,
+                        Location::Line(n),
+                        format!(
+                            "expected the atom count of frame {}, found \"{}\" (does frame {index} have more than the {count} atom lines its count says?)",
+                            index + 1,
+                            show(l)
+                        ),
+                    ));
+                }
+            }
             return Ok(());
         }
         index += 1;
@@ -337,6 +360,12 @@ mod tests {
                 "radius must be finite",
             ),
             ("", "truncated"),
+            // A count smaller than the atom lines: refused as the scan of every frame
+            // refuses it.
+            (
+                "1\nc\nC 0 0 0\nO 1 0 0\n",
+                "line 4: expected the atom count of frame 1, found \"O 1 0 0\"",
+            ),
         ] {
             let e = load_bytes("a.xyz", text.as_bytes(), |_| {}).unwrap_err().to_string();
             assert!(e.contains(want), "{text:?}: {e}");

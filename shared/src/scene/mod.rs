@@ -15,6 +15,7 @@ use serde::{Deserialize, Deserializer, Serialize};
 use crate::formats;
 use crate::settings::{Accuracy, FrontK, QuadratureMethod};
 
+pub mod fixed;
 mod hash;
 mod validate;
 
@@ -50,7 +51,7 @@ pub struct ImageSpec {
     pub samples_per_axis: u32,
     /// `background`: `[r, g, b]`, default black. `I_B`, the radiance behind
     /// everything, linear RGB, each channel `>= 0`.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "fixed::exact")]
     pub background: [f64; 3],
 }
 
@@ -77,11 +78,13 @@ pub struct CameraSpec {
     #[serde(default)]
     pub projection: Projection,
     /// `eye`: `[x, y, z]`, required. Camera position, world units.
+    #[serde(deserialize_with = "fixed::exact")]
     pub eye: [f64; 3],
     /// `look_at`: `[x, y, z]`, required. A point the camera looks at; `!= eye`.
+    #[serde(deserialize_with = "fixed::exact")]
     pub look_at: [f64; 3],
     /// `up`: `[x, y, z]`, default `[0, 1, 0]`. Must not be parallel to the view direction.
-    #[serde(default = "default_up")]
+    #[serde(default = "default_up", deserialize_with = "fixed::exact")]
     pub up: [f64; 3],
     /// `fov_y_deg`: float, default 30. Perspective only: vertical field of view in
     /// degrees, in `(0, 180)`.
@@ -109,17 +112,19 @@ pub enum Light {
     Directional {
         /// `direction`: `[x, y, z]`, required, non-zero. The direction the light
         /// *travels* (so `[0, -1, 0]` shines downwards); normalised on load.
+        #[serde(deserialize_with = "fixed::exact")]
         direction: [f64; 3],
         /// `intensity`: `[r, g, b]`, default `[1, 1, 1]`. `E`, linear RGB, `>= 0`.
-        #[serde(default = "white")]
+        #[serde(default = "white", deserialize_with = "fixed::exact")]
         intensity: [f64; 3],
     },
     /// `kind = "point"`: light from one point, equally in all directions.
     Point {
         /// `position`: `[x, y, z]`, required. World units; may lie inside a particle.
+        #[serde(deserialize_with = "fixed::exact")]
         position: [f64; 3],
         /// `intensity`: `[r, g, b]`, default `[1, 1, 1]`. `E`, linear RGB, `>= 0`.
-        #[serde(default = "white")]
+        #[serde(default = "white", deserialize_with = "fixed::exact")]
         intensity: [f64; 3],
     },
 }
@@ -142,10 +147,12 @@ fn white() -> [f64; 3] {
 #[serde(deny_unknown_fields)]
 pub struct ParticleSpec {
     /// `center`: `[x, y, z]`, world units.
+    #[serde(deserialize_with = "fixed::exact")]
     pub center: [f64; 3],
     /// `radius`: float `> 0`, world units.
     pub radius: f64,
     /// `color`: `[r, g, b]`, linear RGB, each `>= 0`.
+    #[serde(deserialize_with = "fixed::exact")]
     pub color: [f64; 3],
     /// `opacity`: float in `[0, 1]`: `Θ_max`, the opacity along a ray through the centre.
     pub opacity: f64,

@@ -112,13 +112,7 @@ pub(super) fn validate_image(im: &ImageSpec) -> Result<(), String> {
             im.samples_per_axis
         ));
     }
-    if !finite3(&im.background) || im.background.iter().any(|&c| c < 0.0) {
-        return Err(format!(
-            "[image] background must be finite and >= 0 in every channel, got {:?}",
-            im.background
-        ));
-    }
-    Ok(())
+    validate_color("[image] background", &im.background)
 }
 
 pub(crate) fn validate_camera(c: &CameraSpec) -> Result<(), String> {
@@ -190,9 +184,20 @@ pub(crate) fn validate_camera(c: &CameraSpec) -> Result<(), String> {
     Ok(())
 }
 
+/// The largest colour, light intensity or background channel. The image is stored as
+/// f32 (at most 3.4e38), and every pixel's radiance and bound are sums of these inputs
+/// (docs/MODEL.md §5, §9): below 1e30 both fit with room to spare, where 1e308 made an
+/// image of infinities with an infinite bound.
+pub const MAX_RADIANCE: f64 = 1e30;
+
 fn validate_color(name: &str, c: &[f64; 3]) -> Result<(), String> {
     if !finite3(c) || c.iter().any(|&x| x < 0.0) {
         return Err(format!("{name} must be finite and >= 0 in every channel, got {c:?}"));
+    }
+    if c.iter().any(|&x| x > MAX_RADIANCE) {
+        return Err(format!(
+            "{name} {c:?} is too large: every channel must be at most {MAX_RADIANCE:e}, since the image is stored as f32; scale the colours and intensities down together (the image scales with them)"
+        ));
     }
     Ok(())
 }
