@@ -56,7 +56,7 @@ fn main() -> std::process::ExitCode {
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("kugel: error: {e:#}");
+            eprintln!("kugel: error: {}", kugel_shared::api::error_text(e.as_ref()));
             std::process::ExitCode::FAILURE
         }
     }

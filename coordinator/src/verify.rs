@@ -119,6 +119,12 @@ pub fn run_verify(args: &VerifyArgs) -> Result<String> {
         Some(p) => p.clone(),
         None => image_beside(&args.manifest)?,
     };
+    if image_path.is_dir() {
+        bail!(
+            "image {} is a folder; pass --image with the EXR file the manifest describes",
+            image_path.display()
+        );
+    }
     if !image_path.is_file() {
         bail!(
             "image {} is missing: the manifest describes an image that is not there (pass --image PATH if it moved)",

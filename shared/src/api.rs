@@ -83,6 +83,23 @@ pub fn probe_record(
     }))
 }
 
+/// An error and its causes for a command line, each once: many errors already end with
+/// their cause's text (`journal X: No such file or directory`), which printing the chain
+/// (`{:#}`) would repeat.
+pub fn error_text(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut text = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        let t = c.to_string();
+        if !text.contains(&t) {
+            text.push_str(": ");
+            text.push_str(&t);
+        }
+        cause = c.source();
+    }
+    text
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -98,6 +115,28 @@ mod tests {
                     [[particle]]\ncenter = [0.5, 0.3, 0.8]\nradius = 0.5\ncolor = [0.2, 0.5, 0.9]\nopacity = 1.0\n";
         let scene = Scene::from_toml_str(text, Path::new("test.toml"), Path::new(".")).unwrap();
         PreparedScene::new(scene, BvhPreset::default())
+    }
+
+    #[test]
+    fn error_text_names_each_cause_once() {
+        #[derive(Debug)]
+        struct Outer(std::io::Error, bool);
+        impl std::fmt::Display for Outer {
+            fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                match self.1 {
+                    true => write!(f, "journal j: {}", self.0),
+                    false => write!(f, "journal j"),
+                }
+            }
+        }
+        impl std::error::Error for Outer {
+            fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+                Some(&self.0)
+            }
+        }
+        let io = || std::io::Error::other("no such file");
+        assert_eq!(error_text(&Outer(io(), true)), "journal j: no such file");
+        assert_eq!(error_text(&Outer(io(), false)), "journal j: no such file");
     }
 
     #[test]

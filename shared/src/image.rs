@@ -15,6 +15,13 @@ pub struct Tile {
     pub height: u32,
 }
 
+/// `W×H at (x0, y0)`, for messages.
+impl std::fmt::Display for Tile {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        write!(f, "{}×{} at ({}, {})", self.width, self.height, self.x0, self.y0)
+    }
+}
+
 impl Tile {
     pub fn pixel_count(&self) -> usize {
         self.width as usize * self.height as usize

@@ -54,7 +54,7 @@ fn main() -> std::process::ExitCode {
     match run(Args::parse()) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("kugel-worker: error: {e:#}");
+            eprintln!("kugel-worker: error: {}", kugel_shared::api::error_text(e.as_ref()));
             std::process::ExitCode::FAILURE
         }
     }

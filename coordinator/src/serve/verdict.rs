@@ -60,12 +60,11 @@ pub(super) fn on_result(shared: &Shared, id: WorkerId, r: TileResult) -> Option<
         .checked_mul(20)
         .and_then(|b| b.checked_add(16));
     if rect != Some(*expected) || Some(bytes.len() as u64) != want_len {
+        let got = rect.map_or("no rectangle".to_owned(), |t| t.to_string());
+        let want = want_len.map_or("more than 2^64".to_owned(), |n| n.to_string());
         let reason = format!(
-            "tile {index}: {} canonical bytes for {:?}, expected {:?} bytes for {:?}",
+            "tile {index}: {} canonical bytes for the tile {got}, expected {want} bytes for the tile {expected}",
             bytes.len(),
-            rect,
-            want_len,
-            expected
         );
         let mut st = shared.lock();
         st.sched.drop_lease(id, index);

@@ -115,6 +115,10 @@ pub(crate) fn parse(
 /// The header's layout, whether it has an element column, and the lines after it.
 pub(crate) fn header<'a>(data: &'a [u8], path: &Path) -> Result<(Layout, bool, Lines<'a>), FormatError> {
     let mut lines = Lines::new(data);
+    // A UTF-8 byte order mark (spreadsheets write one) is not part of the first name.
+    if data.starts_with(b"\xEF\xBB\xBF") {
+        lines.pos = 3;
+    }
     let (header, header_line) = loop {
         match lines.next_line() {
             Some((l, n)) if is_record(l) => break (l, n),
@@ -248,6 +252,13 @@ mod tests {
             assert!(e.contains(want), "{text:?}: {e}");
             assert!(e.contains("a.csv"), "{e}");
         }
+    }
+
+    #[test]
+    fn a_byte_order_mark_is_not_part_of_the_header() {
+        let ps = load_bytes("a.csv", b"\xEF\xBB\xBFx,y,z,radius\n1,2,3,0.5\n", |_| {}).unwrap();
+        assert_eq!(ps.len(), 1);
+        assert_eq!((ps[0].center, ps[0].radius), ([1.0, 2.0, 3.0], 0.5));
     }
 
     #[test]
