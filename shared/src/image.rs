@@ -340,6 +340,17 @@ pub fn write_atomically(path: &Path, write: impl FnOnce(&Path) -> Result<(), Str
         path: path.display().to_string(),
         message,
     };
+    // The rename would replace a device node, FIFO or socket with a file (and fails on
+    // a folder only after the whole image is encoded).
+    if let Ok(m) = std::fs::metadata(path) {
+        if !m.is_file() {
+            return Err(err(if m.is_dir() {
+                "it is a folder; give a file path".to_owned()
+            } else {
+                "it exists and is not an ordinary file (a device, FIFO or socket); choose another path".to_owned()
+            }));
+        }
+    }
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d,
         _ => Path::new("."),
@@ -482,5 +493,27 @@ mod tests {
         assert!(r.is_err());
         assert!(!path.exists());
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+    }
+
+    #[test]
+    fn only_ordinary_files_are_replaced() {
+        let dir = tempfile::tempdir().unwrap();
+        let e = write_bytes_atomically(dir.path(), b"x").unwrap_err().to_string();
+        assert!(e.contains("is a folder"), "{e}");
+        #[cfg(unix)]
+        {
+            let e = write_bytes_atomically(Path::new("/dev/null"), b"x")
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("not an ordinary file"), "{e}");
+            assert!(
+                !std::fs::metadata("/dev/null").unwrap().is_file(),
+                "the device is still there"
+            );
+        }
+        let file = dir.path().join("a.txt");
+        write_bytes_atomically(&file, b"one").unwrap();
+        write_bytes_atomically(&file, b"two").unwrap();
+        assert_eq!(std::fs::read(&file).unwrap(), b"two");
     }
 }

@@ -245,6 +245,14 @@ mod tests {
             ("x,y,z,radius\n1,2,3,-1\n", "line 2: invalid particle: radius"),
             ("x,y,z\n1,2,3\n", "line 2: particle has no radius"),
             ("x,y,radius\n1,2,3\n", "line 1: CSV header: no z column"),
+            (
+                "x,x,y,z\n1,2,3,4\n",
+                "columns \"x\" and \"x\" give the same value (columns 1 and 2)",
+            ),
+            (
+                "x,y,z,radius,diameter\n1,2,3,4,5\n",
+                "\"radius\" and \"diameter\" give the same value",
+            ),
             ("x,y,z,r,g\n", "colour needs all three"),
             ("# only a comment\n", "truncated"),
         ] {

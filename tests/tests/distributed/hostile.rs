@@ -90,7 +90,7 @@ fn wrong_tokens_and_hostile_peers_are_dropped_and_the_coordinator_carries_on() {
             (result([9; 16], 0, None), "result for job"),
             (result(job, 9999, None), "unknown tile 9999"),
             (result(job, 0, Some([0; 32])), "does not match its pixels"),
-            (result(job, 1, None), "expected Some(5136) bytes"),
+            (result(job, 1, None), "expected 5136 bytes"),
             (result(job, 0, None), "not leased to this connection"),
         ] {
             a.send(&msg).await;
