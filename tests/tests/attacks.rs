@@ -152,6 +152,14 @@ fn coordinator(dir: &std::path::Path, extra: &[&str]) -> (Coord, std::path::Path
 
 const MAGENTA: [f32; 4] = [1.0, 0.0, 1.0, 1.0];
 
+/// The manifest's incident of `kind`; the test fails if there is none.
+fn incident<'a>(m: &'a kugel_coordinator::manifest::Manifest, kind: &str) -> &'a kugel_coordinator::manifest::Incident {
+    m.incidents
+        .iter()
+        .find(|i| i.kind == kind)
+        .unwrap_or_else(|| panic!("no {kind} incident in {:?}", m.incidents))
+}
+
 #[test]
 fn results_without_a_lease_are_rejected_and_reported() {
     let dir = tempfile::tempdir().unwrap();
@@ -192,18 +200,10 @@ fn results_without_a_lease_are_rejected_and_reported() {
     assert!(w.wait());
     let m = manifest_of(&out);
     assert_eq!(m.image_hash, want);
-    let inc = m
-        .incidents
-        .iter()
-        .find(|i| i.kind == "unleased-result")
-        .expect("incident");
+    let inc = incident(&m, "unleased-result");
     assert_eq!((inc.count, inc.worker.as_str()), (16, "forger"));
     assert!(inc.address.starts_with("127.0.0.9:"), "{inc:?}");
-    let bad = m
-        .incidents
-        .iter()
-        .find(|i| i.kind == "malformed-result")
-        .expect("incident");
+    let bad = incident(&m, "malformed-result");
     assert_eq!((bad.count, bad.worker.as_str()), (32, "forger"));
     assert!(c.proc.stderr.text().contains("unleased-result"));
 }
@@ -267,11 +267,7 @@ fn leased_results_with_impossible_pixels_are_refused_whatever_their_hash() {
     let m = manifest_of(&out);
     assert_eq!(m.image_hash, want);
     assert!(m.tiles.iter().all(|t| t.provenance.rendered_by.starts_with("honest@")));
-    let bad = m
-        .incidents
-        .iter()
-        .find(|i| i.kind == "malformed-result")
-        .expect("incident");
+    let bad = incident(&m, "malformed-result");
     assert_eq!((bad.count as usize, bad.worker.as_str()), (refused.len(), "impossible"));
 }
 
@@ -474,7 +470,7 @@ fn an_unauthenticated_client_sees_nothing_that_depends_on_the_token() {
     assert!(w.wait());
     let m = manifest_of(&out);
     assert_eq!(m.image_hash, want);
-    let wrong = m.incidents.iter().find(|i| i.kind == "wrong-token").expect("incident");
+    let wrong = incident(&m, "wrong-token");
     assert_eq!(wrong.count, 3);
     assert!(c.proc.stderr.text().contains("handshake failed"));
 }
