@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use numpy::ndarray::{Array2, Array3};
 use numpy::{IntoPyArray, PyArray2, PyArray3};
-use pyo3::exceptions::{PyFileNotFoundError, PyOSError};
+use pyo3::exceptions::{PyFileNotFoundError, PyIsADirectoryError, PyOSError};
 use pyo3::prelude::*;
 use pyo3::types::PyBytes;
 
@@ -94,7 +94,18 @@ impl ImageCore {
     }
 }
 
-/// An output path whose folder does not exist is refused before anything is written.
+/// An output path that cannot be written (its folder missing or read-only, a folder or a
+/// device in its place) is refused before anything is written.
 fn check_folder(path: &std::path::Path) -> PyResult<()> {
-    kugel_coordinator::cli::check_output_path(path).map_err(|e| PyFileNotFoundError::new_err(format!("{e:#}")))
+    kugel_coordinator::outputs::check_output_path(path, "the output path").map_err(|e| {
+        let text = kugel_shared::api::error_text(e.as_ref());
+        let folder = path.parent().filter(|d| !d.as_os_str().is_empty());
+        if path.is_dir() {
+            PyIsADirectoryError::new_err(text)
+        } else if folder.is_some_and(|d| !d.is_dir()) {
+            PyFileNotFoundError::new_err(text)
+        } else {
+            PyOSError::new_err(text)
+        }
+    })
 }

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -150,3 +152,14 @@ def test_save_into_a_missing_folder_writes_nothing(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"does not exist"):
         r.save(tmp_path / "no" / "such" / "out.exr")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_save_over_a_folder_or_a_device_is_refused(tmp_path):
+    r = kugel.render(kugel.Scene(**good()))
+    (tmp_path / "out.exr").mkdir()
+    with pytest.raises(IsADirectoryError, match=r"is a folder"):
+        r.save(tmp_path / "out.exr")
+    if os.path.exists("/dev/null"):
+        with pytest.raises(OSError, match=r"not an ordinary file"):
+            r.save("/dev/null")
+    assert [p.name for p in tmp_path.iterdir()] == ["out.exr"]
