@@ -249,10 +249,6 @@ mod tests {
                 "x,x,y,z\n1,2,3,4\n",
                 "columns \"x\" and \"x\" give the same value (columns 1 and 2)",
             ),
-            (
-                "x,y,z,radius,diameter\n1,2,3,4,5\n",
-                "\"radius\" and \"diameter\" give the same value",
-            ),
             ("x,y,z,r,g\n", "colour needs all three"),
             ("# only a comment\n", "truncated"),
         ] {

@@ -397,17 +397,14 @@ impl Layout {
         if c.iter().any(|&h| h) && !c.iter().all(|&h| h) {
             return Err("colour needs all three channels (red, green and blue columns)".into());
         }
-        // Two columns for one value: which would win is nobody's guess (a duplicated
-        // `x`, or `radius` beside `diameter`). Types are the formats' own business.
+        // Two columns for one value (a duplicated `x`): which would win is nobody's
+        // guess. Types are the formats' own business.
         let name = |i: usize| self.names.get(i).map_or("?", String::as_str);
-        let same = |a: Role, b: Role| {
-            a == b || matches!((a, b), (Role::Radius, Role::Diameter) | (Role::Diameter, Role::Radius))
-        };
         for (i, &r) in self.roles.iter().enumerate() {
             if matches!(r, Role::Skip | Role::Type) {
                 continue;
             }
-            if let Some(j) = self.roles[..i].iter().position(|&q| same(q, r)) {
+            if let Some(j) = self.roles[..i].iter().position(|&q| q == r) {
                 return Err(format!(
                     "columns \"{}\" and \"{}\" give the same value (columns {} and {}); keep one",
                     name(j),
