@@ -252,7 +252,6 @@ pub fn render_still(
     Ok(())
 }
 
-/// Counts, bounds and memory of a prepared scene, on stderr.
 /// A scene without a visible particle renders the background alone: legal, but what an
 /// empty or truncated particle file also gives, so say so.
 pub fn warn_if_no_particles(total: u64, visible: u64) {
@@ -269,6 +268,7 @@ pub fn warn_if_no_particles(total: u64, visible: u64) {
     );
 }
 
+/// Counts, bounds and memory of a prepared scene, on stderr.
 fn print_scene_line(prepared: &PreparedScene) {
     warn_if_no_particles(
         (prepared.spheres.len() + prepared.dropped_transparent) as u64,
