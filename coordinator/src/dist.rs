@@ -503,7 +503,16 @@ pub fn run_status(args: &StatusArgs) -> Result<String> {
             .await
             .map_err(|_| anyhow!("timed out connecting to {}", args.addr))?
             .with_context(|| format!("cannot connect to {}", args.addr))?;
-        let mut conn = client_handshake(stream, &key, Role::Status, "kugel status", 0).await?;
+        // A coordinator drops a handshake it will not take without a word (another
+        // token, or its cap on connections in their handshake is full): say both.
+        let mut conn = client_handshake(stream, &key, Role::Status, "kugel status", 0)
+            .await
+            .with_context(|| {
+                format!(
+                    "no handshake with {}: the coordinator closes one that has another token, or when too many connections are in their handshake (retry in a few seconds)",
+                    args.addr
+                )
+            })?;
         conn.send(&WorkerMsg::StatusQuery).await?;
         match kugel_protocol::expect_frame::<_, CoordMsg>(&mut conn, "Status", Duration::from_secs(10)).await? {
             CoordMsg::Status(r) => Ok(r),
