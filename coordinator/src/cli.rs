@@ -321,13 +321,23 @@ fn yes_no(b: bool) -> &'static str {
     }
 }
 
+/// Refuse a thread count outside `1..=MAX_THREADS` (1024, what a worker may declare).
+pub fn check_threads(n: usize) -> Result<()> {
+    let max = kugel_shared::scheduler::MAX_THREADS as usize;
+    if n == 0 {
+        bail!("--threads must be at least 1");
+    }
+    if n > max {
+        bail!("--threads {n}: at most {max} rendering threads");
+    }
+    Ok(())
+}
+
 /// A rayon pool with `threads` threads (default: all cores).
 pub fn thread_pool(threads: Option<usize>) -> Result<rayon::ThreadPool> {
     let mut b = rayon::ThreadPoolBuilder::new();
     if let Some(n) = threads {
-        if n == 0 {
-            bail!("--threads must be at least 1");
-        }
+        check_threads(n)?;
         b = b.num_threads(n);
     }
     b.build().context("cannot start the rendering threads")

@@ -93,6 +93,9 @@ pub fn worker_binary() -> Result<PathBuf> {
     )
 }
 
+/// The most worker processes one machine's render starts.
+pub const MAX_LOCAL_WORKERS: usize = 256;
+
 /// Render `scene_path` with `opts.workers` local worker processes; the image.
 pub fn render_distributed(scene_path: &Path, settings: &RenderSettings, opts: &LocalOptions) -> Result<Image> {
     render_distributed_full(scene_path, settings, opts).map(|r| r.image)
@@ -116,6 +119,15 @@ pub fn render_scene_distributed(
 ) -> Result<Rendered> {
     if opts.workers == 0 {
         bail!("--workers must be at least 1");
+    }
+    if opts.workers > MAX_LOCAL_WORKERS {
+        bail!(
+            "--workers {}: at most {MAX_LOCAL_WORKERS} local worker processes; for more, run kugel serve and start kugel-worker on other machines",
+            opts.workers
+        );
+    }
+    if let Some(t) = opts.threads_per_worker {
+        crate::cli::check_threads(t)?;
     }
     if opts.verify_fraction > 0.0 && opts.workers < 2 {
         bail!("--verify-fraction needs two workers or more (a tile is checked on a different worker); use --workers 2");

@@ -372,14 +372,19 @@ class Result:
     def save(self, path: PathLike, png: Union[bool, PathLike] = True) -> None:
         """Write the RGBA f32 linear OpenEXR to ``path`` and, as ``kugel render`` does, an
         8-bit sRGB PNG preview beside it (``path`` with extension ``.png``); ``png`` may
-        name another path, or be ``False``. Both are written to a temporary file and
+        name another path, or be ``False``. Both paths are checked before either file is
+        written (a missing folder, a folder or device in the way, the PNG on the EXR's
+        path: an error, and nothing written). Both are written to a temporary file and
         renamed: an interrupted save never leaves a corrupt image."""
         path = os.fspath(path)
-        self._image.write_exr(path)
         if png is True:
-            self._image.write_png(os.fspath(Path(path).with_suffix(".png")))
-        elif png is not False:
-            self._image.write_png(os.fspath(png))
+            png_path: Optional[str] = os.fspath(Path(path).with_suffix(".png"))
+        elif png is False:
+            png_path = None
+        else:
+            png_path = os.fspath(png)
+        # Both paths are checked (and must differ) before either file is written.
+        self._image.save(path, png_path)
 
     def _repr_png_(self) -> bytes:
         """The PNG preview, for Jupyter."""

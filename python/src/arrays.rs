@@ -233,6 +233,9 @@ pub fn particles(
                     p.opacity
                 ));
             }
+            // And the rest of the file's rules: the representable range of centres and
+            // radii, the largest colour.
+            kugel_shared::scene::validate_particle(&p).map_err(|m| format!("particle {i}: {m}"))?;
             out.push(p);
         }
         Ok(out)

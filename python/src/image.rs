@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use numpy::ndarray::{Array2, Array3};
 use numpy::{IntoPyArray, PyArray2, PyArray3};
-use pyo3::exceptions::{PyFileNotFoundError, PyIsADirectoryError, PyOSError};
+use pyo3::exceptions::{PyFileNotFoundError, PyIsADirectoryError, PyOSError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyBytes;
 
@@ -78,6 +78,32 @@ impl ImageCore {
     fn write_png(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
         check_folder(&path)?;
         py.detach(|| self.image.write_png(&path)).map_err(os_error)
+    }
+
+    /// Write the EXR and, if given, the PNG, each atomically, once both paths are checked
+    /// and differ: a bad PNG path leaves nothing written, and the PNG never replaces the
+    /// EXR it was meant to sit beside.
+    #[pyo3(signature = (exr, png=None))]
+    fn save(&self, py: Python<'_>, exr: PathBuf, png: Option<PathBuf>) -> PyResult<()> {
+        check_folder(&exr)?;
+        if let Some(p) = &png {
+            check_folder(p)?;
+            let absolute = |q: &std::path::Path| std::path::absolute(q).unwrap_or_else(|_| q.to_owned());
+            if absolute(p) == absolute(&exr) {
+                return Err(PyValueError::new_err(format!(
+                    "the EXR and the PNG would both be written to {}; give the PNG another path (png=...) or png=False",
+                    p.display()
+                )));
+            }
+        }
+        py.detach(|| {
+            self.image.write_exr(&exr)?;
+            match &png {
+                Some(p) => self.image.write_png(p),
+                None => Ok(()),
+            }
+        })
+        .map_err(os_error)
     }
 
     /// The PNG preview's bytes (for Jupyter's `_repr_png_`): the file `write_png` writes.

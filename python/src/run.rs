@@ -76,13 +76,23 @@ pub(crate) fn interruptible<T: Send + 'static>(
     }
 }
 
+/// `threads` within `1..=1024` (or `None`), in this process or per worker.
+fn check_threads(threads: Option<usize>) -> PyResult<()> {
+    let max = kugel_shared::scheduler::MAX_THREADS as usize;
+    match threads {
+        Some(0) => Err(PyValueError::new_err(
+            "threads must be at least 1 (or None for all cores)",
+        )),
+        Some(t) if t > max => Err(PyValueError::new_err(format!(
+            "threads={t}: at most {max} rendering threads (or None for all cores)"
+        ))),
+        _ => Ok(()),
+    }
+}
+
 /// A rayon pool of `threads` threads (default: all cores).
 fn pool(threads: Option<usize>) -> PyResult<Arc<rayon::ThreadPool>> {
-    if threads == Some(0) {
-        return Err(PyValueError::new_err(
-            "threads must be at least 1 (or None for all cores)",
-        ));
-    }
+    check_threads(threads)?;
     kugel_coordinator::cli::thread_pool(threads)
         .map(Arc::new)
         .map_err(|e| PyRuntimeError::new_err(format!("{e:#}")))
@@ -213,6 +223,17 @@ pub fn render(
     if tile_size == 0 {
         return Err(PyValueError::new_err("tile_size must be at least 1"));
     }
+    check_threads(threads)?;
+    if let Some(n) = workers.filter(|&n| n > kugel_coordinator::local::MAX_LOCAL_WORKERS) {
+        return Err(PyValueError::new_err(format!(
+            "workers={n}: at most {} local worker processes",
+            kugel_coordinator::local::MAX_LOCAL_WORKERS
+        )));
+    }
+    // The image is held whole in this process, as `kugel render` holds it.
+    let image = &core.scene.image;
+    kugel_coordinator::limits::check_image_memory(image.width, image.height)
+        .map_err(|e| PyValueError::new_err(kugel_shared::api::error_text(e.as_ref())))?;
     let cancel = Arc::new(AtomicBool::new(false));
     let (image, seconds, prepare_seconds, effects) = match workers {
         None => {

@@ -48,6 +48,9 @@ def with_value(name, index, value, shape=None):
         (with_value("opacities", 3, 1.5), r"opacities\[3\] \(particle 3\) must be in \[0, 1\], got 1.5"),
         (with_value("opacities", 0, np.nan), r"opacities\[0\] \(particle 0\) must be in \[0, 1\]"),
         ({"opacities": -0.1}, r"^opacities must be in \[0, 1\]"),
+        (with_value("centers", (1, 0), 1e300), r"particle 1: center .* outside the representable range"),
+        ({"radii": 1e-300}, r"particle 0: radius .* outside the representable range"),
+        (with_value("colors", (2, 1), 1e308), r"particle 2: color .* too large"),
         ({"radii": np.full(N - 1, 0.5)}, r"radii has 5 entries but centers has 6 particles"),
         ({"colors": np.full((N + 2, 3), 0.5)}, r"colors has 8 entries but centers has 6 particles"),
         ({"opacities": np.full(2, 0.5)}, r"opacities has 2 entries but centers has 6 particles"),
@@ -163,3 +166,25 @@ def test_save_over_a_folder_or_a_device_is_refused(tmp_path):
         with pytest.raises(OSError, match=r"not an ordinary file"):
             r.save("/dev/null")
     assert [p.name for p in tmp_path.iterdir()] == ["out.exr"]
+
+
+def test_render_limits_are_named_before_anything_runs():
+    with pytest.raises(ValueError, match=r"100000 x 100000 needs .* GiB"):
+        kugel.render(kugel.Scene(**good(width=100000, height=100000)))
+    with pytest.raises(ValueError, match=r"threads=1099511627776: at most 1024"):
+        kugel.render(kugel.Scene(**good()), threads=2**40)
+    with pytest.raises(ValueError, match=r"workers=1000000: at most 256"):
+        kugel.render(kugel.Scene(**good()), workers=10**6)
+
+
+def test_save_checks_both_paths_before_writing_either(tmp_path):
+    r = kugel.render(kugel.Scene(**good()))
+    with pytest.raises(FileNotFoundError, match=r"does not exist"):
+        r.save(tmp_path / "a.exr", png=tmp_path / "nope" / "a.png")
+    with pytest.raises(ValueError, match=r"both be written to"):
+        r.save(tmp_path / "x.png")
+    with pytest.raises(ValueError, match=r"both be written to"):
+        r.save(tmp_path / "x.exr", png=tmp_path / "x.exr")
+    assert list(tmp_path.iterdir()) == []
+    r.save(tmp_path / "x.exr")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x.exr", "x.png"]

@@ -6,7 +6,7 @@ use std::path::Path;
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
-use crate::distributed::{bins, tiny_scene};
+use crate::distributed::{bins, tiny_scene, TOKEN};
 
 /// Run `kugel args` in `dir`, killed after a minute (a hang fails the test).
 fn kugel(dir: &Path, args: &[&str]) -> Output {
@@ -184,6 +184,18 @@ fn values_out_of_range_name_the_field() {
     let scene = tiny_scene(d, 0.0);
     let scene = scene.to_str().unwrap();
     for (args, want) in [
+        (
+            vec!["render", scene, "--in-process", "--threads", "100000", "-o", "t.exr"],
+            "at most 1024",
+        ),
+        (
+            vec!["render", scene, "--workers", "100000", "-o", "t.exr"],
+            "at most 256",
+        ),
+        (
+            vec!["render", scene, "--threads", "5000", "-o", "t.exr"],
+            "at most 1024",
+        ),
         (vec!["bench", "primary", scene, "--samples-per-axis", "0"], "1..=64"),
         (vec!["bench", "primary", scene, "--samples-per-axis", "1000"], "1..=64"),
         (vec!["bench", "accuracy", scene, "--tolerances", "nan"], "--tolerances"),
@@ -198,5 +210,16 @@ fn values_out_of_range_name_the_field() {
         ),
     ] {
         fails_with(&kugel(d, &args), want);
+    }
+    // A worker started with no thread to render on, or a million.
+    for t in ["0", "1000000"] {
+        let out = Command::new(&bins().1)
+            .args(["--connect", "127.0.0.1:9", "--threads", t])
+            .env("KUGEL_TOKEN", TOKEN)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{err}");
+        assert!(err.contains("a worker renders with 1 to 1024 threads"), "{err}");
     }
 }

@@ -110,6 +110,10 @@ impl WorkerOptions {
             }
             _ => None,
         };
+        let max = kugel_shared::scheduler::MAX_THREADS as usize;
+        if let Some(t) = threads.filter(|t| !(1..=max).contains(t)) {
+            bail!("--threads {t}: a worker renders with 1 to {max} threads");
+        }
         Ok(WorkerOptions {
             threads: threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)),
             name: format!("{host}:{}", std::process::id()),
