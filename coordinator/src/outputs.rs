@@ -13,14 +13,7 @@ use std::io::Write;
 use std::path::Path;
 
 use anyhow::{bail, Result};
-
-/// The folder an output path's file goes in (`.` for a bare file name).
-fn folder(path: &Path) -> &Path {
-    match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    }
-}
+use kugel_shared::image::{in_the_way, output_folder, InTheWay};
 
 /// Refuse `path` as an output (`what` names the option, e.g. `-o`) unless its folder
 /// exists and can be written and the path is absent or an ordinary file.
@@ -34,7 +27,7 @@ pub fn check_output_paths<'a>(paths: impl IntoIterator<Item = &'a Path>, what: &
     let mut folders = BTreeSet::new();
     for path in paths {
         check_target(path, what)?;
-        folders.insert(folder(path).to_owned());
+        folders.insert(output_folder(path).to_owned());
     }
     for dir in folders {
         check_folder(&dir, what)?;
@@ -47,17 +40,17 @@ fn check_target(path: &Path, what: &str) -> Result<()> {
     if path.as_os_str().is_empty() {
         bail!("{what}: the output path is empty; give a file name such as out.exr");
     }
-    match std::fs::metadata(path) {
-        Ok(m) if m.is_dir() => bail!(
+    match in_the_way(path) {
+        Some(InTheWay::Folder) => bail!(
             "{what} {} is a folder; give a file path inside it, such as {}",
             path.display(),
             path.join("out.exr").display()
         ),
-        Ok(m) if !m.is_file() => bail!(
+        Some(InTheWay::Special) => bail!(
             "{what} {} exists and is not an ordinary file (a device, FIFO or socket), which writing the image would replace; choose another path",
             path.display()
         ),
-        _ => Ok(()),
+        None => Ok(()),
     }
 }
 

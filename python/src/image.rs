@@ -70,13 +70,13 @@ impl ImageCore {
 
     /// Write the RGBA f32 linear OpenEXR, atomically (a temporary file, then a rename).
     fn write_exr(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
-        check_folder(&path)?;
+        check_output(&path)?;
         py.detach(|| self.image.write_exr(&path)).map_err(os_error)
     }
 
     /// Write the 8-bit sRGB PNG preview, atomically.
     fn write_png(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
-        check_folder(&path)?;
+        check_output(&path)?;
         py.detach(|| self.image.write_png(&path)).map_err(os_error)
     }
 
@@ -85,9 +85,9 @@ impl ImageCore {
     /// EXR it was meant to sit beside.
     #[pyo3(signature = (exr, png=None))]
     fn save(&self, py: Python<'_>, exr: PathBuf, png: Option<PathBuf>) -> PyResult<()> {
-        check_folder(&exr)?;
+        check_output(&exr)?;
         if let Some(p) = &png {
-            check_folder(p)?;
+            check_output(p)?;
             let absolute = |q: &std::path::Path| std::path::absolute(q).unwrap_or_else(|_| q.to_owned());
             if absolute(p) == absolute(&exr) {
                 return Err(PyValueError::new_err(format!(
@@ -122,13 +122,13 @@ impl ImageCore {
 
 /// An output path that cannot be written (its folder missing or read-only, a folder or a
 /// device in its place) is refused before anything is written.
-fn check_folder(path: &std::path::Path) -> PyResult<()> {
+fn check_output(path: &std::path::Path) -> PyResult<()> {
+    use kugel_shared::image::{in_the_way, output_folder, InTheWay};
     kugel_coordinator::outputs::check_output_path(path, "the output path").map_err(|e| {
         let text = kugel_shared::api::error_text(e.as_ref());
-        let folder = path.parent().filter(|d| !d.as_os_str().is_empty());
-        if path.is_dir() {
+        if in_the_way(path) == Some(InTheWay::Folder) {
             PyIsADirectoryError::new_err(text)
-        } else if folder.is_some_and(|d| !d.is_dir()) {
+        } else if !output_folder(path).is_dir() {
             PyFileNotFoundError::new_err(text)
         } else {
             PyOSError::new_err(text)

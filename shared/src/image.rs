@@ -333,6 +333,34 @@ pub fn srgb8(linear: f32) -> u8 {
     (s * 255.0).round() as u8
 }
 
+/// The folder a file written to `path` goes in (`.` for a bare file name): where
+/// [`write_atomically`] makes its temporary file.
+pub fn output_folder(path: &Path) -> &Path {
+    match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    }
+}
+
+/// What stands at an output path that [`write_atomically`] must not replace.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum InTheWay {
+    Folder,
+    /// A device node, FIFO or socket.
+    Special,
+}
+
+/// Whether something other than an ordinary file (or a link to one) is at `path`: the
+/// rename would replace a device node, FIFO or socket with a file, and fails on a folder
+/// only after the whole image is encoded.
+pub fn in_the_way(path: &Path) -> Option<InTheWay> {
+    match std::fs::metadata(path) {
+        Ok(m) if m.is_dir() => Some(InTheWay::Folder),
+        Ok(m) if !m.is_file() => Some(InTheWay::Special),
+        _ => None,
+    }
+}
+
 /// Run `write` against a temporary path in `path`'s folder, fsync it, then rename it to
 /// `path`. On any error the temporary file is removed and `path` is left untouched.
 pub fn write_atomically(path: &Path, write: impl FnOnce(&Path) -> Result<(), String>) -> Result<(), OutputError> {
@@ -340,21 +368,16 @@ pub fn write_atomically(path: &Path, write: impl FnOnce(&Path) -> Result<(), Str
         path: path.display().to_string(),
         message,
     };
-    // The rename would replace a device node, FIFO or socket with a file (and fails on
-    // a folder only after the whole image is encoded).
-    if let Ok(m) = std::fs::metadata(path) {
-        if !m.is_file() {
-            return Err(err(if m.is_dir() {
-                "it is a folder; give a file path".to_owned()
-            } else {
-                "it exists and is not an ordinary file (a device, FIFO or socket); choose another path".to_owned()
-            }));
+    match in_the_way(path) {
+        Some(InTheWay::Folder) => return Err(err("it is a folder; give a file path".to_owned())),
+        Some(InTheWay::Special) => {
+            return Err(err(
+                "it exists and is not an ordinary file (a device, FIFO or socket); choose another path".to_owned(),
+            ))
         }
+        None => {}
     }
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
+    let dir = output_folder(path);
     let tmp = tempfile::Builder::new()
         .prefix(".kugel-")
         .suffix(".tmp")
